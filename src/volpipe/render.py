@@ -1,0 +1,838 @@
+"""Direct volume rendering: ray marching in physical space with emission-absorption compositing.
+
+Rays are cast in LPS millimetres from an orbit camera and converted to continuous voxel indices
+through the image's direction, spacing and origin (:func:`volpipe.spatial.physical_to_index_matrix`),
+so that an oblique, anisotropic grid renders the same anatomy as an identity grid.  Samples are
+trilinear; colour and opacity come from a piecewise-linear transfer function over the intensity
+normalised by a window (percentiles by default); opacity is corrected for the step length.
+Compositing is front to back with early ray termination, and empty blocks of the volume (where the
+transfer function gives no opacity over the block's intensity range) are skipped.  Shading is
+Blinn-Phong with a headlight on the central-difference gradient, converted to physical space.
+Maximum-intensity projection is the second mode.  A clipping plane keeps one half-space.
+
+The kernels are numba ``@njit(parallel=True)`` loops over image rows without any per-pixel
+allocation.
+
+Camera convention
+-----------------
+At ``azimuth = elevation = 0`` the camera sits at ``focal_point + distance * base_direction``
+(by default ``(0, -1, 0)``: anterior in LPS) and looks at the focal point with ``view_up``
+(default ``(0, 0, 1)``: superior) pointing up in the image.  ``azimuth`` rotates the camera about
+``view_up`` through the focal point, then ``elevation`` about the image's horizontal axis (a
+positive elevation moves the camera up), as ``vtkCamera.Azimuth`` / ``Elevation``.  Image column 0
+is on the left, row 0 at the top; the image's right is ``forward x up``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numba
+import numpy as np
+import SimpleITK as sitk
+from numba import njit, prange
+
+from volpipe.io import InputError, atomic_path
+from volpipe.spatial import index_to_physical_matrix, physical_to_index_matrix, rotation_matrix
+
+__all__ = [
+    "Camera",
+    "View",
+    "TransferFunction",
+    "TRANSFER_PRESETS",
+    "transfer_function",
+    "view_geometry",
+    "project_points",
+    "render",
+    "write_png",
+    "write_movie",
+]
+
+_LUT_SIZE = 1024
+_BLOCK = 8
+_SHADING = (0.2, 0.7, 0.25, 16.0)  # ambient, diffuse, specular, specular power
+
+
+# ----------------------------------------------------------------------------- transfer functions
+@dataclass(frozen=True)
+class TransferFunction:
+    """Piecewise-linear colour and opacity over normalised intensity.
+
+    Parameters
+    ----------
+    name : str
+        For error messages and captions.
+    points : tuple of float, shape (N,)
+        Normalised intensities in [0, 1], strictly increasing, N >= 2.
+    colors : tuple of (r, g, b), shape (N, 3)
+        Colour at each point, components in [0, 1].
+    opacities : tuple of float, shape (N,)
+        Opacity at each point for a path of ``unit_mm`` millimetres, in [0, 1].
+    window : (float, float)
+        Intensities mapped to 0 and 1: percentiles of the volume's voxels when ``window_mode`` is
+        ``"percentile"``, absolute values (CT Hounsfield units, say) when ``"absolute"``.
+    window_mode : {"percentile", "absolute"}
+    unit_mm : float
+        Path length the opacities are given for (``vtkVolumeProperty`` scalar opacity unit
+        distance).
+    """
+
+    name: str
+    points: tuple[float, ...]
+    colors: tuple[tuple[float, float, float], ...]
+    opacities: tuple[float, ...]
+    window: tuple[float, float] = (1.0, 99.5)
+    window_mode: str = "percentile"
+    unit_mm: float = 1.0
+
+    def __post_init__(self) -> None:
+        where = f"transfer function {self.name!r}"
+        pts = np.asarray(self.points, dtype=float)
+        cols = np.asarray(self.colors, dtype=float)
+        ops = np.asarray(self.opacities, dtype=float)
+        if pts.ndim != 1 or len(pts) < 2:
+            raise InputError(f"{where}: needs at least 2 points, got {len(np.atleast_1d(pts))}")
+        if cols.shape != (len(pts), 3) or ops.shape != (len(pts),):
+            raise InputError(
+                f"{where}: {len(pts)} points need {len(pts)} colours (r, g, b) and "
+                f"{len(pts)} opacities, got shapes {cols.shape} and {ops.shape}"
+            )
+        if not (np.all(np.isfinite(pts)) and np.all(np.diff(pts) > 0)):
+            raise InputError(f"{where}: points must be finite and strictly increasing: {self.points}")
+        if pts[0] < 0 or pts[-1] > 1:
+            raise InputError(f"{where}: points must lie in [0, 1] (normalised intensity)")
+        for label, arr in (("colours", cols), ("opacities", ops)):
+            if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.max() > 1:
+                raise InputError(f"{where}: {label} must lie in [0, 1]")
+        if self.window_mode not in ("percentile", "absolute"):
+            raise InputError(
+                f"{where}: window_mode must be 'percentile' or 'absolute', not {self.window_mode!r}"
+            )
+        lo, hi = (float(v) for v in self.window)
+        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+            raise InputError(f"{where}: window {self.window} must be two finite increasing values")
+        if self.window_mode == "percentile" and (lo < 0 or hi > 100):
+            raise InputError(f"{where}: percentile window {self.window} must lie in [0, 100]")
+        if not (self.unit_mm > 0):
+            raise InputError(f"{where}: unit_mm must be positive, not {self.unit_mm}")
+
+    def table(self, n: int = _LUT_SIZE) -> np.ndarray:
+        """Colour and opacity sampled at ``n`` evenly spaced normalised intensities.
+
+        Returns
+        -------
+        ndarray of shape (n, 4), float32
+            RGB and opacity (per ``unit_mm``), row k at intensity ``k / (n - 1)``.
+        """
+        s = np.linspace(0.0, 1.0, n)
+        pts = np.asarray(self.points, dtype=float)
+        cols = np.asarray(self.colors, dtype=float)
+        out = np.empty((n, 4), dtype=np.float32)
+        for c in range(3):
+            out[:, c] = np.interp(s, pts, cols[:, c])
+        out[:, 3] = np.interp(s, pts, np.asarray(self.opacities, dtype=float))
+        return out
+
+    def intensity_window(self, values: np.ndarray) -> tuple[float, float]:
+        """The intensities ``(lo, hi)`` mapped to 0 and 1 for the voxels ``values``."""
+        if self.window_mode == "absolute":
+            return float(self.window[0]), float(self.window[1])
+        lo, hi = np.percentile(values, self.window)
+        lo, hi = float(lo), float(hi)
+        if hi <= lo:  # a constant volume: any window works, keep it non-degenerate
+            hi = lo + 1.0
+        return lo, hi
+
+
+def _tf(name: str, points, colors, opacities, **kw) -> TransferFunction:
+    return TransferFunction(
+        name, tuple(points), tuple(tuple(c) for c in colors), tuple(opacities), **kw
+    )
+
+
+_SKIN = (0.93, 0.75, 0.62)
+_FLESH = (0.80, 0.35, 0.28)
+_IVORY = (0.96, 0.93, 0.82)
+
+TRANSFER_PRESETS: dict[str, TransferFunction] = {
+    # Skin surface: everything above the noise floor is opaque skin-coloured tissue.
+    "mri-skin": _tf(
+        "mri-skin",
+        (0.0, 0.12, 0.25, 1.0),
+        (_SKIN, _SKIN, _SKIN, (1.0, 0.9, 0.8)),
+        (0.0, 0.0, 0.9, 0.95),
+    ),
+    # Translucent soft tissue, denser (and redder) with intensity.
+    "mri-soft-tissue": _tf(
+        "mri-soft-tissue",
+        (0.0, 0.12, 0.3, 0.6, 1.0),
+        ((0.0, 0.0, 0.0), _FLESH, (0.9, 0.5, 0.35), (1.0, 0.8, 0.6), (1.0, 0.95, 0.85)),
+        (0.0, 0.0, 0.04, 0.15, 0.4),
+    ),
+    # The brightest structures (fatty marrow in T1 MRI, the phantom's bone) opaque and ivory.
+    "mri-bone": _tf(
+        "mri-bone",
+        (0.0, 0.55, 0.75, 1.0),
+        (_IVORY, _IVORY, _IVORY, (1.0, 1.0, 1.0)),
+        (0.0, 0.0, 0.85, 0.95),
+    ),
+    # CT in Hounsfield units.
+    "ct-bone": _tf(
+        "ct-bone",
+        (0.0, 0.4, 0.5, 1.0),
+        (_IVORY, _IVORY, _IVORY, (1.0, 1.0, 1.0)),
+        (0.0, 0.0, 0.85, 0.95),
+        window=(-1000.0, 2000.0),
+        window_mode="absolute",
+    ),
+    "ct-soft": _tf(
+        "ct-soft",
+        (0.0, 0.3, 0.45, 0.55, 0.65, 1.0),
+        ((0, 0, 0), _SKIN, _FLESH, (0.9, 0.5, 0.4), _IVORY, (1.0, 1.0, 1.0)),
+        (0.0, 0.0, 0.05, 0.1, 0.8, 0.9),
+        window=(-1000.0, 1000.0),
+        window_mode="absolute",
+    ),
+}
+
+
+def transfer_function(preset: str) -> TransferFunction:
+    """The transfer-function preset called ``preset``.
+
+    Parameters
+    ----------
+    preset : str
+        One of ``TRANSFER_PRESETS``: "mri-skin", "mri-soft-tissue", "mri-bone", "ct-bone",
+        "ct-soft".
+
+    Raises
+    ------
+    InputError
+        For an unknown name (the message lists the known ones).
+    """
+    try:
+        return TRANSFER_PRESETS[preset]
+    except (KeyError, TypeError):
+        known = ", ".join(TRANSFER_PRESETS)
+        raise InputError(f"unknown transfer function {preset!r} (presets: {known})") from None
+
+
+# ----------------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class Camera:
+    """An orbit camera around a focal point (LPS mm; see the module docstring for conventions).
+
+    Parameters
+    ----------
+    azimuth, elevation : float
+        Orbit angles in degrees.
+    distance : float or None
+        Camera to focal point distance in mm; ``None``: far enough to see the whole volume.
+    focal_point : (x, y, z) or None
+        Point looked at, LPS mm; ``None``: the volume's centre.
+    view_up : (x, y, z)
+        Direction that points up in the image at zero elevation.
+    projection : {"orthographic", "perspective"}
+    fov_deg : float
+        Vertical field of view of the perspective camera, degrees.
+    parallel_scale : float or None
+        Half the image height in mm for the orthographic camera; ``None``: the volume's bounding
+        sphere radius (the whole volume fits).
+    base_direction : (x, y, z)
+        Direction from the focal point to the camera at zero azimuth and elevation.
+    """
+
+    azimuth: float = 0.0
+    elevation: float = 0.0
+    distance: float | None = None
+    focal_point: tuple[float, float, float] | None = None
+    view_up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    projection: str = "orthographic"
+    fov_deg: float = 30.0
+    parallel_scale: float | None = None
+    base_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.projection not in ("orthographic", "perspective"):
+            raise InputError(
+                f"camera: projection must be 'orthographic' or 'perspective', not {self.projection!r}"
+            )
+        if not (0.0 < self.fov_deg < 180.0):
+            raise InputError(f"camera: fov_deg must lie in (0, 180), not {self.fov_deg}")
+        if self.distance is not None and not (self.distance > 0):
+            raise InputError(f"camera: distance must be positive, not {self.distance}")
+        if self.parallel_scale is not None and not (self.parallel_scale > 0):
+            raise InputError(f"camera: parallel_scale must be positive, not {self.parallel_scale}")
+        up = np.asarray(self.view_up, dtype=float)
+        base = np.asarray(self.base_direction, dtype=float)
+        if up.shape != (3,) or base.shape != (3,) or np.linalg.norm(up) == 0:
+            raise InputError("camera: view_up and base_direction must be non-zero 3-vectors")
+        if np.linalg.norm(np.cross(up, base)) < 1e-6 * np.linalg.norm(up) * np.linalg.norm(base):
+            raise InputError("camera: view_up must not be parallel to base_direction")
+
+
+@dataclass(frozen=True)
+class View:
+    """A camera resolved against a volume: where it is and how pixels map to rays (LPS mm).
+
+    Attributes
+    ----------
+    eye : ndarray of shape (3,)
+        Camera position.
+    forward, right, up : ndarray of shape (3,)
+        Orthonormal viewing direction, image-right and image-up directions.
+    orthographic : bool
+    half_height : float
+        Orthographic: half the image height in mm.  Perspective: tan(fov / 2).
+    """
+
+    eye: np.ndarray
+    forward: np.ndarray
+    right: np.ndarray
+    up: np.ndarray
+    orthographic: bool
+    half_height: float
+
+
+def _bounds(image: sitk.Image) -> tuple[np.ndarray, float]:
+    """Centre (LPS mm) and bounding-sphere radius of the image's voxel centres, plus half a voxel."""
+    m = index_to_physical_matrix(image)
+    n = np.array(image.GetSize(), dtype=float) - 1.0
+    corners = np.array([[a, b, c] for a in (0, n[0]) for b in (0, n[1]) for c in (0, n[2])])
+    phys = corners @ m[:3, :3].T + m[:3, 3]
+    centre = (n / 2.0) @ m[:3, :3].T + m[:3, 3]
+    radius = float(np.max(np.linalg.norm(phys - centre, axis=1)))
+    return centre, radius + 0.5 * float(np.linalg.norm(image.GetSpacing()))
+
+
+def view_geometry(camera: Camera, image: sitk.Image) -> View:
+    """Resolve ``camera`` against the volume ``image`` (default focal point, distance, scale)."""
+    centre, radius = _bounds(image)
+    focal = centre if camera.focal_point is None else np.asarray(camera.focal_point, dtype=float)
+    up = np.asarray(camera.view_up, dtype=float)
+    up = up / np.linalg.norm(up)
+    back = np.asarray(camera.base_direction, dtype=float)
+    back = back - up * (back @ up)  # orthogonalise against view up
+    back = back / np.linalg.norm(back)
+    back = rotation_matrix(up, math.radians(camera.azimuth)) @ back
+    horizontal = np.cross(back, up)  # vtkCamera.Elevation's axis
+    tilt = rotation_matrix(horizontal, math.radians(camera.elevation))
+    back, up = tilt @ back, tilt @ up
+    forward = -back
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    gap = float(np.linalg.norm(focal - centre)) + radius
+    if camera.projection == "orthographic":
+        half = camera.parallel_scale if camera.parallel_scale is not None else radius
+        distance = camera.distance if camera.distance is not None else 2.0 * gap + 1.0
+    else:
+        half = math.tan(math.radians(camera.fov_deg) / 2.0)
+        distance = (
+            camera.distance
+            if camera.distance is not None
+            else gap / math.sin(math.radians(camera.fov_deg) / 2.0)
+        )
+    return View(
+        eye=focal + back * distance,
+        forward=forward,
+        right=right,
+        up=up,
+        orthographic=camera.projection == "orthographic",
+        half_height=float(half),
+    )
+
+
+def project_points(
+    view: View, points: np.ndarray, *, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates of physical points in an image rendered with ``view``.
+
+    Parameters
+    ----------
+    view : View
+        From :func:`view_geometry`.
+    points : ndarray of shape (N, 3)
+        LPS mm.
+    size : (height, width)
+        Image size, as given to :func:`render`.
+
+    Returns
+    -------
+    pixels : ndarray of shape (N, 2)
+        ``(column, row)`` continuous pixel coordinates (pixel centres at integers + 0.5 - 0.5,
+        i.e. pixel (r, c) covers [c, c + 1) x [r, r + 1) shifted by -0.5).
+    depth : ndarray of shape (N,)
+        Distance along the viewing direction from the camera, mm (negative: behind).
+    """
+    h, w = size
+    rel = np.asarray(points, dtype=float) - view.eye
+    depth = rel @ view.forward
+    xr, yr = rel @ view.right, rel @ view.up
+    if view.orthographic:
+        xn, yn = xr / view.half_height, yr / view.half_height
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn, yn = xr / (depth * view.half_height), yr / (depth * view.half_height)
+    aspect = w / h
+    col = (xn / aspect + 1.0) * w / 2.0 - 0.5
+    row = (1.0 - yn) * h / 2.0 - 0.5
+    return np.stack([col, row], axis=-1), depth
+
+
+# ----------------------------------------------------------------------------- numba kernels
+@njit(cache=True, inline="always")
+def _trilinear(vol, x, y, z):
+    nz, ny, nx = vol.shape
+    x = min(max(x, 0.0), nx - 1.0)
+    y = min(max(y, 0.0), ny - 1.0)
+    z = min(max(z, 0.0), nz - 1.0)
+    i0 = min(int(x), nx - 2) if nx > 1 else 0
+    j0 = min(int(y), ny - 2) if ny > 1 else 0
+    k0 = min(int(z), nz - 2) if nz > 1 else 0
+    i1 = min(i0 + 1, nx - 1)
+    j1 = min(j0 + 1, ny - 1)
+    k1 = min(k0 + 1, nz - 1)
+    fx = x - i0
+    fy = y - j0
+    fz = z - k0
+    c00 = vol[k0, j0, i0] + fx * (vol[k0, j0, i1] - vol[k0, j0, i0])
+    c01 = vol[k0, j1, i0] + fx * (vol[k0, j1, i1] - vol[k0, j1, i0])
+    c10 = vol[k1, j0, i0] + fx * (vol[k1, j0, i1] - vol[k1, j0, i0])
+    c11 = vol[k1, j1, i0] + fx * (vol[k1, j1, i1] - vol[k1, j1, i0])
+    c0 = c00 + fy * (c01 - c00)
+    c1 = c10 + fy * (c11 - c10)
+    return c0 + fz * (c1 - c0)
+
+
+@njit(cache=True, inline="always")
+def _pixel_ray(i, j, h, w, cam, ortho, half):
+    """Origin and unit direction (physical) of the ray through pixel (row i, column j)."""
+    aspect = w / h
+    xn = ((j + 0.5) / w * 2.0 - 1.0) * aspect
+    yn = 1.0 - (i + 0.5) / h * 2.0
+    if ortho:
+        ox = cam[0, 0] + half * (xn * cam[2, 0] + yn * cam[3, 0])
+        oy = cam[0, 1] + half * (xn * cam[2, 1] + yn * cam[3, 1])
+        oz = cam[0, 2] + half * (xn * cam[2, 2] + yn * cam[3, 2])
+        return ox, oy, oz, cam[1, 0], cam[1, 1], cam[1, 2]
+    dx = cam[1, 0] + half * (xn * cam[2, 0] + yn * cam[3, 0])
+    dy = cam[1, 1] + half * (xn * cam[2, 1] + yn * cam[3, 1])
+    dz = cam[1, 2] + half * (xn * cam[2, 2] + yn * cam[3, 2])
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    return cam[0, 0], cam[0, 1], cam[0, 2], dx / norm, dy / norm, dz / norm
+
+
+@njit(cache=True, inline="always")
+def _slab(t0, t1, q, d, hi):
+    """Clip the interval [t0, t1] of q + t d to 0 <= coordinate <= hi."""
+    if abs(d) < 1e-12:
+        if q < 0.0 or q > hi:
+            return 1.0, 0.0
+        return t0, t1
+    ta = (0.0 - q) / d
+    tb = (hi - q) / d
+    if ta > tb:
+        ta, tb = tb, ta
+    return max(t0, ta), min(t1, tb)
+
+
+@njit(cache=True, inline="always")
+def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
+    """Index-space origin and direction of a pixel's ray and its interval inside the volume."""
+    ox, oy, oz, dx, dy, dz = _pixel_ray(i, j, h, w, cam, ortho, half)
+    qx = mat[0, 0] * ox + mat[0, 1] * oy + mat[0, 2] * oz + mat[0, 3]
+    qy = mat[1, 0] * ox + mat[1, 1] * oy + mat[1, 2] * oz + mat[1, 3]
+    qz = mat[2, 0] * ox + mat[2, 1] * oy + mat[2, 2] * oz + mat[2, 3]
+    ex = mat[0, 0] * dx + mat[0, 1] * dy + mat[0, 2] * dz
+    ey = mat[1, 0] * dx + mat[1, 1] * dy + mat[1, 2] * dz
+    ez = mat[2, 0] * dx + mat[2, 1] * dy + mat[2, 2] * dz
+    t0, t1 = 0.0, 1e30
+    t0, t1 = _slab(t0, t1, qx, ex, shape[2] - 1.0)
+    t0, t1 = _slab(t0, t1, qy, ey, shape[1] - 1.0)
+    t0, t1 = _slab(t0, t1, qz, ez, shape[0] - 1.0)
+    if clip[2, 0] > 0.5:  # keep n . (p - p0) >= 0
+        s0 = (
+            clip[1, 0] * (ox - clip[0, 0])
+            + clip[1, 1] * (oy - clip[0, 1])
+            + clip[1, 2] * (oz - clip[0, 2])
+        )
+        sd = clip[1, 0] * dx + clip[1, 1] * dy + clip[1, 2] * dz
+        if abs(sd) < 1e-12:
+            if s0 < 0.0:
+                t1 = -1.0
+        elif sd > 0.0:
+            t0 = max(t0, -s0 / sd)
+        else:
+            t1 = min(t1, -s0 / sd)
+    return qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1
+
+
+@njit(cache=True, inline="always")
+def _block_exit(q, e, b, block):
+    """Ray parameter increment to leave block ``b`` along one axis (inf if never)."""
+    if e > 1e-12:
+        return ((b + 1) * block - q) / e
+    if e < -1e-12:
+        return (b * block - q) / e
+    return 1e30
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _composite_kernel(
+    vol, occupied, block, lut, mat, gmat, cam, ortho, half, clip, step, shading, termination,
+    rows, out,
+):
+    h, w = out.shape[0], out.shape[1]
+    shape = vol.shape
+    nbz, nby, nbx = occupied.shape
+    nl = lut.shape[0] - 1
+    ka, kd, ks, power = shading[0], shading[1], shading[2], shading[3]
+    shade = shading[4] > 0.5
+    for r in prange(h):
+        i = rows[r]
+        for j in range(w):
+            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1 = _ray_setup(
+                i, j, h, w, cam, ortho, half, mat, clip, shape
+            )
+            cr = 0.0
+            cg = 0.0
+            cb = 0.0
+            acc = 0.0
+            if t0 <= t1:
+                t = math.ceil(t0 / step) * step
+                while t <= t1:
+                    x = qx + t * ex
+                    y = qy + t * ey
+                    z = qz + t * ez
+                    bx = min(max(int(x) // block, 0), nbx - 1)
+                    by = min(max(int(y) // block, 0), nby - 1)
+                    bz = min(max(int(z) // block, 0), nbz - 1)
+                    if not occupied[bz, by, bx]:
+                        dt = min(
+                            _block_exit(x, ex, bx, block),
+                            min(_block_exit(y, ey, by, block), _block_exit(z, ez, bz, block)),
+                        )
+                        t_next = math.ceil((t + dt) / step) * step
+                        t = t_next if t_next > t else t + step
+                        continue
+                    v = _trilinear(vol, x, y, z)
+                    li = int(v * nl + 0.5)
+                    a = lut[li, 3]
+                    if a > 0.0:
+                        sr = lut[li, 0]
+                        sg = lut[li, 1]
+                        sb = lut[li, 2]
+                        if shade:
+                            gx = _trilinear(vol, x + 1.0, y, z) - _trilinear(vol, x - 1.0, y, z)
+                            gy = _trilinear(vol, x, y + 1.0, z) - _trilinear(vol, x, y - 1.0, z)
+                            gz = _trilinear(vol, x, y, z + 1.0) - _trilinear(vol, x, y, z - 1.0)
+                            px = gmat[0, 0] * gx + gmat[0, 1] * gy + gmat[0, 2] * gz
+                            py = gmat[1, 0] * gx + gmat[1, 1] * gy + gmat[1, 2] * gz
+                            pz = gmat[2, 0] * gx + gmat[2, 1] * gy + gmat[2, 2] * gz
+                            mag = math.sqrt(px * px + py * py + pz * pz)
+                            if mag > 1e-6:
+                                # headlight: light and half vector along the ray, two-sided
+                                ndl = abs(px * dx + py * dy + pz * dz) / mag
+                                diffuse = ka + kd * ndl
+                                spec = ks * ndl**power
+                                sr = min(sr * diffuse + spec, 1.0)
+                                sg = min(sg * diffuse + spec, 1.0)
+                                sb = min(sb * diffuse + spec, 1.0)
+                            else:
+                                sr *= ka + kd
+                                sg *= ka + kd
+                                sb *= ka + kd
+                        wgt = (1.0 - acc) * a
+                        cr += wgt * sr
+                        cg += wgt * sg
+                        cb += wgt * sb
+                        acc += wgt
+                        if acc >= termination:
+                            break
+                    t += step
+            out[i, j, 0] = cr
+            out[i, j, 1] = cg
+            out[i, j, 2] = cb
+            out[i, j, 3] = acc
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _mip_kernel(vol, block_max, block, mat, cam, ortho, half, clip, step, rows, out):
+    h, w = out.shape[0], out.shape[1]
+    shape = vol.shape
+    nbz, nby, nbx = block_max.shape
+    for r in prange(h):
+        i = rows[r]
+        for j in range(w):
+            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1 = _ray_setup(
+                i, j, h, w, cam, ortho, half, mat, clip, shape
+            )
+            best = -1.0
+            if t0 <= t1:
+                t = math.ceil(t0 / step) * step
+                while t <= t1:
+                    x = qx + t * ex
+                    y = qy + t * ey
+                    z = qz + t * ez
+                    bx = min(max(int(x) // block, 0), nbx - 1)
+                    by = min(max(int(y) // block, 0), nby - 1)
+                    bz = min(max(int(z) // block, 0), nbz - 1)
+                    if block_max[bz, by, bx] <= best:
+                        dt = min(
+                            _block_exit(x, ex, bx, block),
+                            min(_block_exit(y, ey, by, block), _block_exit(z, ez, bz, block)),
+                        )
+                        t_next = math.ceil((t + dt) / step) * step
+                        t = t_next if t_next > t else t + step
+                        continue
+                    v = _trilinear(vol, x, y, z)
+                    if v > best:
+                        best = v
+                    t += step
+            hit = 1.0 if best >= 0.0 else 0.0
+            g = max(best, 0.0)
+            out[i, j, 0] = g
+            out[i, j, 1] = g
+            out[i, j, 2] = g
+            out[i, j, 3] = hit
+
+
+@njit(parallel=True, cache=True)
+def _normalise(arr, lo, scale, out):
+    flat_in = arr.reshape(-1)
+    flat_out = out.reshape(-1)
+    for k in prange(flat_in.size):
+        v = (flat_in[k] - lo) * scale
+        flat_out[k] = min(max(v, 0.0), 1.0)
+
+
+@njit(parallel=True, cache=True)
+def _block_min_max(vol, block, out_min, out_max):
+    """Min and max of each block of ``block``^3 voxels, extended by one voxel on the high side."""
+    nz, ny, nx = vol.shape
+    nbz, nby, nbx = out_min.shape
+    for bz in prange(nbz):
+        for by in range(nby):
+            for bx in range(nbx):
+                lo = 1e30
+                hi = -1e30
+                for k in range(bz * block, min((bz + 1) * block + 1, nz)):
+                    for j in range(by * block, min((by + 1) * block + 1, ny)):
+                        for i in range(bx * block, min((bx + 1) * block + 1, nx)):
+                            v = vol[k, j, i]
+                            lo = min(lo, v)
+                            hi = max(hi, v)
+                out_min[bz, by, bx] = lo
+                out_max[bz, by, bx] = hi
+
+
+# ----------------------------------------------------------------------------- render
+def _row_order(h: int) -> np.ndarray:
+    """Rows interleaved across threads so that static scheduling balances the work."""
+    n = max(1, numba.get_num_threads())
+    return np.concatenate([np.arange(k, h, n) for k in range(n)]).astype(np.int64)
+
+
+def _clip_array(clip_plane, what: str = "clip_plane") -> np.ndarray:
+    clip = np.zeros((3, 3), dtype=np.float64)
+    if clip_plane is None:
+        return clip
+    try:
+        point, normal = clip_plane
+        point = np.asarray(point, dtype=float)
+        normal = np.asarray(normal, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be (point, normal), two 3-vectors in LPS mm") from None
+    if point.shape != (3,) or normal.shape != (3,) or not np.all(np.isfinite([point, normal])):
+        raise InputError(f"{what} must be (point, normal), two finite 3-vectors in LPS mm")
+    norm = np.linalg.norm(normal)
+    if norm == 0:
+        raise InputError(f"{what}: the normal must not be zero")
+    clip[0] = point
+    clip[1] = normal / norm
+    clip[2, 0] = 1.0
+    return clip
+
+
+def render(
+    image: sitk.Image,
+    *,
+    camera: Camera = Camera(),
+    transfer: str | TransferFunction = "mri-skin",
+    mode: str = "composite",
+    clip_plane: tuple[Sequence[float], Sequence[float]] | None = None,
+    size: tuple[int, int] = (512, 512),
+    step_mm: float | None = None,
+    shading: bool = True,
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    termination: float = 0.99,
+    alpha: bool = False,
+) -> np.ndarray:
+    """Render a volume by ray marching in physical space.
+
+    Parameters
+    ----------
+    image : SimpleITK.Image
+        Scalar 3-D volume with any origin, spacing and direction.
+    camera : Camera
+        Orbit camera (LPS mm).
+    transfer : str or TransferFunction
+        Preset name (:data:`TRANSFER_PRESETS`) or a transfer function; only its window is used
+        in ``"mip"`` mode (grey levels of the windowed maximum).
+    mode : {"composite", "mip"}
+        Emission-absorption compositing or maximum-intensity projection.
+    clip_plane : (point, normal) or None
+        A plane in LPS mm; the half-space ``normal . (p - point) >= 0`` is kept (as VTK's
+        clipping planes), the other is removed, showing the interior on the cut.
+    size : (height, width)
+        Image size in pixels.
+    step_mm : float or None
+        Sampling distance along rays in mm; ``None``: half the smallest voxel spacing.
+    shading : bool
+        Blinn-Phong shading with a headlight on the gradient (composite mode).
+    background : (r, g, b)
+        Background colour in [0, 1].
+    termination : float
+        Accumulated opacity at which a ray stops (early ray termination); 1 disables it.
+    alpha : bool
+        Return RGBA instead of RGB.
+
+    Returns
+    -------
+    ndarray of shape (height, width, 3) or (height, width, 4), uint8
+        Row 0 is the top of the image.
+    """
+    if mode not in ("composite", "mip"):
+        raise InputError(f"render: mode must be 'composite' or 'mip', not {mode!r}")
+    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError("render: the image must be a scalar 3-D volume")
+    try:
+        h, w = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise InputError(f"render: size must be (height, width), not {size!r}") from None
+    if h < 1 or w < 1:
+        raise InputError(f"render: size must be positive, not {size!r}")
+    tf = transfer if isinstance(transfer, TransferFunction) else transfer_function(transfer)
+    spacing = np.array(image.GetSpacing(), dtype=float)
+    step = float(0.5 * spacing.min() if step_mm is None else step_mm)
+    if not (step > 0 and np.isfinite(step)):
+        raise InputError(f"render: step_mm must be positive, not {step_mm}")
+    if not (0.0 < termination <= 1.0):
+        raise InputError(f"render: termination must lie in (0, 1], not {termination}")
+    bg = np.asarray(background, dtype=np.float32)
+    if bg.shape != (3,):
+        raise InputError(f"render: background must be (r, g, b), not {background!r}")
+
+    arr = sitk.GetArrayViewFromImage(image)
+    lo, hi = tf.intensity_window(arr)
+    vol = np.empty(arr.shape, dtype=np.float32)
+    _normalise(np.ascontiguousarray(arr, dtype=np.float32), np.float32(lo),
+               np.float32(1.0 / (hi - lo)), vol)
+
+    view = view_geometry(camera, image)
+    cam = np.array([view.eye, view.forward, view.right, view.up], dtype=np.float64)
+    to_index = physical_to_index_matrix(image)
+    mat = np.ascontiguousarray(to_index[:3, :4])
+    clip = _clip_array(clip_plane)
+    nb = [-(-max(n - 1, 1) // _BLOCK) for n in vol.shape]
+    bmin = np.empty(nb, dtype=np.float32)
+    bmax = np.empty(nb, dtype=np.float32)
+    _block_min_max(vol, _BLOCK, bmin, bmax)
+    rows = _row_order(h)
+    out = np.empty((h, w, 4), dtype=np.float32)
+    if mode == "composite":
+        table = tf.table(_LUT_SIZE)
+        # opacity per unit_mm -> opacity per step
+        table[:, 3] = 1.0 - np.power(1.0 - np.minimum(table[:, 3], 1.0 - 1e-7), step / tf.unit_mm)
+        occupied = _occupancy(bmin, bmax, table[:, 3])
+        gmat = np.ascontiguousarray(to_index[:3, :3].T * 0.5)  # central difference: /2
+        shade = np.array([*_SHADING, 1.0 if shading else 0.0], dtype=np.float64)
+        _composite_kernel(vol, occupied, _BLOCK, table, mat, gmat, cam, view.orthographic,
+                          view.half_height, clip, step, shade, float(termination), rows, out)
+    else:
+        _mip_kernel(vol, bmax, _BLOCK, mat, cam, view.orthographic, view.half_height, clip,
+                    step, rows, out)
+    rgb = out[..., :3] + (1.0 - out[..., 3:4]) * bg
+    result = np.concatenate([rgb, out[..., 3:4]], axis=-1) if alpha else rgb
+    return np.clip(result * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _occupancy(bmin: np.ndarray, bmax: np.ndarray, opacity: np.ndarray) -> np.ndarray:
+    """Blocks whose intensity range meets a non-zero opacity of the table."""
+    nl = len(opacity) - 1
+    positive = np.concatenate([[0], np.cumsum(opacity > 0)])  # prefix count of opaque entries
+    lo = np.clip(np.floor(bmin * nl + 0.5).astype(np.int64), 0, nl)
+    hi = np.clip(np.floor(bmax * nl + 0.5).astype(np.int64), 0, nl)
+    return (positive[hi + 1] - positive[lo]) > 0
+
+
+# ----------------------------------------------------------------------------- output files
+def _check_frame(rgb: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(rgb)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
+        raise InputError(f"{what}: expected a (H, W, 3|4) uint8 image, got {arr.shape} {arr.dtype}")
+    return arr
+
+
+def write_png(rgb: np.ndarray, path: str | os.PathLike[str]) -> Path:
+    """Write an (H, W, 3) or (H, W, 4) uint8 image as PNG, atomically."""
+    import imageio.v3 as iio
+
+    arr = _check_frame(rgb, f"PNG {path}")
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, arr, extension=".png")
+    return Path(path)
+
+
+def write_movie(
+    frames: Sequence[np.ndarray],
+    gif_path: str | os.PathLike[str],
+    *,
+    mp4_path: str | os.PathLike[str] | None = None,
+    fps: float = 12,
+) -> list[Path]:
+    """Write frames as a looping GIF and optionally an H.264 MP4 (imageio-ffmpeg), atomically.
+
+    Parameters
+    ----------
+    frames : sequence of ndarray of shape (H, W, 3), uint8
+        All of the same size.
+    gif_path : path-like
+    mp4_path : path-like or None
+    fps : float
+
+    Returns
+    -------
+    list of pathlib.Path
+        The written files.
+    """
+    import imageio.v2 as iio2
+    import imageio.v3 as iio
+
+    if not frames:
+        raise InputError(f"movie {gif_path}: no frames")
+    if not (fps > 0):
+        raise InputError(f"movie {gif_path}: fps must be positive, not {fps}")
+    stack = np.stack([_check_frame(f, f"movie {gif_path} frame")[..., :3] for f in frames])
+    written = []
+    with atomic_path(gif_path) as tmp:
+        iio.imwrite(tmp, stack, extension=".gif", duration=1000.0 / fps, loop=0)
+    written.append(Path(gif_path))
+    if mp4_path is not None:
+        h, w = stack.shape[1:3]
+        padded = np.pad(stack, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        with atomic_path(mp4_path) as tmp:
+            writer = iio2.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                                     pixelformat="yuv420p", macro_block_size=1)
+            try:
+                for frame in padded:
+                    writer.append_data(frame)
+            finally:
+                writer.close()
+        written.append(Path(mp4_path))
+    return written
