@@ -29,13 +29,13 @@ def _segment_distance(points, a, b):
     return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
 
 
-def _scene(*, seed=0, gap_mm=4.0, size=(40, 34, 30)):
+def _scene(*, seed=0, gap_mm=4.0, size=(64, 56, 40), spacing=(0.7, 0.55, 0.9)):
     """A limb-like volume: soft tissue cylinder with two capsule bones (dark cortex, bright marrow).
 
     Returns (image, body_truth [z,y,x] bool, bone_truth [z,y,x] int (1, 2), capsules, geometry).
     """
     rng = np.random.default_rng(seed)
-    ref = _grid(size=size, seed=seed)
+    ref = _grid(size=size, spacing=spacing, seed=seed)
     pts = grid_points(ref)
     # the limb's axis through the middle of the box, in physical space
     center = np.asarray(

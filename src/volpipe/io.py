@@ -142,6 +142,8 @@ def read_image(
         raise InputError(
             f"{what} file {p} could not be read (truncated or corrupt?): {_first_line(exc)}"
         ) from exc
+    if p.name.lower().endswith((".nii", ".nii.gz")):
+        _check_nifti_data(p, what)
     if image.GetDimension() == 4:
         image = image[:, :, :, 0]
     direction = np.array(image.GetDirection()).reshape(3, 3)
@@ -154,6 +156,25 @@ def read_image(
         bad = int(np.count_nonzero(~np.isfinite(array)))
         raise InputError(f"{what} file {p} has {bad} NaN or infinite voxels")
     return image
+
+
+def _check_nifti_data(path: Path, what: str) -> None:
+    """Check a NIfTI file's voxel data with nibabel.
+
+    ITK's NIfTI reader fills a truncated file with zeros and turns NaN into 0 without a word, so
+    both are checked on the stored data itself.
+    """
+    import nibabel as nib
+
+    try:
+        data = np.asanyarray(nib.load(str(path)).dataobj)
+    except (OSError, EOFError, ValueError, nib.filebasedimages.ImageFileError) as exc:
+        raise InputError(
+            f"{what} file {path} could not be read (truncated or corrupt?): {_first_line(exc)}"
+        ) from exc
+    if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
+        bad = int(np.count_nonzero(~np.isfinite(data)))
+        raise InputError(f"{what} file {path} has {bad} NaN or infinite voxels")
 
 
 def write_image(image: sitk.Image, path: str | os.PathLike[str], *, compress: bool = True) -> Path:

@@ -48,6 +48,7 @@ __all__ = [
     "view_geometry",
     "project_points",
     "render",
+    "render_vtk",
     "write_png",
     "write_movie",
 ]
@@ -769,6 +770,147 @@ def _occupancy(bmin: np.ndarray, bmax: np.ndarray, opacity: np.ndarray) -> np.nd
     lo = np.clip(np.floor(bmin * nl + 0.5).astype(np.int64), 0, nl)
     hi = np.clip(np.floor(bmax * nl + 0.5).astype(np.int64), 0, nl)
     return (positive[hi + 1] - positive[lo]) > 0
+
+
+# ----------------------------------------------------------------------------- VTK reference
+def render_vtk(
+    image: sitk.Image,
+    *,
+    camera: Camera = Camera(),
+    transfer: str | TransferFunction = "mri-skin",
+    size: tuple[int, int] = (512, 512),
+    step_mm: float | None = None,
+    shading: bool = True,
+    threads: int | None = None,
+    repeats: int = 1,
+) -> tuple[np.ndarray, list[float]]:
+    """The same scene rendered by VTK's ``vtkFixedPointVolumeRayCastMapper`` (offscreen).
+
+    A reference for tests and benchmarks; VTK is an optional dependency (``pip install vtk``).
+    The volume's direction and origin go into the volume's user matrix, the transfer function
+    is converted to intensities through its window, and the shading coefficients, step length
+    and opacity unit distance are those of :func:`render`.
+
+    Parameters
+    ----------
+    repeats : int
+        Renders to time; the first includes VTK's gradient and min-max preprocessing, later
+        ones orbit the camera by a tiny azimuth so that they are not cached images.
+
+    Returns
+    -------
+    rgb : ndarray of shape (height, width, 3), uint8
+        The first render, row 0 at the top.
+    seconds : list of float
+        Wall time of each render.
+
+    Raises
+    ------
+    ImportError
+        If VTK is not installed.
+    RuntimeError
+        If VTK cannot open an offscreen render window.
+    """
+    import time
+
+    import vtk
+    from vtk.util import numpy_support
+
+    tf = transfer if isinstance(transfer, TransferFunction) else transfer_function(transfer)
+    h, w = (int(v) for v in size)
+    spacing = np.array(image.GetSpacing(), dtype=float)
+    step = float(0.5 * spacing.min() if step_mm is None else step_mm)
+    arr = np.ascontiguousarray(sitk.GetArrayViewFromImage(image), dtype=np.float32)
+    lo, hi = tf.intensity_window(arr)
+
+    data = vtk.vtkImageData()
+    nx, ny, nz = image.GetSize()
+    data.SetDimensions(nx, ny, nz)
+    data.SetSpacing(*spacing)
+    data.SetOrigin(0.0, 0.0, 0.0)
+    scalars = numpy_support.numpy_to_vtk(arr.reshape(-1), deep=True)
+    data.GetPointData().SetScalars(scalars)
+    user = vtk.vtkMatrix4x4()
+    d = np.array(image.GetDirection(), dtype=float).reshape(3, 3)
+    for r in range(3):
+        for c in range(3):
+            user.SetElement(r, c, d[r, c])
+        user.SetElement(r, 3, image.GetOrigin()[r])
+
+    colour = vtk.vtkColorTransferFunction()
+    opacity = vtk.vtkPiecewiseFunction()
+    for p, c, a in zip(tf.points, tf.colors, tf.opacities, strict=True):
+        x = lo + p * (hi - lo)
+        colour.AddRGBPoint(x, *c)
+        opacity.AddPoint(x, a)
+    prop = vtk.vtkVolumeProperty()
+    prop.SetColor(colour)
+    prop.SetScalarOpacity(opacity)
+    prop.SetScalarOpacityUnitDistance(tf.unit_mm)
+    prop.SetInterpolationTypeToLinear()
+    ka, kd, ks, power = _SHADING
+    prop.SetAmbient(ka)
+    prop.SetDiffuse(kd)
+    prop.SetSpecular(ks)
+    prop.SetSpecularPower(power)
+    if shading:
+        prop.ShadeOn()
+    else:
+        prop.ShadeOff()
+
+    mapper = vtk.vtkFixedPointVolumeRayCastMapper()
+    mapper.SetInputData(data)
+    mapper.SetSampleDistance(step)
+    mapper.AutoAdjustSampleDistancesOff()
+    mapper.LockSampleDistanceToInputSpacingOff()
+    mapper.SetImageSampleDistance(1.0)
+    if threads is not None:
+        mapper.SetNumberOfThreads(int(threads))
+    volume = vtk.vtkVolume()
+    volume.SetMapper(mapper)
+    volume.SetProperty(prop)
+    volume.SetUserMatrix(user)
+
+    renderer = vtk.vtkRenderer()
+    renderer.SetBackground(0.0, 0.0, 0.0)
+    renderer.AddVolume(volume)
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.AddRenderer(renderer)
+    window.SetSize(w, h)
+    view = view_geometry(camera, image)
+    vcam = renderer.GetActiveCamera()
+    focal = view.eye + view.forward * float(np.linalg.norm(view.eye - _bounds(image)[0]))
+    vcam.SetPosition(*view.eye)
+    vcam.SetFocalPoint(*focal)
+    vcam.SetViewUp(*view.up)
+    if view.orthographic:
+        vcam.ParallelProjectionOn()
+        vcam.SetParallelScale(view.half_height)
+    else:
+        vcam.ParallelProjectionOff()
+        vcam.SetViewAngle(math.degrees(2.0 * math.atan(view.half_height)))
+    renderer.ResetCameraClippingRange()
+    seconds = []
+    first = None
+    for k in range(max(1, repeats)):
+        if k:
+            vcam.Azimuth(1e-3)
+        start = time.perf_counter()
+        window.Render()
+        seconds.append(time.perf_counter() - start)
+        if first is None:
+            if not window.IsCurrent() and window.GetGenericContext() is None:
+                raise RuntimeError("VTK could not open an offscreen render window")
+            grab = vtk.vtkWindowToImageFilter()
+            grab.SetInput(window)
+            grab.ReadFrontBufferOff()
+            grab.Update()
+            out = grab.GetOutput()
+            pix = numpy_support.vtk_to_numpy(out.GetPointData().GetScalars())
+            first = np.flipud(pix.reshape(h, w, -1)[..., :3]).astype(np.uint8)
+    window.Finalize()
+    return first, seconds
 
 
 # ----------------------------------------------------------------------------- output files

@@ -11,15 +11,26 @@ origin, spacing and direction).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
+import maxflow
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
+from skimage.segmentation import watershed
 
-from volpipe.io import InputError
+from volpipe.io import InputError, image_geometry, read_image, read_markups, same_geometry
+from volpipe.skeleton import Skeleton
+from volpipe.spatial import physical_to_continuous_index
 
-__all__ = ["body_mask"]
+__all__ = ["BACKGROUND", "body_mask", "segment_bones", "import_label_map", "read_seeds"]
+
+#: Seed label of points that are not bone.
+BACKGROUND = "background"
+
+_METHODS = ("graphcut", "threshold")
 
 
 # ----------------------------------------------------------------------------- body mask
@@ -91,26 +102,3 @@ def body_mask(
     return _like(mask.astype(np.uint8), image)
 
 
-# ----------------------------------------------------------------------------- helpers
-def _otsu(values: np.ndarray) -> float:
-    """Otsu threshold of an array of intensities (256-bin histogram)."""
-    v = np.asarray(values, dtype=float).ravel()
-    lo, hi = float(v.min()), float(v.max())
-    if hi <= lo:
-        return lo
-    hist, edges = np.histogram(v, bins=256, range=(lo, hi))
-    centers = 0.5 * (edges[:-1] + edges[1:])
-    w0 = np.cumsum(hist).astype(float)
-    w1 = w0[-1] - w0
-    m0 = np.cumsum(hist * centers)
-    mu0 = m0 / np.maximum(w0, 1)
-    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
-    between = w0 * w1 * (mu0 - mu1) ** 2
-    return float(edges[1:][int(np.argmax(between[:-1]))])
-
-
-def _like(array: np.ndarray, reference: sitk.Image) -> sitk.Image:
-    """``array`` ([z, y, x]) as an image on the grid of ``reference``."""
-    out = sitk.GetImageFromArray(array)
-    out.CopyInformation(reference)
-    return out

@@ -1,0 +1,24 @@
+# volpipe: animatable volumes from MRI scans of an articulated body part in a few poses.
+# This file is a table of contents; the rules live in workflow/rules, the algorithms in src/volpipe.
+from snakemake.utils import min_version
+
+min_version("8.20")
+
+
+configfile: "config/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/phantom.smk"
+include: "workflow/rules/segment.smk"
+include: "workflow/rules/register.smk"
+include: "workflow/rules/joints.smk"
+include: "workflow/rules/weights.smk"
+include: "workflow/rules/deform.smk"
+include: "workflow/rules/render.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        all_targets(),

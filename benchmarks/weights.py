@@ -1,0 +1,169 @@
+"""Benchmark of the per-voxel weight methods: time, smoothness, invariants.
+
+    python benchmarks/weights.py --preset small
+    python benchmarks/weights.py --preset paper            # 255 x 255 x 100, target <= 15 s
+
+Uses ``volpipe.phantom.make_phantom(preset)`` when that module exists (its base-pose labels, body
+and skeleton); otherwise a synthetic hand built here (16 capsule bones: palm, 5 fingers of 3
+phalanges) on an oblique, anisotropic grid with a non-zero origin.
+
+Figures printed per method: wall time of ``compute_weights`` (and of ``write_weights``), the
+largest deviation of the weight sums from 1, the range of the weights, the Dirichlet energy
+(mean over body voxels of sum_j |grad w_j|^2, mm^-2, on the 6-neighbour stencil) and the
+Laplacian energy (mean over interior soft-tissue voxels of sum_j (lap w_j)^2, mm^-4).  Both
+energies are lower for smoother weights; harmonic weights minimise the first one.
+If ``volpipe.deform.deform_volume`` is available, the reposing error is printed as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+from volpipe.skeleton import Bone, Skeleton
+from volpipe.spatial import grid_points, rotation_matrix
+from volpipe.weights import METHODS, VoxelWeights, compute_weights, write_weights
+
+PRESETS = {"small": (96, 96, 40), "paper": (255, 255, 100)}
+
+
+def synthetic_hand(size_xyz: tuple[int, int, int]) -> tuple[sitk.Image, sitk.Image, Skeleton]:
+    """A capsule hand: labels, body mask and a 16-bone skeleton, on an oblique grid.
+
+    The hand spans about 170 x 170 mm in-plane whatever the grid size; the slice spacing is
+    1.6x the in-plane spacing.
+    """
+    nx, ny, nz = size_xyz
+    h = 180.0 / nx
+    image = sitk.Image(list(size_xyz), sitk.sitkUInt8)
+    image.SetSpacing((h, h, 1.6 * h))
+    direction = rotation_matrix(np.array([0.3, 0.2, 1.0]), np.radians(12.0))
+    image.SetDirection(tuple(direction.ravel()))
+    centre_index = (np.array(size_xyz) - 1) / 2.0
+    image.SetOrigin(tuple(-(direction * np.array(image.GetSpacing())) @ centre_index + [4.0, -7.0, 11.0]))
+    pts = grid_points(image).reshape(-1, 3)
+    shift = np.array([4.0, -7.0, 11.0])
+    pts = (pts - shift) @ direction  # hand frame: rotated with the grid, centred
+    bones: list[Bone] = [Bone("palm", 1)]
+    segments = [("palm", np.array([0.0, -60.0, 0.0]), np.array([0.0, 10.0, 0.0]), 14.0)]
+    fingers = {"thumb": (-45.0, -25.0, 35.0), "index": (-27.0, 20.0, 5.0), "middle": (-9.0, 24.0, 0.0),
+               "ring": (9.0, 21.0, -4.0), "little": (27.0, 15.0, -9.0)}
+    lengths = (30.0, 20.0, 15.0)
+    label = 2
+    for finger, (x0, y0, angle) in fingers.items():
+        d = np.array([np.sin(np.radians(-angle)), np.cos(np.radians(angle)), 0.0])
+        d /= np.linalg.norm(d)
+        start = np.array([x0, y0, 0.0])
+        parent = "palm"
+        for k, length in enumerate(lengths):
+            name = f"{finger}_{k}"
+            end = start + length * d
+            segments.append((name, start + 2.5 * d, end - 2.5 * d, 4.0 - 0.7 * k))
+            bones.append(Bone(name, label, parent=parent))
+            parent, start, label = name, end, label + 1
+    labels = np.zeros(len(pts), dtype=np.uint8)
+    body = np.zeros(len(pts), dtype=bool)
+    for i, (_, a, b, radius) in enumerate(segments):
+        dist = _segment_distance(pts, a, b)
+        body |= dist < radius + (14.0 if i == 0 else 5.0)
+        labels[dist < radius] = i + 1
+    shape = (nz, ny, nx)
+    lab_img = sitk.GetImageFromArray(labels.reshape(shape))
+    body_img = sitk.GetImageFromArray(body.reshape(shape).astype(np.uint8))
+    for im in (lab_img, body_img):
+        im.CopyInformation(image)
+    return lab_img, body_img, Skeleton(tuple(bones), source="synthetic hand")
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def load_case(preset: str) -> tuple[sitk.Image, sitk.Image, Skeleton, str]:
+    """Base-pose labels, body, skeleton from the phantom if available, else the synthetic hand."""
+    try:
+        from volpipe.phantom import make_phantom
+    except ImportError:
+        lab, body, skel = synthetic_hand(PRESETS[preset])
+        return lab, body, skel, "synthetic hand (volpipe.phantom not available)"
+    ph = make_phantom(preset, seed=0)
+    return ph.labels[ph.base_pose], ph.body[ph.base_pose], ph.skeleton, f"phantom preset {preset!r}"
+
+
+def bone_channel(vw: VoxelWeights, j: int) -> np.ndarray:
+    """Weight of bone ``j`` on the grid, shape (Z, Y, X) float64."""
+    return np.sum(np.where(vw.indices == j, vw.weights, 0.0), axis=-1, dtype=np.float64)
+
+
+def energies(vw: VoxelWeights, body: np.ndarray, bone: np.ndarray, spacing_zyx: np.ndarray) -> tuple[float, float]:
+    """Dirichlet energy per body voxel and Laplacian energy per interior soft-tissue voxel."""
+    interior = body & ~bone
+    for axis in range(3):
+        for shift in (1, -1):
+            interior &= np.roll(body, shift, axis=axis)
+    for axis in range(3):  # np.roll wraps around: the grid faces are not interior
+        sl = [slice(None)] * 3
+        sl[axis] = slice(0, 1)
+        interior[tuple(sl)] = False
+        sl[axis] = slice(-1, None)
+        interior[tuple(sl)] = False
+    dirichlet = 0.0
+    laplace = 0.0
+    for j in range(len(vw.bones)):
+        w = bone_channel(vw, j)
+        lap = np.zeros_like(w)
+        for axis in range(3):
+            h2 = spacing_zyx[axis] ** 2
+            diff = np.diff(w, axis=axis)
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis] = slice(None, -1)
+            hi[axis] = slice(1, None)
+            both = body[tuple(lo)] & body[tuple(hi)]
+            dirichlet += float(np.sum(diff[both] ** 2)) / h2
+            lap += (np.roll(w, 1, axis=axis) + np.roll(w, -1, axis=axis) - 2 * w) / h2
+        laplace += float(np.sum(lap[interior] ** 2))
+    return dirichlet / max(int(body.sum()), 1), laplace / max(int(interior.sum()), 1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    args = parser.parse_args()
+    labels, body, skeleton, source = load_case(args.preset)
+    lab = sitk.GetArrayFromImage(labels)
+    bmask = (sitk.GetArrayFromImage(body) > 0) | (lab > 0)
+    spacing = np.array(labels.GetSpacing())[::-1]
+    print(f"case: {source}; grid {labels.GetSize()} (x,y,z), spacing {np.round(labels.GetSpacing(), 3)} mm, "
+          f"{len(skeleton.bones)} bones, {int(bmask.sum())} body voxels, {int((lab > 0).sum())} bone voxels")
+    for method in args.methods:
+        t0 = time.perf_counter()
+        vw = compute_weights(labels, body, skeleton, method=method)
+        t_compute = time.perf_counter() - t0
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            write_weights(vw, Path(tmp) / "weights.zarr")
+            t_write = time.perf_counter() - t0
+        sums = vw.weights.sum(axis=-1, dtype=np.float64)
+        e_dir, e_lap = energies(vw, bmask, lab > 0, spacing)
+        print(f"{method:9s} compute {t_compute:6.2f} s  write {t_write:5.2f} s  "
+              f"|sum-1|max {np.abs(sums - 1).max():.2e}  range [{vw.weights.min():.3g}, {vw.weights.max():.3g}]  "
+              f"dirichlet {e_dir:.5f} mm^-2  laplacian {e_lap:.6f} mm^-4")
+    try:
+        from volpipe.deform import deform_volume  # noqa: F401
+    except ImportError:
+        print("reposing error: not measured (volpipe.deform not available)")
+    else:
+        print("reposing error: volpipe.deform exists but is not wired into this benchmark yet")
+
+
+if __name__ == "__main__":
+    main()

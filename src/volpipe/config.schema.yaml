@@ -1,0 +1,101 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: volpipe configuration (config/config.yaml). Paths are relative to the working directory or absolute.
+type: object
+additionalProperties: false
+required: [subjects]
+properties:
+  results:
+    type: string
+    default: results
+    description: output root; each subject's results go under <results>/<subject>/
+  subjects:
+    type: object
+    minProperties: 1
+    description: subjects by id
+    propertyNames:
+      pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+    additionalProperties:
+      type: object
+      if: {required: [phantom]}
+      then:
+          description: a synthetic phantom subject, expanded by the make_phantom rule
+          additionalProperties: false
+          properties:
+            phantom:
+              type: object
+              additionalProperties: false
+              properties:
+                preset: {type: string, enum: [small, paper], default: small}
+                seed: {type: integer, minimum: 0, default: 0}
+                poses: {type: integer, minimum: 2, maximum: 20, default: 5}
+      else:
+          description: a scanned subject
+          additionalProperties: false
+          required: [poses, base_pose, skeleton]
+          properties:
+            poses:
+              type: object
+              minProperties: 2
+              propertyNames:
+                pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+              additionalProperties: {type: string}
+              description: pose id -> path to the scan (NIfTI, NRRD, MHA)
+            base_pose: {type: string, description: the pose that is segmented and animated}
+            skeleton: {type: string, description: "skeleton YAML: bones [{name, label, parent}]"}
+            bone_labels: {type: string, description: optional label map of the base pose (3D Slicer / ITK-SNAP)}
+            landmarks: {type: string, description: optional skin landmarks (.mrk.json, LPS) for the model alignment}
+            seeds: {type: string, description: optional segmentation seeds (.mrk.json; labels = bone names or background)}
+            truth: {type: string, description: optional folder of ground truth in the phantom's layout (for evaluation only)}
+  segmentation:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      method: {type: string, enum: [graphcut, threshold], default: graphcut}
+  registration:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      dilate_mm: {type: number, minimum: 0, default: 1.5}
+      sampling: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.5}
+      seed: {type: integer, minimum: 0, default: 20070101}
+      optimizer: {type: string, enum: [lbfgs2, gradient], default: lbfgs2}
+      threads: {type: integer, minimum: 1, default: 1, description: ITK threads per registration (pinned for reproducibility)}
+  joints:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      margin_deg: {type: number, minimum: 0, default: 30}
+  weights:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      method: {type: string, enum: [harmonic, rbf], default: harmonic}
+      max_influences: {type: integer, minimum: 1, maximum: 8, default: 4}
+      chunk: {type: integer, minimum: 16, default: 64}
+  deform:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      blend: {type: string, enum: [linear, dq], default: linear}
+  render:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      size: {type: array, items: {type: integer, minimum: 16}, minItems: 2, maxItems: 2, default: [256, 256]}
+      transfer: {type: string, default: mri-skin}
+      mode: {type: string, enum: [composite, mip], default: composite}
+      fps: {type: number, exclusiveMinimum: 0, default: 12}
+      mp4: {type: boolean, default: false}
+  animations:
+    type: object
+    default: {}
+    description: animation name -> path to a joint-angle keyframe YAML, rendered for every subject
+    propertyNames:
+      pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+    additionalProperties: {type: string}

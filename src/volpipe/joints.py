@@ -1,0 +1,343 @@
+"""Joint centres, axes and frames from per-bone rigid transforms (Rhee et al. 2007, eq. 2).
+
+For a joint between ``parent`` and ``child`` and each pose ``k``, the child's motion relative to
+its parent, in base-pose space, is ``M_k = inv(T_parent,k) @ T_child,k = [R_k | t_k]``.  A joint
+centre ``c`` stays put: ``R_k c + t_k = c``.  Stacking ``(R_k - I) c = -t_k`` over the poses and
+writing ``c = p0 + delta`` about the prior ``p0`` (the end of the parent's OBB nearest the child)
+gives ``(R_k - I) delta = -(R_k p0 + t_k - p0)``, solved by a truncated SVD.
+
+Rank decision (documented threshold)
+------------------------------------
+With singular values ``s1 >= s2 >= s3`` of the stacked ``(R_k - I)``, a direction counts when
+``s_i >= rank_tol * s1`` (``rank_tol = 0.1``).  A single rotation by ``theta`` about axis ``n``
+has singular values ``2 sin(theta/2)`` (twice) and 0 along ``n``; rotation errors of ``e`` rad
+raise the third one to about ``e`` while ``s1 ~ 2 sin(theta/2)``, so for ``e ~ 1 deg`` and a range
+of motion of 30 deg or more a hinge stays under 0.04 * s1, well below the threshold, while a ball
+joint whose rotation axes spread by more than about 6 deg (``sin 6 deg ~ 0.1``) is rank 3.  If
+``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did not move (rank 0): the centre is the
+prior.
+
+* rank 3: a ball joint, ``c = p0 + V S^-1 U^T b``;
+* rank 2: a hinge: axis = the null-space direction ``v3``; the centre is the minimum-norm
+  solution in the span of ``v1, v2``, i.e. the point of the axis closest to the prior.  With only
+  two poses (one motion) every joint is a hinge.
+
+Joint frame and angles
+----------------------
+Axes ``f`` (flexion), ``a`` (abduction), ``t`` (twist), orthonormal and right-handed
+(``f x a = t``), in base-pose space: ``t`` points from the centre toward the child's centroid,
+``f`` is the hinge axis (or, for a ball, the dominant rotation axis over the poses: the first
+principal direction of the rotation vectors), ``a = t x f``.  For a hinge ``f`` is kept exact and
+``t`` is orthogonalised; for a ball ``t`` is kept and ``f`` orthogonalised.  The sign of ``f`` is
+chosen so that the observed flexions sum to a non-negative value.  The relative rotation
+decomposes as ``R_rel = R(f, flexion) @ R(a, abduction) @ R(t, twist)`` (degrees; zeros = base
+pose), see :func:`joint_angles`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from volpipe.io import SPACE, InputError
+from volpipe.skeleton import Skeleton
+from volpipe.spatial import invert_rigid
+
+__all__ = ["fit_joints", "joint_angles", "fit_centre", "prior_centre", "ANGLES"]
+
+log = logging.getLogger(__name__)
+
+ANGLES = ("flexion", "abduction", "twist")
+
+
+# ----------------------------------------------------------------------------- prior
+def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
+    """The two ends of a bone's OBB along its principal axis, shape (2, 3)."""
+    ends = summary.get("ends")
+    if isinstance(ends, Mapping):
+        ends = list(ends.values())
+    if ends is not None:
+        arr = np.asarray(ends, dtype=float)
+        if arr.shape == (2, 3):
+            return arr
+    obb = summary.get("obb")
+    if not isinstance(obb, Mapping):
+        raise InputError(f"bone summaries: bone {name!r} has neither 'ends' nor 'obb'")
+    center = np.asarray(obb["center"], dtype=float)
+    axis = np.asarray(obb["axes"], dtype=float)[0]
+    half = 0.5 * float(np.asarray(obb["extents"], dtype=float)[0])
+    return np.array([center - half * axis, center + half * axis])
+
+
+def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child: str) -> np.ndarray:
+    """Prior joint centre: the end of the parent's OBB nearest the child's centroid.
+
+    Parameters
+    ----------
+    summaries : mapping
+        ``volpipe.bones.bone_summaries`` output (per bone: ``centroid``, ``obb``, ``ends``).
+    parent, child : str
+        Bone names.
+
+    Returns
+    -------
+    ndarray of shape (3,)
+        LPS mm, base pose.
+    """
+    for name in (parent, child):
+        if name not in summaries:
+            raise InputError(f"bone summaries: no entry for bone {name!r}")
+    ends = _bone_ends(summaries[parent], parent)
+    target = np.asarray(summaries[child]["centroid"], dtype=float)
+    return ends[int(np.argmin(np.linalg.norm(ends - target, axis=1)))]
+
+
+# ----------------------------------------------------------------------------- centre fit
+def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: float = 0.1,
+               min_motion_deg: float = 2.0, force_hinge: bool = False) -> dict[str, Any]:
+    """Least-squares centre of rotation of a list of relative rigid motions (eq. 2).
+
+    Parameters
+    ----------
+    relatives : list of ndarray of shape (4, 4)
+        Child motion relative to the parent per pose, ``inv(T_parent) @ T_child``.
+    prior : ndarray of shape (3,)
+        Prior centre ``p0`` (the solution is sought as ``p0 + delta``).
+    rank_tol : float
+        Relative singular-value threshold (module docstring).
+    min_motion_deg : float
+        Below this much motion the joint is taken as not observed (rank 0).
+    force_hinge : bool
+        Use at most rank 2 (the joint is known to be a hinge).
+
+    Returns
+    -------
+    dict
+        ``center`` (3,), ``axis`` (3,) or None (rank 3), ``rank``, ``singular_values`` (3,),
+        ``condition`` (s1 / smallest used singular value; inf for rank 0), ``residual_mm`` (RMS
+        of ``|R_k c + t_k - c|`` over the poses).
+    """
+    p0 = np.asarray(prior, dtype=float)
+    mats = [np.asarray(m, dtype=float) for m in relatives]
+    if not mats:
+        return {"center": p0.copy(), "axis": None, "rank": 0, "singular_values": np.zeros(3),
+                "condition": float("inf"), "residual_mm": 0.0}
+    a = np.concatenate([m[:3, :3] - np.eye(3) for m in mats])
+    b = np.concatenate([-(m[:3, :3] @ p0 + m[:3, 3] - p0) for m in mats])
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    # s2 >= s1 / sqrt(2) for any stack of rotations, so a moving joint has rank 2 or 3
+    if s[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
+        rank = 0
+    elif s[2] >= rank_tol * s[0] and not force_hinge:
+        rank = 3
+    else:
+        rank = 2
+    delta = np.zeros(3)
+    for i in range(rank):
+        delta += (u[:, i] @ b) / s[i] * vt[i]
+    centre = p0 + delta
+    axis = vt[2].copy() if rank == 2 else None
+    res = np.array([np.linalg.norm(m[:3, :3] @ centre + m[:3, 3] - centre) for m in mats])
+    return {
+        "center": centre,
+        "axis": axis,
+        "rank": rank,
+        "singular_values": s,
+        "condition": float(s[0] / s[rank - 1]) if rank > 0 else float("inf"),
+        "residual_mm": float(np.sqrt(np.mean(res**2))),
+    }
+
+
+# ----------------------------------------------------------------------------- frames, angles
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, rad) of a 3x3 rotation."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(r).as_rotvec()
+
+
+def _unit(v: np.ndarray) -> np.ndarray | None:
+    n = float(np.linalg.norm(v))
+    return None if n < 1e-9 else np.asarray(v, dtype=float) / n
+
+
+def _perpendicular(t: np.ndarray) -> np.ndarray:
+    helper = np.eye(3)[int(np.argmin(np.abs(t)))]
+    return np.cross(t, helper) / np.linalg.norm(np.cross(t, helper))
+
+
+def _frame(twist: np.ndarray, flexion: np.ndarray | None, *, keep_flexion: bool) -> np.ndarray:
+    """Rows f, a, t: orthonormal, right-handed (f x a = t)."""
+    t = _unit(twist)
+    if t is None:
+        t = np.array([0.0, 0.0, 1.0])
+    f = None if flexion is None else _unit(flexion)
+    if f is not None and abs(float(f @ t)) > 0.999:
+        f = None  # flexion along the bone: no usable twist direction
+    if f is None:
+        f = _perpendicular(t)
+    if keep_flexion:
+        t = _unit(t - (t @ f) * f)
+    else:
+        f = _unit(f - (f @ t) * t)
+    a = np.cross(t, f)
+    return np.array([f, a / np.linalg.norm(a), t])
+
+
+def joint_angles(joint_record: Mapping[str, Any], relative: np.ndarray) -> dict[str, float]:
+    """Decompose a parent-relative rotation into the joint's flexion, abduction and twist.
+
+    Parameters
+    ----------
+    joint_record : mapping
+        A joint of :func:`fit_joints` (needs ``frame`` with ``flexion``, ``abduction``, ``twist``).
+    relative : ndarray of shape (4, 4) or (3, 3)
+        ``inv(T_parent) @ T_child`` (base-pose space); only the rotation part is used.
+
+    Returns
+    -------
+    dict
+        ``{"flexion", "abduction", "twist"}`` in degrees, with
+        ``R_rel = R(f, flexion) @ R(a, abduction) @ R(t, twist)``; abduction lies in [-90, 90].
+    """
+    try:
+        frame = np.array([joint_record["frame"][k] for k in ANGLES], dtype=float)
+    except (KeyError, TypeError) as exc:
+        raise InputError(f"joint record {joint_record.get('name', '?')!r} has no usable 'frame'") from exc
+    r = np.asarray(relative, dtype=float)[:3, :3]
+    loc = frame @ r @ frame.T  # in the joint frame: Rx(flex) Ry(abd) Rz(twist)
+    abd = np.arcsin(np.clip(loc[0, 2], -1.0, 1.0))
+    flex = np.arctan2(-loc[1, 2], loc[2, 2])
+    twist = np.arctan2(-loc[0, 1], loc[0, 0])
+    return {"flexion": float(np.degrees(flex)), "abduction": float(np.degrees(abd)),
+            "twist": float(np.degrees(twist))}
+
+
+def _limits(observed: list[dict[str, float]], *, hinge: bool, margin_deg: float,
+            hinge_band_deg: float) -> dict[str, list[float]]:
+    out = {}
+    for k in ANGLES:
+        vals = [0.0] + [o[k] for o in observed]
+        pad = hinge_band_deg if (hinge and k != "flexion") else margin_deg
+        out[k] = [max(-180.0, min(vals) - pad), min(180.0, max(vals) + pad)]
+    return out
+
+
+# ----------------------------------------------------------------------------- skeleton record
+def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndarray]],
+               summaries: Mapping[str, Mapping[str, Any]], *, base_pose: str,
+               rank_tol: float = 0.1, min_motion_deg: float = 2.0,
+               kinds: Mapping[str, str] | None = None, margin_deg: float = 30.0,
+               hinge_band_deg: float = 5.0) -> dict[str, Any]:
+    """Fit every joint of ``skeleton`` from per-bone transforms over the poses.
+
+    Parameters
+    ----------
+    skeleton : Skeleton
+        Bone tree.
+    transforms : mapping pose -> bone -> ndarray of shape (4, 4)
+        Base -> pose transforms (LPS mm).  The base pose may be included (identity) or not; a
+        bone missing from a pose (a failed registration, say) leaves that pose out of the joints
+        it takes part in.
+    summaries : mapping
+        ``volpipe.bones.bone_summaries`` of the base pose (centroids and OBBs: the priors and the
+        twist directions).
+    base_pose : str
+        Name of the base pose.
+    rank_tol, min_motion_deg : float
+        Rank decision (see the module docstring and :func:`fit_centre`).
+    kinds : mapping of joint name to "ball" or "hinge", optional
+        Known joint kinds: a "hinge" is fitted with rank at most 2; a "ball" fitted with rank < 3
+        keeps kind "ball" with a note (its centre is only the point of the axis nearest the prior).
+    margin_deg : float
+        Widening of the observed angle ranges into limits (kept within +-180).
+    hinge_band_deg : float
+        Half-width added to a hinge's observed abduction and twist ranges.
+
+    Returns
+    -------
+    dict
+        The skeleton.json record (see the module docstring and ``docs/architecture.md``).
+    """
+    kinds = dict(kinds or {})
+    for j, kind in kinds.items():
+        if kind not in ("ball", "hinge"):
+            raise InputError(f"joint kinds: {j!r} must be 'ball' or 'hinge', not {kind!r}")
+    poses = list(transforms)
+    if base_pose not in poses:
+        poses = [base_pose, *poses]
+    joints = []
+    for jt in skeleton.joints:
+        rels: dict[str, np.ndarray] = {}
+        for pose in poses:
+            tp = transforms.get(pose, {})
+            if pose == base_pose and (jt.parent not in tp or jt.child not in tp):
+                rels[pose] = np.eye(4)
+            elif jt.parent in tp and jt.child in tp:
+                par = np.asarray(tp[jt.parent], dtype=float)
+                chi = np.asarray(tp[jt.child], dtype=float)
+                rels[pose] = invert_rigid(par) @ chi
+        prior = prior_centre(summaries, jt.parent, jt.child)
+        want = kinds.get(jt.name)
+        fit = fit_centre([m for p, m in rels.items() if p != base_pose], prior, rank_tol=rank_tol,
+                         min_motion_deg=min_motion_deg, force_hinge=want == "hinge")
+        kind = want or ("ball" if fit["rank"] == 3 else "hinge")
+        note = ""
+        if fit["rank"] < 3:
+            note = (f"rank {fit['rank']}: the centre is only known on a line; the point of it "
+                    "closest to the prior was taken") if fit["rank"] else \
+                "no motion observed: the centre is the prior"
+        centre = fit["center"]
+        child_centroid = np.asarray(summaries[jt.child]["centroid"], dtype=float)
+        twist_dir = child_centroid - centre
+        hinge_axis = fit["axis"] if kind == "hinge" else None
+        if hinge_axis is not None:
+            frame = _frame(twist_dir, hinge_axis, keep_flexion=True)
+        else:
+            vecs = np.array([_rotvec(m[:3, :3]) for m in rels.values()])
+            dominant = None
+            if len(vecs) and np.linalg.norm(vecs) > 1e-9:
+                dominant = np.linalg.svd(vecs, full_matrices=False)[2][0]
+            if dominant is None and "obb" in summaries[jt.child]:
+                dominant = np.asarray(summaries[jt.child]["obb"]["axes"], dtype=float)[1]
+            frame = _frame(twist_dir, dominant, keep_flexion=False)
+        record: dict[str, Any] = {"frame": dict(zip(ANGLES, frame, strict=True))}
+        observed = {p: joint_angles(record, m) for p, m in rels.items()}
+        if sum(o["flexion"] for o in observed.values()) < 0:
+            frame = np.array([-frame[0], -frame[1], frame[2]])  # 180 deg about t: still right-handed
+            record = {"frame": dict(zip(ANGLES, frame, strict=True))}
+            observed = {p: joint_angles(record, m) for p, m in rels.items()}
+        axis = None if kind != "hinge" or fit["axis"] is None else frame[0]
+        entry = {
+            "name": jt.name,
+            "parent": jt.parent,
+            "child": jt.child,
+            "center": centre.tolist(),
+            "axis": None if axis is None else axis.tolist(),
+            "kind": kind,
+            "residual_mm": fit["residual_mm"],
+            "rank": fit["rank"],
+            "condition": fit["condition"],
+            "singular_values": np.asarray(fit["singular_values"]).tolist(),
+            "prior": prior.tolist(),
+            "poses_used": [p for p in rels if p != base_pose],
+            "frame": {k: v.tolist() for k, v in zip(ANGLES, frame, strict=True)},
+            "limits_deg": _limits(list(observed.values()), hinge=kind == "hinge",
+                                  margin_deg=margin_deg, hinge_band_deg=hinge_band_deg),
+            "observed_deg": observed,
+            "note": note,
+        }
+        log.info("joint %s: %s rank %d, residual %.3f mm, s = %s%s", jt.name, kind, fit["rank"],
+                 fit["residual_mm"], np.round(fit["singular_values"], 4), f" ({note})" if note else "")
+        joints.append(entry)
+    return {
+        "space": SPACE,
+        "base_pose": base_pose,
+        "root": skeleton.root.name,
+        "bones": [{"name": b.name, "label": b.label, "parent": b.parent}
+                  for b in skeleton.topological()],
+        "joints": joints,
+    }

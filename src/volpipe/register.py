@@ -1,0 +1,625 @@
+"""Per-bone rigid registration of the base-pose scan to every other pose (Rhee et al. 2007, sec. 4).
+
+For each bone and pose a rigid transform minimises the mean squared intensity difference between
+the base scan (fixed) and the pose scan (moving) over the bone's *representative volume*: its
+label in the base pose, dilated by ``dilate_mm``.  Because the base scan is the fixed image, the
+SimpleITK transform maps base-pose physical points to pose physical points, which is volpipe's
+4x4 convention (:func:`volpipe.spatial.matrix_from_sitk`).
+
+Initialisation is automatic:
+
+1. the root bone starts from a whole-body registration (all bones' dilated labels, after a
+   centred moments initialisation), and from the identity; the better final metric wins;
+2. every other bone, in topological order, starts from its registered parent's transform composed
+   with the best rotation about the prior joint centre (the end of the parent's OBB nearest the
+   child) found by a coarse grid search over flexion/abduction (and, if needed, twist) angles up to
+   ``search_deg``, scored with the mean-squares metric on smoothed images.
+
+Reproducibility: the metric sampling uses a fixed seed (``SetMetricSamplingPercentage(p, seed)``)
+and every registration runs with a pinned number of threads (``threads``, default 1, through
+``ImageRegistrationMethod.SetNumberOfThreads``); with the same inputs, seed and thread count the
+results are identical bit for bit.  The final metric and NCC are recomputed deterministically over
+all voxels of the bone's region at full resolution.
+
+Quality check (``ok``/``reason``): a registration fails when less than 90 % of the bone's region
+maps inside the pose scan, when the NCC inside the region is under ``min_ncc``, when the final
+metric is above the initial one, or when the final metric exceeds ``max_self_ratio`` times the
+base *self-similarity* of the region (the mean squared difference of the base scan with itself
+shifted by one voxel, i.e. the residual of a one-voxel misregistration plus the noise).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+from scipy import ndimage
+
+from volpipe.io import SPACE, InputError, same_geometry
+from volpipe.skeleton import Skeleton
+from volpipe.spatial import (
+    apply_matrix,
+    index_to_physical_matrix,
+    matrix_from_sitk,
+    physical_to_index_matrix,
+    rigid_matrix,
+    rotation_matrix,
+    voxel_points,
+)
+
+__all__ = [
+    "BoneRegistration",
+    "register_pose",
+    "register_bone",
+    "registration_record",
+    "region_similarity",
+    "dilate_mask",
+]
+
+log = logging.getLogger(__name__)
+
+_OPTIMIZERS = ("lbfgs2", "gradient")
+
+
+@dataclass(frozen=True)
+class BoneRegistration:
+    """The rigid registration of one bone between the base pose and one pose.
+
+    Attributes
+    ----------
+    matrix : ndarray of shape (4, 4)
+        Base -> pose, LPS mm.
+    metric : float
+        Final mean squared intensity difference over the bone's region (all voxels, full
+        resolution, linear interpolation of the pose scan).
+    initial_metric : float
+        The same at the starting transform.
+    ok : bool
+        Whether the registration passed the quality check.
+    reason : str
+        ``""`` or why the check failed.
+    iterations : int
+        Optimiser iterations over all levels (and all tried starts).
+    ncc, initial_ncc : float
+        Normalised cross-correlation inside the region, final and at the start.
+    seconds : float
+        Wall time of the registration.
+    """
+
+    matrix: np.ndarray
+    metric: float
+    initial_metric: float
+    ok: bool
+    reason: str
+    iterations: int
+    ncc: float = float("nan")
+    initial_ncc: float = float("nan")
+    seconds: float = 0.0
+    details: dict[str, Any] = field(default_factory=dict, compare=False)
+
+
+# ----------------------------------------------------------------------------- masks, sampling
+def dilate_mask(mask: np.ndarray, spacing_xyz: tuple[float, ...] | np.ndarray, radius_mm: float) -> np.ndarray:
+    """Dilate a boolean mask by ``radius_mm`` in physical distance (anisotropic spacing aware).
+
+    Parameters
+    ----------
+    mask : ndarray of bool, shape (Z, Y, X)
+    spacing_xyz : sequence of 3 floats
+        Voxel spacing in SimpleITK order (x, y, z), mm.
+    radius_mm : float
+        Dilation radius; 0 returns a copy.
+
+    Returns
+    -------
+    ndarray of bool, shape (Z, Y, X)
+    """
+    m = np.asarray(mask, dtype=bool)
+    if radius_mm <= 0 or not m.any():
+        return m.copy()
+    spacing_zyx = np.asarray(spacing_xyz, dtype=float)[::-1]
+    pad = np.ceil(radius_mm / spacing_zyx).astype(int) + 1
+    nz = np.argwhere(m)
+    lo = np.maximum(nz.min(axis=0) - pad, 0)
+    hi = np.minimum(nz.max(axis=0) + pad + 1, m.shape)
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    dist = ndimage.distance_transform_edt(~m[box], sampling=spacing_zyx)
+    out = np.zeros_like(m)
+    out[box] = dist <= radius_mm
+    return out
+
+
+class _Region:
+    """Physical points of a base-pose region with the base intensities there."""
+
+    def __init__(self, base_array: np.ndarray, base: sitk.Image, mask: np.ndarray,
+                 *, max_points: int | None = None, seed: int = 0) -> None:
+        zyx = np.argwhere(mask)
+        if max_points is not None and len(zyx) > max_points:
+            rng = np.random.default_rng(seed)
+            zyx = zyx[np.sort(rng.choice(len(zyx), max_points, replace=False))]
+        self.points = apply_matrix(index_to_physical_matrix(base), zyx[:, ::-1].astype(float))
+        self.values = base_array[tuple(zyx.T)].astype(float)
+
+
+def _sample(array: np.ndarray, index_from_physical: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation of ``array`` ([z, y, x]) at physical ``points`` (..., 3).
+
+    Returns the values (nearest edge value outside) and a boolean "inside the grid" array.
+    """
+    idx = apply_matrix(index_from_physical, points)[..., ::-1]  # (..., 3) as z, y, x
+    shape = np.asarray(array.shape, dtype=float)
+    inside = np.all((idx >= -0.5) & (idx <= shape - 0.5), axis=-1)
+    flat = idx.reshape(-1, 3).T
+    vals = ndimage.map_coordinates(array, flat, order=1, mode="nearest", prefilter=False)
+    return vals.reshape(idx.shape[:-1]), inside
+
+
+def _scores(region: _Region, pose_array: np.ndarray, index_from_physical: np.ndarray,
+            matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean squared difference, NCC and inside fraction of the region for each 4x4 matrix.
+
+    ``matrices`` has shape (K, 4, 4); returns three arrays of shape (K,).  Points mapped outside
+    the pose grid are left out of the metric; a candidate with no point inside scores +inf.
+    """
+    pts = np.einsum("kij,nj->kni", matrices[:, :3, :3], region.points) + matrices[:, None, :3, 3]
+    vals, inside = _sample(pose_array, index_from_physical, pts)
+    n_in = inside.sum(axis=1)
+    frac = n_in / max(len(region.values), 1)
+    base = np.broadcast_to(region.values, vals.shape)
+    w = inside.astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        msd = np.where(n_in > 0, (w * (vals - base) ** 2).sum(axis=1) / n_in, np.inf)
+        mb = (w * base).sum(axis=1) / n_in
+        mv = (w * vals).sum(axis=1) / n_in
+        db = (base - mb[:, None]) * w
+        dv = (vals - mv[:, None]) * w
+        ncc = (db * dv).sum(axis=1) / np.sqrt((db**2).sum(axis=1) * (dv**2).sum(axis=1))
+    return msd, np.nan_to_num(ncc, nan=0.0), frac
+
+
+def region_similarity(base: sitk.Image, pose: sitk.Image, mask: np.ndarray,
+                      matrix: np.ndarray | None = None) -> dict[str, float]:
+    """Similarity of the base scan and the pose scan mapped by ``matrix`` over a base region.
+
+    Parameters
+    ----------
+    base, pose : SimpleITK.Image
+        Scans (any grids).
+    mask : ndarray of bool, shape (Z, Y, X) of ``base``
+        Region, in the base pose.
+    matrix : ndarray of shape (4, 4), optional
+        Base -> pose; identity (the unregistered state) when omitted.
+
+    Returns
+    -------
+    dict
+        ``{"msd": mean squared difference, "ncc": normalised cross-correlation,
+        "inside": fraction of the region mapped inside the pose grid}``.
+    """
+    m = np.eye(4) if matrix is None else np.asarray(matrix, dtype=float)
+    base_array = sitk.GetArrayViewFromImage(base).astype(np.float32)
+    pose_array = sitk.GetArrayViewFromImage(pose).astype(np.float32)
+    region = _Region(base_array, base, np.asarray(mask, dtype=bool))
+    msd, ncc, frac = _scores(region, pose_array, physical_to_index_matrix(pose), m[None])
+    return {"msd": float(msd[0]), "ncc": float(ncc[0]), "inside": float(frac[0])}
+
+
+def _self_similarity(base_array: np.ndarray, mask: np.ndarray) -> float:
+    """Mean over the three axes of the MSD between the base and itself shifted by one voxel."""
+    vals = []
+    for axis in range(3):
+        a = np.moveaxis(base_array, axis, 0)
+        m = np.moveaxis(mask, axis, 0)
+        both = m[1:] | m[:-1]
+        if both.any():
+            vals.append(float(np.mean((a[1:][both] - a[:-1][both]) ** 2)))
+    return float(np.mean(vals)) if vals else 0.0
+
+
+# ----------------------------------------------------------------------------- one bone
+def _versor_from_matrix(matrix: np.ndarray, center: np.ndarray) -> sitk.VersorRigid3DTransform:
+    """A centred VersorRigid3DTransform equal to the rigid 4x4 ``matrix``."""
+    u, _, vt = np.linalg.svd(np.asarray(matrix, dtype=float)[:3, :3])
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        raise InputError("initial transform is not a rotation (it mirrors)")
+    c = np.asarray(center, dtype=float)
+    tx = sitk.VersorRigid3DTransform()
+    tx.SetCenter(tuple(float(v) for v in c))
+    tx.SetMatrix(tuple(float(v) for v in r.ravel()), 1e-6)
+    # x -> R (x - c) + c + t  ==  R x + m  =>  t = m - c + R c
+    t = np.asarray(matrix, dtype=float)[:3, 3] - c + r @ c
+    tx.SetTranslation(tuple(float(v) for v in t))
+    return tx
+
+
+def _usable_levels(levels: tuple[int, ...], n_voxels: int, *, min_voxels: int = 300) -> list[int]:
+    """Shrink factors that keep at least ``min_voxels`` of the region (the finest is always kept)."""
+    out = [int(lv) for lv in levels if n_voxels / float(lv) ** 3 >= min_voxels]
+    return out or [int(min(levels))]
+
+
+def _crop_box(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice]:
+    nz = np.argwhere(mask)
+    lo = np.maximum(nz.min(axis=0) - margin, 0)
+    hi = np.minimum(nz.max(axis=0) + margin + 1, mask.shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))  # type: ignore[return-value]
+
+
+def _crop(image: sitk.Image, box: tuple[slice, slice, slice]) -> sitk.Image:
+    """Region of ``image`` for a [z, y, x] box, keeping its physical placement."""
+    index = [box[2].start, box[1].start, box[0].start]
+    size = [box[2].stop - box[2].start, box[1].stop - box[1].start, box[0].stop - box[0].start]
+    return sitk.RegionOfInterest(image, size, index)
+
+
+def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
+                      center: np.ndarray, levels: tuple[int, ...], sampling: float, seed: int,
+                      optimizer: str, iterations: int, threads: int) -> tuple[np.ndarray, int]:
+    """One SimpleITK rigid registration; returns (4x4 matrix, iterations over all levels)."""
+    shrinks = _usable_levels(levels, int(mask.sum()))
+    box = _crop_box(mask, 2 * max(shrinks) + 2)
+    fixed = _crop(base, box)
+    mask_img = sitk.GetImageFromArray(mask[box].astype(np.uint8))
+    mask_img.CopyInformation(fixed)
+
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetNumberOfThreads(int(threads))
+    reg.SetMetricAsMeanSquares()
+    reg.SetMetricFixedMask(mask_img)
+    if sampling < 1.0:
+        reg.SetMetricSamplingStrategy(reg.RANDOM)
+        reg.SetMetricSamplingPercentage(float(sampling), int(seed))
+    else:
+        reg.SetMetricSamplingStrategy(reg.NONE)
+    reg.SetInterpolator(sitk.sitkLinear)
+    if optimizer == "lbfgs2":
+        reg.SetOptimizerAsLBFGS2(solutionAccuracy=1e-6, numberOfIterations=int(iterations),
+                                 deltaConvergenceDistance=5, deltaConvergenceTolerance=1e-7)
+    else:
+        reg.SetOptimizerAsRegularStepGradientDescent(
+            learningRate=1.0, minStep=1e-4, numberOfIterations=int(iterations),
+            relaxationFactor=0.6, gradientMagnitudeTolerance=1e-8)
+    reg.SetOptimizerScalesFromPhysicalShift()
+    reg.SetShrinkFactorsPerLevel(shrinks)
+    reg.SetSmoothingSigmasPerLevel([0.5 * s if s > 1 else 0.0 for s in shrinks])
+    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+    reg.SetInitialTransform(_versor_from_matrix(initial, center), inPlace=False)
+    count = [0]
+    reg.AddCommand(sitk.sitkIterationEvent, lambda: count.__setitem__(0, count[0] + 1))
+    try:
+        out = reg.Execute(fixed, pose)
+    except RuntimeError as exc:  # e.g. all samples mapped outside the moving image
+        log.warning("registration failed to run: %s", str(exc).strip().splitlines()[-1])
+        return np.asarray(initial, dtype=float).copy(), count[0]
+    return matrix_from_sitk(out), count[0]
+
+
+@dataclass
+class _Context:
+    """Arrays shared by the registrations of one pose (made once per pose)."""
+
+    base: sitk.Image
+    pose: sitk.Image
+    base_array: np.ndarray
+    pose_array: np.ndarray
+    pose_index: np.ndarray
+    smooth_base: np.ndarray | None = None
+    smooth_pose: np.ndarray | None = None
+
+    @classmethod
+    def make(cls, base: sitk.Image, pose: sitk.Image) -> _Context:
+        return cls(base, pose, sitk.GetArrayFromImage(base).astype(np.float32),
+                   sitk.GetArrayFromImage(pose).astype(np.float32), physical_to_index_matrix(pose))
+
+    def smoothed(self, sigma_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.smooth_base is None:
+            sb = sigma_mm / np.asarray(self.base.GetSpacing())[::-1]
+            sp = sigma_mm / np.asarray(self.pose.GetSpacing())[::-1]
+            self.smooth_base = ndimage.gaussian_filter(self.base_array, sb)
+            self.smooth_pose = ndimage.gaussian_filter(self.pose_array, sp)
+        return self.smooth_base, self.smooth_pose  # type: ignore[return-value]
+
+
+def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: float, *,
+           min_ncc: float, max_self_ratio: float) -> str:
+    if frac < 0.9:
+        return f"only {100 * frac:.0f}% of the bone's region maps inside the pose scan"
+    if not np.isfinite(msd):
+        return "the metric is not finite"
+    if ncc < min_ncc:
+        return f"NCC inside the bone {ncc:.2f} < {min_ncc:.2f}"
+    if msd > initial_msd * (1 + 1e-6) + 1e-12:
+        return f"the metric rose from {initial_msd:.4g} to {msd:.4g}"
+    if self_msd > 0 and msd > max_self_ratio * self_msd:
+        return (f"final metric {msd:.4g} is {msd / self_msd:.1f}x the base self-similarity "
+                f"{self_msd:.4g} (limit {max_self_ratio:g}x)")
+    return ""
+
+
+def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
+              levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
+              threads: int, min_ncc: float, max_self_ratio: float,
+              initial: np.ndarray | None = None) -> BoneRegistration:
+    """Register from each start in turn, keep the lowest final metric; stop at the first pass."""
+    t0 = time.perf_counter()
+    if optimizer not in _OPTIMIZERS:
+        raise InputError(f"optimizer must be one of {_OPTIMIZERS}, not {optimizer!r}")
+    if not mask.any():
+        raise InputError("the bone's region (mask) is empty")
+    region = _Region(ctx.base_array, ctx.base, mask, max_points=200_000, seed=seed)
+    self_msd = _self_similarity(ctx.base_array, mask)
+    init = np.asarray(starts[0] if initial is None else initial, dtype=float)
+    m0, n0, _ = _scores(region, ctx.pose_array, ctx.pose_index, init[None])
+    best: tuple[float, np.ndarray, float, float, str] | None = None
+    total_it = 0
+    for k, start in enumerate(starts):
+        matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start, center=center,
+                                       levels=levels, sampling=sampling, seed=seed,
+                                       optimizer=optimizer, iterations=iterations, threads=threads)
+        total_it += it
+        msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index,
+                                                       matrix[None]))
+        reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
+                        max_self_ratio=max_self_ratio)
+        log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
+        if best is None or (not reason and best[4]) or (bool(reason) == bool(best[4]) and msd < best[0]):
+            best = (msd, matrix, ncc, frac, reason)
+        if not best[4]:
+            break
+    assert best is not None
+    msd, matrix, ncc, frac, reason = best
+    return BoneRegistration(matrix=matrix, metric=msd, initial_metric=float(m0[0]), ok=not reason,
+                            reason=reason, iterations=total_it, ncc=ncc, initial_ncc=float(n0[0]),
+                            seconds=time.perf_counter() - t0,
+                            details={"self_similarity": self_msd, "inside": frac,
+                                     "starts_tried": min(k + 1, len(starts))})
+
+
+def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
+                  center: np.ndarray, levels: tuple[int, ...] = (4, 2, 1), sampling: float = 0.5,
+                  seed: int = 20070101, optimizer: str = "lbfgs2", iterations: int = 200,
+                  threads: int = 1, min_ncc: float = 0.5,
+                  max_self_ratio: float = 4.0) -> BoneRegistration:
+    """Rigidly register one bone region of the base scan to a pose scan.
+
+    Parameters
+    ----------
+    base, pose : SimpleITK.Image
+        Fixed (base-pose) and moving (pose) scans, LPS mm; their grids may differ.
+    mask : ndarray of bool, shape (Z, Y, X) of ``base``
+        The bone's region in the base pose (the fixed-image mask; :func:`register_pose` passes the
+        bone's label dilated by ``dilate_mm``).
+    initial : ndarray of shape (4, 4)
+        Starting base -> pose transform (rigid).
+    center : ndarray of shape (3,)
+        Centre of the VersorRigid3DTransform (the bone's centroid), LPS mm.
+    levels : tuple of int
+        Shrink factors, coarse to fine; smoothing sigma = shrink / 2 voxels (0 at 1).  Levels that
+        would leave fewer than 300 voxels of the region are dropped.
+    sampling : float
+        Fraction of the region's voxels sampled by the metric (random, fixed ``seed``); 1 = all.
+    seed : int
+        Metric sampling seed.
+    optimizer : {"lbfgs2", "gradient"}
+        LBFGS2 quasi-Newton or regular-step gradient descent, both with scales from physical shift.
+    iterations : int
+        Maximum iterations per level.
+    threads : int
+        Threads of the registration (pinned for reproducibility).
+    min_ncc, max_self_ratio : float
+        Quality-check limits (see the module docstring).
+
+    Returns
+    -------
+    BoneRegistration
+    """
+    base_f = sitk.Cast(base, sitk.sitkFloat32)
+    pose_f = sitk.Cast(pose, sitk.sitkFloat32)
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != sitk.GetArrayViewFromImage(base).shape:
+        raise InputError(f"bone mask shape {m.shape} does not match the base scan "
+                         f"{sitk.GetArrayViewFromImage(base).shape}")
+    ctx = _Context.make(base_f, pose_f)
+    return _register(ctx, m, [np.asarray(initial, dtype=float)], center=np.asarray(center, float),
+                     levels=tuple(levels), sampling=sampling, seed=seed, optimizer=optimizer,
+                     iterations=iterations, threads=threads, min_ncc=min_ncc,
+                     max_self_ratio=max_self_ratio)
+
+
+# ----------------------------------------------------------------------------- initialisation
+def _perpendicular_axes(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing unit ``t`` to a right-handed orthonormal frame."""
+    helper = np.eye(3)[int(np.argmin(np.abs(t)))]
+    u = np.cross(t, helper)
+    u /= np.linalg.norm(u)
+    return u, np.cross(t, u)
+
+
+def _rotation_grid(axes: list[np.ndarray], max_deg: float, step_deg: float) -> np.ndarray:
+    """Rotations R(a0, q0) @ R(a1, q1) @ ... over a grid of angles; shape (K, 3, 3)."""
+    angles = np.deg2rad(np.arange(-max_deg, max_deg + 1e-9, step_deg))
+    rots = [np.eye(3)]
+    for axis in axes:
+        per = [rotation_matrix(axis, q) for q in angles]
+        rots = [r @ p for r in rots for p in per]
+    return np.array(rots)
+
+
+def _search_rotations(ctx: _Context, mask: np.ndarray, parent: np.ndarray, pivot: np.ndarray,
+                      axes: list[np.ndarray], *, max_deg: float, step_deg: float, sigma_mm: float,
+                      seed: int, top: int) -> list[np.ndarray]:
+    """Best ``top`` transforms ``parent @ rotation about pivot`` on a grid, scored on smoothed scans."""
+    sb, sp = ctx.smoothed(sigma_mm)
+    region = _Region(sb, ctx.base, mask, max_points=1500, seed=seed)
+    rots = _rotation_grid(axes, max_deg, step_deg)
+    mats = np.array([parent @ rigid_matrix(r, np.zeros(3), center=pivot) for r in rots])
+    msd = np.empty(len(mats))
+    for i in range(0, len(mats), 256):  # bounded memory
+        m, _, frac = _scores(region, sp, ctx.pose_index, mats[i:i + 256])
+        msd[i:i + 256] = np.where(frac >= 0.9, m, np.inf)
+    order = np.argsort(msd, kind="stable")
+    chosen: list[int] = []
+    for i in order:
+        if not np.isfinite(msd[i]) or len(chosen) >= top:
+            break
+        # keep candidates that differ by more than two grid steps
+        if all(_angle_between(rots[i], rots[j]) > 2 * step_deg for j in chosen):
+            chosen.append(int(i))
+    return [mats[i] for i in chosen] or [parent.copy()]
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    c = np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)))
+
+
+def _moments_start(base: sitk.Image, pose: sitk.Image) -> np.ndarray:
+    """Translation between the intensity centres of mass of the two scans, as a 4x4 matrix."""
+    tx = sitk.CenteredTransformInitializer(base, pose, sitk.VersorRigid3DTransform(),
+                                           sitk.CenteredTransformInitializerFilter.MOMENTS)
+    m = matrix_from_sitk(tx)
+    m[:3, :3] = np.eye(3)
+    return m
+
+
+# ----------------------------------------------------------------------------- a pose
+def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skeleton: Skeleton, *,
+                  dilate_mm: float = 1.5, levels: tuple[int, ...] = (4, 2, 1),
+                  sampling: float = 0.5, seed: int = 20070101, optimizer: str = "lbfgs2",
+                  iterations: int = 200, threads: int = 1, summaries: Mapping[str, dict] | None = None,
+                  search_deg: float = 100.0, search_step_deg: float = 10.0,
+                  search_sigma_mm: float = 1.5, min_ncc: float = 0.5,
+                  max_self_ratio: float = 4.0) -> dict[str, BoneRegistration]:
+    """Register every bone of the base pose to one pose, initialised automatically.
+
+    Parameters
+    ----------
+    base, pose : SimpleITK.Image
+        Base-pose scan (fixed) and pose scan (moving).
+    labels : SimpleITK.Image
+        Bone label map of the base pose, on the base scan's grid (values = ``skeleton.labels``).
+    skeleton : Skeleton
+        Bone tree; bones are registered in topological order.
+    dilate_mm : float
+        Dilation of each bone's label giving its region (representative volume), mm.
+    levels, sampling, seed, optimizer, iterations, threads
+        See :func:`register_bone`.
+    summaries : mapping, optional
+        ``volpipe.bones.bone_summaries(labels, skeleton)``; computed when omitted.  Gives the
+        prior joint centres (end of the parent's OBB nearest the child).
+    search_deg, search_step_deg : float
+        Range and step of the grid search over rotations about each joint prior (degrees).
+    search_sigma_mm : float
+        Gaussian smoothing of both scans for the grid search.
+    min_ncc, max_self_ratio : float
+        Quality-check limits.
+
+    Returns
+    -------
+    dict of str to BoneRegistration
+        One entry per bone of the skeleton, in topological order.
+
+    Raises
+    ------
+    InputError
+        If the label map does not share the base scan's grid or a bone's label is absent.
+    """
+    from volpipe.joints import prior_centre
+
+    if not same_geometry(base, labels):
+        raise InputError("label map: its grid (size/spacing/origin/direction) differs from the base scan")
+    lab = sitk.GetArrayFromImage(labels)
+    spacing = base.GetSpacing()
+    masks: dict[str, np.ndarray] = {}
+    for b in skeleton.topological():
+        core = lab == b.label
+        if not core.any():
+            raise InputError(f"label map: bone {b.name!r} (label {b.label}) has no voxel")
+        masks[b.name] = dilate_mask(core, spacing, dilate_mm)
+    if summaries is None:
+        from volpipe.bones import bone_summaries
+
+        summaries = bone_summaries(labels, skeleton)
+    centroids = {n: voxel_points(base, lab == skeleton.bone(n).label).mean(axis=0) for n in masks}
+
+    ctx = _Context.make(sitk.Cast(base, sitk.sitkFloat32), sitk.Cast(pose, sitk.sitkFloat32))
+    opts = dict(levels=tuple(levels), sampling=sampling, seed=seed, optimizer=optimizer,
+                iterations=iterations, threads=threads, min_ncc=min_ncc,
+                max_self_ratio=max_self_ratio)
+    out: dict[str, BoneRegistration] = {}
+    for b in skeleton.topological():
+        t0 = time.perf_counter()
+        name = b.name
+        if b.parent is None:
+            body = np.logical_or.reduce([masks[n] for n in masks])
+            body_center = voxel_points(base, body).mean(axis=0)
+            moments = _moments_start(ctx.base, ctx.pose)
+            whole, _ = _run_registration(ctx.base, ctx.pose, body, initial=moments,
+                                         center=body_center, levels=tuple(lv for lv in levels if lv > 1) or tuple(levels),
+                                         sampling=min(sampling, 0.25), seed=seed,
+                                         optimizer=optimizer, iterations=iterations,
+                                         threads=threads)
+            res = _register(ctx, masks[name], [whole, np.eye(4), moments],
+                            center=centroids[name], initial=np.eye(4), **opts)
+        else:
+            parent = out[b.parent].matrix
+            pivot = prior_centre(summaries, b.parent, name)
+            t = centroids[name] - pivot
+            t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else np.array([0.0, 0.0, 1.0])
+            u, v = _perpendicular_axes(t)
+            search = dict(max_deg=search_deg, step_deg=search_step_deg, sigma_mm=search_sigma_mm,
+                          seed=seed)
+            starts = _search_rotations(ctx, masks[name], parent, pivot, [u, v], top=2, **search)
+            res = _register(ctx, masks[name], starts, center=centroids[name], initial=parent, **opts)
+            if not res.ok:  # large or twisted motion: search over all three axes, coarser
+                log.info("bone %s: %s; widening the search to twist", name, res.reason)
+                search["step_deg"] = 2 * search_step_deg
+                wide = _search_rotations(ctx, masks[name], parent, pivot, [u, v, t], top=3,
+                                         **search)
+                res2 = _register(ctx, masks[name], wide, center=centroids[name], initial=parent,
+                                 **opts)
+                if res2.ok or res2.metric < res.metric:
+                    res = replace(res2, iterations=res.iterations + res2.iterations)
+        res = replace(res, seconds=time.perf_counter() - t0)
+        out[name] = res
+        log.info("bone %s: metric %.4g -> %.4g, NCC %.3f -> %.3f, %d it, %.2fs%s", name,
+                 res.initial_metric, res.metric, res.initial_ncc, res.ncc, res.iterations,
+                 res.seconds, "" if res.ok else f" FAILED: {res.reason}")
+    return out
+
+
+def registration_record(results: Mapping[str, BoneRegistration], *, base_pose: str,
+                        pose: str) -> dict[str, Any]:
+    """The JSON form of one pose's registrations.
+
+    Returns
+    -------
+    dict
+        ``{"space": "LPS-mm", "base_pose", "pose", "bones": {bone: {"matrix" (4x4 list),
+        "metric", "initial_metric", "ok", "reason", "iterations", "ncc", "initial_ncc"}}}``.
+    """
+    return {
+        "space": SPACE,
+        "base_pose": base_pose,
+        "pose": pose,
+        "bones": {
+            name: {
+                "matrix": np.asarray(r.matrix, dtype=float).tolist(),
+                "metric": float(r.metric),
+                "initial_metric": float(r.initial_metric),
+                "ok": bool(r.ok),
+                "reason": r.reason,
+                "iterations": int(r.iterations),
+                "ncc": float(r.ncc),
+                "initial_ncc": float(r.initial_ncc),
+            }
+            for name, r in results.items()
+        },
+    }

@@ -1,0 +1,454 @@
+"""The pipeline's stages at the level of files: read the inputs, run the algorithm, write the outputs.
+
+Each function here is one Snakemake rule's job, callable from Python or from the ``volpipe``
+command as well as from the workflow (``workflow/scripts/*.py`` hand the rule's named inputs,
+outputs and params to :func:`run_from_snakemake`).  Every output is written atomically, and every
+output file is in the project's public contract (README, "Outputs").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from volpipe.io import SPACE, InputError, read_image, read_json, write_image, write_json
+
+__all__ = [
+    "logging_to",
+    "run_from_snakemake",
+    "make_phantom",
+    "segment_bones",
+    "describe_bones",
+    "register_pose",
+    "fit_joints",
+    "compute_weights",
+    "repose_scan",
+    "render_animation",
+    "write_provenance",
+]
+
+log = logging.getLogger("volpipe")
+
+PathLike = str | os.PathLike[str]
+
+
+# ----------------------------------------------------------------------------- plumbing
+@contextlib.contextmanager
+def logging_to(path: PathLike | None, *, level: int = logging.INFO) -> Iterator[logging.Logger]:
+    """Send volpipe's log records to ``path`` (and stderr) for the duration of the block."""
+    root = logging.getLogger()
+    handlers: list[logging.Handler] = [logging.StreamHandler()]
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(path, mode="w"))
+    fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    old_level = root.level
+    for h in handlers:
+        h.setFormatter(fmt)
+        root.addHandler(h)
+    root.setLevel(level)
+    try:
+        yield log
+    except InputError as exc:
+        log.error("%s", exc)
+        raise
+    except Exception:
+        log.exception("stage failed")
+        raise
+    finally:
+        for h in handlers:
+            root.removeHandler(h)
+            h.close()
+        root.setLevel(old_level)
+
+
+def _plain(value: Any, *, keep_list: bool) -> Any:
+    if isinstance(value, str):
+        return value
+    if isinstance(value, Sequence):
+        items = [str(v) for v in value]
+        if keep_list:
+            return items
+        if not items:
+            return None
+        if len(items) == 1:
+            return items[0]
+        return items
+    return value
+
+
+def run_from_snakemake(smk: Any, stage: Callable[..., Any], *, lists: Sequence[str] = ()) -> Any:
+    """Call ``stage`` with a Snakemake job's named inputs, outputs (``out_<name>``) and params.
+
+    Parameters
+    ----------
+    smk : snakemake.script.Snakemake
+        The ``snakemake`` object of a ``script:`` rule.
+    stage : callable
+        One of this module's stage functions.
+    lists : sequence of str
+        Named inputs that stay lists even with one element (e.g. ``registrations``).
+    """
+    kwargs: dict[str, Any] = {}
+    for name, value in smk.input.items():
+        kwargs[name] = _plain(value, keep_list=name in lists)
+    for name, value in smk.output.items():
+        kwargs[f"out_{name}"] = _plain(value, keep_list=False)
+    for name, value in smk.params.items():
+        kwargs[name] = dict(value) if isinstance(value, Mapping) else value
+    kwargs["threads"] = smk.threads
+    with logging_to(smk.log[0] if smk.log else None):
+        start = time.perf_counter()
+        result = stage(**_accepted(stage, kwargs))
+        log.info("%s finished in %.1f s", stage.__name__, time.perf_counter() - start)
+    return result
+
+
+def _pin_threads(threads: int) -> None:
+    """Pin the thread counts that could change results (ITK) or oversubscribe (numba)."""
+    import SimpleITK as sitk
+
+    sitk.ProcessObject_SetGlobalDefaultNumberOfThreads(max(1, int(threads)))
+    try:
+        import numba
+
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    except ImportError:  # pragma: no cover - numba is a dependency
+        pass
+
+
+def _accepted(stage: Callable[..., Any], kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    import inspect
+
+    params = inspect.signature(stage).parameters
+    return {k: v for k, v in kwargs.items() if k in params}
+
+
+# ----------------------------------------------------------------------------- stage 0: phantom
+def make_phantom(*, out_dir: PathLike, preset: str = "small", seed: int = 0, n_poses: int = 5) -> None:
+    """Write a synthetic phantom subject (scans, skeleton, landmarks, seeds, truth) to ``out_dir``."""
+    from volpipe import phantom
+
+    log.info("building the %r phantom, seed %d, %d poses", preset, seed, n_poses)
+    ph = phantom.make_phantom(preset, seed=seed, n_poses=n_poses)
+    phantom.write_phantom(ph, out_dir)
+    log.info("wrote %s", out_dir)
+
+
+# ----------------------------------------------------------------------------- stage 1: bones
+def segment_bones(
+    *,
+    base: PathLike,
+    skeleton: PathLike,
+    out_labels: PathLike,
+    seeds: PathLike | None = None,
+    bone_labels: PathLike | None = None,
+    method: str = "graphcut",
+) -> None:
+    """Bone label map of the base pose: the user's label map if given, else a seeded segmentation."""
+    from volpipe import segment
+    from volpipe.skeleton import read_skeleton
+
+    image = read_image(base, what="base pose scan")
+    skel = read_skeleton(skeleton)
+    if bone_labels:
+        labels, messages = segment.import_label_map(bone_labels, image, skel)
+        for message in messages:
+            log.info("%s", message)
+    elif seeds:
+        points = segment.read_seeds(seeds, skel, image)
+        log.info("segmenting %d bones by %s from %s", len(skel.bones), method, seeds)
+        labels = segment.segment_bones(image, skel, points, method=method)
+    else:
+        raise InputError(f"no bone label map and no seeds to segment {base}")
+    from volpipe.bones import bone_summaries
+
+    bone_summaries(labels, skel)  # raises, naming the bone, if a bone has no voxels
+    write_image(labels, out_labels)
+
+
+def describe_bones(*, labels: PathLike, skeleton: PathLike, out_bones: PathLike) -> None:
+    """Per bone: a marching-cubes surface (PLY, mm) and ``bones.json`` (voxels, centroid, OBB)."""
+    import SimpleITK as sitk
+
+    from volpipe.bones import bone_summaries, bone_surface
+    from volpipe.io import atomic_path, write_ply
+    from volpipe.skeleton import read_skeleton
+
+    skel = read_skeleton(skeleton)
+    label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+    summaries = bone_summaries(label_image, skel)
+    with atomic_path(out_bones, directory=True) as tmp:
+        tmp.mkdir()
+        for bone in skel.names:
+            vertices, faces = bone_surface(label_image, skel.bone(bone).label)
+            write_ply(vertices, faces, tmp / f"{bone}.ply")
+            log.info("%s: %d voxels, surface of %d triangles", bone, summaries[bone]["voxels"], len(faces))
+        write_json({"space": SPACE, "bones": summaries}, tmp / "bones.json")
+
+
+def _read_summaries(bones_dir: PathLike) -> dict[str, dict[str, Any]]:
+    return read_json(Path(bones_dir) / "bones.json", what="bone summary")["bones"]
+
+
+# ----------------------------------------------------------------------------- stage 2: registration
+def register_pose(
+    *,
+    base: PathLike,
+    scan: PathLike,
+    labels: PathLike,
+    skeleton: PathLike,
+    out_registration: PathLike,
+    base_pose: str,
+    pose: str,
+    options: Mapping[str, Any] | None = None,
+) -> None:
+    """Rigid registration of every bone from the base pose to ``pose``; writes the pose's JSON."""
+    import SimpleITK as sitk
+
+    from volpipe import register
+    from volpipe.skeleton import read_skeleton
+
+    opts = dict(options or {})
+    threads = int(opts.pop("threads", 1))
+    _pin_threads(threads)
+    skel = read_skeleton(skeleton)
+    if pose == base_pose:
+        record = {
+            "space": SPACE,
+            "base_pose": base_pose,
+            "pose": pose,
+            "bones": {
+                b: {"matrix": np.eye(4), "metric": 0.0, "initial_metric": 0.0, "ok": True, "reason": ""}
+                for b in skel.names
+            },
+        }
+        write_json(record, out_registration)
+        return
+    base_image = read_image(base, what=f"base pose {base_pose!r} scan")
+    pose_image = read_image(scan, what=f"pose {pose!r} scan")
+    label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+    results = register.register_pose(base_image, pose_image, label_image, skel, **opts)
+    for bone, res in results.items():
+        level = logging.INFO if res.ok else logging.WARNING
+        log.log(level, "%s -> %s: metric %.4g (from %.4g)%s", bone, pose, res.metric,
+                res.initial_metric, "" if res.ok else f" FAILED CHECK: {res.reason}")
+    write_json(register.registration_record(results, base_pose=base_pose, pose=pose), out_registration)
+
+
+# ----------------------------------------------------------------------------- stage 3: joints
+def fit_joints(
+    *,
+    registrations: Sequence[PathLike],
+    bones: PathLike,
+    skeleton: PathLike,
+    out_skeleton: PathLike,
+    base_pose: str,
+    options: Mapping[str, Any] | None = None,
+) -> None:
+    """Fit every joint's centre (and axis) over the poses; writes ``skeleton.json``."""
+    from volpipe import joints
+    from volpipe.skeleton import read_skeleton
+
+    skel = read_skeleton(skeleton)
+    transforms: dict[str, dict[str, np.ndarray]] = {}
+    for path in registrations:
+        record = read_json(path, what="registration file")
+        pose = record["pose"]
+        transforms[pose] = {}
+        for bone, entry in record["bones"].items():
+            if not entry.get("ok", True):
+                log.warning("not using %s in pose %s for joint fitting: %s", bone, pose, entry.get("reason"))
+                continue
+            transforms[pose][bone] = np.asarray(entry["matrix"], dtype=float)
+    result = joints.fit_joints(skel, transforms, _read_summaries(bones), base_pose=base_pose,
+                               **dict(options or {}))
+    for joint in result["joints"]:
+        log.info("%s: %s, centre %s, residual %.3f mm", joint["name"], joint["kind"],
+                 np.round(joint["center"], 2).tolist(), joint["residual_mm"])
+    write_json(result, out_skeleton)
+
+
+# ----------------------------------------------------------------------------- stage 4: weights
+def compute_weights(
+    *,
+    base: PathLike,
+    labels: PathLike,
+    skeleton: PathLike,
+    out_weights: PathLike,
+    joints: PathLike | None = None,
+    bones: PathLike | None = None,
+    landmarks: PathLike | None = None,
+    options: Mapping[str, Any] | None = None,
+    threads: int = 1,
+) -> None:
+    """Per-voxel skinning weights on the base grid; writes ``weights.zarr``."""
+    import SimpleITK as sitk
+
+    from volpipe import segment, weights
+    from volpipe.skeleton import read_skeleton
+
+    opts = dict(options or {})
+    _pin_threads(threads)
+    skel = read_skeleton(skeleton)
+    image = read_image(base, what="base pose scan")
+    label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+    body = segment.body_mask(image)
+    method = opts.get("method", "harmonic")
+    log.info("computing %s weights for %d bones", method, len(skel.bones))
+    result = weights.compute_weights(label_image, body, skel, method=method,
+                                     max_influences=int(opts.get("max_influences", 4)))
+    weights.write_weights(result, out_weights, chunks=int(opts.get("chunk", 64)))
+
+
+# ----------------------------------------------------------------------------- stage 5: volume SSD
+def _registration_transforms(path: PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    record = read_json(path, what="registration file")
+    return {b: np.asarray(e["matrix"], dtype=float) for b, e in record["bones"].items()}, record
+
+
+def repose_scan(
+    *,
+    base: PathLike,
+    scan: PathLike,
+    labels: PathLike,
+    weights: PathLike,
+    registration: PathLike,
+    skeleton: PathLike,
+    out_image: PathLike,
+    out_figures: PathLike,
+    true_labels: PathLike | None = None,
+    options: Mapping[str, Any] | None = None,
+    threads: int = 1,
+) -> None:
+    """Deform the base scan with a pose's registered bone transforms and compare with that scan.
+
+    Writes the reposed volume and ``reposed/<pose>.json``: agreement figures of the volume SSD and,
+    beside them, of a piecewise-rigid baseline computed in the same run.
+    """
+    import SimpleITK as sitk
+
+    from volpipe import deform, evaluate
+    from volpipe import weights as weights_mod
+
+    opts = dict(options or {})
+    _pin_threads(threads)
+    skel_json = read_json(skeleton, what="skeleton.json")
+    transforms, record = _registration_transforms(registration)
+    base_image = read_image(base, what="base pose scan")
+    scan_image = read_image(scan, what=f"pose {record['pose']!r} scan")
+    label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+    voxel_weights = weights_mod.read_weights(weights)
+    truth = (read_image(true_labels, what="true label map", pixel_type=sitk.sitkUInt16)
+             if true_labels else None)
+    from volpipe.skeleton import skeleton_from_records
+
+    skel = skeleton_from_records(skel_json["bones"], source=str(skeleton))
+    centers = [np.asarray(j["center"], dtype=float) for j in skel_json["joints"]]
+    centers_pose = []
+    for j, c in zip(skel_json["joints"], centers, strict=True):
+        t = transforms[j["parent"]]
+        centers_pose.append(t[:3, :3] @ c + t[:3, 3])
+
+    figures: dict[str, Any] = {}
+    for name, run in (
+        ("ssd", lambda: deform.deform_volume(base_image, voxel_weights, transforms,
+                                              reference=scan_image, blend=opts.get("blend", "linear"))),
+        ("piecewise_rigid", lambda: deform.piecewise_rigid(base_image, voxel_weights, transforms,
+                                                            reference=scan_image)),
+    ):
+        start = time.perf_counter()
+        result = run()
+        seconds = time.perf_counter() - start
+        moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
+        figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
+                                        reposed_labels=moved_labels, true_labels=truth,
+                                        skeleton=skel, joint_centers=np.array(centers_pose))
+        figs["seconds"] = seconds
+        figures[name] = figs
+        log.info("%s: %s", name, {k: v for k, v in figs.items() if not isinstance(v, dict)})
+        if name == "ssd":
+            write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
+    write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
+                "blend": opts.get("blend", "linear"), **figures}, out_figures)
+
+
+# ----------------------------------------------------------------------------- stage 6: rendering
+def render_animation(
+    *,
+    base: PathLike,
+    weights: PathLike,
+    skeleton: PathLike,
+    animation: PathLike,
+    out_frames: PathLike,
+    out_movie: PathLike,
+    deform: Mapping[str, Any] | None = None,
+    render: Mapping[str, Any] | None = None,
+    threads: int = 1,
+) -> None:
+    """Pose the base volume along an animation's keyframes and render every frame and the movie."""
+    from volpipe import animation as animation_mod
+    from volpipe import deform as deform_mod
+    from volpipe import kinematics
+    from volpipe import render as render_mod
+    from volpipe import weights as weights_mod
+    from volpipe.io import atomic_path
+
+    deform_opts = dict(deform or {})
+    render_opts = dict(render or {})
+    _pin_threads(threads)
+    skel_json = read_json(skeleton, what="skeleton.json")
+    anim = animation_mod.read_animation(animation, skel_json)
+    base_image = read_image(base, what="base pose scan")
+    voxel_weights = weights_mod.read_weights(weights)
+    frames = []
+    rotations = animation_mod.sample_rotations(anim, skel_json)
+    size = tuple(int(v) for v in render_opts.get("size", (256, 256)))
+    with atomic_path(out_frames, directory=True) as tmp:
+        tmp.mkdir()
+        for i, frame_rotations in enumerate(rotations):
+            transforms = kinematics.pose_bones(skel_json, frame_rotations)
+            posed = deform_mod.deform_volume(base_image, voxel_weights, transforms,
+                                             blend=deform_opts.get("blend", "linear"))
+            rgb = render_mod.render(posed.image, camera=anim.camera, size=size,
+                                    transfer=anim.transfer or render_opts.get("transfer", "mri-skin"),
+                                    mode=render_opts.get("mode", "composite"), clip_plane=anim.clip_plane)
+            render_mod.write_png(rgb, tmp / f"frame-{i:04d}.png")
+            frames.append(rgb)
+            log.info("frame %d/%d rendered", i + 1, len(rotations))
+    mp4 = Path(out_movie).with_suffix(".mp4") if render_opts.get("mp4") else None
+    render_mod.write_movie(frames, out_movie, mp4_path=mp4, fps=float(render_opts.get("fps", 12)))
+
+
+# ----------------------------------------------------------------------------- provenance
+_CORE_PACKAGES = ("volpipe", "snakemake", "numpy", "scipy", "SimpleITK", "scikit-image", "zarr",
+                  "numba", "dask", "distributed", "PyMaxflow", "pyamg", "pygltflib", "imageio",
+                  "matplotlib", "PyYAML", "jsonschema")
+
+
+def write_provenance(*, out_provenance: PathLike, config: str | Mapping[str, Any] = "{}") -> None:
+    """Write the resolved config and the versions of volpipe, Snakemake and the core libraries.
+
+    Holds no timestamp, so that rerunning with the same inputs and software gives the same bytes.
+    """
+    import json
+    import platform
+    from importlib import metadata
+
+    resolved = json.loads(config) if isinstance(config, str) else dict(config)
+    versions = {}
+    for name in _CORE_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    write_json({"space": SPACE, "config": resolved, "versions": versions,
+                "python": platform.python_version(), "platform": platform.platform(terse=True)},
+               out_provenance)

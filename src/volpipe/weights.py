@@ -1,0 +1,733 @@
+"""Per-voxel skinning weights of the base pose, and their ``weights.zarr`` store.
+
+Every voxel of the base volume gets up to ``K`` (bone, weight) pairs; the deform stage blends the
+bones' rigid transforms with them (volume skeletal-subspace deformation, Rhee et al. 2007, §5).
+
+Features (the constraints every method honours):
+
+* every voxel of a bone's label carries exactly one-hot weights of its own bone (so the bone's
+  iso-surface carries weight 1 for that bone and the bone moves rigidly);
+* the vertices of the aligned generic model, when given, carry their surface weights.
+
+Two methods fill in the soft tissue between the features:
+
+``harmonic``
+    Laplace's equation on the voxel grid inside the body (Neumann at the skin, anisotropic
+    spacing in the 7-point stencil), bones as Dirichlet constraints, surface features as soft
+    (penalty) constraints at their nearest grid cells.  All bones share one algebraic-multigrid
+    hierarchy (pyamg smoothed aggregation as a CG preconditioner).  Large volumes are solved on a
+    grid coarsened by an integer factor and interpolated trilinearly.  By the discrete maximum
+    principle the weights lie in [0, 1] and sum to 1.
+``rbf``
+    The paper's radial-basis-function interpolation of the features (scipy
+    ``RBFInterpolator``, thin-plate spline with a linear polynomial by default) on a subsample of
+    the feature points, evaluated on the (coarse) grid inside the body, then clipped to [0, 1]
+    and renormalised, which fixes the overshoot of the plain RBF.
+
+Outside the body the weights are extended with the values of the nearest body cell, blended
+into a Gaussian-smoothed copy away from the skin; then the field is interpolated to the full
+grid, bone voxels are set one-hot, the ``K`` largest weights are kept and renormalised.
+
+Memory: the coarse field holds ``coarse_cells x J`` float32 values; the full-resolution field is
+never held for all bones at once (it is built slab by slab and reduced to the top ``K``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.ndimage as ndi
+import scipy.sparse as sp
+import SimpleITK as sitk
+
+from volpipe.io import SPACE, InputError, atomic_path, image_geometry, same_geometry
+from volpipe.skeleton import Skeleton
+from volpipe.spatial import apply_matrix, index_to_physical_matrix, physical_to_index_matrix
+
+__all__ = [
+    "METHODS",
+    "VoxelWeights",
+    "compute_weights",
+    "write_weights",
+    "read_weights",
+    "dense_weights",
+]
+
+METHODS = ("harmonic", "rbf")
+_SEED = 0
+_SLAB_BYTES = 64 * 2**20
+
+
+@dataclass(frozen=True)
+class VoxelWeights:
+    """Sparse per-voxel skinning weights.
+
+    Attributes
+    ----------
+    indices : ndarray of shape (Z, Y, X, K), uint8
+        Bone indices into ``bones``, by decreasing weight; unused slots hold the best bone with
+        weight 0.
+    weights : ndarray of shape (Z, Y, X, K), float32
+        Weights in [0, 1] summing to 1 per voxel.
+    bones : list of str
+        Bone names; the skinning joints are the bones' transforms.
+    geometry : dict
+        ``volpipe.io.image_geometry`` of the base image (size, spacing, origin, direction).
+    method : str
+        How the weights were computed.
+    """
+
+    indices: np.ndarray
+    weights: np.ndarray
+    bones: list[str]
+    geometry: dict
+    method: str = "harmonic"
+
+    @property
+    def max_influences(self) -> int:
+        """Number of (bone, weight) slots per voxel, ``K``."""
+        return int(self.indices.shape[-1])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Grid shape ``(Z, Y, X)``."""
+        return tuple(int(n) for n in self.indices.shape[:3])  # type: ignore[return-value]
+
+
+# ============================================================================ computing
+def compute_weights(
+    labels: sitk.Image,
+    body: sitk.Image,
+    skeleton: Skeleton,
+    *,
+    method: str = "harmonic",
+    surface_points: np.ndarray | None = None,
+    surface_weights: np.ndarray | None = None,
+    max_influences: int = 4,
+    factor: int | None = None,
+    max_unknowns: int = 250_000,
+    tolerance: float = 1e-6,
+    surface_stiffness: float = 1.0,
+    outside_sigma_mm: float | None = None,
+    rbf_centers: int = 2000,
+    rbf_neighbors: int | None = None,
+    rbf_kernel: str = "thin_plate_spline",
+    rbf_smoothing: float = 0.0,
+) -> VoxelWeights:
+    """Skinning weights for every voxel of the base-pose grid.
+
+    Parameters
+    ----------
+    labels : SimpleITK.Image
+        Base-pose bone label map (values are ``skeleton.labels``, 0 elsewhere), shape (Z, Y, X)
+        as an array.
+    body : SimpleITK.Image
+        Base-pose body mask on the same grid (non-zero inside).  Bone voxels count as body.
+    skeleton : Skeleton
+        The bones; the output's ``bones`` (and the columns of ``surface_weights``) follow
+        ``skeleton.names``.
+    method : {"harmonic", "rbf"}
+        How the soft tissue between the features is filled (see the module docstring).
+    surface_points : ndarray of shape (V, 3), optional
+        LPS mm points (the aligned generic model's vertices) carrying ``surface_weights``.
+    surface_weights : ndarray of shape (V, J), optional
+        Their weights, columns in ``skeleton.names`` order; rows are renormalised to sum 1.
+    max_influences : int
+        ``K``, the number of bones kept per voxel (1..255).
+    factor : int, optional
+        Coarsening factor of the solve grid; by default the smallest that leaves at most
+        ``max_unknowns`` body cells.
+    max_unknowns : int
+        Budget of body cells for the automatic ``factor``.
+    tolerance : float
+        Relative residual of the CG solves (``harmonic``).
+    surface_stiffness : float
+        Weight of a surface feature's penalty relative to the stencil's diagonal (``harmonic``).
+    outside_sigma_mm : float, optional
+        Gaussian width of the smoothing of the weights outside the body; default twice the
+        largest coarse spacing; 0 keeps plain nearest-body-cell values.
+    rbf_centers : int
+        Largest number of RBF centres (feature points are subsampled, every bone keeps some).
+    rbf_neighbors : int, optional
+        Passed to ``scipy.interpolate.RBFInterpolator`` (local RBF); None: global.
+    rbf_kernel, rbf_smoothing
+        Passed to ``RBFInterpolator``.
+
+    Returns
+    -------
+    VoxelWeights
+        Indices and weights of shape (Z, Y, X, K) on the grid of ``labels``.
+
+    Raises
+    ------
+    InputError
+        If the grids differ, a label is not a bone of the skeleton, no bone has voxels, an option
+        is invalid, or the surface features are malformed.
+    """
+    if method not in METHODS:
+        raise InputError(f"weights option 'method' must be one of {METHODS}, got {method!r}")
+    if isinstance(max_influences, bool) or not isinstance(max_influences, int) or not 1 <= max_influences <= 255:
+        raise InputError(f"weights option 'max_influences' must be an integer in 1..255, got {max_influences!r}")
+    if factor is not None and (isinstance(factor, bool) or not isinstance(factor, int) or factor < 1):
+        raise InputError(f"weights option 'factor' must be a positive integer, got {factor!r}")
+    if not tolerance > 0:
+        raise InputError(f"weights option 'tolerance' must be positive, got {tolerance!r}")
+    if not same_geometry(labels, body):
+        raise InputError(
+            "weights: the bone label map and the body mask are on different grids "
+            f"(labels {image_geometry(labels)}, body {image_geometry(body)})"
+        )
+    names = skeleton.names
+    n_bones = len(names)
+    if n_bones > 256:
+        raise InputError(f"{skeleton.source}: {n_bones} bones; weights.zarr stores at most 256")
+
+    bone_index = _bone_index_map(sitk.GetArrayViewFromImage(labels), skeleton)
+    body_mask = (sitk.GetArrayViewFromImage(body) != 0) | (bone_index >= 0)
+    features = _surface_features(surface_points, surface_weights, n_bones)
+
+    spacing_zyx = np.array(labels.GetSpacing(), dtype=float)[::-1]
+    if factor is None:
+        factor = _auto_factor(int(np.count_nonzero(body_mask)), max_unknowns)
+    grid = _coarse_grid(bone_index, body_mask, n_bones, factor, spacing_zyx)
+    if method == "harmonic":
+        values = _harmonic(grid, labels, features, tolerance=tolerance, stiffness=surface_stiffness)
+    else:
+        values = _rbf(grid, labels, features, bone_index, centers=rbf_centers,
+                      neighbors=rbf_neighbors, kernel=rbf_kernel, smoothing=rbf_smoothing)
+    sigma = 2.0 * float(grid.spacing.max()) if outside_sigma_mm is None else float(outside_sigma_mm)
+    field = _extend_outside(values, grid, sigma_mm=sigma)
+    del values
+    indices, weights = _assemble(field, grid, bone_index, max_influences)
+    return VoxelWeights(indices=indices, weights=weights, bones=list(names),
+                        geometry=image_geometry(labels), method=method)
+
+
+# ---------------------------------------------------------------------------- input checks
+def _bone_index_map(label_array: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """Index into ``skeleton.names`` of every voxel's bone, -1 off bone; shape (Z, Y, X) int16."""
+    arr = np.asarray(label_array)
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise InputError("weights: the bone label map must hold integer labels")
+        arr = arr.astype(np.int64)
+    elif arr.dtype.kind not in "iub":
+        raise InputError(f"weights: the bone label map has pixel type {arr.dtype}; labels are integers")
+    if arr.size and arr.min() < 0:
+        raise InputError("weights: the bone label map has negative labels")
+    by_label = {lab: i for i, lab in enumerate(skeleton.labels[n] for n in skeleton.names)}
+    present = np.unique(arr)
+    unknown = [int(v) for v in present if v != 0 and int(v) not in by_label]
+    if unknown:
+        raise InputError(
+            f"weights: the bone label map has labels {unknown[:10]} that are not bones of "
+            f"{skeleton.source} (labels {sorted(by_label)})"
+        )
+    if not any(int(v) in by_label for v in present):
+        raise InputError(f"weights: the bone label map has no voxel of any bone of {skeleton.source}")
+    lut = np.full(int(present.max()) + 1, -1, dtype=np.int16)
+    for lab, i in by_label.items():
+        if lab < lut.size:
+            lut[lab] = i
+    return lut[arr]
+
+
+def _surface_features(
+    points: np.ndarray | None, weights: np.ndarray | None, n_bones: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Validated surface features: points (V, 3) and row-normalised weights (V, J)."""
+    if points is None and weights is None:
+        return None
+    if points is None or weights is None:
+        raise InputError("weights: 'surface_points' and 'surface_weights' must be given together")
+    p = np.asarray(points, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"weights: 'surface_points' must have shape (V, 3), got {p.shape}")
+    if w.shape != (len(p), n_bones):
+        raise InputError(
+            f"weights: 'surface_weights' must have shape (V, J) = ({len(p)}, {n_bones}), got {w.shape}"
+        )
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(w))):
+        raise InputError("weights: the surface features have NaN or infinite values")
+    if np.any(w < -1e-6):
+        raise InputError("weights: 'surface_weights' has negative weights")
+    w = np.clip(w, 0.0, None)
+    total = w.sum(axis=1)
+    if np.any(total <= 0):
+        raise InputError(f"weights: {int(np.count_nonzero(total <= 0))} surface points have all-zero weights")
+    if len(p) == 0:
+        return None
+    return p, w / total[:, None]
+
+
+def _auto_factor(n_body: int, max_unknowns: int) -> int:
+    f = 1
+    while n_body > max_unknowns * f**3:
+        f += 1
+    return f
+
+
+# ---------------------------------------------------------------------------- coarse grid
+@dataclass(frozen=True)
+class _Grid:
+    """The solve grid: the full grid coarsened by ``factor`` (cells of factor**3 voxels)."""
+
+    factor: int
+    fine_shape: tuple[int, int, int]
+    shape: tuple[int, int, int]
+    spacing: np.ndarray  # (3,) zyx, mm
+    n_bones: int
+    domain: np.ndarray  # (Zc, Yc, Xc) bool: body cells where weights are solved
+    fixed: np.ndarray  # (F,) flat indices of cells containing bone voxels
+    composition: np.ndarray  # (F, J) float: bone fractions of those cells (rows sum to 1)
+
+    def fine_index_of(self, flat: np.ndarray) -> np.ndarray:
+        """Continuous fine (x, y, z) index of the centres of the given flat cells, shape (N, 3)."""
+        zyx = np.stack(np.unravel_index(flat, self.shape), axis=-1).astype(float)
+        return (zyx * self.factor + (self.factor - 1) / 2.0)[:, ::-1]
+
+
+def _block_sum(mask: np.ndarray, f: int) -> np.ndarray:
+    """Sum of ``mask`` over f x f x f blocks (zero-padded), shape ceil(shape / f)."""
+    if f == 1:
+        return mask.astype(np.float32)
+    cs = [-(-n // f) for n in mask.shape]
+    pad = [(0, c * f - n) for c, n in zip(cs, mask.shape, strict=True)]
+    m = np.pad(mask.astype(np.float32), pad)
+    return m.reshape(cs[0], f, cs[1], f, cs[2], f).sum(axis=(1, 3, 5))
+
+
+def _coarse_grid(
+    bone_index: np.ndarray, body_mask: np.ndarray, n_bones: int, f: int, spacing_zyx: np.ndarray
+) -> _Grid:
+    shape = tuple(-(-n // f) for n in bone_index.shape)
+    zyx = np.nonzero(bone_index >= 0)
+    flat = np.ravel_multi_index(tuple(c // f for c in zyx), shape)
+    key = flat.astype(np.int64) * n_bones + bone_index[zyx]
+    uniq, counts = np.unique(key, return_counts=True)
+    fixed, row = np.unique(uniq // n_bones, return_inverse=True)
+    comp = np.zeros((len(fixed), n_bones))
+    np.add.at(comp, (row, uniq % n_bones), counts)
+    comp /= comp.sum(axis=1, keepdims=True)
+    body = _block_sum(body_mask, f) >= 0.5 * f**3
+    body.ravel()[fixed] = True
+    # body cells in components that hold no bone have nothing to be harmonic about: they are
+    # filled like the outside (nearest reached cell)
+    comps, _ = ndi.label(body)
+    reached = np.unique(comps.ravel()[fixed])
+    domain = np.isin(comps, reached[reached > 0])
+    return _Grid(factor=f, fine_shape=tuple(bone_index.shape), shape=shape,  # type: ignore[arg-type]
+                 spacing=spacing_zyx * f, n_bones=n_bones, domain=domain, fixed=fixed,
+                 composition=comp)
+
+
+def _nearest_fixed(grid: _Grid) -> np.ndarray:
+    """Composition of the nearest bone cell for every cell, shape (Zc*Yc*Xc, J)."""
+    is_fixed = np.zeros(grid.shape, dtype=bool)
+    is_fixed.ravel()[grid.fixed] = True
+    _, idx = ndi.distance_transform_edt(~is_fixed, sampling=grid.spacing, return_indices=True)
+    nearest = np.ravel_multi_index(tuple(idx), grid.shape).ravel()
+    row = np.full(int(np.prod(grid.shape)), -1, dtype=np.int64)
+    row[grid.fixed] = np.arange(len(grid.fixed))
+    return grid.composition[row[nearest]]
+
+
+# ---------------------------------------------------------------------------- harmonic
+def _harmonic(
+    grid: _Grid,
+    reference: sitk.Image,
+    features: tuple[np.ndarray, np.ndarray] | None,
+    *,
+    tolerance: float,
+    stiffness: float,
+) -> np.ndarray:
+    """Harmonic weights on the domain cells; returns (Zc*Yc*Xc, J) float32 (0 off the domain)."""
+    import pyamg
+
+    n_cells = int(np.prod(grid.shape))
+    dom = grid.domain.ravel()
+    is_fixed = np.zeros(n_cells, dtype=bool)
+    is_fixed[grid.fixed] = True
+    free = dom & ~is_fixed
+    n_free = int(np.count_nonzero(free))
+    out = np.zeros((n_cells, grid.n_bones), dtype=np.float32)
+    out[grid.fixed] = grid.composition
+    if n_free == 0:
+        return out
+    uid = np.full(n_cells, -1, dtype=np.int64)
+    uid[free] = np.arange(n_free)
+    fid = np.full(n_cells, -1, dtype=np.int64)
+    fid[grid.fixed] = np.arange(len(grid.fixed))
+
+    diag = np.zeros(n_free)
+    rows, cols, vals = [], [], []
+    b_rows, b_cols, b_vals = [], [], []
+    flat = np.arange(n_cells).reshape(grid.shape)
+    for axis in range(3):
+        c = 1.0 / grid.spacing[axis] ** 2
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis] = slice(None, -1)
+        hi[axis] = slice(1, None)
+        both = grid.domain[tuple(lo)] & grid.domain[tuple(hi)]
+        p = flat[tuple(lo)][both]
+        q = flat[tuple(hi)][both]
+        for a, b in ((p, q), (q, p)):
+            fa = free[a]
+            np.add.at(diag, uid[a[fa]], c)
+            ff = fa & free[b]
+            rows.append(uid[a[ff]])
+            cols.append(uid[b[ff]])
+            vals.append(np.full(int(np.count_nonzero(ff)), -c))
+            fx = fa & is_fixed[b]
+            b_rows.append(uid[a[fx]])
+            b_cols.append(fid[b[fx]])
+            b_vals.append(np.full(int(np.count_nonzero(fx)), c))
+    coupling = sp.csr_matrix(
+        (np.concatenate(b_vals), (np.concatenate(b_rows), np.concatenate(b_cols))),
+        shape=(n_free, len(grid.fixed)),
+    )
+    rhs = np.asarray(coupling @ grid.composition)
+    if features is not None:
+        cells, targets = _feature_cells(grid, reference, features)
+        keep = free[cells]
+        if np.any(keep):
+            lam = stiffness * 2.0 * float(np.sum(1.0 / grid.spacing**2))
+            np.add.at(diag, uid[cells[keep]], lam)
+            rhs[uid[cells[keep]]] += lam * targets[keep]
+    n = np.arange(n_free)
+    matrix = sp.csr_matrix(
+        (np.concatenate([*vals, diag]), (np.concatenate([*rows, n]), np.concatenate([*cols, n]))),
+        shape=(n_free, n_free),
+    )
+    # a free cell whose every neighbour is outside the domain has a zero row: give it an identity
+    # row (its value is then 0 and it is replaced by the extension's renormalisation)
+    lonely = diag == 0
+    if np.any(lonely):
+        matrix = matrix + sp.diags(lonely.astype(float))
+    solver = pyamg.smoothed_aggregation_solver(matrix, symmetry="symmetric", max_coarse=500)
+    guess = _nearest_fixed(grid)[free]
+    solution = np.zeros((n_free, grid.n_bones))
+    for j in range(grid.n_bones):
+        if not np.any(rhs[:, j]):
+            continue
+        solution[:, j] = solver.solve(rhs[:, j], x0=guess[:, j], tol=tolerance, accel="cg",
+                                      maxiter=500)
+    solution = np.clip(solution, 0.0, 1.0)
+    total = solution.sum(axis=1, keepdims=True)
+    bad = total[:, 0] <= 1e-12
+    solution[bad] = guess[bad]
+    total[bad] = 1.0
+    out[free] = solution / total
+    return out
+
+
+def _feature_cells(
+    grid: _Grid, reference: sitk.Image, features: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Domain cells nearest to the surface points and the mean weights of the points per cell.
+
+    Points more than two coarse cells from the domain are dropped.
+    """
+    points, weights = features
+    ijk = apply_matrix(physical_to_index_matrix(reference), points)[:, ::-1]  # zyx, fine
+    c = np.rint((ijk - (grid.factor - 1) / 2.0) / grid.factor).astype(np.int64)
+    inside = np.all((c >= 0) & (c < np.array(grid.shape)), axis=1)
+    c, weights = c[inside], weights[inside]
+    dist, idx = ndi.distance_transform_edt(~grid.domain, sampling=grid.spacing, return_indices=True)
+    cz, cy, cx = c.T
+    near = dist[cz, cy, cx] <= 2.0 * float(grid.spacing.max())
+    cells = np.ravel_multi_index((idx[0][cz, cy, cx], idx[1][cz, cy, cx], idx[2][cz, cy, cx]),
+                                 grid.shape)[near]
+    weights = weights[near]
+    uniq, inv = np.unique(cells, return_inverse=True)
+    sums = np.zeros((len(uniq), weights.shape[1]))
+    np.add.at(sums, inv, weights)
+    return uniq, sums / np.bincount(inv)[:, None]
+
+
+# ---------------------------------------------------------------------------- RBF
+def _rbf(
+    grid: _Grid,
+    reference: sitk.Image,
+    features: tuple[np.ndarray, np.ndarray] | None,
+    bone_index: np.ndarray,
+    *,
+    centers: int,
+    neighbors: int | None,
+    kernel: str,
+    smoothing: float,
+) -> np.ndarray:
+    """RBF-interpolated weights on the domain cells, clipped and renormalised; (cells, J)."""
+    from scipy.interpolate import RBFInterpolator
+
+    n_cells = int(np.prod(grid.shape))
+    to_phys = index_to_physical_matrix(reference)
+    # bone iso-surface voxels: bone voxels with a 6-neighbour of another label
+    surface = np.zeros(bone_index.shape, dtype=bool)
+    for axis in range(3):
+        for shift in (1, -1):
+            surface |= np.roll(bone_index, shift, axis=axis) != bone_index
+    surface &= bone_index >= 0
+    zyx = np.argwhere(surface)
+    bone_of = bone_index[surface]
+    rng = np.random.default_rng(_SEED)
+    n_feat = 0 if features is None else len(features[0])
+    budget = max(int(centers) - min(n_feat, int(centers) // 2), grid.n_bones)
+    pick = _stratified(bone_of, grid.n_bones, budget, rng)
+    pts = apply_matrix(to_phys, zyx[pick][:, ::-1].astype(float))
+    vals = np.eye(grid.n_bones)[bone_of[pick]]
+    if features is not None:
+        take = rng.permutation(n_feat)[: max(int(centers) - len(pts), 0)]
+        pts = np.concatenate([pts, features[0][take]])
+        vals = np.concatenate([vals, features[1][take]])
+    # duplicate points make the system singular
+    pts, first = np.unique(np.round(pts, 6), axis=0, return_index=True)
+    vals = vals[first]
+    interp = RBFInterpolator(pts, vals, kernel=kernel, smoothing=smoothing, neighbors=neighbors)
+
+    out = np.zeros((n_cells, grid.n_bones), dtype=np.float32)
+    is_fixed = np.zeros(n_cells, dtype=bool)
+    is_fixed[grid.fixed] = True
+    free = np.flatnonzero(grid.domain.ravel() & ~is_fixed)
+    guess = _nearest_fixed(grid)
+    chunk = max(1, 2_000_000 // max(len(pts), 1))
+    for start in range(0, len(free), chunk):
+        cells = free[start:start + chunk]
+        w = np.clip(interp(apply_matrix(to_phys, grid.fine_index_of(cells))), 0.0, 1.0)
+        total = w.sum(axis=1, keepdims=True)
+        bad = total[:, 0] <= 1e-6
+        w[bad] = guess[cells[bad]]
+        total[bad] = 1.0
+        out[cells] = w / total
+    out[grid.fixed] = grid.composition
+    return out
+
+
+def _stratified(bone_of: np.ndarray, n_bones: int, budget: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of a random subsample of at most ``budget`` points in which every bone keeps some."""
+    counts = np.bincount(bone_of, minlength=n_bones)
+    if counts.sum() <= budget:
+        return np.arange(len(bone_of))
+    share = np.maximum(np.floor(budget * counts / counts.sum()), np.minimum(counts, 8)).astype(int)
+    picks = []
+    for j in np.flatnonzero(counts):
+        members = np.flatnonzero(bone_of == j)
+        picks.append(rng.choice(members, size=min(share[j], len(members)), replace=False))
+    return np.sort(np.concatenate(picks))
+
+
+# ---------------------------------------------------------------------------- outside, assembly
+def _extend_outside(values: np.ndarray, grid: _Grid, *, sigma_mm: float) -> np.ndarray:
+    """Fill the cells off the domain from the nearest domain cell, smoothed away from the skin.
+
+    Returns
+    -------
+    ndarray of shape (Zc, Yc, Xc, J), float32
+        Convex weights everywhere (each cell's weights sum to 1).
+    """
+    dist, idx = ndi.distance_transform_edt(~grid.domain, sampling=grid.spacing, return_indices=True)
+    nearest = np.ravel_multi_index(tuple(idx), grid.shape).ravel()
+    field = values[nearest].reshape(*grid.shape, grid.n_bones)
+    if sigma_mm > 0 and not np.all(grid.domain):
+        sigma = sigma_mm / grid.spacing
+        blend = np.clip(dist / (2.0 * sigma_mm), 0.0, 1.0).astype(np.float32)
+        blend = blend * blend * (3.0 - 2.0 * blend)  # smoothstep: 0 at the skin, 1 far out
+        for j in range(grid.n_bones):
+            channel = field[..., j]
+            if not np.any(channel):
+                continue
+            smooth = ndi.gaussian_filter(channel, sigma, mode="nearest")
+            field[..., j] = channel + blend * (smooth - channel)
+        field /= field.sum(axis=-1, keepdims=True)
+    return field
+
+
+def _linear_axis(n_fine: int, n_coarse: int, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linear-interpolation taps from coarse cell centres to fine voxels along one axis."""
+    u = np.clip((np.arange(n_fine) - (f - 1) / 2.0) / f, 0.0, n_coarse - 1)
+    i0 = np.floor(u).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n_coarse - 1)
+    return i0, i1, (u - i0).astype(np.float32)
+
+
+def _interp_axis(a: np.ndarray, taps: tuple[np.ndarray, np.ndarray, np.ndarray], axis: int) -> np.ndarray:
+    i0, i1, t = taps
+    shape = [1] * a.ndim
+    shape[axis] = len(t)
+    t = t.reshape(shape)
+    lo = np.take(a, i0, axis=axis)
+    return lo + t * (np.take(a, i1, axis=axis) - lo)
+
+
+def _assemble(
+    field: np.ndarray, grid: _Grid, bone_index: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trilinear upsampling to the full grid, one-hot bones, top-``k``; slab by slab."""
+    nz, ny, nx = grid.fine_shape
+    j = grid.n_bones
+    taps = [_linear_axis(n, c, grid.factor) for n, c in zip(grid.fine_shape, grid.shape, strict=True)]
+    indices = np.empty((nz, ny, nx, k), dtype=np.uint8)
+    weights = np.empty((nz, ny, nx, k), dtype=np.float32)
+    slab = max(1, _SLAB_BYTES // max(ny * nx * j * 4, 1))
+    i0z, i1z, tz = taps[0]
+    for z0 in range(0, nz, slab):
+        z1 = min(nz, z0 + slab)
+        w = _interp_axis(field, (i0z[z0:z1], i1z[z0:z1], tz[z0:z1]), 0)
+        w = _interp_axis(_interp_axis(w, taps[1], 1), taps[2], 2)
+        bones = bone_index[z0:z1]
+        on_bone = bones >= 0
+        w[on_bone] = 0.0
+        w[on_bone, bones[on_bone]] = 1.0
+        idx, top = _top_k(w, k)
+        indices[z0:z1] = idx
+        weights[z0:z1] = top
+    return indices, weights
+
+
+def _top_k(w: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` largest weights (renormalised) and their bones, by decreasing weight.
+
+    ``w`` has shape (..., J) with non-negative rows of positive sum; slots beyond the bones with
+    weight point at the best bone with weight 0.
+    """
+    j = w.shape[-1]
+    if j > k:
+        part = np.argpartition(-w, k - 1, axis=-1)[..., :k]
+    else:
+        part = np.broadcast_to(np.arange(j), (*w.shape[:-1], j))
+    vals = np.take_along_axis(w, part, axis=-1)
+    order = np.argsort(-vals, axis=-1, kind="stable")
+    part = np.take_along_axis(part, order, axis=-1)
+    vals = np.take_along_axis(vals, order, axis=-1)
+    vals = np.where(vals < 1e-6, 0.0, vals).astype(np.float32)
+    total = vals.sum(axis=-1, keepdims=True)
+    vals /= total
+    part = np.where(vals > 0, part, part[..., :1])
+    if j < k:
+        pad = k - j
+        vals = np.concatenate([vals, np.zeros((*vals.shape[:-1], pad), np.float32)], axis=-1)
+        part = np.concatenate([part, np.repeat(part[..., :1], pad, axis=-1)], axis=-1)
+    return part.astype(np.uint8), vals
+
+
+# ============================================================================ the store
+def dense_weights(weights: VoxelWeights) -> np.ndarray:
+    """Full weight per bone for every voxel.
+
+    Returns
+    -------
+    ndarray of shape (Z, Y, X, J), float32
+        ``J = len(weights.bones)``.
+    """
+    out = np.zeros((*weights.shape, len(weights.bones)), dtype=np.float32)
+    flat = out.reshape(-1, len(weights.bones))
+    idx = weights.indices.reshape(-1, weights.max_influences).astype(np.int64)
+    w = weights.weights.reshape(-1, weights.max_influences)
+    rows = np.arange(len(flat))
+    for slot in range(weights.max_influences):
+        flat[rows, idx[:, slot]] += w[:, slot]  # (row, bone) pairs are unique within a slot
+    return out
+
+
+def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks: int = 64) -> Path:
+    """Write ``weights`` as a zarr v3 group, atomically (temporary store beside ``path``, renamed).
+
+    Parameters
+    ----------
+    weights : VoxelWeights
+    path : path-like
+        Destination store (a directory, ``weights.zarr``); an existing one is replaced.
+    chunks : int
+        Spatial chunk edge; chunks are (chunks, chunks, chunks, K), clipped to the shape.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    import zarr
+
+    _check_weights(weights, f"weights to write to {path}")
+    if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+        raise InputError(f"write_weights: 'chunks' must be a positive integer, got {chunks!r}")
+    k = weights.max_influences
+    chunk_shape = tuple(min(chunks, n) for n in weights.shape) + (k,)
+    attrs = {
+        "space": SPACE,
+        "bones": list(weights.bones),
+        "joints": list(weights.bones),
+        "method": weights.method,
+        "geometry": json.loads(json.dumps(weights.geometry, default=float)),
+        "max_influences": k,
+    }
+    with atomic_path(path, directory=True) as tmp:
+        group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+        for name, data in (("indices", weights.indices), ("weights", weights.weights)):
+            arr = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunk_shape,
+                                     fill_value=0)
+            arr[...] = data
+        group.attrs.update(attrs)  # last: a store without attrs is visibly incomplete
+    return Path(path)
+
+
+def read_weights(path: str | os.PathLike[str]) -> VoxelWeights:
+    """Read a ``weights.zarr`` store written by :func:`write_weights`.
+
+    Raises
+    ------
+    InputError
+        Naming the store, if it is missing, not a zarr group, lacks an array or attribute, has
+        inconsistent shapes, bone indices out of range, or weights not summing to 1.
+    """
+    import zarr
+
+    p = Path(path)
+    what = f"weights store {p}"
+    if not p.exists():
+        raise InputError(f"{what} not found")
+    try:
+        group = zarr.open_group(store=str(p), mode="r")
+        attrs = dict(group.attrs)
+    except Exception as exc:  # zarr raises many types for a damaged store
+        raise InputError(f"{what} is not a readable zarr group: {exc}") from exc
+    missing = [k for k in ("space", "bones", "geometry", "max_influences") if k not in attrs]
+    if missing:
+        raise InputError(f"{what} is incomplete: attributes {missing} are missing")
+    if attrs["space"] != SPACE:
+        raise InputError(f"{what}: space is {attrs['space']!r}, expected {SPACE!r}")
+    try:
+        indices = np.asarray(group["indices"][...])
+        weights = np.asarray(group["weights"][...])
+    except Exception as exc:
+        raise InputError(f"{what} is incomplete or damaged: {exc}") from exc
+    vw = VoxelWeights(indices=indices, weights=weights, bones=[str(b) for b in attrs["bones"]],
+                      geometry=dict(attrs["geometry"]), method=str(attrs.get("method", "")))
+    _check_weights(vw, what)
+    if int(attrs["max_influences"]) != vw.max_influences:
+        raise InputError(f"{what}: max_influences {attrs['max_influences']} but arrays have "
+                         f"{vw.max_influences} slots")
+    err = float(np.max(np.abs(weights.sum(axis=-1, dtype=np.float64) - 1.0))) if weights.size else 0.0
+    if err > 1e-3:
+        raise InputError(f"{what}: weights do not sum to 1 (off by up to {err:.3g}); incomplete store?")
+    return vw
+
+
+def _check_weights(vw: VoxelWeights, what: str) -> None:
+    idx, w = np.asarray(vw.indices), np.asarray(vw.weights)
+    if idx.ndim != 4 or w.shape != idx.shape:
+        raise InputError(f"{what}: indices {idx.shape} and weights {w.shape} must share a (Z, Y, X, K) shape")
+    if idx.dtype != np.uint8 or w.dtype != np.float32:
+        raise InputError(f"{what}: indices must be uint8 and weights float32, got {idx.dtype}, {w.dtype}")
+    if not vw.bones:
+        raise InputError(f"{what}: no bones")
+    size = vw.geometry.get("size") if isinstance(vw.geometry, dict) else None
+    if size is None or tuple(int(s) for s in size)[::-1] != idx.shape[:3]:
+        raise InputError(f"{what}: geometry size {size} does not match the array shape {idx.shape[:3]}")
+    if idx.size and int(idx.max()) >= len(vw.bones):
+        raise InputError(f"{what}: bone index {int(idx.max())} out of range for {len(vw.bones)} bones")

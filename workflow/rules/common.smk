@@ -1,0 +1,112 @@
+# Helpers shared by the rule files: the validated config, the subjects, input functions, targets.
+import json
+from pathlib import Path
+
+from snakemake.utils import validate
+
+from volpipe.config import check_duplicate_keys, resolve_subjects, validate_config
+
+for _configfile in workflow.configfiles:
+    check_duplicate_keys(_configfile)
+validate(config, "../schemas/config.schema.yaml", set_default=True)
+config.update(validate_config(config))
+
+RESULTS = config["results"]
+SUBJECTS = resolve_subjects(config)
+
+wildcard_constraints:
+    subject="|".join(sorted(SUBJECTS)),
+    pose=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
+    animation=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
+
+
+def subject_dir(subject):
+    return f"{RESULTS}/{subject}"
+
+
+def log_path(subject, name):
+    return f"{RESULTS}/{subject}/logs/{name}.log"
+
+
+def bench_path(subject, name):
+    return f"{RESULTS}/benchmarks/{subject}/{name}.tsv"
+
+
+def pose_scan(wildcards):
+    subject = SUBJECTS[wildcards.subject]
+    if wildcards.pose not in subject.poses:
+        raise ValueError(f"subject {wildcards.subject!r} has no pose {wildcards.pose!r}")
+    return subject.poses[wildcards.pose]
+
+
+def base_scan(wildcards):
+    subject = SUBJECTS[wildcards.subject]
+    return subject.poses[subject.base_pose]
+
+
+def skeleton_file(wildcards):
+    return SUBJECTS[wildcards.subject].skeleton
+
+
+def optional_input(attribute):
+    """Input function returning the subject's optional file (or nothing)."""
+
+    def _get(wildcards):
+        value = getattr(SUBJECTS[wildcards.subject], attribute)
+        return [value] if value else []
+
+    return _get
+
+
+def truth_file(name):
+    """Input function for a ground-truth file (phantom subjects), or nothing."""
+
+    def _get(wildcards):
+        truth = SUBJECTS[wildcards.subject].truth
+        if not truth:
+            return []
+        return [f"{truth}/{name.format(**wildcards)}"]
+
+    return _get
+
+
+def registration_files(wildcards):
+    subject = SUBJECTS[wildcards.subject]
+    return [f"{RESULTS}/{subject.id}/registration/{p}.json" for p in subject.poses]
+
+
+def animations():
+    return dict(config.get("animations", {}))
+
+
+def all_targets():
+    targets = [f"{RESULTS}/provenance.json"]
+    for sid, subject in SUBJECTS.items():
+        root = subject_dir(sid)
+        targets += [
+            f"{root}/segmentation/labels.nii.gz",
+            f"{root}/bones",
+            f"{root}/skeleton.json",
+            f"{root}/weights.zarr",
+        ]
+        targets += [f"{root}/registration/{p}.json" for p in subject.poses]
+        targets += [f"{root}/reposed/{p}.json" for p in subject.other_poses]
+        targets += [f"{root}/animation/{name}.gif" for name in animations()]
+    return targets
+
+
+rule write_provenance:
+    output:
+        provenance=f"{RESULTS}/provenance.json",
+    params:
+        config=lambda wildcards: json.dumps(config, sort_keys=True, default=str),
+    log:
+        f"{RESULTS}/logs/provenance.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/provenance.tsv"
+    threads: 1
+    resources:
+        mem_mb=256,
+        runtime=5,
+    script:
+        "../scripts/write_provenance.py"

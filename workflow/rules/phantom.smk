@@ -1,0 +1,36 @@
+# Stage 0: expand each phantom subject into scans, skeleton, landmarks, seeds and ground truth.
+# One rule per phantom subject, since each declares its own list of pose files.
+
+for _sid, _subject in SUBJECTS.items():
+    if _subject.phantom is None:
+        continue
+
+    rule:
+        name:
+            f"make_phantom_{_sid}"
+        output:
+            poses=list(_subject.poses.values()),
+            skeleton=_subject.skeleton,
+            landmarks=_subject.landmarks,
+            seeds=_subject.seeds,
+            transforms=f"{_subject.truth}/transforms.json",
+            joints=f"{_subject.truth}/joints.json",
+            labels=[f"{_subject.truth}/labels-{p}.nii.gz" for p in _subject.poses],
+            body=[f"{_subject.truth}/body-{p}.nii.gz" for p in _subject.poses],
+        params:
+            preset=_subject.phantom["preset"],
+            seed=_subject.phantom["seed"],
+            n_poses=_subject.phantom["poses"],
+            out_dir=f"{RESULTS}/{_sid}/phantom",
+        log:
+            log_path(_sid, "make_phantom"),
+        benchmark:
+            bench_path(_sid, "make_phantom")
+        threads: 1
+        resources:
+            mem_mb=4000,
+            runtime=10,
+        group:
+            "subject"
+        script:
+            "../scripts/make_phantom.py"

@@ -1,0 +1,1 @@
+../../src/volpipe/config.schema.yaml

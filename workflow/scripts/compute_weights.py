@@ -1,0 +1,5 @@
+"""Snakemake script of rule compute_weights: hands the job to volpipe.stages.compute_weights."""
+
+from volpipe.stages import compute_weights, run_from_snakemake
+
+run_from_snakemake(snakemake, compute_weights)  # noqa: F821 - injected by Snakemake
