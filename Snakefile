@@ -9,6 +9,14 @@ configfile: "config/config.yaml"
 
 
 include: "workflow/rules/common.smk"
+
+
+wildcard_constraints:
+    subject="|".join(sorted(SUBJECTS)),
+    pose=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
+    animation=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
+
+
 include: "workflow/rules/phantom.smk"
 include: "workflow/rules/segment.smk"
 include: "workflow/rules/register.smk"
@@ -16,6 +24,7 @@ include: "workflow/rules/joints.smk"
 include: "workflow/rules/weights.smk"
 include: "workflow/rules/deform.smk"
 include: "workflow/rules/render.smk"
+include: "workflow/rules/provenance.smk"
 
 
 rule all:

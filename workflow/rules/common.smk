@@ -1,4 +1,4 @@
-# Helpers shared by the rule files: the validated config, the subjects, input functions, targets.
+# Helpers shared by all the .smk files: validated config, subjects, input functions, targets.
 import json
 from pathlib import Path
 
@@ -13,11 +13,6 @@ config.update(validate_config(config))
 
 RESULTS = config["results"]
 SUBJECTS = resolve_subjects(config)
-
-wildcard_constraints:
-    subject="|".join(sorted(SUBJECTS)),
-    pose=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
-    animation=r"[A-Za-z0-9][A-Za-z0-9_.-]*",
 
 
 def subject_dir(subject):
@@ -93,20 +88,3 @@ def all_targets():
         targets += [f"{root}/reposed/{p}.json" for p in subject.other_poses]
         targets += [f"{root}/animation/{name}.gif" for name in animations()]
     return targets
-
-
-rule write_provenance:
-    output:
-        provenance=f"{RESULTS}/provenance.json",
-    params:
-        config=lambda wildcards: json.dumps(config, sort_keys=True, default=str),
-    log:
-        f"{RESULTS}/logs/provenance.log",
-    benchmark:
-        f"{RESULTS}/benchmarks/provenance.tsv"
-    threads: 1
-    resources:
-        mem_mb=256,
-        runtime=5,
-    script:
-        "../scripts/write_provenance.py"

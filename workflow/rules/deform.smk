@@ -26,5 +26,7 @@ rule repose_scan:
         runtime=20,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/repose_scan.py"

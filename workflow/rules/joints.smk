@@ -21,5 +21,7 @@ rule fit_joints:
         runtime=5,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/fit_joints.py"

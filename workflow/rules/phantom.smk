@@ -21,7 +21,7 @@ for _sid, _subject in SUBJECTS.items():
             preset=_subject.phantom["preset"],
             seed=_subject.phantom["seed"],
             n_poses=_subject.phantom["poses"],
-            out_dir=f"{RESULTS}/{_sid}/phantom",
+            out_dir=lambda wildcards, output: str(Path(output.skeleton).parent),
         log:
             log_path(_sid, "make_phantom"),
         benchmark:
@@ -32,5 +32,7 @@ for _sid, _subject in SUBJECTS.items():
             runtime=10,
         group:
             "subject"
+        conda:
+            "../envs/volpipe.yaml"
         script:
             "../scripts/make_phantom.py"

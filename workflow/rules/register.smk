@@ -24,5 +24,7 @@ rule register_pose:
         runtime=30,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/register_pose.py"

@@ -23,5 +23,7 @@ rule render_animation:
         runtime=30,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/render_animation.py"

@@ -21,6 +21,8 @@ rule segment_bones:
         runtime=20,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/segment_bones.py"
 
@@ -42,5 +44,7 @@ rule describe_bones:
         runtime=10,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/describe_bones.py"

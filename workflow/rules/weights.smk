@@ -23,5 +23,7 @@ rule compute_weights:
         runtime=30,
     group:
         "subject"
+    conda:
+        "../envs/volpipe.yaml"
     script:
         "../scripts/compute_weights.py"
