@@ -16,8 +16,9 @@ Initialisation is automatic:
    ``search_deg``, scored with the mean-squares metric on smoothed images.
 
 Reproducibility: the metric sampling uses a fixed seed (``SetMetricSamplingPercentage(p, seed)``)
-and every registration runs with a pinned number of threads (``threads``, default 1, through
-``ImageRegistrationMethod.SetNumberOfThreads``); with the same inputs, seed and thread count the
+and every registration runs with a pinned number of threads (``threads``, through
+``ImageRegistrationMethod.SetNumberOfThreads``; default: the SimpleITK global default, which the
+workflow pins with ``sitk.ProcessObject_SetGlobalDefaultNumberOfThreads``); with the same inputs, seed and thread count the
 results are identical bit for bit.  The final metric and NCC are recomputed deterministically over
 all voxels of the bone's region at full resolution.
 
@@ -261,7 +262,7 @@ def _crop(image: sitk.Image, box: tuple[slice, slice, slice]) -> sitk.Image:
 
 def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
                       center: np.ndarray, levels: tuple[int, ...], sampling: float, seed: int,
-                      optimizer: str, iterations: int, threads: int) -> tuple[np.ndarray, int]:
+                      optimizer: str, iterations: int, threads: int | None) -> tuple[np.ndarray, int]:
     """One SimpleITK rigid registration; returns (4x4 matrix, iterations over all levels)."""
     shrinks = _usable_levels(levels, int(mask.sum()))
     box = _crop_box(mask, 2 * max(shrinks) + 2)
@@ -270,7 +271,7 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
     mask_img.CopyInformation(fixed)
 
     reg = sitk.ImageRegistrationMethod()
-    reg.SetNumberOfThreads(int(threads))
+    reg.SetNumberOfThreads(int(threads) if threads else sitk.ProcessObject.GetGlobalDefaultNumberOfThreads())
     reg.SetMetricAsMeanSquares()
     reg.SetMetricFixedMask(mask_img)
     if sampling < 1.0:
@@ -345,7 +346,7 @@ def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: fl
 
 def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
-              threads: int, min_ncc: float, max_self_ratio: float,
+              threads: int | None, min_ncc: float, max_self_ratio: float,
               initial: np.ndarray | None = None) -> BoneRegistration:
     """Register from each start in turn, keep the lowest final metric; stop at the first pass."""
     t0 = time.perf_counter()
@@ -385,7 +386,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
 def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
                   center: np.ndarray, levels: tuple[int, ...] = (4, 2, 1), sampling: float = 0.5,
                   seed: int = 20070101, optimizer: str = "lbfgs2", iterations: int = 200,
-                  threads: int = 1, min_ncc: float = 0.5,
+                  threads: int | None = None, min_ncc: float = 0.5,
                   max_self_ratio: float = 4.0) -> BoneRegistration:
     """Rigidly register one bone region of the base scan to a pose scan.
 
@@ -411,8 +412,9 @@ def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initi
         LBFGS2 quasi-Newton or regular-step gradient descent, both with scales from physical shift.
     iterations : int
         Maximum iterations per level.
-    threads : int
-        Threads of the registration (pinned for reproducibility).
+    threads : int, optional
+        Threads of each registration (pinned for reproducibility); default: SimpleITK's global
+        default (``sitk.ProcessObject_SetGlobalDefaultNumberOfThreads``, which the workflow pins).
     min_ncc, max_self_ratio : float
         Quality-check limits (see the module docstring).
 
@@ -493,7 +495,7 @@ def _moments_start(base: sitk.Image, pose: sitk.Image) -> np.ndarray:
 def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skeleton: Skeleton, *,
                   dilate_mm: float = 1.5, levels: tuple[int, ...] = (4, 2, 1),
                   sampling: float = 0.5, seed: int = 20070101, optimizer: str = "lbfgs2",
-                  iterations: int = 200, threads: int = 1, summaries: Mapping[str, dict] | None = None,
+                  iterations: int = 200, threads: int | None = None, summaries: Mapping[str, dict] | None = None,
                   search_deg: float = 100.0, search_step_deg: float = 10.0,
                   search_sigma_mm: float = 1.5, min_ncc: float = 0.5,
                   max_self_ratio: float = 4.0) -> dict[str, BoneRegistration]:
