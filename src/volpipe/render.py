@@ -142,11 +142,18 @@ class TransferFunction:
         """The intensities ``(lo, hi)`` mapped to 0 and 1 for the voxels ``values``."""
         if self.window_mode == "absolute":
             return float(self.window[0]), float(self.window[1])
-        lo, hi = np.percentile(values, self.window)
+        lo, hi = np.percentile(_subsample(values), self.window)
         lo, hi = float(lo), float(hi)
         if hi <= lo:  # a constant volume: any window works, keep it non-degenerate
             hi = lo + 1.0
         return lo, hi
+
+
+def _subsample(values: np.ndarray, limit: int = 1 << 21) -> np.ndarray:
+    """A regular (deterministic) subsample of at most about ``limit`` voxels, for percentiles."""
+    flat = np.asarray(values).reshape(-1)
+    stride = max(1, flat.size // limit) | 1  # odd: no aliasing with even grid sizes
+    return flat[::stride]
 
 
 def _tf(name: str, points, colors, opacities, **kw) -> TransferFunction:
