@@ -1,0 +1,598 @@
+"""Aligning a generic skinned surface model to a subject's scan.
+
+1. A thin-plate-spline RBF (``scipy.interpolate.RBFInterpolator``, ``kernel="thin_plate_spline"``,
+   with an affine part) maps the model's landmarks onto the scan's landmarks, matched by name;
+   it warps every model vertex.
+2. The warped vertices are projected onto the scan's skin: the iso-surface of the body mask
+   (marching cubes in physical LPS mm, :func:`skin_surface`), nearest surface point by a
+   ``cKDTree`` on triangle centroids and an exact point-triangle distance, alternating with a
+   few umbrella smoothing steps so that the mesh stays regular.
+
+Landmarks (:func:`propose_landmarks`, :func:`surface_landmarks`) are found the same way on the
+model and on a scan: from the bone geometry (knuckle = MCP joint centre, fingertip = distal end of
+the distal phalanx, palm centre and axes), rays are cast to the skin.  The back-of-hand direction
+is ``cross(finger direction, last finger -> first finger)``: on a right hand with fingers listed
+index, middle, ring it points dorsally; on a left hand palmarly, which keeps the landmark sets
+consistent (the TPS then includes the mirroring) so that the warp never folds.
+
+Names: ``<f>_tip``, ``<f>_knuckle``, ``wrist``, ``palm_<first>_side``, ``palm_<last>_side``,
+``palm_dorsal``, ``palm_palmar``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+from scipy import ndimage
+from scipy.interpolate import RBFInterpolator
+from scipy.sparse import coo_matrix, diags
+from scipy.spatial import cKDTree
+from skimage.measure import marching_cubes
+
+from volpipe.io import InputError, read_markups
+from volpipe.spatial import index_to_physical_matrix
+
+__all__ = [
+    "AlignResult",
+    "HandFrame",
+    "align_model",
+    "match_landmarks",
+    "skin_surface",
+    "surface_distances",
+    "surface_landmarks",
+    "propose_landmarks",
+    "FINGER_ORDER",
+]
+
+#: Anatomical order used to sort finger names (unknown names follow, in given order).
+FINGER_ORDER = ("thumb", "index", "middle", "ring", "little", "pinky")
+
+
+# ============================================================================ results
+@dataclass(frozen=True)
+class AlignResult:
+    """The model surface aligned to a scan.
+
+    Attributes
+    ----------
+    vertices : ndarray of shape (V, 3)
+        Aligned vertices, LPS mm.
+    faces : ndarray of shape (F, 3)
+    mean_distance_mm, max_distance_mm : float
+        Distance from the aligned vertices to the scan's skin surface.
+    mean_distance_voxels, max_distance_voxels : float
+        The same offsets measured in voxel index units of the body mask.
+    tps_mean_distance_mm : float
+        Mean distance of the TPS-warped vertices (before projection) to the skin.
+    landmark_names : tuple of str
+        Landmarks used (present in both sets).
+    landmark_residual_mm : float
+        Largest distance between a warped model landmark and its scan landmark.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    mean_distance_mm: float
+    max_distance_mm: float
+    mean_distance_voxels: float
+    max_distance_voxels: float
+    tps_mean_distance_mm: float
+    landmark_names: tuple[str, ...]
+    landmark_residual_mm: float
+
+    def summary(self) -> dict[str, Any]:
+        """The scalar figures, for a QC JSON."""
+        return {
+            "mean_distance_mm": self.mean_distance_mm,
+            "max_distance_mm": self.max_distance_mm,
+            "mean_distance_voxels": self.mean_distance_voxels,
+            "max_distance_voxels": self.max_distance_voxels,
+            "tps_mean_distance_mm": self.tps_mean_distance_mm,
+            "landmark_names": list(self.landmark_names),
+            "landmark_residual_mm": self.landmark_residual_mm,
+            "n_vertices": int(len(self.vertices)),
+        }
+
+
+# ============================================================================ landmarks
+@dataclass(frozen=True)
+class HandFrame:
+    """Where landmark rays start and go, from a hand's bone geometry.
+
+    Attributes
+    ----------
+    fingers : tuple of str
+        Finger names in anatomical order.
+    palm_centre : ndarray of shape (3,)
+    finger_axis, width_axis, normal : ndarray of shape (3,)
+        Unit vectors: palm centre -> knuckles; last -> first finger (orthogonalised);
+        ``cross(finger_axis, width_axis)`` (the back of a right hand).
+    mcp : dict of str to ndarray of shape (3,)
+        MCP joint centre per finger.
+    tip_origin, tip_direction : dict of str to ndarray of shape (3,)
+        Distal end of the distal phalanx and its unit direction, per finger.
+    """
+
+    fingers: tuple[str, ...]
+    palm_centre: np.ndarray
+    finger_axis: np.ndarray
+    width_axis: np.ndarray
+    normal: np.ndarray
+    mcp: dict[str, np.ndarray] = field(default_factory=dict)
+    tip_origin: dict[str, np.ndarray] = field(default_factory=dict)
+    tip_direction: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def from_points(
+        cls,
+        *,
+        palm_centre: np.ndarray,
+        mcp: Mapping[str, np.ndarray],
+        distal: Mapping[str, np.ndarray],
+    ) -> HandFrame:
+        """Build the frame from the palm centre, MCP centres and distal phalanx ends.
+
+        Parameters
+        ----------
+        palm_centre : array of shape (3,)
+        mcp : mapping of finger name to array of shape (3,)
+        distal : mapping of finger name to array of shape (2, 3)
+            The two ends of the distal phalanx (either order: the one farther from the MCP
+            joint is the tip end).
+        """
+        fingers = _sort_fingers(list(mcp))
+        if len(fingers) < 2:
+            raise InputError(f"hand landmarks need at least two fingers, got {fingers}")
+        centre = np.asarray(palm_centre, dtype=float)
+        knuckles = np.array([mcp[f] for f in fingers], dtype=float)
+        fa = _unit(knuckles.mean(axis=0) - centre)
+        wa = knuckles[0] - knuckles[-1]
+        wa = _unit(wa - fa * np.dot(wa, fa))
+        origin, direction = {}, {}
+        for f in fingers:
+            ends = np.asarray(distal[f], dtype=float).reshape(2, 3)
+            far = np.argmax(np.linalg.norm(ends - np.asarray(mcp[f], dtype=float), axis=1))
+            origin[f] = ends[far]
+            direction[f] = _unit(ends[far] - ends[1 - far])
+        return cls(
+            fingers=tuple(fingers),
+            palm_centre=centre,
+            finger_axis=fa,
+            width_axis=wa,
+            normal=_unit(np.cross(fa, wa)),
+            mcp={f: np.asarray(mcp[f], dtype=float) for f in fingers},
+            tip_origin=origin,
+            tip_direction=direction,
+        )
+
+    def rays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Landmark name -> (origin, unit direction) of the ray cast to the skin."""
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for f in self.fingers:
+            out[f"{f}_tip"] = (self.tip_origin[f], self.tip_direction[f])
+            out[f"{f}_knuckle"] = (self.mcp[f], self.normal)
+        c = self.palm_centre
+        out["wrist"] = (c, -self.finger_axis)
+        out[f"palm_{self.fingers[0]}_side"] = (c, self.width_axis)
+        out[f"palm_{self.fingers[-1]}_side"] = (c, -self.width_axis)
+        out["palm_dorsal"] = (c, self.normal)
+        out["palm_palmar"] = (c, -self.normal)
+        return out
+
+
+def surface_landmarks(
+    frame: HandFrame, vertices: np.ndarray, faces: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Landmarks where the frame's rays first leave a closed triangle surface.
+
+    Parameters
+    ----------
+    frame : HandFrame
+    vertices : ndarray of shape (V, 3)
+    faces : ndarray of shape (F, 3)
+
+    Returns
+    -------
+    dict of str to ndarray of shape (3,)
+        A ray that misses the surface (an origin outside it, say) takes the surface vertex
+        nearest to its origin within 30 degrees of its direction.
+    """
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    return {name: _ray_hit(v, f, o, d) for name, (o, d) in frame.rays().items()}
+
+
+def propose_landmarks(
+    summaries: Mapping[str, Mapping[str, Any]],
+    joints: Mapping[str, Any],
+    body_mask: sitk.Image,
+) -> dict[str, np.ndarray]:
+    """Automatic skin landmarks of a scanned hand from its bones, for subjects without a file.
+
+    Parameters
+    ----------
+    summaries : mapping
+        ``volpipe.bones.bone_summaries`` output: per bone ``"obb"`` (with a centre) and
+        ``"ends"`` (the two ends of the bone along its long axis), LPS mm.  Needs ``palm`` (or
+        the root bone named in ``joints``) and ``<f>_proximal`` / ``<f>_distal`` per finger.
+    joints : mapping
+        Joint centres (``volpipe.joints.fit_joints`` output, or ``{"joints": ...}`` of it):
+        ``<f>_mcp`` -> a mapping with ``"center"`` (or ``"centre"``), or a point.  Where an MCP
+        centre is missing the proximal phalanx's end nearest the palm is used.
+    body_mask : SimpleITK.Image
+        Body (skin) mask of the same pose.
+
+    Returns
+    -------
+    dict of str to ndarray of shape (3,)
+        The landmarks of :meth:`HandFrame.rays`, on the skin, LPS mm.
+    """
+    frame = _frame_from_summaries(summaries, joints)
+    verts, faces = skin_surface(body_mask)
+    return surface_landmarks(frame, verts, faces)
+
+
+def match_landmarks(
+    model_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
+    scan_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
+    *,
+    minimum: int = 4,
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """Pair two landmark sets (mappings or Slicer markups files) by name.
+
+    Returns
+    -------
+    names : tuple of str
+    model_points, scan_points : ndarray of shape (N, 3)
+        A label with several points is represented by their mean.
+
+    Raises
+    ------
+    InputError
+        If fewer than ``minimum`` names match (the message names both sources).
+    """
+    model, model_src = _landmark_dict(model_landmarks, "model landmarks")
+    scan, scan_src = _landmark_dict(scan_landmarks, "scan landmarks")
+    names = tuple(n for n in model if n in scan)
+    if len(names) < minimum:
+        raise InputError(
+            f"only {len(names)} landmark names match between {model_src} ({sorted(model)}) and "
+            f"{scan_src} ({sorted(scan)}); the alignment needs at least {minimum}"
+        )
+    mp = np.array([np.atleast_2d(model[n]).mean(axis=0) for n in names])
+    sp = np.array([np.atleast_2d(scan[n]).mean(axis=0) for n in names])
+    return names, mp, sp
+
+
+# ============================================================================ the skin
+def skin_surface(
+    body_mask: sitk.Image, *, smoothing_voxels: float = 0.7
+) -> tuple[np.ndarray, np.ndarray]:
+    """The skin iso-surface of a body mask, in physical LPS mm.
+
+    Parameters
+    ----------
+    body_mask : SimpleITK.Image
+        Non-zero inside the body.
+    smoothing_voxels : float
+        Gaussian sigma (in voxels) applied to the mask before marching cubes at 0.5
+        (sub-voxel smooth surface; 0: the raw staircase).
+
+    Returns
+    -------
+    vertices : ndarray of shape (N, 3)
+    faces : ndarray of shape (M, 3)
+        Closed (the mask is padded), oriented outward.
+    """
+    mask = sitk.GetArrayFromImage(body_mask) > 0  # [z, y, x]
+    if not mask.any():
+        raise InputError("body mask is empty: there is no skin surface to align to")
+    field_ = np.pad(mask.astype(np.float32), 2)
+    if smoothing_voxels > 0:
+        field_ = ndimage.gaussian_filter(field_, smoothing_voxels)
+    verts_zyx, faces, _, _ = marching_cubes(field_, level=0.5)
+    idx_xyz = verts_zyx[:, ::-1] - 2.0
+    m = index_to_physical_matrix(body_mask)
+    verts = idx_xyz @ m[:3, :3].T + m[:3, 3]
+    faces = faces.astype(np.int64)
+    tri = verts[faces]
+    volume = np.einsum("fc,fc->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
+    if volume < 0:
+        faces = faces[:, ::-1].copy()
+    return verts, faces
+
+
+class _Surface:
+    """Closest points on a triangle mesh (candidates from a centroid k-d tree)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, candidates: int = 12) -> None:
+        self.tri = vertices[faces]  # (M, 3, 3)
+        self.tree = cKDTree(self.tri.mean(axis=1))
+        self.k = min(candidates, len(faces))
+
+    def closest(self, points: np.ndarray) -> np.ndarray:
+        """Closest surface points (N, 3) to ``points`` (N, 3)."""
+        _, cand = self.tree.query(points, k=self.k)
+        cand = cand.reshape(len(points), -1)
+        best = _closest_on_triangles(points[:, None, :], self.tri[cand])  # (N, k, 3)
+        d = np.linalg.norm(best - points[:, None, :], axis=-1)
+        return best[np.arange(len(points)), np.argmin(d, axis=1)]
+
+
+def surface_distances(
+    points: np.ndarray, body_mask: sitk.Image, *, surface: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distances of points to the skin surface of a body mask, in mm and in voxels.
+
+    Parameters
+    ----------
+    points : ndarray of shape (N, 3)
+        LPS mm.
+    body_mask : SimpleITK.Image
+    surface : (vertices, faces), optional
+        A precomputed :func:`skin_surface`.
+
+    Returns
+    -------
+    mm, voxels : ndarray of shape (N,)
+        Euclidean distance, and the length of the same offset in continuous voxel indices.
+    """
+    verts, faces = surface if surface is not None else skin_surface(body_mask)
+    pts = np.asarray(points, dtype=float)
+    offset = _Surface(verts, faces).closest(pts) - pts
+    to_index = np.linalg.inv(index_to_physical_matrix(body_mask)[:3, :3])
+    return np.linalg.norm(offset, axis=1), np.linalg.norm(offset @ to_index.T, axis=1)
+
+
+# ============================================================================ alignment
+def align_model(
+    model_vertices: np.ndarray,
+    model_faces: np.ndarray,
+    model_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
+    scan_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
+    body_mask: sitk.Image,
+    *,
+    tps_smoothing: float = 0.0,
+    iterations: int = 5,
+    relaxation: float = 0.5,
+    project: bool = True,
+) -> AlignResult:
+    """Warp a model surface onto a scan's skin: landmark TPS, then projection to the skin.
+
+    Parameters
+    ----------
+    model_vertices : ndarray of shape (V, 3)
+        Model frame (mm).
+    model_faces : ndarray of shape (F, 3)
+    model_landmarks, scan_landmarks : mapping of name to point (3,), or markups file path
+        Matched by name; at least 4 names must match (and not all lie in one plane).
+    body_mask : SimpleITK.Image
+        The scan's body mask (non-zero inside); its geometry defines LPS mm and voxels.
+    tps_smoothing : float
+        ``RBFInterpolator`` smoothing (0: the warp passes through the landmarks).
+    iterations : int
+        Smoothing + re-projection rounds after the first projection.
+    relaxation : float
+        Umbrella-operator step of each smoothing round (0 < relaxation <= 1).
+    project : bool
+        Whether to project onto the skin at all (False: the TPS warp alone).
+
+    Returns
+    -------
+    AlignResult
+
+    Raises
+    ------
+    InputError
+        Too few matching landmarks, degenerate (coplanar) landmarks, bad shapes, empty mask.
+    """
+    v = np.asarray(model_vertices, dtype=float)
+    f = np.asarray(model_faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InputError(f"align_model: model vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+        raise InputError("align_model: model faces must be (F, 3) indices into the vertices")
+    names, mp, sp = match_landmarks(model_landmarks, scan_landmarks)
+    centred = mp - mp.mean(axis=0)
+    if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-3 * max(1.0, np.abs(centred).max()):
+        raise InputError(
+            f"align_model: the {len(names)} matched landmarks {list(names)} lie in one plane or "
+            "line; the thin-plate spline needs landmarks that span 3-D"
+        )
+    warp = RBFInterpolator(mp, sp, kernel="thin_plate_spline", smoothing=tps_smoothing, degree=1)
+    warped = warp(v)
+    residual = float(np.linalg.norm(warp(mp) - sp, axis=1).max())
+    surf_v, surf_f = skin_surface(body_mask)
+    surface = _Surface(surf_v, surf_f)
+    tps_mean = float(np.linalg.norm(surface.closest(warped) - warped, axis=1).mean())
+    out = warped
+    if project:
+        out = surface.closest(warped)
+        smooth = _umbrella_operator(f, len(v))
+        for _ in range(iterations):
+            out = out + relaxation * (smooth @ out - out)
+            out = surface.closest(out)
+    mm, vox = surface_distances(out, body_mask, surface=(surf_v, surf_f))
+    return AlignResult(
+        vertices=out,
+        faces=f.copy(),
+        mean_distance_mm=float(mm.mean()),
+        max_distance_mm=float(mm.max()),
+        mean_distance_voxels=float(vox.mean()),
+        max_distance_voxels=float(vox.max()),
+        tps_mean_distance_mm=tps_mean,
+        landmark_names=names,
+        landmark_residual_mm=residual,
+    )
+
+
+# ============================================================================ internals
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v)
+    if n == 0:
+        raise InputError("hand landmarks: degenerate bone geometry (zero-length axis)")
+    return v / n
+
+
+def _sort_fingers(names: Sequence[str]) -> list[str]:
+    known = [n for n in FINGER_ORDER if n in names]
+    return known + [n for n in names if n not in known]
+
+
+def _landmark_dict(
+    value: Mapping[str, np.ndarray] | str | os.PathLike[str], what: str
+) -> tuple[dict[str, np.ndarray], str]:
+    if isinstance(value, str | os.PathLike):
+        return read_markups(value, what=what), f"{what} file {Path(value)}"
+    out = {}
+    for k, p in value.items():
+        arr = np.asarray(p, dtype=float)
+        if arr.shape[-1:] != (3,) or not np.all(np.isfinite(arr)):
+            raise InputError(f"{what}: landmark {k!r} must be a finite 3-D point, got {arr.shape}")
+        out[str(k)] = arr
+    return out, what
+
+
+def _ray_hit(verts: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """First intersection (t > 0) of a ray with a triangle mesh (Moller-Trumbore)."""
+    o = np.asarray(origin, dtype=float)
+    d = _unit(direction)
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    e1, e2 = b - a, c - a
+    pv = np.cross(d, e2)
+    det = np.einsum("fc,fc->f", e1, pv)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o - a
+    u = np.einsum("fc,fc->f", tv, pv) * inv
+    qv = np.cross(tv, e1)
+    w = (qv @ d) * inv
+    t = np.einsum("fc,fc->f", e2, qv) * inv
+    hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 1e-9)
+    if hit.any():
+        return o + t[hit].min() * d
+    rel = verts - o
+    dist = np.linalg.norm(rel, axis=1)
+    cone = rel @ d > np.cos(np.radians(30.0)) * dist
+    pool = np.flatnonzero(cone) if cone.any() else np.arange(len(verts))
+    return verts[pool[np.argmin(dist[pool])]].copy()
+
+
+def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Closest points on triangles (..., 3, 3) to points (..., 3) (Ericson, RTCD 5.1.5)."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("...c,...c->...", ab, ap)
+    d2 = np.einsum("...c,...c->...", ac, ap)
+    bp = p - b
+    d3 = np.einsum("...c,...c->...", ab, bp)
+    d4 = np.einsum("...c,...c->...", ac, bp)
+    cp = p - c
+    d5 = np.einsum("...c,...c->...", ab, cp)
+    d6 = np.einsum("...c,...c->...", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
+    v = vb / denom
+    w = vc / denom
+    out = a + v[..., None] * ab + w[..., None] * ac  # interior
+    e = np.finfo(float).tiny
+
+    def _set(mask: np.ndarray, value: np.ndarray) -> None:
+        nonlocal out
+        out = np.where(mask[..., None], value, out)
+
+    # edges (assigned before vertices so that vertex regions win)
+    m_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    t_bc = (d4 - d3) / np.maximum((d4 - d3) + (d5 - d6), e)
+    _set(m_bc, b + t_bc[..., None] * (c - b))
+    m_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    t_ac = d2 / np.maximum(d2 - d6, e)
+    _set(m_ac, a + t_ac[..., None] * ac)
+    m_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    t_ab = d1 / np.maximum(d1 - d3, e)
+    _set(m_ab, a + t_ab[..., None] * ab)
+    _set((d6 >= 0) & (d5 <= d6), c)
+    _set((d3 >= 0) & (d4 <= d3), b)
+    _set((d1 <= 0) & (d2 <= 0), a)
+    return out
+
+
+def _umbrella_operator(faces: np.ndarray, n: int) -> Any:
+    """Sparse (n, n) matrix averaging each vertex's edge neighbours."""
+    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
+    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
+    adj = coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    deg[deg == 0] = 1.0
+    return diags(1.0 / deg) @ adj
+
+
+def _point(value: Any) -> np.ndarray | None:
+    if isinstance(value, Mapping):
+        for key in ("center", "centre", "position", "point"):
+            if key in value:
+                return np.asarray(value[key], dtype=float).reshape(3)
+        return None
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=float)
+    return arr.reshape(3) if arr.size == 3 else None
+
+
+def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
+    ends = summary.get("ends")
+    if ends is None:
+        raise InputError(f"bone summaries: bone {name!r} has no 'ends'")
+    if isinstance(ends, Mapping):
+        ends = list(ends.values())
+    arr = np.asarray(ends, dtype=float)
+    if arr.shape != (2, 3):
+        raise InputError(f"bone summaries: bone {name!r} 'ends' must be two 3-D points")
+    return arr
+
+
+def _obb_centre(summary: Mapping[str, Any], name: str) -> np.ndarray:
+    obb = summary.get("obb")
+    centre = _point(obb) if obb is not None else None
+    if centre is None:
+        centre = _point(summary.get("centroid"))
+    if centre is None:
+        raise InputError(f"bone summaries: bone {name!r} has no 'obb' centre")
+    return centre
+
+
+def _frame_from_summaries(summaries: Mapping[str, Mapping[str, Any]], joints: Mapping[str, Any]) -> HandFrame:
+    table = joints.get("joints", joints) if isinstance(joints, Mapping) else joints
+    if isinstance(table, Sequence) and not isinstance(table, str):
+        table = {str(j.get("name")): j for j in table if isinstance(j, Mapping)}
+    fingers = [b[: -len("_proximal")] for b in summaries if b.endswith("_proximal")]
+    fingers = [f for f in fingers if f"{f}_distal" in summaries]
+    if len(fingers) < 2:
+        raise InputError(
+            f"bone summaries: need '<finger>_proximal' and '<finger>_distal' for two or more "
+            f"fingers to place landmarks; bones: {sorted(summaries)}"
+        )
+    palm = "palm" if "palm" in summaries else None
+    if palm is None:
+        raise InputError(f"bone summaries: no 'palm' bone; bones: {sorted(summaries)}")
+    centre = _obb_centre(summaries[palm], palm)
+    mcp, distal = {}, {}
+    for f in fingers:
+        c = _point(table.get(f"{f}_mcp")) if isinstance(table, Mapping) else None
+        if c is None:
+            ends = _bone_ends(summaries[f"{f}_proximal"], f"{f}_proximal")
+            c = ends[np.argmin(np.linalg.norm(ends - centre, axis=1))]
+        mcp[f] = c
+        distal[f] = _bone_ends(summaries[f"{f}_distal"], f"{f}_distal")
+    return HandFrame.from_points(palm_centre=centre, mcp=mcp, distal=distal)
