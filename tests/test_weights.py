@@ -1,0 +1,331 @@
+"""Tests of volpipe.weights on small synthetic label maps built in code."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from volpipe.io import InputError
+from volpipe.skeleton import Bone, Skeleton
+from volpipe.spatial import grid_points, physical_to_continuous_index, rotation_matrix
+from volpipe.weights import (
+    VoxelWeights,
+    compute_weights,
+    dense_weights,
+    read_weights,
+    write_weights,
+)
+
+OBLIQUE = rotation_matrix(np.array([0.4, -0.3, 1.0]), np.radians(25.0))
+TWO = Skeleton((Bone("upper", 3), Bone("lower", 7, parent="upper")), source="test skeleton")
+
+
+IDENTITY = np.eye(3)
+
+
+def _grid(size_xyz, spacing, direction=IDENTITY, origin=(12.0, -30.0, 7.5)) -> sitk.Image:
+    image = sitk.Image([int(s) for s in size_xyz], sitk.sitkUInt8)
+    image.SetSpacing(tuple(float(s) for s in spacing))
+    image.SetDirection(tuple(np.asarray(direction, dtype=float).ravel()))
+    image.SetOrigin(tuple(float(v) for v in origin))
+    return image
+
+
+def _on(reference: sitk.Image, array: np.ndarray) -> sitk.Image:
+    image = sitk.GetImageFromArray(np.ascontiguousarray(array, dtype=np.uint8))
+    image.CopyInformation(reference)
+    return image
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = np.asarray(b, float) - np.asarray(a, float)
+    t = np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def _rod(reference: sitk.Image, centre: np.ndarray, axis: np.ndarray):
+    """Physical rod (radius 6 mm, 44 mm long) with two 3 mm bones at its ends; labels 3 and 7."""
+    pts = grid_points(reference)
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    body = _segment_distance(pts, centre - 22 * axis, centre + 22 * axis) < 6.0
+    labels = np.zeros(body.shape, np.uint8)
+    labels[_segment_distance(pts, centre - 20 * axis, centre - 8 * axis) < 3.0] = 3
+    labels[_segment_distance(pts, centre + 8 * axis, centre + 20 * axis) < 3.0] = 7
+    return _on(reference, labels), _on(reference, body)
+
+
+@pytest.fixture(scope="module")
+def oblique_rod():
+    ref = _grid((30, 26, 22), (2.0, 1.5, 2.5), OBLIQUE)
+    centre = np.array(ref.TransformContinuousIndexToPhysicalPoint((14.5, 12.5, 10.5)))
+    axis = OBLIQUE @ np.array([1.0, 0.3, 0.2])
+    labels, body = _rod(ref, centre, axis)
+    return labels, body, centre, axis / np.linalg.norm(axis)
+
+
+def _check_invariants(vw: VoxelWeights, labels: sitk.Image, skeleton: Skeleton) -> None:
+    lab = sitk.GetArrayFromImage(labels)
+    assert vw.indices.dtype == np.uint8 and vw.weights.dtype == np.float32
+    assert vw.indices.shape == (*lab.shape, vw.max_influences) == vw.weights.shape
+    assert vw.weights.min() >= 0.0 and vw.weights.max() <= 1.0
+    np.testing.assert_allclose(vw.weights.sum(axis=-1), 1.0, atol=1e-4)
+    assert np.all(np.diff(vw.weights, axis=-1) <= 1e-7), "slots must be ordered by decreasing weight"
+    unused = vw.weights == 0
+    assert np.all(np.where(unused, vw.indices == vw.indices[..., :1], True)), "unused slots -> best bone"
+    for j, name in enumerate(vw.bones):
+        bone = lab == skeleton.labels[name]
+        assert np.all(vw.indices[bone, 0] == j) and np.all(vw.weights[bone, 0] == 1.0)
+
+
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+@pytest.mark.parametrize("factor", [1, 2])
+def test_invariants_on_oblique_grid(oblique_rod, method, factor):
+    labels, body, _, _ = oblique_rod
+    vw = compute_weights(labels, body, TWO, method=method, factor=factor)
+    assert vw.bones == TWO.names and vw.geometry["size"] == list(labels.GetSize())
+    _check_invariants(vw, labels, TWO)
+
+
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_monotone_falloff_along_the_rod(oblique_rod, method):
+    labels, body, centre, axis = oblique_rod
+    vw = compute_weights(labels, body, TWO, method=method, factor=1)
+    dense = dense_weights(vw)
+    s = np.linspace(-7.0, 7.0, 15)  # the soft tissue between the two bones' ends
+    line = centre + s[:, None] * axis
+    ijk = np.rint(physical_to_continuous_index(labels, line)).astype(int)
+    w_upper = dense[ijk[:, 2], ijk[:, 1], ijk[:, 0], 0]
+    assert w_upper[0] > 0.75 and w_upper[-1] < 0.25
+    # nearest-voxel sampling on the oblique grid may step sideways: allow a tiny wobble
+    assert np.all(np.diff(w_upper) <= 0.02), np.round(w_upper, 3)
+    assert w_upper[0] - w_upper[-1] > 0.5
+
+
+def test_symmetric_configuration_gives_mirrored_weights():
+    ref = _grid((32, 14, 12), (1.0, 1.25, 1.5))
+    pts = grid_points(ref)
+    mid = np.array(ref.TransformContinuousIndexToPhysicalPoint((15.5, 6.5, 5.5)))
+    ax = np.array([1.0, 0.0, 0.0])
+    body = _segment_distance(pts, mid - 15 * ax, mid + 15 * ax) < 6.0
+    body[:, 9:, 12:20] = True  # a lump in the middle, symmetric in x
+    labels = np.zeros(body.shape, np.uint8)
+    labels[_segment_distance(pts, mid - 13 * ax, mid - 5 * ax) < 2.5] = 3
+    labels[_segment_distance(pts, mid + 5 * ax, mid + 13 * ax) < 2.5] = 7
+    for factor in (1, 2):
+        vw = compute_weights(_on(ref, labels), _on(ref, body), TWO, factor=factor)
+        d = dense_weights(vw)
+        np.testing.assert_allclose(d[..., 0], d[:, :, ::-1, 1], atol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_anisotropic_oblique_grid_matches_isotropic_reference(method):
+    """The same physical scene on an isotropic grid and on an anisotropic oblique one.
+
+    (Measured: mean 0.014, max 0.08; a stencil ignoring the anisotropy gives mean 0.13.)
+    """
+    centre = np.array([5.0, -3.0, 20.0])
+    a, b = centre + [-9.0, 0.0, -6.0], centre + [9.0, 0.0, 6.0]
+
+    def scene(ref):
+        pts = grid_points(ref)
+        body = np.max(np.abs(pts - centre), axis=-1) < 14.0
+        labels = np.zeros(body.shape, np.uint8)
+        labels[np.linalg.norm(pts - a, axis=-1) < 3.0] = 3
+        labels[np.linalg.norm(pts - b, axis=-1) < 3.0] = 7
+        return _on(ref, labels), _on(ref, body)
+
+    iso = _grid((36, 36, 36), (1.0, 1.0, 1.0), origin=centre - 17.5)
+    rot = rotation_matrix(np.array([0.0, 1.0, 0.2]), np.radians(30.0))
+    aniso = _grid((40, 20, 14), (0.9, 1.8, 2.7), rot)
+    aniso.SetOrigin(tuple(centre - rot @ (np.array([19.5, 9.5, 6.5]) * [0.9, 1.8, 2.7])))
+    ref_w = dense_weights(compute_weights(*scene(iso), TWO, method=method, factor=1))[..., 0]
+    labels, body = scene(aniso)
+    test_w = dense_weights(compute_weights(labels, body, TWO, method=method, factor=1))[..., 0]
+    # compare at the soft-tissue voxels well inside the body, away from the voxelised bones
+    pts = grid_points(aniso)
+    inner = np.max(np.abs(pts - centre), axis=-1) < 11.0
+    inner &= (np.linalg.norm(pts - a, axis=-1) > 5.0) & (np.linalg.norm(pts - b, axis=-1) > 5.0)
+    ijk = np.rint(physical_to_continuous_index(iso, pts[inner])).astype(int)
+    ref_at = ref_w[ijk[:, 2], ijk[:, 1], ijk[:, 0]]
+    diff = np.abs(test_w[inner] - ref_at)
+    assert diff.mean() < 0.04 and diff.max() < 0.15, (diff.mean(), diff.max())
+
+
+def test_harmonic_has_lower_dirichlet_energy_than_rbf(oblique_rod):
+    labels, body, _, _ = oblique_rod
+    lab = sitk.GetArrayFromImage(labels)
+    inside = (sitk.GetArrayFromImage(body) > 0) | (lab > 0)
+    h = np.array(labels.GetSpacing())[::-1]
+
+    def energy(vw):
+        d = dense_weights(vw).astype(float)
+        total = 0.0
+        for axis in range(3):
+            both = np.logical_and(np.take(inside, range(inside.shape[axis] - 1), axis=axis),
+                                  np.take(inside, range(1, inside.shape[axis]), axis=axis))
+            total += np.sum(np.diff(d, axis=axis)[both] ** 2) / h[axis] ** 2
+        return total
+
+    e_h = energy(compute_weights(labels, body, TWO, method="harmonic", factor=1))
+    e_r = energy(compute_weights(labels, body, TWO, method="rbf", factor=1, rbf_centers=10_000))
+    assert e_h < e_r
+
+
+def test_surface_features_pull_the_weights(oblique_rod):
+    labels, body, centre, axis = oblique_rod
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    ring = np.array([centre + 5.5 * (np.cos(t) * side + np.sin(t) * np.cross(axis, side))
+                     for t in np.linspace(0, 2 * np.pi, 24, endpoint=False)])
+    sw = np.tile([0.9, 0.1], (len(ring), 1))
+    plain = dense_weights(compute_weights(labels, body, TWO, factor=1))
+    pulled = dense_weights(compute_weights(labels, body, TWO, factor=1, surface_points=ring,
+                                           surface_weights=sw, surface_stiffness=10.0))
+    ijk = np.rint(physical_to_continuous_index(labels, ring)).astype(int)
+    at_plain = plain[ijk[:, 2], ijk[:, 1], ijk[:, 0], 0]
+    at_pulled = pulled[ijk[:, 2], ijk[:, 1], ijk[:, 0], 0]
+    assert abs(at_plain.mean() - 0.5) < 0.1  # the ring is half-way between the bones
+    assert at_pulled.mean() > 0.75 and at_pulled.mean() > at_plain.mean() + 0.25
+    c = np.rint(physical_to_continuous_index(labels, centre[None])).astype(int)[0]
+    assert pulled[c[2], c[1], c[0], 0] > plain[c[2], c[1], c[0], 0] + 0.1
+
+
+def test_top_k_keeps_the_largest_and_renormalises():
+    ref = _grid((40, 12, 12), (1.0, 1.0, 1.0), OBLIQUE)
+    body = np.ones((12, 12, 40), bool)
+    labels = np.zeros(body.shape, np.uint8)
+    bones = [Bone("b0", 1)] + [Bone(f"b{i}", i + 1, parent="b0") for i in range(1, 6)]
+    for i in range(6):
+        labels[5:7, 5:7, 3 + 6 * i: 5 + 6 * i] = i + 1
+    skel = Skeleton(tuple(bones))
+    full = compute_weights(_on(ref, labels), _on(ref, body), skel, max_influences=6, factor=1)
+    two = compute_weights(_on(ref, labels), _on(ref, body), skel, max_influences=2, factor=1)
+    _check_invariants(two, _on(ref, labels), skel)
+    assert two.max_influences == 2
+    # the two kept bones are the two largest of the full weights, in the same ratio
+    np.testing.assert_array_equal(two.indices[..., 0], full.indices[..., 0])
+    ratio_full = full.weights[..., 1] / full.weights[..., 0]
+    ratio_two = two.weights[..., 1] / two.weights[..., 0]
+    np.testing.assert_allclose(ratio_two, ratio_full, atol=1e-5)
+
+
+def test_bad_inputs_raise_input_error(oblique_rod):
+    labels, body, _, _ = oblique_rod
+    with pytest.raises(InputError, match="method"):
+        compute_weights(labels, body, TWO, method="heat")
+    stray = sitk.GetArrayFromImage(labels)
+    stray[0, 0, 0] = 9
+    with pytest.raises(InputError, match=r"labels \[9\]"):
+        compute_weights(_on(labels, stray), body, TWO)
+    moved = sitk.Image(body)
+    moved.SetOrigin((0.0, 0.0, 0.0))
+    with pytest.raises(InputError, match="different grids"):
+        compute_weights(labels, moved, TWO)
+    with pytest.raises(InputError, match="surface_weights"):
+        compute_weights(labels, body, TWO, surface_points=np.zeros((3, 3)), surface_weights=np.ones((3, 5)))
+    with pytest.raises(InputError, match="no voxel of any bone"):
+        compute_weights(_on(labels, np.zeros_like(stray)), body, TWO)
+
+
+# ----------------------------------------------------------------------------- the store
+@pytest.fixture(scope="module")
+def rod_weights(oblique_rod):
+    labels, body, _, _ = oblique_rod
+    return compute_weights(labels, body, TWO, factor=2)
+
+
+def test_write_read_round_trip(rod_weights, tmp_path):
+    import zarr
+
+    path = write_weights(rod_weights, tmp_path / "weights.zarr", chunks=16)
+    back = read_weights(path)
+    np.testing.assert_array_equal(back.indices, rod_weights.indices)
+    np.testing.assert_array_equal(back.weights, rod_weights.weights)
+    assert back.bones == rod_weights.bones and back.geometry == rod_weights.geometry
+    group = zarr.open_group(str(path), mode="r")
+    assert group.metadata.zarr_format == 3
+    attrs = dict(group.attrs)
+    assert attrs["space"] == "LPS-mm" and attrs["joints"] == attrs["bones"] == TWO.names
+    assert attrs["method"] == "harmonic" and attrs["max_influences"] == 4
+    assert group["weights"].chunks == (16, 16, 16, 4)
+    assert group["indices"].dtype == np.uint8
+    assert not [p for p in tmp_path.iterdir() if p.name != "weights.zarr"], "temporary left behind"
+    # the default chunk edge is clipped to the shape
+    default = read_weights(write_weights(rod_weights, tmp_path / "w2.zarr"))
+    assert zarr.open_group(str(tmp_path / "w2.zarr"), mode="r")["indices"].chunks == (22, 26, 30, 4)
+    np.testing.assert_array_equal(default.weights, rod_weights.weights)
+
+
+def test_killed_write_leaves_no_store(tmp_path):
+    """A writer killed mid-write leaves the destination absent (only a hidden partial store)."""
+    dest = tmp_path / "weights.zarr"
+    script = textwrap.dedent(f"""
+        import numpy as np
+        from volpipe.weights import VoxelWeights, write_weights
+        shape = (96, 128, 128, 4)
+        rng = np.random.default_rng(0)
+        w = rng.random(shape, dtype=np.float32)
+        w /= w.sum(axis=-1, keepdims=True)
+        vw = VoxelWeights(indices=np.zeros(shape, np.uint8), weights=w, bones=["a"],
+                          geometry={{"size": [128, 128, 96], "spacing": [1, 1, 1],
+                                     "origin": [0, 0, 0], "direction": [1, 0, 0, 0, 1, 0, 0, 0, 1]}})
+        print("ready", flush=True)
+        write_weights(vw, {str(dest)!r}, chunks=8)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + 60
+        partial: list[Path] = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            partial = [p for p in tmp_path.iterdir() if p.name.startswith(".weights.partial-")]
+            if partial and (partial[0] / "zarr.json").exists():
+                break
+            time.sleep(0.002)
+        assert proc.poll() is None, "the writer finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert not dest.exists()
+    assert partial, "the writer never created its temporary store"
+    with pytest.raises(InputError, match="partial"):
+        read_weights(partial[0])
+
+
+def test_unreadable_stores_raise_input_error(rod_weights, tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        read_weights(tmp_path / "missing.zarr")
+    junk = tmp_path / "junk.zarr"
+    junk.mkdir()
+    (junk / "zarr.json").write_text("{ not json")
+    with pytest.raises(InputError, match="junk.zarr"):
+        read_weights(junk)
+    path = write_weights(rod_weights, tmp_path / "w.zarr")
+    meta = json.loads((path / "weights" / "zarr.json").read_text())
+    for chunk in (path / "weights").rglob("*"):
+        if chunk.is_file() and chunk.name != "zarr.json":
+            chunk.unlink()
+    assert meta["shape"][-1] == 4
+    with pytest.raises(InputError, match=r"w\.zarr.*sum to 1"):
+        read_weights(path)
+    (path / "indices" / "zarr.json").unlink()
+    with pytest.raises(InputError, match=r"w\.zarr"):
+        read_weights(path)
+
+
+def test_write_rejects_inconsistent_weights(rod_weights, tmp_path):
+    bad = VoxelWeights(indices=rod_weights.indices, weights=rod_weights.weights[..., :2],
+                       bones=rod_weights.bones, geometry=rod_weights.geometry)
+    with pytest.raises(InputError, match="shape"):
+        write_weights(bad, tmp_path / "bad.zarr")
+    assert not (tmp_path / "bad.zarr").exists()
