@@ -252,6 +252,8 @@ class Camera:
         sphere radius (the whole volume fits).
     base_direction : (x, y, z)
         Direction from the focal point to the camera at zero azimuth and elevation.
+    zoom : float
+        Magnification: divides the orthographic half height and the perspective tan(fov / 2).
     """
 
     azimuth: float = 0.0
@@ -263,8 +265,11 @@ class Camera:
     fov_deg: float = 30.0
     parallel_scale: float | None = None
     base_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    zoom: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (self.zoom > 0 and math.isfinite(self.zoom)):
+            raise InputError(f"camera: zoom must be a positive number, not {self.zoom}")
         if self.projection not in ("orthographic", "perspective"):
             raise InputError(
                 f"camera: projection must be 'orthographic' or 'perspective', not {self.projection!r}"
@@ -351,7 +356,7 @@ def view_geometry(camera: Camera, image: sitk.Image) -> View:
         right=right,
         up=up,
         orthographic=camera.projection == "orthographic",
-        half_height=float(half),
+        half_height=float(half) / camera.zoom,
     )
 
 
