@@ -15,8 +15,10 @@ is ``cross(finger direction, last finger -> first finger)``: on a right hand wit
 index, middle, ring it points dorsally; on a left hand palmarly, which keeps the landmark sets
 consistent (the TPS then includes the mirroring) so that the warp never folds.
 
-Names: ``<f>_tip``, ``<f>_knuckle``, ``wrist``, ``palm_<first>_side``, ``palm_<last>_side``,
-``palm_dorsal``, ``palm_palmar``.
+Names (those of ``volpipe.phantom``'s skin landmarks, plus two): ``<f>_tip``, ``<f>_knuckle``,
+``palm_radial_proximal``, ``palm_radial_distal``, ``palm_ulnar_proximal``, ``palm_ulnar_distal``
+(radial: the side of the first finger in anatomical order), ``wrist``, ``palm_dorsal``,
+``palm_palmar``.
 """
 
 from __future__ import annotations
@@ -172,15 +174,23 @@ class HandFrame:
         )
 
     def rays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Landmark name -> (origin, unit direction) of the ray cast to the skin."""
+        """Landmark name -> (origin, unit direction) of the ray cast to the skin.
+
+        The palm's side rays start on the palm axis at ``-0.6`` (proximal) and ``+0.4``
+        (distal) of the palm-centre-to-knuckles distance, and go across the palm: toward the
+        first finger ("radial" for index-middle-ring) and toward the last ("ulnar").
+        """
         out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for f in self.fingers:
             out[f"{f}_tip"] = (self.tip_origin[f], self.tip_direction[f])
+        for f in self.fingers:
             out[f"{f}_knuckle"] = (self.mcp[f], self.normal)
         c = self.palm_centre
+        length = float(np.mean([np.dot(m - c, self.finger_axis) for m in self.mcp.values()]))
+        for side, sign in (("radial", 1.0), ("ulnar", -1.0)):
+            for end, at in (("proximal", -0.6), ("distal", 0.4)):
+                out[f"palm_{side}_{end}"] = (c + at * length * self.finger_axis, sign * self.width_axis)
         out["wrist"] = (c, -self.finger_axis)
-        out[f"palm_{self.fingers[0]}_side"] = (c, self.width_axis)
-        out[f"palm_{self.fingers[-1]}_side"] = (c, -self.width_axis)
         out["palm_dorsal"] = (c, self.normal)
         out["palm_palmar"] = (c, -self.normal)
         return out
@@ -551,15 +561,22 @@ def _point(value: Any) -> np.ndarray | None:
 
 
 def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
+    """The two ends of a bone along its long axis (``"ends"``, else from the OBB), (2, 3)."""
     ends = summary.get("ends")
-    if ends is None:
-        raise InputError(f"bone summaries: bone {name!r} has no 'ends'")
     if isinstance(ends, Mapping):
         ends = list(ends.values())
-    arr = np.asarray(ends, dtype=float)
-    if arr.shape != (2, 3):
-        raise InputError(f"bone summaries: bone {name!r} 'ends' must be two 3-D points")
-    return arr
+    if ends is not None:
+        arr = np.asarray(ends, dtype=float)
+        if arr.shape != (2, 3):
+            raise InputError(f"bone summaries: bone {name!r} 'ends' must be two 3-D points")
+        return arr
+    obb = summary.get("obb")
+    if not isinstance(obb, Mapping) or not {"center", "axes", "extents"} <= set(obb):
+        raise InputError(f"bone summaries: bone {name!r} has neither 'ends' nor a full 'obb'")
+    centre = np.asarray(obb["center"], dtype=float)
+    axis = np.asarray(obb["axes"], dtype=float)[0]
+    half = 0.5 * float(np.asarray(obb["extents"], dtype=float)[0])
+    return np.array([centre - half * axis, centre + half * axis])
 
 
 def _obb_centre(summary: Mapping[str, Any], name: str) -> np.ndarray:

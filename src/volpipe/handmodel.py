@@ -154,10 +154,10 @@ def builtin_hand_model(*, n_poses: int = 30, spacing: float = 2.5, seed: int = 0
     -------
     SkinnedModel
         Rest surface (mm, model frame), 10 bones, true (dual-quaternion) weights, example poses
-        made by dual-quaternion skinning, and landmarks (``<f>_tip``, ``<f>_knuckle``,
-        ``wrist``, ``palm_<first finger>_side``, ``palm_<last finger>_side``, ``palm_dorsal``,
-        ``palm_palmar``) found on the surface as :func:`volpipe.align.surface_landmarks` finds
-        them on a scan.
+        made by dual-quaternion skinning, and the landmarks of
+        :meth:`volpipe.align.HandFrame.rays` (``<f>_tip``, ``<f>_knuckle``,
+        ``palm_radial_proximal`` ...) found on the surface as
+        :func:`volpipe.align.propose_landmarks` finds them on a scan.
     """
     from volpipe.align import HandFrame, surface_landmarks
 

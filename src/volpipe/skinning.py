@@ -35,6 +35,7 @@ from volpipe.io import InputError
 __all__ = [
     "SkinnedModel",
     "fit_weights",
+    "identical_bone_groups",
     "lbs",
     "dual_quaternion_skinning",
     "reconstruction_errors",
@@ -223,6 +224,10 @@ def fit_weights(
     bones, sets drawn from its ``max_influences + candidates`` heaviest bones are refitted and
     the one with the smallest residual kept.
 
+    Bones whose transforms are identical in every example pose (:func:`identical_bone_groups`)
+    cannot be told apart by any fit: each such group is fitted as one bone and its weight given
+    to the group's first bone (compare weights summed over the groups).
+
     Parameters
     ----------
     rest_vertices : ndarray of shape (V, 3)
@@ -248,11 +253,15 @@ def fit_weights(
     InputError
         If the shapes do not fit or the inputs are not finite.
     """
-    v, p, t = _check_fit_inputs(rest_vertices, posed_vertices, bone_transforms)
-    n_v, n_j = len(v), t.shape[1]
-    limit = n_j if max_influences is None else int(max_influences)
+    v, p, t_all = _check_fit_inputs(rest_vertices, posed_vertices, bone_transforms)
+    n_all = t_all.shape[1]
+    limit = n_all if max_influences is None else int(max_influences)
     if limit < 1:
         raise InputError(f"fit_weights: max_influences must be >= 1, got {max_influences}")
+    keep = np.array([g[0] for g in identical_bone_groups(t_all)])
+    t = t_all[:, keep]
+    n_v, n_j = len(v), len(keep)
+    limit = min(limit, n_j)
     # exact change of frame x -> (x - c) / s applied to points and transforms
     centre = v.mean(axis=0)
     scale = float(np.sqrt(((v - centre) ** 2).sum(axis=1).mean())) or 1.0
@@ -275,7 +284,39 @@ def fit_weights(
         b_all = ps[:, sl].transpose(1, 0, 2).reshape(cols.shape[0], -1)
         for i in range(a_all.shape[0]):
             weights[start + i] = _fit_one(a_all[i], b_all[i], lam, limit, candidates, min_weight)
-    return weights
+    out = np.zeros((n_v, n_all))
+    out[:, keep] = weights
+    return out
+
+
+def identical_bone_groups(bone_transforms: np.ndarray, *, tolerance: float = 1e-9) -> list[list[int]]:
+    """Groups of bones whose transforms are equal in every pose (indistinguishable by a fit).
+
+    Parameters
+    ----------
+    bone_transforms : ndarray of shape (K, J, 4, 4)
+    tolerance : float
+        Largest entry-wise difference, relative to the largest translation magnitude (and 1).
+
+    Returns
+    -------
+    list of list of int
+        Every bone in exactly one group, groups ordered by their first (smallest) bone index.
+    """
+    t = np.asarray(bone_transforms, dtype=float)
+    if t.ndim != 4 or t.shape[2:] != (4, 4):
+        raise InputError(f"bone_transforms must have shape (K, J, 4, 4), got {t.shape}")
+    flat = t[:, :, :3, :].transpose(1, 0, 2, 3).reshape(t.shape[1], -1)
+    tol = tolerance * max(1.0, float(np.abs(t[:, :, :3, 3]).max(initial=0.0)))
+    groups: list[list[int]] = []
+    owner = -np.ones(t.shape[1], dtype=int)
+    for j in range(t.shape[1]):
+        if owner[j] >= 0:
+            continue
+        same = np.flatnonzero((np.abs(flat - flat[j]).max(axis=1) <= tol) & (owner < 0))
+        owner[same] = len(groups)
+        groups.append(same.tolist())
+    return groups
 
 
 def _fit_one(
@@ -611,7 +652,8 @@ def model_from_gltf(
         ``.glb`` or ``.gltf``.
     frames : int
         Number of example poses, spread over all animations in proportion to their durations
-        (at least one per animation), at evenly spaced times within each.
+        (at least one per animation), at evenly spaced times from each one's first to its last
+        keyframe.
     skin : int or None
         Which skin to use (default: the first node with a mesh and a skin).
 
@@ -782,7 +824,7 @@ def _gltf_sample_times(g: _Gltf, frames: int) -> list[tuple[int, float]]:
     counts = np.maximum(1, np.round(share * frames).astype(int))
     out = []
     for i, ((a, b), n) in enumerate(zip(spans, counts, strict=True)):
-        out.extend((i, float(t)) for t in np.linspace(a, b, n, endpoint=n == 1 or b == a))
+        out.extend((i, float(t)) for t in (np.linspace(a, b, n) if n > 1 else [a]))
     return out
 
 
