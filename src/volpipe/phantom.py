@@ -121,15 +121,19 @@ class Phantom:
 # ============================================================================ shapes (SDFs)
 def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance of points (N, 3) to the segment a-b."""
-    ab = b - a
-    t = np.clip(((points - a) @ ab) / float(ab @ ab), 0.0, 1.0)
-    return np.linalg.norm(points - a - t[:, None] * ab, axis=1)
+    a = a.astype(points.dtype)
+    ab = b.astype(points.dtype) - a
+    rel = points - a
+    t = np.clip((rel @ ab) / (ab @ ab), 0.0, 1.0)
+    rel -= t[:, None] * ab
+    return np.sqrt(np.einsum("ij,ij->i", rel, rel))
 
 
 def _rounded_box_sdf(points: np.ndarray, center: np.ndarray, half: np.ndarray, rounding: float) -> np.ndarray:
     """Signed distance (N,) to a box of half extents ``half`` with edges rounded by ``rounding``."""
-    q = np.abs(points - center) - (half - rounding)
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    q = np.abs(points - center.astype(points.dtype)) - (half - rounding).astype(points.dtype)
+    pos = np.maximum(q, 0.0)
+    outside = np.sqrt(np.einsum("ij,ij->i", pos, pos))
     inside = np.minimum(q.max(axis=1), 0.0)
     return outside + inside - rounding
 
@@ -198,8 +202,9 @@ class _Texture:
         return cls(directions * (2 * np.pi / lam)[:, None], rng.uniform(0, 2 * np.pi, size=n))
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        phase = points @ self.wavevectors.T + self.phases
-        return (np.cos(phase).sum(axis=1) * math.sqrt(2.0 / len(self.phases))).astype(np.float32)
+        phase = np.asarray(points, np.float32) @ self.wavevectors.T.astype(np.float32)
+        phase += self.phases.astype(np.float32)
+        return np.cos(phase).sum(axis=1) * np.float32(math.sqrt(2.0 / len(self.phases)))
 
 
 # ============================================================================ anatomy
@@ -224,6 +229,7 @@ class _Anatomy:
     smooth_k: float
     weight_sigma: float
     gap: float
+    soft_margin: float  # thinnest soft tissue over a bone (mm)
     soft_texture: tuple[_Texture, _Texture]  # fat, muscle
 
     def bone(self, name: str) -> _BoneModel:
@@ -295,7 +301,7 @@ def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anat
             offset[1, 3] = y1
     fat = _Texture.random(rng, wavelengths=(2.0 * s_t, 6.0 * s_t), n=24)
     muscle = _Texture.random(rng, wavelengths=(1.2 * s_t, 4.0 * s_t), n=24)
-    return _Anatomy(tuple(bones), 3.5 * s_t, 2.0 * s_t, gap, (fat, muscle))
+    return _Anatomy(tuple(bones), 3.5 * s_t, 2.0 * s_t, gap, min(t_soft, t_palm_dorsal), (fat, muscle))
 
 
 def _skeleton(anatomy: _Anatomy) -> Skeleton:
@@ -483,7 +489,7 @@ def _dqb_apply(blend: np.ndarray, points: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(blend[:, :4], axis=1, keepdims=True)
     qr = blend[:, :4] / np.maximum(norm, 1e-12)
     qd = blend[:, 4:] / np.maximum(norm, 1e-12)
-    conj = qr * np.array([1.0, -1.0, -1.0, -1.0])
+    conj = qr * np.array([1.0, -1.0, -1.0, -1.0], dtype=qr.dtype)
     t = 2.0 * _qmul(qd, conj)[:, 1:]
     w, v = qr[:, :1], qr[:, 1:]
     rotated = points + 2.0 * np.cross(v, np.cross(v, points) + w * points)
@@ -491,6 +497,11 @@ def _dqb_apply(blend: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 # ============================================================================ rendering
+def _transform32(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 affine matrix to float32 points (N, 3), in float32."""
+    return points @ matrix[:3, :3].T.astype(np.float32) + matrix[:3, 3].astype(np.float32)
+
+
 def _frac(sdf: np.ndarray) -> np.ndarray:
     """Partial-volume inside fraction from a signed distance."""
     return np.clip(0.5 - sdf / _EDGE_MM, 0.0, 1.0).astype(np.float32)
@@ -523,7 +534,8 @@ def _render_pose(
     labels = np.zeros((nz, ny, nx), np.uint8)
     body = np.zeros((nz, ny, nx), np.uint8)
     size = np.array([nx, ny, nz])
-    pad = max(3.0 * anatomy.weight_sigma, anatomy.smooth_k) + 1.0
+    # cover the smooth union's fillets and the blending weights (3 sigma from the bone surface)
+    pad = max(3.0 * anatomy.weight_sigma - anatomy.soft_margin, 0.5 * anatomy.smooth_k + _EDGE_MM) + 0.5
 
     def box(lo: np.ndarray, hi: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -552,25 +564,25 @@ def _render_pose(
         bone_val = np.zeros(shape, np.float32)
         bone_frac = np.zeros(shape, np.float32)
         cart_frac = np.zeros(shape, np.float32)
-        blend = np.zeros((*shape, 8), np.float64)
+        blend = np.zeros((*shape, 8), np.float32)
 
         def sub(lo: np.ndarray, hi: np.ndarray, _z0: int = z0, _z1: int = z1):
             za, zb = max(lo[2], _z0), min(hi[2], _z1)
             if za >= zb or lo[1] >= hi[1] or lo[0] >= hi[0]:
                 return None, None
             zz, yy, xx = np.meshgrid(np.arange(za, zb), np.arange(lo[1], hi[1]), np.arange(lo[0], hi[0]), indexing="ij")
-            pts = apply_matrix(to_phys, np.stack([xx, yy, zz], axis=-1).reshape(-1, 3).astype(float))
+            idx = np.stack([xx, yy, zz], axis=-1).reshape(-1, 3).astype(np.float32)
             sl = (slice(za - _z0, zb - _z0), slice(lo[1], hi[1]), slice(lo[0], hi[0]))
-            return sl, pts
+            return sl, idx
 
         for b in anatomy.bones:
-            sl, pts = sub(*bone_boxes[b.name])
+            sl, idx = sub(*bone_boxes[b.name])
             if sl is None:
                 continue
             sub_shape = body_sdf[sl].shape
-            local = apply_matrix(invert_rigid(frames[b.name]), pts)
-            d_bone = b.shape.sdf(local).reshape(sub_shape).astype(np.float32)
-            d_soft = b.soft.sdf(local).reshape(sub_shape).astype(np.float32)
+            local = _transform32(invert_rigid(frames[b.name]) @ to_phys, idx)
+            d_bone = b.shape.sdf(local).reshape(sub_shape)
+            d_soft = b.soft.sdf(local).reshape(sub_shape)
             body_sdf[sl] = _smin(body_sdf[sl], d_soft, anatomy.smooth_k)
             inside = d_bone < bone_sdf[sl]
             bone_sdf[sl] = np.where(inside, d_bone, bone_sdf[sl])
@@ -586,20 +598,21 @@ def _render_pose(
                 bone_val[sl] = np.where(take, val.reshape(sub_shape), bone_val[sl])
                 bone_frac[sl] = np.maximum(bone_frac[sl], frac)
             w = np.exp(-(np.maximum(d_bone, 0.0) / anatomy.weight_sigma) ** 2)
-            blend[sl] += w[..., None] * dqs[b.name]
+            blend[sl] += w[..., None] * dqs[b.name].astype(np.float32)
 
         for j, (c, r) in centres.items():
-            sl, pts = sub(*joint_boxes[j])
+            sl, idx = sub(*joint_boxes[j])
             if sl is None:
                 continue
-            d = (np.linalg.norm(pts - c, axis=1) - r).reshape(cart_frac[sl].shape)
+            rel = _transform32(to_phys, idx) - c.astype(np.float32)
+            d = (np.sqrt(np.einsum("ij,ij->i", rel, rel)) - r).reshape(cart_frac[sl].shape)
             cart_frac[sl] = np.maximum(cart_frac[sl], _frac(d))
 
         inside = body_sdf < _EDGE_MM
         soft = np.zeros(shape, np.float32)
         if inside.any():
             zz, yy, xx = np.nonzero(inside)
-            pts = apply_matrix(to_phys, np.stack([xx, yy, zz + z0], axis=1).astype(float))
+            pts = _transform32(to_phys, np.stack([xx, yy, zz + z0], axis=1).astype(np.float32))
             rest = _dqb_apply(blend[inside], pts)
             depth = -body_sdf[inside]
             fat = _INTENSITY["fat"] * (1.0 + 0.08 * fat_tex(rest))
@@ -634,9 +647,10 @@ def _bias_field(grid: sitk.Image, rng: np.random.Generator, amplitude: float) ->
 
 def _rician(signal: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Magnitude of the signal plus complex Gaussian noise of standard deviation ``sigma``."""
-    re = signal + rng.normal(0.0, sigma, size=signal.shape).astype(np.float32)
-    im = rng.normal(0.0, sigma, size=signal.shape).astype(np.float32)
-    return np.sqrt(re * re + im * im).astype(np.float32)
+    s = np.float32(sigma)
+    re = signal + s * rng.standard_normal(size=signal.shape, dtype=np.float32)
+    im = s * rng.standard_normal(size=signal.shape, dtype=np.float32)
+    return np.sqrt(re * re + im * im)
 
 
 def _to_image(array: np.ndarray, reference: sitk.Image) -> sitk.Image:
@@ -659,38 +673,45 @@ def _bone_sdf_points(anatomy: _Anatomy, frames: dict[str, np.ndarray], points: n
     return np.stack([b.shape.sdf(apply_matrix(invert_rigid(frames[b.name]), points)) for b in anatomy.bones])
 
 
-def _skin_point(anatomy: _Anatomy, frames: dict[str, np.ndarray], start: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """Where the ray from ``start`` (inside the body) along ``direction`` leaves the skin."""
-    u = direction / np.linalg.norm(direction)
-    lo, hi = 0.0, 60.0
-    for _ in range(50):
+def _skin_points(
+    anatomy: _Anatomy, frames: dict[str, np.ndarray], starts: np.ndarray, directions: np.ndarray
+) -> np.ndarray:
+    """Where rays from ``starts`` (L, 3), inside the body, along ``directions`` first leave the skin."""
+    u = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    steps = np.arange(0.0, 60.0, 0.25)
+    ray = starts[:, None, :] + steps[None, :, None] * u[:, None, :]
+    outside = _body_sdf_points(anatomy, frames, ray.reshape(-1, 3)).reshape(len(starts), -1) > 0
+    first = np.argmax(outside, axis=1)
+    if not outside[np.arange(len(starts)), first].all() or np.any(first == 0):
+        raise RuntimeError("phantom: a landmark ray does not start inside the body")
+    lo, hi = steps[first - 1], steps[first]
+    for _ in range(30):
         mid = (lo + hi) / 2
-        # march conservatively: the first exit along the ray
-        inside = _body_sdf_points(anatomy, frames, (start + np.linspace(0, mid, 64)[:, None] * u)).max() < 0
-        lo, hi = (mid, hi) if inside else (lo, mid)
-    return start + lo * u
+        out = _body_sdf_points(anatomy, frames, starts + mid[:, None] * u) > 0
+        lo, hi = np.where(out, lo, mid), np.where(out, mid, hi)
+    return starts + ((lo + hi) / 2)[:, None] * u
 
 
 def _landmarks(anatomy: _Anatomy, frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    palm = anatomy.bone("palm")
+    """Named skin points of the pose ``frames``: fingertips, knuckles, palm corners, wrist."""
     pf = frames["palm"]
-    box = palm.shape.parts[0]
+    box = anatomy.bone("palm").shape.parts[0]
     rot = pf[:3, :3]
-    out: dict[str, np.ndarray] = {}
+    rays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for finger in FINGERS:
         d = anatomy.bone(f"{finger}_distal")
-        tip = apply_matrix(frames[d.name], d.shape.b)
-        out[f"{finger}_tip"] = _skin_point(anatomy, frames, tip, frames[d.name][:3, 1])
+        rays[f"{finger}_tip"] = (apply_matrix(frames[d.name], d.shape.b), frames[d.name][:3, 1])
     for finger in FINGERS:
-        prox = frames[f"{finger}_proximal"]
-        out[f"{finger}_knuckle"] = _skin_point(anatomy, frames, prox[:3, 3], rot[:, 2])
+        rays[f"{finger}_knuckle"] = (frames[f"{finger}_proximal"][:3, 3], rot[:, 2])
     lo, hi = box.center - box.half, box.center + box.half
     for side, x, sign in (("radial", lo[0], -1.0), ("ulnar", hi[0], 1.0)):
         for end, y in (("proximal", lo[1] + 2.0), ("distal", hi[1] - 1.0)):
-            start = apply_matrix(pf, np.array([x - sign * 2.0, y, 0.0]))
-            out[f"palm_{side}_{end}"] = _skin_point(anatomy, frames, start, sign * rot[:, 0])
-    out["wrist"] = _skin_point(anatomy, frames, apply_matrix(pf, np.array([box.center[0], lo[1] + 2.0, 0.0])), -rot[:, 1])
-    return out
+            rays[f"palm_{side}_{end}"] = (apply_matrix(pf, np.array([x - sign * 2.0, y, 0.0])), sign * rot[:, 0])
+    rays["wrist"] = (apply_matrix(pf, np.array([box.center[0], lo[1] + 2.0, 0.0])), -rot[:, 1])
+    starts = np.array([r[0] for r in rays.values()])
+    directions = np.array([r[1] for r in rays.values()])
+    points = _skin_points(anatomy, frames, starts, directions)
+    return dict(zip(rays, points, strict=True))
 
 
 def _seeds(anatomy: _Anatomy, frames: dict[str, np.ndarray], grid: sitk.Image, rng: np.random.Generator) -> dict[str, np.ndarray]:
