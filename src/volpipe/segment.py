@@ -39,6 +39,7 @@ def body_mask(
     *,
     threshold: float | None = None,
     smoothing_mm: float | None = None,
+    opening_mm: float = 2.0,
     slice_axes: Sequence[int] = (0, 1, 2),
 ) -> sitk.Image:
     """Mask of the body (everything inside the skin).
@@ -48,10 +49,15 @@ def body_mask(
     image : SimpleITK.Image
         3-D scalar image (any pixel type).
     threshold : float, optional
-        Intensity above which a voxel is tissue; default: Otsu's threshold of the smoothed image.
+        Intensity above which a voxel is tissue; default: Otsu's threshold of the logarithm of
+        the smoothed image (which keeps dark soft tissue such as muscle inside the body).
     smoothing_mm : float, optional
         Standard deviation (mm) of the light Gaussian smoothing applied before thresholding;
-        default: the largest voxel spacing.
+        default: half the smallest voxel spacing.
+    opening_mm : float
+        Radius (mm, in steps of the smallest spacing) of the opening that detaches noise from
+        the body before the largest component is taken; the component is then grown back by
+        twice that radius inside the thresholded voxels.  0 disables it.
     slice_axes : sequence of int
         Array axes (``[z, y, x]`` order) along which holes are also filled slice by slice, so
         that dark tissue open to the edge of the field of view (a limb cut by the scan) is
@@ -61,8 +67,9 @@ def body_mask(
     -------
     SimpleITK.Image
         uint8 mask (1 = body) on the grid of ``image`` (same size, spacing, origin, direction):
-        the largest face-connected component above the threshold, with holes filled in 3-D and
-        in every slice along ``slice_axes``.
+        the largest face-connected component above the threshold after the opening, with
+        holes filled in 3-D and in every slice along
+        ``slice_axes``.
 
     Raises
     ------
@@ -74,31 +81,569 @@ def body_mask(
             f"body_mask: needs a 3-D scalar image, got {image.GetDimension()}-D with "
             f"{image.GetNumberOfComponentsPerPixel()} components"
         )
-    sigma = float(max(image.GetSpacing())) if smoothing_mm is None else float(smoothing_mm)
+    sigma = 0.5 * float(min(image.GetSpacing())) if smoothing_mm is None else float(smoothing_mm)
     img = sitk.Cast(image, sitk.sitkFloat32)
     if sigma > 0:
         img = sitk.SmoothingRecursiveGaussian(img, sigma)
     arr = sitk.GetArrayFromImage(img)
     if threshold is None:
-        threshold = _otsu(arr)
+        threshold = _log_otsu(arr)
     tissue = arr > threshold
     if not tissue.any():
         raise InputError(f"body_mask: no voxel is above the threshold {threshold:g}")
-    lab, n = ndi.label(tissue)
+    # an opening cuts bridges of noise (ghosting) between the body and the air; the largest
+    # component is then grown back inside the thresholded voxels by the opening's radius
+    cross = ndi.generate_binary_structure(3, 1)
+    steps = max(1, int(round(opening_mm / float(min(image.GetSpacing()))))) if opening_mm > 0 else 0
+    opened = (
+        ndi.binary_dilation(
+            ndi.binary_erosion(tissue, structure=cross, iterations=steps),
+            structure=cross, iterations=steps,
+        ) & tissue
+        if steps else tissue
+    )
+    core = opened if opened.any() else tissue
+    lab, n = ndi.label(core)
     if n > 1:
         sizes = np.bincount(lab.ravel())
         sizes[0] = 0
-        tissue = lab == int(np.argmax(sizes))
-    mask = ndi.binary_fill_holes(tissue)
+        core = lab == int(np.argmax(sizes))
+    if steps:
+        core = ndi.binary_dilation(core, structure=cross, iterations=2 * steps, mask=tissue)
+    tissue = core
     for axis in slice_axes:
         if axis not in (0, 1, 2):
             raise InputError(f"body_mask: slice_axes must be array axes 0, 1 or 2, got {axis!r}")
-        filled = np.empty_like(mask)
-        for i in range(mask.shape[axis]):
-            sl = [slice(None)] * 3
-            sl[axis] = i
-            filled[tuple(sl)] = ndi.binary_fill_holes(mask[tuple(sl)])
-        mask |= filled
+    mask = _fill_holes(tissue, slice_axes)
     return _like(mask.astype(np.uint8), image)
 
 
+def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.ndarray:
+    """``mask`` with its 3-D holes filled and then the 2-D holes of every slice along ``slice_axes``."""
+    out = ndi.binary_fill_holes(mask)
+    for axis in slice_axes:
+        filled = np.empty_like(out)
+        for i in range(out.shape[axis]):
+            sl = [slice(None)] * 3
+            sl[axis] = i
+            filled[tuple(sl)] = ndi.binary_fill_holes(out[tuple(sl)])
+        out |= filled
+    return out
+
+
+# ----------------------------------------------------------------------------- seeds
+def read_seeds(
+    path: str | os.PathLike[str],
+    skeleton: Skeleton,
+    *,
+    image: sitk.Image | None = None,
+) -> dict[str, np.ndarray]:
+    """Read segmentation seed points from a 3D Slicer markups file.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.mrk.json`` whose control-point labels are bone names or ``"background"``.
+    skeleton : Skeleton
+        The bones that need seeds.
+    image : SimpleITK.Image, optional
+        When given, every seed must lie inside this image's grid.
+
+    Returns
+    -------
+    dict of str to ndarray of shape (N, 3)
+        LPS mm points per bone name (and ``"background"`` when present).
+
+    Raises
+    ------
+    InputError
+        Naming the file: a label that is neither a bone nor ``"background"``, a bone without a
+        seed, or a seed outside ``image``.
+    """
+    p = Path(path)
+    points = read_markups(p, what="seed file")
+    _check_seeds(points, skeleton, image, where=f"seed file {p}")
+    return points
+
+
+def _check_seeds(
+    seeds: Mapping[str, np.ndarray],
+    skeleton: Skeleton,
+    image: sitk.Image | None,
+    *,
+    where: str,
+) -> dict[str, np.ndarray]:
+    """Validate seeds; return them as float arrays of shape (N, 3) (LPS mm)."""
+    names = set(skeleton.names)
+    unknown = sorted(set(seeds) - names - {BACKGROUND})
+    if unknown:
+        raise InputError(
+            f"{where}: seed labels {unknown} are neither bones of the skeleton "
+            f"({', '.join(skeleton.names)}) nor {BACKGROUND!r}"
+        )
+    out: dict[str, np.ndarray] = {}
+    for key, value in seeds.items():
+        arr = np.atleast_2d(np.asarray(value, dtype=float))
+        if arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr)):
+            raise InputError(f"{where}: seeds of {key!r} must be finite points of shape (N, 3)")
+        out[key] = arr
+    missing = [n for n in skeleton.names if n not in out or len(out[n]) == 0]
+    if missing:
+        raise InputError(f"{where}: bones {missing} have no seed point")
+    if image is not None:
+        size = np.asarray(image.GetSize(), dtype=float)
+        for key, arr in out.items():
+            idx = physical_to_continuous_index(image, arr)
+            outside = np.any((idx < -0.5) | (idx > size - 0.5), axis=1)
+            if outside.any():
+                bad = arr[np.argmax(outside)]
+                raise InputError(
+                    f"{where}: {int(outside.sum())} seed(s) of {key!r} lie outside the image "
+                    f"(e.g. LPS {np.round(bad, 2).tolist()} mm)"
+                )
+    return out
+
+
+def _seed_voxels(image: sitk.Image, points: np.ndarray) -> np.ndarray:
+    """Nearest voxel indices ``[z, y, x]`` (shape (N, 3)) of physical points inside ``image``."""
+    idx = np.rint(physical_to_continuous_index(image, points)).astype(int)
+    idx = np.clip(idx, 0, np.asarray(image.GetSize()) - 1)
+    return idx[:, ::-1]
+
+
+# ----------------------------------------------------------------------------- segmentation
+def segment_bones(
+    image: sitk.Image,
+    skeleton: Skeleton,
+    seeds: Mapping[str, np.ndarray],
+    *,
+    method: str = "graphcut",
+    body: sitk.Image | None = None,
+    smoothness: float = 1.0,
+    seed_radius_mm: float | None = None,
+    cortex_mm: float | None = None,
+) -> sitk.Image:
+    """Label every bone of ``skeleton`` in ``image`` from seed points.
+
+    Parameters
+    ----------
+    image : SimpleITK.Image
+        Base-pose MRI (3-D scalar).
+    skeleton : Skeleton
+        Bones and their label values.
+    seeds : mapping of str to array of shape (N, 3)
+        LPS mm seed points: at least one per bone (inside that bone's marrow), and optionally
+        ``"background"`` points in soft tissue.
+    method : {"graphcut", "threshold"}
+        ``"graphcut"``: a Boykov-Kolmogorov min cut (PyMaxflow) of bone versus not-bone with data
+        terms from intensity models learnt around the seeds and geodesic distances to bone and
+        background seeds, boundary terms ``exp(-dI^2 / 2 sigma^2) / spacing`` and hard
+        constraints at the seeds.  ``"threshold"``: the voxels whose intensity is more likely
+        under the bone model, connected to a bone seed.
+    body : SimpleITK.Image, optional
+        Body mask (default :func:`body_mask`); outside it is background.
+    smoothness : float
+        Weight of the boundary term of the graph cut relative to the data terms.
+    seed_radius_mm : float, optional
+        Radius of the balls around the seeds whose intensities train the models; default
+        1.5 times the largest spacing.
+    cortex_mm : float, optional
+        Largest thickness (mm) of the dark cortical shell added around the bright interior
+        found by the cut; default ``max(2.5, 3 * largest spacing)``.
+
+    Returns
+    -------
+    SimpleITK.Image
+        Label map (uint8, or uint16 for labels above 255) on the grid of ``image``: 0 for
+        background, the skeleton's label for each bone.  Touching bones are split by a
+        watershed from their seeds restricted to the bone mask, so that every connected
+        component carries exactly one bone, and bone voxels that no seed reaches are dropped.
+
+    Raises
+    ------
+    InputError
+        For an unknown method, unknown seed labels, a bone without a seed or seeds outside the
+        image.
+    """
+    if method not in _METHODS:
+        raise InputError(f"segment_bones: unknown method {method!r}; use one of {_METHODS}")
+    pts = _check_seeds(seeds, skeleton, image, where="segment_bones seeds")
+    spacing_zyx = np.asarray(image.GetSpacing(), dtype=float)[::-1]
+    hmax = float(spacing_zyx.max())
+    r_seed = 1.5 * hmax if seed_radius_mm is None else float(seed_radius_mm)
+    r_cortex = max(2.5, 3.0 * hmax) if cortex_mm is None else float(cortex_mm)
+
+    inside = (
+        sitk.GetArrayFromImage(body_mask(image)) if body is None else sitk.GetArrayFromImage(body)
+    ).astype(bool)
+    if inside.shape != sitk.GetArrayViewFromImage(image).shape:
+        raise InputError("segment_bones: the body mask is not on the image's grid")
+    intensity = _normalised(image, inside)
+
+    bone_vox = {name: _seed_voxels(image, pts[name]) for name in skeleton.names}
+    all_bone = np.concatenate(list(bone_vox.values()))
+    bg_vox = _seed_voxels(image, pts[BACKGROUND]) if BACKGROUND in pts else np.zeros((0, 3), int)
+    for name, vox in bone_vox.items():
+        off = ~inside[tuple(vox.T)]
+        if off.any():
+            raise InputError(
+                f"segment_bones seeds: {int(off.sum())} seed(s) of bone {name!r} lie outside "
+                "the body mask"
+            )
+    bone_seed_mask = _balls(inside.shape, all_bone, spacing_zyx, hmax * 0.75)
+    bg_seed_mask = _balls(inside.shape, bg_vox, spacing_zyx, hmax * 0.75) & ~bone_seed_mask
+    surface = inside & ~ndi.binary_erosion(inside)
+
+    # intensity models from the seeds' neighbourhoods (and the skin band for the background)
+    skin_band = inside & (ndi.distance_transform_edt(inside, sampling=spacing_zyx) <= 2.0 * hmax)
+    bone_train = _balls(inside.shape, all_bone, spacing_zyx, r_seed) & inside
+    bg_train = (_balls(inside.shape, bg_vox, spacing_zyx, r_seed) | skin_band) & inside
+    bg_train &= ~bone_train
+    llr = _log_likelihood_ratio(intensity, intensity[bone_train], intensity[bg_train])
+
+    if method == "graphcut":
+        speed = _edge_speed(intensity, image, inside)
+        t_bone = _geodesic(speed, bone_seed_mask, image)
+        t_bg = _geodesic(speed, bg_seed_mask | surface, image)
+        p_geo = np.clip(t_bg / np.maximum(t_bone + t_bg, 1e-12), 1e-3, 1 - 1e-3)
+        logit = np.clip(llr, -3.0, 3.0) + np.log(p_geo / (1.0 - p_geo))
+        interior = _graph_cut(
+            intensity, logit, spacing_zyx, inside,
+            bone=bone_seed_mask, background=bg_seed_mask, smoothness=smoothness,
+        )
+    else:
+        interior = ((llr > 0) | bone_seed_mask) & inside & ~bg_seed_mask
+    interior = _fill_holes(_components_with(interior, bone_seed_mask)) & inside
+    cortex = _cortex(intensity, interior, inside, spacing_zyx, r_cortex)
+    # the partial-volume layer between the bright interior and the dark shell
+    reach = 1.5 * hmax
+    between = (
+        (ndi.distance_transform_edt(~interior, sampling=spacing_zyx) <= reach)
+        & (ndi.distance_transform_edt(~cortex, sampling=spacing_zyx) <= reach)
+    ) if cortex.any() else np.zeros_like(interior)
+    bones = _fill_holes(interior | cortex | between) & inside
+
+    labels = _split(bones, interior, bone_vox, skeleton, spacing_zyx, hmax)
+    dtype = np.uint8 if max(skeleton.labels.values()) < 256 else np.uint16
+    return _like(labels.astype(dtype), image)
+
+
+def _normalised(image: sitk.Image, inside: np.ndarray) -> np.ndarray:
+    """Lightly smoothed intensities scaled so that the body's 1st-99th percentiles map to 0-1."""
+    hmax = float(max(image.GetSpacing()))
+    smooth = sitk.SmoothingRecursiveGaussian(sitk.Cast(image, sitk.sitkFloat32), 0.5 * hmax)
+    arr = sitk.GetArrayFromImage(smooth).astype(np.float64)
+    lo, hi = np.percentile(arr[inside], [1.0, 99.0]) if inside.any() else (arr.min(), arr.max())
+    return np.clip((arr - lo) / max(hi - lo, 1e-12), -0.5, 1.5)
+
+
+def _balls(shape: tuple[int, ...], centers: np.ndarray, spacing: np.ndarray, radius: float) -> np.ndarray:
+    """Boolean mask of the voxels within ``radius`` mm of any of the voxel ``centers`` (z, y, x)."""
+    mask = np.zeros(shape, bool)
+    if len(centers) == 0:
+        return mask
+    half = np.floor(radius / spacing).astype(int)
+    offs = np.stack(
+        np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), axis=-1
+    ).reshape(-1, 3)
+    offs = offs[np.linalg.norm(offs * spacing, axis=1) <= radius + 1e-9]
+    pts = (np.asarray(centers)[:, None, :] + offs[None]).reshape(-1, 3)
+    ok = np.all((pts >= 0) & (pts < np.asarray(shape)), axis=1)
+    mask[tuple(pts[ok].T)] = True
+    return mask
+
+
+def _log_likelihood_ratio(values: np.ndarray, bone: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """log p(I | bone) - log p(I | background) from smoothed histograms of the two samples."""
+    bins = np.linspace(-0.5, 1.5, 81)
+    width = bins[1] - bins[0]
+
+    def density(sample: np.ndarray) -> np.ndarray:
+        h = np.histogram(sample, bins)[0].astype(float)
+        h = ndi.gaussian_filter1d(h, 0.04 / width, mode="constant")
+        h = h / max(h.sum(), 1.0)
+        return h + 1e-3 / len(h)
+
+    k = np.clip(np.digitize(values, bins) - 1, 0, len(bins) - 2)
+    return np.log(density(bone)[k]) - np.log(density(background)[k])
+
+
+def _edge_speed(intensity: np.ndarray, image: sitk.Image, inside: np.ndarray) -> np.ndarray:
+    """Front speed of the geodesic distances: slow across strong intensity gradients."""
+    img = sitk.GetImageFromArray(intensity.astype(np.float32))
+    img.CopyInformation(image)
+    grad = sitk.GetArrayFromImage(sitk.GradientMagnitude(img)).astype(np.float64)
+    g0 = max(float(np.median(grad[inside])), 1e-9) if inside.any() else 1.0
+    speed = 1.0 / (1.0 + (grad / g0) ** 2)
+    speed[~inside] = 1e-3
+    return speed
+
+
+def _geodesic(speed: np.ndarray, sources: np.ndarray, reference: sitk.Image) -> np.ndarray:
+    """Arrival time (mm / speed) of a front started at ``sources``; large where unreached."""
+    big = 1e6
+    if not sources.any():
+        return np.full(speed.shape, big)
+    img = sitk.GetImageFromArray(speed.astype(np.float32))
+    img.CopyInformation(reference)
+    fm = sitk.FastMarchingImageFilter()
+    fm.SetTrialPoints([tuple(int(v) for v in p[::-1]) for p in np.argwhere(sources)])
+    fm.SetStoppingValue(big)
+    t = sitk.GetArrayFromImage(fm.Execute(img)).astype(np.float64)
+    return np.minimum(t, big)
+
+
+def _graph_cut(
+    intensity: np.ndarray,
+    logit: np.ndarray,
+    spacing: np.ndarray,
+    inside: np.ndarray,
+    *,
+    bone: np.ndarray,
+    background: np.ndarray,
+    smoothness: float,
+) -> np.ndarray:
+    """Binary min cut (PyMaxflow): True where bone.
+
+    Data costs are ``-log sigmoid(+-logit)``; boundary capacities between face neighbours are
+    ``smoothness * exp(-dI^2 / 2 sigma^2) * h_min / h`` with ``sigma`` the RMS neighbour
+    difference inside the body and ``h`` the spacing along the edge.
+    """
+    cost_bone = np.logaddexp(0.0, -logit)
+    cost_bg = np.logaddexp(0.0, logit)
+    hard = 1e9
+    cost_bone[~inside | background] = hard
+    cost_bg[bone] = hard
+    cost_bone[bone] = 0.0
+
+    diffs = []
+    for ax in range(3):
+        d = np.diff(intensity, axis=ax)
+        both = inside[_cut(ax, 0)] & inside[_cut(ax, 1)]
+        diffs.append(d[both])
+    all_d = np.concatenate(diffs) if diffs else np.zeros(1)
+    sigma = max(float(np.sqrt(np.mean(all_d**2))), 1e-6)
+
+    graph = maxflow.Graph[float]()
+    nodes = graph.add_grid_nodes(intensity.shape)
+    for ax in range(3):
+        w = np.zeros(intensity.shape)
+        d = np.diff(intensity, axis=ax)
+        w[_cut(ax, 0)] = smoothness * np.exp(-(d**2) / (2 * sigma**2)) * spacing.min() / spacing[ax]
+        structure = np.zeros((3, 3, 3))
+        centre = [1, 1, 1]
+        centre[ax] = 2
+        structure[tuple(centre)] = 1.0
+        graph.add_grid_edges(nodes, weights=w, structure=structure, symmetric=True)
+    # source = bone: a node left on the source side pays its sink capacity (the cost of bone)
+    graph.add_grid_tedges(nodes, cost_bg, cost_bone)
+    graph.maxflow()
+    return ~graph.get_grid_segments(nodes)
+
+
+def _cut(axis: int, shift: int) -> tuple[slice, ...]:
+    """Slices selecting the first (shift 0) or second (shift 1) voxel of each pair along ``axis``."""
+    sl = [slice(None)] * 3
+    sl[axis] = slice(0, -1) if shift == 0 else slice(1, None)
+    return tuple(sl)
+
+
+def _components_with(mask: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """The face-connected components of ``mask`` that contain a marker voxel."""
+    lab, _ = ndi.label(mask)
+    keep = np.unique(lab[markers & mask])
+    keep = keep[keep > 0]
+    return np.isin(lab, keep)
+
+
+def _cortex(
+    intensity: np.ndarray,
+    interior: np.ndarray,
+    inside: np.ndarray,
+    spacing: np.ndarray,
+    max_mm: float,
+) -> np.ndarray:
+    """The dark shell around ``interior``: darker-than-soft-tissue voxels within ``max_mm``.
+
+    The threshold is halfway between the dark level of the near shell (5th percentile within
+    ``max_mm``) and the soft-tissue level beyond it (median at ``max_mm`` to ``2 max_mm``).
+    Only dark voxels connected to ``interior`` through dark voxels are kept.
+    """
+    if not interior.any():
+        return interior
+    dist = ndi.distance_transform_edt(~interior, sampling=spacing)
+    near = inside & (dist > 0) & (dist <= max_mm)
+    far = inside & (dist > max_mm) & (dist <= 2 * max_mm)
+    if not near.any() or not far.any():
+        return np.zeros_like(interior)
+    dark = float(np.percentile(intensity[near], 5.0))
+    soft = float(np.median(intensity[far]))
+    if soft <= dark:
+        return np.zeros_like(interior)
+    tau = 0.5 * (dark + soft)
+    candidate = near & (intensity < tau)
+    touching = ndi.binary_dilation(interior) & candidate
+    return _components_with(candidate, touching)
+
+
+def _split(
+    bones: np.ndarray,
+    interior: np.ndarray,
+    bone_vox: Mapping[str, np.ndarray],
+    skeleton: Skeleton,
+    spacing: np.ndarray,
+    hmax: float,
+) -> np.ndarray:
+    """One label per bone inside the bone mask, by seeded competition.
+
+    The bright interiors are split among the seeds by a watershed of their negated distance
+    map (touching interiors part at their narrowest neck); every other bone voxel (the
+    cortex) then joins the labelled interior that reaches it first inside the mask (a watershed
+    of the distance to the interiors), so the dark wall between two marrows is shared at its
+    middle.  Each label's holes are filled with background voxels only.
+    """
+    markers = np.zeros(bones.shape, np.int32)
+    for name in skeleton.names:
+        ball = _balls(bones.shape, bone_vox[name], spacing, 0.75 * hmax) & bones
+        markers[ball & (markers == 0)] = skeleton.labels[name]
+    depth = ndi.distance_transform_edt(interior, sampling=spacing)
+    inner = watershed(-depth, markers=np.where(interior, markers, 0), mask=interior)
+    start = np.where(inner > 0, inner, markers)
+    reach = ndi.distance_transform_edt(start == 0, sampling=spacing)
+    labels = watershed(reach, markers=start, mask=bones)
+    out = labels.copy()
+    for name in skeleton.names:
+        value = skeleton.labels[name]
+        filled = _fill_holes(labels == value)
+        out[filled & (out == 0)] = value
+    return out
+
+
+# ----------------------------------------------------------------------------- imports
+def import_label_map(
+    path: str | os.PathLike[str],
+    reference: sitk.Image,
+    skeleton: Skeleton,
+) -> tuple[sitk.Image, list[str]]:
+    """Read a label map made elsewhere (Slicer, ITK-SNAP...) onto the reference grid.
+
+    Parameters
+    ----------
+    path : path-like
+        NIfTI / NRRD / MHA label map whose values are the skeleton's labels (0 = background).
+    reference : SimpleITK.Image
+        The base-pose image; the labels are resampled onto its grid with nearest-neighbour
+        interpolation when their geometry differs.
+    skeleton : Skeleton
+        The bones and their labels.
+
+    Returns
+    -------
+    labels : SimpleITK.Image
+        uint8 (uint16 for labels above 255) on the reference grid.
+    messages : list of str
+        What was done, for the log (resampling, from which grid to which).
+
+    Raises
+    ------
+    InputError
+        Naming the file: non-integer values, a value no bone claims, no overlap with the
+        reference grid, or bones with no voxel.
+    """
+    p = Path(path)
+    raw = read_image(p, what="label map", pixel_type=None)
+    arr = sitk.GetArrayViewFromImage(raw)
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise InputError(f"label map {p} has non-integer values; labels must be integers")
+    values = np.unique(arr)
+    known = set(skeleton.labels.values())
+    stray = sorted(int(v) for v in values if v != 0 and int(v) not in known)
+    if stray or (values < 0).any():
+        raise InputError(
+            f"label map {p} has values {stray or sorted(int(v) for v in values if v < 0)} that no "
+            f"bone claims (bones: {', '.join(f'{n}={v}' for n, v in skeleton.labels.items())})"
+        )
+    labels = sitk.Cast(raw, sitk.sitkUInt16)
+    messages: list[str] = []
+    if not same_geometry(labels, reference):
+        if not _overlaps(labels, reference):
+            raise InputError(
+                f"label map {p} does not overlap the reference image's grid "
+                f"(label map {_describe(labels)}; reference {_describe(reference)})"
+            )
+        labels = sitk.Resample(
+            labels, reference, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt16
+        )
+        messages.append(
+            f"label map {p}: resampled (nearest neighbour) from {_describe(raw)} to the "
+            f"reference grid {_describe(reference)}"
+        )
+    out = sitk.GetArrayFromImage(labels)
+    counts = np.bincount(out.ravel(), minlength=max(known) + 1)
+    empty = [n for n, v in skeleton.labels.items() if counts[v] == 0]
+    if empty:
+        raise InputError(f"label map {p}: bones {empty} have no voxel on the reference grid")
+    if not out.any():
+        raise InputError(f"label map {p} has no labelled voxel on the reference grid")
+    dtype = np.uint8 if max(known) < 256 else np.uint16
+    result = _like(out.astype(dtype), reference)
+    return result, messages
+
+
+def _describe(image: sitk.Image) -> str:
+    g = image_geometry(image)
+    return (
+        f"size {g['size']}, spacing {[round(v, 4) for v in g['spacing']]}, "
+        f"origin {[round(v, 3) for v in g['origin']]}, "
+        f"direction {[round(v, 4) for v in g['direction']]}"
+    )
+
+
+def _overlaps(a: sitk.Image, b: sitk.Image) -> bool:
+    """Whether the physical boxes of two grids intersect (tested on b's corners and a's voxels)."""
+    size = np.asarray(b.GetSize(), dtype=float)
+    corners = np.array(np.meshgrid(*[[-0.5, s - 0.5] for s in size], indexing="ij")).reshape(3, -1).T
+    phys = np.array([b.TransformContinuousIndexToPhysicalPoint(tuple(c)) for c in corners])
+    idx_in_a = physical_to_continuous_index(a, phys)
+    lo, hi = idx_in_a.min(axis=0), idx_in_a.max(axis=0)
+    asize = np.asarray(a.GetSize(), dtype=float)
+    return bool(np.all(hi >= -0.5) and np.all(lo <= asize - 0.5))
+
+
+# ----------------------------------------------------------------------------- helpers
+def _log_otsu(values: np.ndarray) -> float:
+    """Otsu threshold on ``log(I - min + eps)``, ``eps`` 1 % of the 99th-percentile range.
+
+    The logarithm separates the dark air (noise near zero) from all tissues, including the
+    darker ones (muscle in T1), which a plain Otsu threshold lumps with the air when fat and
+    marrow are much brighter.  Invariant to intensity offset and scale.
+    """
+    v = np.asarray(values, dtype=np.float64).ravel()
+    lo = float(v.min())
+    eps = max(0.01 * (float(np.percentile(v, 99.0)) - lo), 1e-12)
+    return float(np.exp(_otsu(np.log(v - lo + eps))) - eps + lo)
+
+
+def _otsu(values: np.ndarray) -> float:
+    """Otsu threshold of an array of intensities (256-bin histogram)."""
+    v = np.asarray(values, dtype=float).ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return lo
+    hist, edges = np.histogram(v, bins=256, range=(lo, hi))
+    centers = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist).astype(float)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centers)
+    mu0 = m0 / np.maximum(w0, 1)
+    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    return float(edges[1:][int(np.argmax(between[:-1]))])
+
+
+def _like(array: np.ndarray, reference: sitk.Image) -> sitk.Image:
+    """``array`` ([z, y, x]) as an image on the grid of ``reference``."""
+    out = sitk.GetImageFromArray(array)
+    out.CopyInformation(reference)
+    return out
