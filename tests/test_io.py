@@ -78,7 +78,7 @@ def test_nan_voxels_rejected(tmp_path):
         read_image(p)
 
 
-def test_non_positive_spacing_rejected(tmp_path):
+def test_degenerate_nrrd_geometry_rejected(tmp_path):
     p = tmp_path / "sp.nrrd"
     write_image(_image(), p)
     text = p.read_bytes()
@@ -152,3 +152,14 @@ def test_ply_round_trip(tmp_path):
     back_v, back_f = read_ply(write_ply(v, f, tmp_path / "m.ply"))
     np.testing.assert_allclose(back_v, v)
     np.testing.assert_array_equal(back_f, f)
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5])
+def test_zero_or_negative_nifti_spacing_rejected(tmp_path, value):
+    # ITK's NIfTI reader silently replaces such a spacing with 1 mm: volpipe must not.
+    p = write_image(_image(), tmp_path / "sp.nii.gz")
+    raw = bytearray(gzip.decompress(p.read_bytes()))
+    raw[80:84] = np.float32(value).tobytes()  # pixdim[1] of the NIfTI-1 header
+    p.write_bytes(gzip.compress(bytes(raw)))
+    with pytest.raises(InputError, match="sp.nii.gz has a zero or negative voxel spacing"):
+        read_image(p)

@@ -167,6 +167,14 @@ def _check_nifti_data(path: Path, what: str) -> None:
     import nibabel as nib
 
     try:
+        with nib.openers.ImageOpener(str(path)) as fh:
+            raw = nib.Nifti1Header.from_fileobj(fh, check=False)
+        pixdim = [float(v) for v in raw["pixdim"][1:4]]
+    except Exception as exc:  # nibabel raises several kinds for a bad header
+        raise InputError(f"{what} file {path} has an unreadable NIfTI header: {_first_line(exc)}") from exc
+    if any(not np.isfinite(v) or v <= 0 for v in pixdim):
+        raise InputError(f"{what} file {path} has a zero or negative voxel spacing {tuple(pixdim)}")
+    try:
         data = np.asanyarray(nib.load(str(path)).dataobj)
     except (OSError, EOFError, ValueError, nib.filebasedimages.ImageFileError) as exc:
         raise InputError(
