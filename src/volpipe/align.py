@@ -49,6 +49,7 @@ __all__ = [
     "surface_distances",
     "surface_landmarks",
     "propose_landmarks",
+    "umbrella_operator",
     "FINGER_ORDER",
 ]
 
@@ -424,7 +425,7 @@ def align_model(
     out = warped
     if project:
         out = surface.closest(warped)
-        smooth = _umbrella_operator(f, len(v))
+        smooth = umbrella_operator(f, len(v))
         for _ in range(iterations):
             out = out + relaxation * (smooth @ out - out)
             out = surface.closest(out)
@@ -537,8 +538,11 @@ def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return out
 
 
-def _umbrella_operator(faces: np.ndarray, n: int) -> Any:
-    """Sparse (n, n) matrix averaging each vertex's edge neighbours."""
+def umbrella_operator(faces: np.ndarray, n: int) -> Any:
+    """Sparse (n, n) matrix averaging each vertex's edge neighbours (``faces`` (F, 3)).
+
+    ``v + lam * (U @ v - v)`` is one umbrella (Laplacian) smoothing step.
+    """
     i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
     j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
     adj = coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()

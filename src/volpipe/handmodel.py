@@ -230,8 +230,11 @@ def _hand_sdf(geo: HandGeometry, points: np.ndarray) -> np.ndarray:
     return d
 
 
-def _hand_surface(geo: HandGeometry, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+def _hand_surface(geo: HandGeometry, spacing: float, *, relax: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    # the grid is offset by irrational-looking fractions of a cell so that no grid point lies
+    # exactly on the (axis-aligned, symmetric) surface: that gives marching cubes zero-length edges
     lo = np.minimum(geo.segments.reshape(-1, 3).min(axis=0), _PALM_CENTRE - _PALM_HALF) - 15.0
+    lo = lo + spacing * np.array([0.1372, 0.2913, 0.4137])
     hi = np.maximum(geo.segments.reshape(-1, 3).max(axis=0), _PALM_CENTRE + _PALM_HALF) + 15.0
     axes = [np.arange(lo[i], hi[i] + spacing, spacing) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
@@ -239,6 +242,18 @@ def _hand_surface(geo: HandGeometry, spacing: float) -> tuple[np.ndarray, np.nda
     verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(spacing,) * 3)
     verts = verts + lo
     faces = faces.astype(np.int64)
+    # relax the marching-cubes slivers: umbrella steps, each followed by a Newton step back
+    # onto the zero level set of the signed distance
+    from volpipe.align import umbrella_operator
+
+    smooth = umbrella_operator(faces, len(verts))
+    h = 1e-3 * spacing
+    for _ in range(relax):
+        verts = verts + 0.5 * (smooth @ verts - verts)
+        for _ in range(2):
+            d = _hand_sdf(geo, verts)
+            grad = np.stack([(_hand_sdf(geo, verts + h * e) - d) / h for e in np.eye(3)], axis=1)
+            verts = verts - (d / np.maximum((grad**2).sum(axis=1), 1e-12))[:, None] * grad
     # outward orientation: positive signed volume
     tri = verts[faces]
     volume = np.einsum("fc,fc->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0

@@ -1,0 +1,159 @@
+"""Tests of volpipe.align: landmark TPS + skin projection, and automatic landmarks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from volpipe.align import (
+    align_model,
+    match_landmarks,
+    propose_landmarks,
+    skin_surface,
+    surface_distances,
+)
+from volpipe.handmodel import FINGERS, _hand_sdf, builtin_hand_model, hand_geometry
+from volpipe.io import InputError, write_markups
+from volpipe.spatial import grid_points, index_to_physical_matrix, rotation_matrix
+
+# a known smooth warp: affine (rotation, anisotropic scale to about phantom size, shift)
+# composed with a bend along the fingers
+_A = rotation_matrix([1.0, 2.0, 3.0], 0.6) @ np.diag([0.35, 0.4, 0.45])
+_T = np.array([12.0, -30.0, 41.0])
+
+
+def _bend(p: np.ndarray) -> np.ndarray:
+    return np.stack([np.zeros(len(p)), 4e-4 * p[:, 0] ** 2, 6.0 * np.sin(p[:, 0] / 40.0)], axis=1)
+
+
+def _phi(p: np.ndarray) -> np.ndarray:
+    p = np.atleast_2d(p)
+    return (p + _bend(p)) @ _A.T + _T
+
+
+def _phi_inv(x: np.ndarray) -> np.ndarray:
+    q = np.linalg.solve(_A, (x - _T).T).T
+    p = q.copy()
+    for _ in range(30):
+        p = q - _bend(p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def model():
+    return builtin_hand_model(n_poses=2)
+
+
+@pytest.fixture(scope="module")
+def scan(model):
+    """Body mask of the warped hand on an oblique, anisotropic grid with a non-zero origin."""
+    img = sitk.Image(80, 56, 40, sitk.sitkUInt8)
+    img.SetSpacing((0.9, 1.0, 1.3))
+    img.SetDirection(tuple(rotation_matrix([0.3, -0.2, 1.0], 0.5).ravel()))
+    centre = _phi(model.rest_vertices).mean(axis=0)
+    m = index_to_physical_matrix(img)
+    img.SetOrigin(tuple(centre - m[:3, :3] @ (np.array(img.GetSize()) / 2.0)))
+    pts = grid_points(img).reshape(-1, 3)
+    inside = _hand_sdf(hand_geometry(), _phi_inv(pts)) < 0
+    mask = sitk.GetImageFromArray(inside.reshape(40, 56, 80).astype(np.uint8))
+    mask.CopyInformation(img)
+    return mask
+
+
+def test_align_recovers_a_known_warp(model, scan):
+    scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan)
+    voxel = min(scan.GetSpacing())
+    assert result.mean_distance_voxels < 1e-6 and result.max_distance_mm < 1e-6
+    assert result.landmark_residual_mm < 1e-6
+    truth = _phi(model.rest_vertices)
+    err = np.linalg.norm(result.vertices - truth, axis=1)
+    assert err.mean() <= 1.0 * voxel and np.percentile(err, 99) <= 3.0 * voxel
+    # the mesh stays regular: triangles keep their orientation, none collapses
+    def normals(v):
+        t = v[model.faces]
+        return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+    n_true, n_out = normals(truth), normals(result.vertices)
+    cos = np.einsum("fc,fc->f", n_true, n_out) / (
+        np.linalg.norm(n_true, axis=1) * np.linalg.norm(n_out, axis=1))
+    assert np.mean(cos > 0) >= 0.99
+    area_ratio = np.linalg.norm(n_out, axis=1) / np.linalg.norm(n_true, axis=1)
+    assert np.percentile(area_ratio, 1) > 0.1
+
+
+def test_tps_alone_interpolates_landmarks(model, scan):
+    scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan,
+                         project=False)
+    assert result.landmark_residual_mm < 1e-6
+    assert result.mean_distance_mm == pytest.approx(result.tps_mean_distance_mm)
+    assert result.mean_distance_mm > 0.05  # the TPS alone does not lie on the skin
+
+
+def test_skin_surface_is_in_physical_space(scan, model):
+    verts, _ = skin_surface(scan)
+    # the iso-surface of the mask lies on the warped model surface (partial voxels aside)
+    mm, vox = surface_distances(verts, scan, surface=(_phi(model.rest_vertices), model.faces))
+    assert np.median(mm) < 0.5 * min(scan.GetSpacing())
+
+
+def test_propose_landmarks_from_bone_geometry(model, scan):
+    geo = hand_geometry()
+    summaries = {}
+    for name, seg in zip(geo.bone_names, geo.segments, strict=True):
+        ends = _phi(seg)
+        summaries[name] = {"ends": ends, "obb": {"center": ends.mean(axis=0)}}
+    summaries["palm"]["obb"]["center"] = _phi(np.array([-25.0, 0.0, 0.0]))[0]
+    joints = {"joints": [{"name": f"{f}_mcp", "center": _phi(
+        geo.joint_centres[geo.bone_names.index(f"{f}_proximal")])[0].tolist()} for f in FINGERS]}
+    proposed = propose_landmarks(summaries, joints, scan)
+    expected = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    assert set(proposed) == set(expected)
+    err = np.array([np.linalg.norm(proposed[k] - expected[k]) for k in expected])
+    # rays bend under the warp: agreement within a couple of voxels, and on the skin
+    assert np.median(err) <= 1.5 * max(scan.GetSpacing()) and err.max() <= 6.0
+    mm, _ = surface_distances(np.array(list(proposed.values())), scan)
+    assert mm.max() < 1e-6
+
+
+def test_too_few_matching_landmarks_names_both_files(tmp_path, model, scan):
+    a, b = tmp_path / "model.mrk.json", tmp_path / "subject.mrk.json"
+    write_markups({k: v for k, v in list(model.landmarks.items())[:5]}, a)
+    write_markups({"index_tip": [0, 0, 0], "wrist": [1, 0, 0], "elbow": [2, 0, 0]}, b)
+    with pytest.raises(InputError, match=r"model\.mrk\.json.*subject\.mrk\.json"):
+        align_model(model.rest_vertices, model.faces, a, b, scan)
+    names, mp, sp = match_landmarks(a, a)
+    assert len(names) == 5 and np.array_equal(mp, sp)
+
+
+def test_coplanar_landmarks_are_refused(model, scan):
+    flat = {f"p{i}": np.array([np.cos(i), np.sin(i), 0.0]) * 20 for i in range(6)}
+    with pytest.raises(InputError, match="plane"):
+        align_model(model.rest_vertices, model.faces, flat, flat, scan)
+
+
+def test_empty_mask_is_refused(model, scan):
+    empty = sitk.Image(scan.GetSize(), sitk.sitkUInt8)
+    empty.CopyInformation(scan)
+    lm = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    with pytest.raises(InputError, match="empty"):
+        align_model(model.rest_vertices, model.faces, model.landmarks, lm, empty)
+
+
+def test_align_to_the_phantom(model):
+    phantom = pytest.importorskip("volpipe.phantom")
+    segment = pytest.importorskip("volpipe.segment")
+    ph = phantom.make_phantom("small", n_poses=2)
+    base = ph.base_pose
+    body = segment.body_mask(ph.images[base])
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, ph.landmarks, body)
+    assert len(result.landmark_names) >= 10
+    # judged against the phantom's true body surface, not the estimated one aligned to
+    mm, vox = surface_distances(result.vertices, ph.body[base])
+    assert vox.mean() <= 1.0
+    # and the aligned surface covers the true skin (no finger left out)
+    true_v, _ = skin_surface(ph.body[base])
+    back, _ = surface_distances(true_v[::5], ph.body[base], surface=(result.vertices, result.faces))
+    assert np.percentile(back, 95) <= 2.0 * max(ph.body[base].GetSpacing())
