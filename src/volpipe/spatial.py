@@ -129,3 +129,62 @@ def sitk_from_matrix(matrix: np.ndarray) -> sitk.AffineTransform:
     tx.SetMatrix(tuple(float(v) for v in np.asarray(matrix)[:3, :3].ravel()))
     tx.SetTranslation(tuple(float(v) for v in np.asarray(matrix)[:3, 3]))
     return tx
+
+
+def physical_bounds(image: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned physical bounding box (min, max corners, LPS mm) of an image's voxel centres."""
+    nx, ny, nz = image.GetSize()
+    corners = np.array([[i, j, k] for i in (0, nx - 1) for j in (0, ny - 1) for k in (0, nz - 1)], dtype=float)
+    pts = apply_matrix(index_to_physical_matrix(image), corners)
+    return pts.min(axis=0), pts.max(axis=0)
+
+
+def check_compatible_grids(
+    reference: sitk.Image,
+    other: sitk.Image,
+    *,
+    what: str,
+    min_overlap: float = 0.5,
+    max_spacing_ratio: float = 3.0,
+) -> None:
+    """Raise if ``other`` cannot safely be compared with ``reference`` in physical space.
+
+    Two scans of a subject may have different grids (volpipe works in physical space), but they
+    must overlap and have comparable voxel sizes.
+
+    Parameters
+    ----------
+    reference, other : SimpleITK.Image
+        The base-pose scan and another scan.
+    what : str
+        Names ``other`` in the message (its file, say).
+    min_overlap : float
+        Smallest accepted fraction of the smaller bounding box's volume shared by both.
+    max_spacing_ratio : float
+        Largest accepted ratio between the two images' voxel sizes along any axis.
+
+    Raises
+    ------
+    volpipe.io.InputError
+        If the field of view overlaps too little or the voxel sizes differ too much.
+    """
+    from volpipe.io import InputError
+
+    lo_a, hi_a = physical_bounds(reference)
+    lo_b, hi_b = physical_bounds(other)
+    inter = np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0, None)
+    vol_a, vol_b = np.prod(hi_a - lo_a), np.prod(hi_b - lo_b)
+    overlap = float(np.prod(inter) / max(min(vol_a, vol_b), 1e-9))
+    if overlap < min_overlap:
+        raise InputError(
+            f"{what}: its field of view overlaps the base scan's by only {overlap:.0%} "
+            f"(at least {min_overlap:.0%} needed); is it the same subject and session?"
+        )
+    ratio = np.array(other.GetSpacing()) / np.array(reference.GetSpacing())
+    worst = float(np.max(np.maximum(ratio, 1 / ratio)))
+    if worst > max_spacing_ratio:
+        raise InputError(
+            f"{what}: voxel spacing {tuple(round(s, 3) for s in other.GetSpacing())} differs from the "
+            f"base scan's {tuple(round(s, 3) for s in reference.GetSpacing())} by a factor {worst:.1f} "
+            f"(at most {max_spacing_ratio} can be resampled safely)"
+        )

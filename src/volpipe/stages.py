@@ -215,6 +215,7 @@ def register_pose(
 
     from volpipe import register
     from volpipe.skeleton import read_skeleton
+    from volpipe.spatial import check_compatible_grids
 
     opts = dict(options or {})
     threads = int(opts.pop("threads", 1))
@@ -234,6 +235,7 @@ def register_pose(
         return
     base_image = read_image(base, what=f"base pose {base_pose!r} scan")
     pose_image = read_image(scan, what=f"pose {pose!r} scan")
+    check_compatible_grids(base_image, pose_image, what=f"pose {pose!r} scan {scan}")
     label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
     results = register.register_pose(base_image, pose_image, label_image, skel, **opts)
     for bone, res in results.items():
