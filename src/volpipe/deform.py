@@ -1,0 +1,1162 @@
+"""Volume skeletal-subspace deformation (SSD) by backward mapping (Rhee et al. 2007, section 5).
+
+Every rest (base-pose) point ``x`` carries skinning weights ``w_j(x)`` of bone transforms ``T_j``
+(4x4, base -> pose, LPS mm).  Its posed position is ``M(x) x`` with the blended transform
+
+* ``blend="linear"`` (the paper): ``M(x) = sum_j w_j(x) T_j``;
+* ``blend="dq"``: the rigid transform of the normalised dual quaternion ``sum_j w_j(x) q_j``.
+
+The weights at ``x`` are trilinear interpolations of the per-voxel (bone, weight) pairs of the
+weight store (``weight_interpolation="nearest"`` picks the nearest voxel's).  Bone voxels carry
+one-hot weights, so bone moves exactly rigidly; soft tissue follows the blended transform.
+
+Backward mapping: for every output voxel ``y`` (a physical point of the output grid) the kernel
+solves ``M(x) x = y`` by the skinning-aware fixed point ``x <- M(x)^-1 y``, started
+
+1. from the extrapolation of the two previous pre-images along the output row (row segments of
+   ``segment`` voxels, aligned to the chunk grid so that the chunked path reproduces the in-memory
+   path exactly), accepted only when the residual is below ``tolerance``; otherwise
+2. from every candidate bone's ``T_j^-1 y``, where a candidate is a bone whose influence region
+   (the chunk-level bounding box of its non-zero weights) contains that start; bones that carry
+   weight at the nearest voxel of their start are tried first, the others only if the first ones
+   find no pre-image.  The candidate with the smallest residual ``|M(x) x - y|`` is kept.
+
+The rest volume is then sampled trilinearly at ``x`` (through the rest image's own origin, spacing
+and direction).  Output voxels whose best residual exceeds ``max_residual`` voxels, or whose
+pre-image lies outside the rest grid, get no pre-image: they are 0 in ``valid`` and hold
+``default`` in the image.
+
+The kernels are numba (``parallel=True`` over row segments in memory; one block per dask task in
+the chunked path, where :func:`deform_chunked` maps :func:`_deform_block` over the output chunks,
+each block reading only the bounding box of its candidate pre-images from the zarr stores).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import SimpleITK as sitk
+from numba import njit, prange
+
+from volpipe.io import SPACE, InputError, atomic_path, image_geometry, write_image
+from volpipe.spatial import index_to_physical_matrix
+
+if TYPE_CHECKING:  # pragma: no cover
+    from volpipe.weights import VoxelWeights
+
+__all__ = [
+    "BLENDS",
+    "Deformed",
+    "deform_volume",
+    "deform_chunked",
+    "deform_labels",
+    "piecewise_rigid",
+    "write_volume_zarr",
+    "read_volume_zarr",
+]
+
+BLENDS = ("linear", "dq")
+_WEIGHT_INTERPOLATIONS = ("linear", "nearest")
+_NOT_ONE_HOT = 255
+_ONE_HOT_EPS = 1e-6
+# kernel status codes
+_INVALID, _VALID, _MISS = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Deformed:
+    """Result of a volume deformation.
+
+    Attributes
+    ----------
+    image : SimpleITK.Image
+        Deformed volume on the output grid (float32, or the label type for label maps).
+    valid : SimpleITK.Image
+        uint8 on the same grid: 1 where a pre-image was found, 0 where none was.
+    residual_vox : ndarray of shape (Z, Y, X) or None
+        ``|M(x) x - y|`` of the chosen pre-image in output-voxel units (NaN where no candidate
+        was tried), when asked for.
+    """
+
+    image: sitk.Image
+    valid: sitk.Image
+    residual_vox: np.ndarray | None = None
+
+
+# ============================================================================ public API
+def deform_volume(
+    rest: sitk.Image,
+    weights: VoxelWeights,
+    transforms: Mapping[str, np.ndarray],
+    *,
+    reference: sitk.Image | None = None,
+    blend: str = "linear",
+    iterations: int = 12,
+    tolerance: float = 0.01,
+    max_residual: float = 0.5,
+    default: float = 0.0,
+    weight_interpolation: str = "linear",
+    segment: int = 64,
+    return_residual: bool = False,
+) -> Deformed:
+    """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
+
+    Parameters
+    ----------
+    rest : SimpleITK.Image
+        Base-pose volume (any scalar type; sampled as float32).
+    weights : VoxelWeights
+        Per-voxel (bone, weight) pairs, ``indices``/``weights`` of shape (Z, Y, X, K) on the grid
+        ``weights.geometry`` (usually the rest grid).
+    transforms : mapping of str to ndarray of shape (4, 4)
+        Base -> pose matrix of every bone in ``weights.bones``.
+    reference : SimpleITK.Image, optional
+        Output grid (size, spacing, origin, direction); the rest grid by default.
+    blend : {"linear", "dq"}
+        Linear blending of matrices (the paper) or dual-quaternion blending.
+    iterations : int
+        Fixed-point iterations per start.
+    tolerance : float
+        Residual (output voxels) under which a start is accepted at once.
+    max_residual : float
+        Residual (output voxels) above which the voxel has no pre-image.
+    default : float
+        Value of output voxels without a pre-image.
+    weight_interpolation : {"linear", "nearest"}
+        How the weights at a rest point are read from the store.
+    segment : int
+        Row segment length of the warm start (the chunk edge of :func:`deform_chunked`; the two
+        paths agree voxel for voxel when both use the same value).
+    return_residual : bool
+        Whether to return the per-voxel residual.
+
+    Returns
+    -------
+    Deformed
+        Image (float32) and valid mask on the output grid.
+
+    Raises
+    ------
+    InputError
+        If a bone lacks a transform, a transform is not a finite 4x4 matrix, or an option is bad.
+    """
+    out = reference if reference is not None else rest
+    rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
+    image, status, residual = _deform_array(
+        rest_arr, _grid_of(rest), weights, transforms, _grid_of(out),
+        blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
+        default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
+        segment=segment,
+    )
+    return Deformed(
+        image=_image_like(image, out),
+        valid=_image_like(status, out),
+        residual_vox=residual if return_residual else None,
+    )
+
+
+def deform_labels(
+    labels: sitk.Image,
+    weights: VoxelWeights,
+    transforms: Mapping[str, np.ndarray],
+    *,
+    reference: sitk.Image | None = None,
+    blend: str = "linear",
+    iterations: int = 12,
+    tolerance: float = 0.01,
+    max_residual: float = 0.5,
+    segment: int = 64,
+) -> sitk.Image:
+    """Move a label map through the same backward mapping, with nearest-neighbour sampling.
+
+    Parameters
+    ----------
+    labels : SimpleITK.Image
+        Integer label map on the rest grid (values below 2**24).
+    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment
+        As :func:`deform_volume`.
+
+    Returns
+    -------
+    SimpleITK.Image
+        Label map of ``labels``' pixel type on the output grid; 0 where no pre-image was found.
+    """
+    out = reference if reference is not None else labels
+    arr = sitk.GetArrayViewFromImage(labels)
+    if arr.dtype.kind == "f" or (arr.size and int(np.max(arr)) >= 2**24):
+        raise InputError("deform_labels: labels must be an integer image with values below 2**24")
+    image, _, _ = _deform_array(
+        arr.astype(np.float32), _grid_of(labels), weights, transforms, _grid_of(out),
+        blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
+        default=0.0, weight_interpolation="linear", nearest_sample=True, segment=segment,
+    )
+    return _image_like(image.astype(arr.dtype), out)
+
+
+def piecewise_rigid(
+    rest: sitk.Image,
+    labels_or_weights: sitk.Image | VoxelWeights,
+    transforms: Mapping[str, np.ndarray],
+    *,
+    reference: sitk.Image | None = None,
+    bone_labels: Mapping[str, int] | None = None,
+    max_residual: float = 0.5,
+    default: float = 0.0,
+) -> Deformed:
+    """Baseline without blending: every rest voxel follows its nearest bone rigidly.
+
+    Parameters
+    ----------
+    rest : SimpleITK.Image
+        Base-pose volume.
+    labels_or_weights : SimpleITK.Image or VoxelWeights
+        A bone label map on the rest grid (then ``bone_labels`` names the label of each bone;
+        every voxel follows the bone nearest to it in physical mm), or skinning weights (every
+        voxel follows its largest-weight bone).
+    transforms : mapping of str to ndarray of shape (4, 4)
+        Base -> pose matrix per bone.
+    reference : SimpleITK.Image, optional
+        Output grid; the rest grid by default.
+    bone_labels : mapping of str to int, optional
+        Label value per bone name; required with a label map.
+    max_residual, default
+        As :func:`deform_volume`.
+
+    Returns
+    -------
+    Deformed
+        Where two bones' material lands on the same output voxel, the first pre-image found
+        wins; output voxels reached by no bone are invalid.
+    """
+    hard = _hard_assignment(labels_or_weights, rest, bone_labels)
+    out = reference if reference is not None else rest
+    rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
+    image, status, _ = _deform_array(
+        rest_arr, _grid_of(rest), hard, transforms, _grid_of(out),
+        blend="linear", iterations=2, tolerance=1e-6, max_residual=max_residual,
+        default=default, weight_interpolation="nearest", nearest_sample=False, segment=64,
+    )
+    return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
+
+
+def deform_chunked(
+    rest_zarr: str | os.PathLike[str],
+    weights_zarr: str | os.PathLike[str],
+    transforms: Mapping[str, np.ndarray],
+    out_zarr: str | os.PathLike[str],
+    *,
+    chunks: int = 64,
+    scheduler: Any = None,
+    reference: Mapping[str, Any] | sitk.Image | None = None,
+    blend: str = "linear",
+    iterations: int = 12,
+    tolerance: float = 0.01,
+    max_residual: float = 0.5,
+    default: float = 0.0,
+    weight_interpolation: str = "linear",
+    pad: int = 4,
+    nifti: str | os.PathLike[str] | None = None,
+) -> Path:
+    """Deform a zarr rest volume with bounded memory, block by block over the output chunks.
+
+    Parameters
+    ----------
+    rest_zarr : path-like
+        Rest volume store written by :func:`write_volume_zarr` (OME-Zarr 0.5 group with a
+        ``geometry`` attribute).
+    weights_zarr : path-like
+        ``weights.zarr`` store (:func:`volpipe.weights.write_weights`).
+    transforms : mapping of str to ndarray of shape (4, 4)
+        Base -> pose matrix per bone.
+    out_zarr : path-like
+        Destination OME-Zarr 0.5 store: image ``0`` (float32) and label image ``labels/valid``
+        (uint8); written under a temporary name and renamed.
+    chunks : int
+        Edge of the output chunks, which are also the dask blocks and the warm-start segments.
+    scheduler : distributed.Client or str, optional
+        A dask distributed client (or its address); the threaded scheduler by default.
+    reference : SimpleITK.Image or geometry dict, optional
+        Output grid; the rest grid by default.
+    blend, iterations, tolerance, max_residual, default, weight_interpolation
+        As :func:`deform_volume`.
+    pad : int
+        Voxels added around each block's input region.
+    nifti : path-like, optional
+        Also write the deformed image as NIfTI (reads the whole output into memory).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_zarr``.
+    """
+    import dask.array as da
+    import zarr
+
+    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks)
+    rest_p, weights_p = Path(rest_zarr), Path(weights_zarr)
+    rest_group = _open_group(rest_p, "rest volume store")
+    weights_group = _open_group(weights_p, "weights store")
+    rest_geom = _store_geometry(rest_group, rest_p, "rest volume store")
+    w_geom = _store_geometry(weights_group, weights_p, "weights store")
+    bones = [str(b) for b in weights_group.attrs.get("bones", [])]
+    if not bones:
+        raise InputError(f"weights store {weights_p} has no 'bones' attribute")
+    for name in ("indices", "weights"):
+        if name not in weights_group:
+            raise InputError(f"weights store {weights_p} has no {name!r} array")
+    if "0" not in rest_group:
+        raise InputError(f"rest volume store {rest_p} has no image array '0'")
+    if isinstance(reference, sitk.Image):
+        out_geom = image_geometry(reference)
+    else:
+        out_geom = dict(reference) if reference is not None else dict(rest_geom)
+    mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
+    lo, hi = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+
+    out_shape = tuple(int(n) for n in out_geom["size"][::-1])
+    params = dict(
+        rest_path=str(rest_p), weights_path=str(weights_p), rest_geom=rest_geom, w_geom=w_geom,
+        out_geom=out_geom, mats=mats, lo=lo, hi=hi, blend=BLENDS.index(blend),
+        winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
+        tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
+        segment=int(chunks), pad=int(pad),
+    )
+    template = da.zeros(out_shape, chunks=(chunks,) * 3, dtype=np.float32)
+    raw = da.map_blocks(partial(_deform_block, params=params), template, dtype=np.float32,
+                        meta=np.empty((0, 0, 0), np.float32))
+    invalid = da.isnan(raw)
+    image = da.where(invalid, np.float32(default), raw)
+    valid = (~invalid).astype(np.uint8)
+
+    out_p = Path(out_zarr)
+    with atomic_path(out_p, directory=True) as tmp:
+        group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+        z_img = group.create_array("0", shape=out_shape, dtype=np.float32,
+                                   chunks=(chunks,) * 3, fill_value=float(default))
+        labels = group.create_group("labels")
+        z_valid = labels.create_group("valid").create_array(
+            "0", shape=out_shape, dtype=np.uint8, chunks=(chunks,) * 3, fill_value=0)
+        stored = da.store([image, valid], [z_img, z_valid], lock=False, compute=False)
+        if scheduler is None:
+            import dask
+
+            dask.compute(stored, scheduler="threads")
+        else:
+            client = scheduler
+            if isinstance(scheduler, str):
+                from distributed import Client
+
+                client = Client(scheduler)
+            client.compute(stored, sync=True)
+        _write_ome_attrs(group, out_geom, name="deformed")
+        _write_ome_attrs(labels["valid"], out_geom, name="valid", label=True)
+        labels.attrs["ome"] = {"version": "0.5", "labels": ["valid"]}
+        if nifti is not None:
+            write_image(_image_from_geometry(np.asarray(z_img[...]), out_geom), nifti)
+    return out_p
+
+
+def write_volume_zarr(
+    image: sitk.Image, path: str | os.PathLike[str], *, chunks: int = 64, name: str = "image"
+) -> Path:
+    """Write a 3-D image as an OME-Zarr 0.5 store (zarr v3), atomically.
+
+    The array is ``0`` (shape (Z, Y, X), chunks ``chunks``\\ :sup:`3`); the ``multiscales``
+    metadata carries the per-axis spacing (``scale``) and the origin (``translation``) for viewers
+    such as napari, and the ``geometry`` attribute the full SimpleITK geometry (size, spacing,
+    origin, direction), which is what volpipe reads back (OME-Zarr has no direction matrix).
+    """
+    import zarr
+
+    arr = sitk.GetArrayViewFromImage(image)
+    geom = image_geometry(image)
+    with atomic_path(path, directory=True) as tmp:
+        group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+        z = group.create_array("0", shape=arr.shape, dtype=arr.dtype,
+                               chunks=tuple(min(chunks, n) for n in arr.shape), fill_value=0)
+        z[...] = arr
+        _write_ome_attrs(group, geom, name=name)
+    return Path(path)
+
+
+def read_volume_zarr(path: str | os.PathLike[str], *, array: str = "0") -> sitk.Image:
+    """Read an image store written by :func:`write_volume_zarr` or :func:`deform_chunked`.
+
+    ``array="labels/valid/0"`` reads the valid mask of a :func:`deform_chunked` output.
+    """
+    p = Path(path)
+    group = _open_group(p, "volume store")
+    geom = _store_geometry(group, p, "volume store")
+    if array not in group:
+        raise InputError(f"volume store {p} has no array {array!r}")
+    return _image_from_geometry(np.asarray(group[array][...]), geom)
+
+
+# ============================================================================ preparation
+@dataclass(frozen=True)
+class _Grid:
+    """A grid's shape (Z, Y, X), index->physical 4x4 and physical->index 4x4."""
+
+    shape: tuple[int, int, int]
+    to_phys: np.ndarray
+    to_index: np.ndarray
+
+
+def _grid_of(image: sitk.Image) -> _Grid:
+    m = index_to_physical_matrix(image)
+    return _Grid(tuple(int(n) for n in image.GetSize()[::-1]), m, np.linalg.inv(m))
+
+
+def _grid_from_geometry(geom: Mapping[str, Any]) -> _Grid:
+    d = np.asarray(geom["direction"], dtype=float).reshape(3, 3)
+    s = np.asarray(geom["spacing"], dtype=float)
+    m = np.eye(4)
+    m[:3, :3] = d * s[None, :]
+    m[:3, 3] = np.asarray(geom["origin"], dtype=float)
+    return _Grid(tuple(int(n) for n in geom["size"][::-1]), m, np.linalg.inv(m))
+
+
+@dataclass(frozen=True)
+class _BoneMatrices:
+    forward: np.ndarray  # (J, 3, 4) float64
+    inverse: np.ndarray  # (J, 3, 4) float64
+    dual_quat: np.ndarray  # (J, 8) float64: real (w, x, y, z), dual (w, x, y, z)
+
+
+def _bone_matrices(bones: list[str], transforms: Mapping[str, np.ndarray], what: str) -> _BoneMatrices:
+    if len(bones) > _NOT_ONE_HOT:
+        raise InputError(f"{what}: at most {_NOT_ONE_HOT} bones are supported, got {len(bones)}")
+    missing = [b for b in bones if b not in transforms]
+    if missing:
+        raise InputError(f"transforms lack bone(s) {missing} of {what}")
+    fwd = np.zeros((len(bones), 3, 4))
+    inv = np.zeros((len(bones), 3, 4))
+    dq = np.zeros((len(bones), 8))
+    for j, b in enumerate(bones):
+        t = np.asarray(transforms[b], dtype=float)
+        if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+            raise InputError(f"transform of bone {b!r} must be a finite 4x4 matrix, got shape {t.shape}")
+        r = t[:3, :3]
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-4) or np.linalg.det(r) <= 0:
+            raise InputError(f"transform of bone {b!r} is not rigid (rotation part not orthonormal)")
+        fwd[j] = t[:3]
+        inv[j, :, :3] = r.T
+        inv[j, :, 3] = -r.T @ t[:3, 3]
+        dq[j] = _dual_quaternion(r, t[:3, 3])
+    return _BoneMatrices(fwd, inv, dq)
+
+
+def _dual_quaternion(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Unit dual quaternion (real part with w >= 0) of the rigid motion ``x -> r x + t``."""
+    q = _quaternion(r)
+    tw, tx, ty, tz = 0.0, t[0], t[1], t[2]
+    w, x, y, z = q
+    dual = 0.5 * np.array([
+        tw * w - tx * x - ty * y - tz * z,
+        tw * x + tx * w + ty * z - tz * y,
+        tw * y - tx * z + ty * w + tz * x,
+        tw * z + tx * y - ty * x + tz * w,
+    ])
+    return np.concatenate([q, dual])
+
+
+def _quaternion(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    tr = np.trace(r)
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _check_options(blend: str, weight_interpolation: str, iterations: int, tolerance: float,
+                   max_residual: float, segment: int) -> None:
+    if blend not in BLENDS:
+        raise InputError(f"deform: blend must be one of {list(BLENDS)}, got {blend!r}")
+    if weight_interpolation not in _WEIGHT_INTERPOLATIONS:
+        raise InputError(f"deform: weight_interpolation must be one of {list(_WEIGHT_INTERPOLATIONS)}, "
+                         f"got {weight_interpolation!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise InputError(f"deform: iterations must be a positive integer, got {iterations!r}")
+    if isinstance(segment, bool) or not isinstance(segment, int) or segment < 1:
+        raise InputError(f"deform: segment/chunks must be a positive integer, got {segment!r}")
+    if not (tolerance > 0 and max_residual >= tolerance):
+        raise InputError(f"deform: need 0 < tolerance <= max_residual, got {tolerance!r}, {max_residual!r}")
+
+
+def _check_weight_arrays(weights: Any) -> tuple[np.ndarray, np.ndarray]:
+    idx = np.asarray(weights.indices)
+    w = np.asarray(weights.weights)
+    if idx.ndim != 4 or w.shape != idx.shape:
+        raise InputError(f"skinning weights: indices {idx.shape} and weights {w.shape} must share a "
+                         "(Z, Y, X, K) shape")
+    size = tuple(int(n) for n in weights.geometry["size"][::-1])
+    if size != idx.shape[:3]:
+        raise InputError(f"skinning weights: geometry size {size[::-1]} does not match arrays {idx.shape[:3]}")
+    if idx.size and int(idx.max()) >= len(weights.bones):
+        raise InputError(f"skinning weights: bone index {int(idx.max())} out of range for "
+                         f"{len(weights.bones)} bones")
+    return (np.ascontiguousarray(idx, dtype=np.uint8), np.ascontiguousarray(w, dtype=np.float32))
+
+
+def _deform_array(
+    rest_arr: np.ndarray,
+    rest_grid: _Grid,
+    weights: Any,
+    transforms: Mapping[str, np.ndarray],
+    out_grid: _Grid,
+    *,
+    blend: str,
+    iterations: int,
+    tolerance: float,
+    max_residual: float,
+    default: float,
+    weight_interpolation: str,
+    nearest_sample: bool,
+    segment: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-memory driver shared by the public functions: (image, status uint8, residual)."""
+    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment)
+    idx, w = _check_weight_arrays(weights)
+    mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
+    w_grid = _grid_from_geometry(weights.geometry)
+    onehot = _one_hot_map(idx, w)
+    lo, hi = _influence_boxes(idx, w, len(weights.bones), segment)
+    out = np.empty(out_grid.shape, np.float32)
+    status = np.empty(out_grid.shape, np.uint8)
+    residual = np.empty(out_grid.shape, np.float32)
+    zero3 = np.zeros(3, np.int64)
+    _run_parallel(
+        out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
+        np.ascontiguousarray(out_grid.to_index[:3, :3]),
+        np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
+        np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
+        idx, w, onehot, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+        mats.forward, mats.inverse, mats.dual_quat, lo, hi,
+        BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
+        bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
+        float(default), int(segment),
+    )
+    return out, status, residual
+
+
+def _image_like(array: np.ndarray, grid_image: sitk.Image) -> sitk.Image:
+    img = sitk.GetImageFromArray(array)
+    img.SetOrigin(grid_image.GetOrigin())
+    img.SetSpacing(grid_image.GetSpacing())
+    img.SetDirection(grid_image.GetDirection())
+    return img
+
+
+def _image_from_geometry(array: np.ndarray, geom: Mapping[str, Any]) -> sitk.Image:
+    img = sitk.GetImageFromArray(array)
+    img.SetOrigin(tuple(float(v) for v in geom["origin"]))
+    img.SetSpacing(tuple(float(v) for v in geom["spacing"]))
+    img.SetDirection(tuple(float(v) for v in geom["direction"]))
+    return img
+
+
+def _hard_assignment(labels_or_weights: Any, rest: sitk.Image, bone_labels: Mapping[str, int] | None) -> Any:
+    """One-hot weights (K=1) of the nearest bone (label map) or the largest weight (weights)."""
+    if isinstance(labels_or_weights, sitk.Image):
+        if bone_labels is None:
+            raise InputError("piecewise_rigid: a label map needs 'bone_labels' (label value per bone name)")
+        import scipy.ndimage as ndi
+
+        lab = sitk.GetArrayFromImage(labels_or_weights).astype(np.int64)
+        bones = list(bone_labels)
+        lut = np.full(int(max(lab.max(), max(bone_labels.values()))) + 1, -1, np.int64)
+        for j, b in enumerate(bones):
+            lut[int(bone_labels[b])] = j
+        bone_of = lut[lab]
+        if np.all(bone_of < 0):
+            raise InputError("piecewise_rigid: the label map holds none of the bones' labels")
+        spacing = labels_or_weights.GetSpacing()[::-1]
+        _, near = ndi.distance_transform_edt(bone_of < 0, sampling=spacing, return_indices=True)
+        nearest = bone_of[tuple(near)]
+        geometry = image_geometry(labels_or_weights)
+    else:
+        idx, w = _check_weight_arrays(labels_or_weights)
+        bones = list(labels_or_weights.bones)
+        nearest = np.take_along_axis(idx, np.argmax(w, axis=-1)[..., None], axis=-1)[..., 0]
+        geometry = labels_or_weights.geometry
+    return _HardWeights(
+        indices=nearest.astype(np.uint8)[..., None],
+        weights=np.ones((*nearest.shape, 1), np.float32),
+        bones=bones,
+        geometry=geometry,
+    )
+
+
+@dataclass(frozen=True)
+class _HardWeights:
+    indices: np.ndarray
+    weights: np.ndarray
+    bones: list[str]
+    geometry: dict
+
+
+# ============================================================================ numba kernels
+@njit(parallel=True, fastmath=False, cache=True)
+def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Bone of every voxel whose weights are one-hot, 255 elsewhere; shape (Z, Y, X) uint8."""
+    nz, ny, nx, k = idx.shape
+    out = np.empty((nz, ny, nx), np.uint8)
+    for z in prange(nz):
+        for y in range(ny):
+            for x in range(nx):
+                best = 0
+                for s in range(1, k):
+                    if w[z, y, x, s] > w[z, y, x, best]:
+                        best = s
+                rest = 0.0
+                for s in range(k):
+                    if s != best:
+                        rest += w[z, y, x, s]
+                if w[z, y, x, best] >= 1.0 - _ONE_HOT_EPS and rest <= _ONE_HOT_EPS:
+                    out[z, y, x] = idx[z, y, x, best]
+                else:
+                    out[z, y, x] = _NOT_ONE_HOT
+    return out
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _presence(idx: np.ndarray, w: np.ndarray, nbones: int, block: int) -> np.ndarray:
+    """Whether each bone has positive weight in each block: (BZ, BY, BX, J) bool."""
+    nz, ny, nx, k = idx.shape
+    bz, by, bx = (nz + block - 1) // block, (ny + block - 1) // block, (nx + block - 1) // block
+    out = np.zeros((bz, by, bx, nbones), np.bool_)
+    for t in prange(bz * by):
+        cz, cy = t // by, t % by
+        for z in range(cz * block, min(nz, cz * block + block)):
+            for y in range(cy * block, min(ny, cy * block + block)):
+                for x in range(nx):
+                    for s in range(k):
+                        if w[z, y, x, s] > 0:
+                            out[cz, cy, x // block, idx[z, y, x, s]] = True
+    return out
+
+
+def _boxes_from_presence(pres: np.ndarray, offset: np.ndarray, shape: tuple[int, int, int],
+                         block: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Grow the (J, 3) xyz index boxes ``lo``/``hi`` with the blocks of ``pres`` (in place)."""
+    for j in range(pres.shape[-1]):
+        where = np.argwhere(pres[..., j])
+        if not len(where):
+            continue
+        start = offset + where.min(axis=0) * block
+        stop = np.minimum(offset + (where.max(axis=0) + 1) * block, np.asarray(shape)) - 1
+        lo[j] = np.minimum(lo[j], start[::-1])
+        hi[j] = np.maximum(hi[j], stop[::-1])
+
+
+def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bone bounding boxes (xyz voxel indices, inclusive) of the blocks where it has weight."""
+    lo = np.full((nbones, 3), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((nbones, 3), -1, np.int64)
+    _boxes_from_presence(_presence(idx, w, nbones, block), np.zeros(3, np.int64), idx.shape[:3], block, lo, hi)
+    return lo, hi
+
+
+def _influence_boxes_zarr(group: Any, nbones: int, block: int, where: Path) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory)."""
+    zi, zw = group["indices"], group["weights"]
+    shape = tuple(int(n) for n in zi.shape[:3])
+    lo = np.full((nbones, 3), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((nbones, 3), -1, np.int64)
+    for z0 in range(0, shape[0], block):
+        for y0 in range(0, shape[1], block):
+            idx = np.asarray(zi[z0:z0 + block, y0:y0 + block])
+            if idx.size and int(idx.max()) >= nbones:
+                raise InputError(f"weights store {where}: bone index {int(idx.max())} out of range "
+                                 f"for {nbones} bones")
+            w = np.asarray(zw[z0:z0 + block, y0:y0 + block], dtype=np.float32)
+            pres = _presence(idx, w, nbones, block)
+            _boxes_from_presence(pres, np.array([z0, y0, 0]), shape, block, lo, hi)
+    return lo, hi
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, fwd, dq, blend, winterp, acc, touched, m):
+    """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
+
+    Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
+    a blended transform, -2 when the weights needed lie outside the loaded region.
+    """
+    nz, ny, nx = wfull[0], wfull[1], wfull[2]
+    ux = wpi[0, 0] * x0 + wpi[0, 1] * x1 + wpi[0, 2] * x2 + wpi[0, 3]
+    uy = wpi[1, 0] * x0 + wpi[1, 1] * x1 + wpi[1, 2] * x2 + wpi[1, 3]
+    uz = wpi[2, 0] * x0 + wpi[2, 1] * x1 + wpi[2, 2] * x2 + wpi[2, 3]
+    ux = min(max(ux, 0.0), nx - 1.0)
+    uy = min(max(uy, 0.0), ny - 1.0)
+    uz = min(max(uz, 0.0), nz - 1.0)
+    if winterp == 1:
+        ix0 = int(math.floor(ux + 0.5))
+        iy0 = int(math.floor(uy + 0.5))
+        iz0 = int(math.floor(uz + 0.5))
+        ix1, iy1, iz1 = ix0, iy0, iz0
+        fx = fy = fz = 0.0
+    else:
+        ix0 = min(int(math.floor(ux)), max(nx - 2, 0))
+        iy0 = min(int(math.floor(uy)), max(ny - 2, 0))
+        iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
+        ix1, iy1, iz1 = min(ix0 + 1, nx - 1), min(iy0 + 1, ny - 1), min(iz0 + 1, nz - 1)
+        fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
+    ix0 -= woff[2]
+    ix1 -= woff[2]
+    iy0 -= woff[1]
+    iy1 -= woff[1]
+    iz0 -= woff[0]
+    iz1 -= woff[0]
+    sz, sy, sx = onehot.shape
+    if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
+        return -2
+    b = onehot[iz0, iy0, ix0]
+    if (b != _NOT_ONE_HOT and onehot[iz0, iy0, ix1] == b and onehot[iz0, iy1, ix0] == b
+            and onehot[iz0, iy1, ix1] == b and onehot[iz1, iy0, ix0] == b
+            and onehot[iz1, iy0, ix1] == b and onehot[iz1, iy1, ix0] == b
+            and onehot[iz1, iy1, ix1] == b):
+        for r in range(3):
+            for c in range(4):
+                m[r * 4 + c] = fwd[b, r, c]
+        return int(b)
+    k = widx.shape[3]
+    nt = 0
+    for corner in range(8):
+        if corner & 1:
+            cx, jx = fx, ix1
+        else:
+            cx, jx = 1.0 - fx, ix0
+        if corner & 2:
+            cy, jy = fy, iy1
+        else:
+            cy, jy = 1.0 - fy, iy0
+        if corner & 4:
+            cz, jz = fz, iz1
+        else:
+            cz, jz = 1.0 - fz, iz0
+        cw = cx * cy * cz
+        if cw <= 0.0:
+            continue
+        for s in range(k):
+            wv = wval[jz, jy, jx, s]
+            if wv > 0.0:
+                bb = widx[jz, jy, jx, s]
+                if acc[bb] == 0.0:
+                    touched[nt] = bb
+                    nt += 1
+                acc[bb] += cw * wv
+    total = 0.0
+    for t in range(nt):
+        total += acc[touched[t]]
+    if nt == 0 or total <= 0.0:
+        bb = widx[iz0, iy0, ix0, 0]
+        for t in range(nt):
+            acc[touched[t]] = 0.0
+        for r in range(3):
+            for c in range(4):
+                m[r * 4 + c] = fwd[bb, r, c]
+        return int(bb)
+    if blend == 0:
+        for i in range(12):
+            m[i] = 0.0
+        for t in range(nt):
+            bb = touched[t]
+            a = acc[bb] / total
+            acc[bb] = 0.0
+            for r in range(3):
+                for c in range(4):
+                    m[r * 4 + c] += a * fwd[bb, r, c]
+        return -1
+    # dual-quaternion blending, signs aligned with the dominant bone
+    piv = touched[0]
+    for t in range(1, nt):
+        if acc[touched[t]] > acc[piv]:
+            piv = touched[t]
+    rw = rx = ry = rz = dw = dx = dy = dz = 0.0
+    for t in range(nt):
+        bb = touched[t]
+        a = acc[bb] / total
+        acc[bb] = 0.0
+        dot = dq[bb, 0] * dq[piv, 0] + dq[bb, 1] * dq[piv, 1] + dq[bb, 2] * dq[piv, 2] + dq[bb, 3] * dq[piv, 3]
+        if dot < 0.0:
+            a = -a
+        rw += a * dq[bb, 0]
+        rx += a * dq[bb, 1]
+        ry += a * dq[bb, 2]
+        rz += a * dq[bb, 3]
+        dw += a * dq[bb, 4]
+        dx += a * dq[bb, 5]
+        dy += a * dq[bb, 6]
+        dz += a * dq[bb, 7]
+    n = math.sqrt(rw * rw + rx * rx + ry * ry + rz * rz)
+    rw, rx, ry, rz = rw / n, rx / n, ry / n, rz / n
+    dw, dx, dy, dz = dw / n, dx / n, dy / n, dz / n
+    m[0] = 1.0 - 2.0 * (ry * ry + rz * rz)
+    m[1] = 2.0 * (rx * ry - rw * rz)
+    m[2] = 2.0 * (rx * rz + rw * ry)
+    m[4] = 2.0 * (rx * ry + rw * rz)
+    m[5] = 1.0 - 2.0 * (rx * rx + rz * rz)
+    m[6] = 2.0 * (ry * rz - rw * rx)
+    m[8] = 2.0 * (rx * rz - rw * ry)
+    m[9] = 2.0 * (ry * rz + rw * rx)
+    m[10] = 1.0 - 2.0 * (rx * rx + ry * ry)
+    # t = 2 * vec(dual * conj(real))
+    m[3] = 2.0 * (-dw * rx + dx * rw - dy * rz + dz * ry)
+    m[7] = 2.0 * (-dw * ry + dx * rz + dy * rw - dz * rx)
+    m[11] = 2.0 * (-dw * rz - dx * ry + dy * rx + dz * rw)
+    return -1
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _invert_apply(m, y0, y1, y2, x):
+    """x = A^-1 (y - t) for m = [A | t] (3x4 flattened); False when A is singular."""
+    a, b, c, d = m[0], m[1], m[2], m[3]
+    e, f, g, h = m[4], m[5], m[6], m[7]
+    i, j, k, l_ = m[8], m[9], m[10], m[11]
+    c00 = f * k - g * j
+    c01 = g * i - e * k
+    c02 = e * j - f * i
+    det = a * c00 + b * c01 + c * c02
+    if abs(det) < 1e-12:
+        return False
+    r0, r1, r2 = y0 - d, y1 - h, y2 - l_
+    inv = 1.0 / det
+    x[0] = (c00 * r0 + (c * j - b * k) * r1 + (b * g - c * f) * r2) * inv
+    x[1] = (c01 * r0 + (a * k - c * i) * r1 + (c * e - a * g) * r2) * inv
+    x[2] = (c02 * r0 + (b * i - a * j) * r1 + (a * f - b * e) * r2) * inv
+    return True
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
+           fwd, dq, blend, winterp, acc, touched, m):
+    """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss)."""
+    best = np.inf
+    for it in range(iterations + 1):
+        code = _eval_blend(x[0], x[1], x[2], wpi, wfull, woff, widx, wval, onehot, fwd, dq,
+                           blend, winterp, acc, touched, m)
+        if code == -2:
+            return best, True
+        r0 = m[0] * x[0] + m[1] * x[1] + m[2] * x[2] + m[3] - y0
+        r1 = m[4] * x[0] + m[5] * x[1] + m[6] * x[2] + m[7] - y1
+        r2 = m[8] * x[0] + m[9] * x[1] + m[10] * x[2] + m[11] - y2
+        v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
+        v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
+        v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+        rn = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if rn < best:
+            best = rn
+            xb[0], xb[1], xb[2] = x[0], x[1], x[2]
+        if rn <= tol or it == iterations:
+            break
+        if not _invert_apply(m, y0, y1, y2, x):
+            break
+    return best, False
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
+    """Rest value at physical x: (value, inside, miss)."""
+    nz, ny, nx = rfull[0], rfull[1], rfull[2]
+    ux = rpi[0, 0] * x0 + rpi[0, 1] * x1 + rpi[0, 2] * x2 + rpi[0, 3]
+    uy = rpi[1, 0] * x0 + rpi[1, 1] * x1 + rpi[1, 2] * x2 + rpi[1, 3]
+    uz = rpi[2, 0] * x0 + rpi[2, 1] * x1 + rpi[2, 2] * x2 + rpi[2, 3]
+    if ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > nx - 0.5 or uy > ny - 0.5 or uz > nz - 0.5:
+        return default, False, False
+    ux = min(max(ux, 0.0), nx - 1.0)
+    uy = min(max(uy, 0.0), ny - 1.0)
+    uz = min(max(uz, 0.0), nz - 1.0)
+    sz, sy, sx = rest.shape
+    if nearest:
+        ix = int(math.floor(ux + 0.5)) - roff[2]
+        iy = int(math.floor(uy + 0.5)) - roff[1]
+        iz = int(math.floor(uz + 0.5)) - roff[0]
+        if ix < 0 or iy < 0 or iz < 0 or ix >= sx or iy >= sy or iz >= sz:
+            return default, True, True
+        return rest[iz, iy, ix], True, False
+    ix0 = min(int(math.floor(ux)), max(nx - 2, 0))
+    iy0 = min(int(math.floor(uy)), max(ny - 2, 0))
+    iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
+    fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
+    ix1, iy1, iz1 = min(ix0 + 1, nx - 1) - roff[2], min(iy0 + 1, ny - 1) - roff[1], min(iz0 + 1, nz - 1) - roff[0]
+    ix0 -= roff[2]
+    iy0 -= roff[1]
+    iz0 -= roff[0]
+    if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
+        return default, True, True
+    c00 = rest[iz0, iy0, ix0] * (1.0 - fx) + rest[iz0, iy0, ix1] * fx
+    c01 = rest[iz0, iy1, ix0] * (1.0 - fx) + rest[iz0, iy1, ix1] * fx
+    c10 = rest[iz1, iy0, ix0] * (1.0 - fx) + rest[iz1, iy0, ix1] * fx
+    c11 = rest[iz1, iy1, ix0] * (1.0 - fx) + rest[iz1, iy1, ix1] * fx
+    c0 = c00 * (1.0 - fy) + c01 * fy
+    c1 = c10 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz, True, False
+
+
+@njit(fastmath=False, cache=True)
+def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
+                     widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                     nearest, iterations, tol, max_res, default, segment):
+    """One row segment of the output block: voxels [x0, x1) of row (z, y) (block coordinates)."""
+    bz, by, bx = out.shape
+    nseg = (bx + segment - 1) // segment
+    row = task // nseg
+    sg = task % nseg
+    z = row // by
+    y = row % by
+    nb = fwd.shape[0]
+    acc = np.zeros(nb)
+    touched = np.empty(8 * widx.shape[3], np.int64)
+    m = np.empty(12)
+    x = np.empty(3)
+    xb = np.empty(3)
+    xs = np.empty(3)
+    prev = np.empty(3)
+    prev2 = np.empty(3)
+    nprev = 0
+    gz = z + ooff[0]
+    gy = y + ooff[1]
+    for xi in range(sg * segment, min(bx, sg * segment + segment)):
+        gx = xi + ooff[2]
+        y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
+        y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
+        y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+        best = np.inf
+        miss = False
+        if nprev > 0:
+            if nprev >= 2:
+                for i in range(3):
+                    x[i] = 2.0 * prev[i] - prev2[i]
+            else:
+                for i in range(3):
+                    x[i] = prev[i]
+            rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+                            onehot, fwd, dq, blend, winterp, acc, touched, m)
+            miss = miss or ms
+            if rn < best:
+                best = rn
+                xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+        if best > tol and not miss:
+            # candidate bones; pass 0: bones with weight at the nearest voxel of their start
+            for pss in range(2):
+                if miss or best <= tol or (pss == 1 and best <= max_res):
+                    break
+                for j in range(nb):
+                    x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
+                    x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
+                    x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
+                    ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
+                    uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
+                    uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
+                    if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
+                            or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+                        continue
+                    jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
+                    jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
+                    jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
+                    if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
+                            or jz >= widx.shape[0]):
+                        miss = True
+                        break
+                    has = False
+                    for s in range(widx.shape[3]):
+                        if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
+                            has = True
+                    if has != (pss == 0):
+                        continue
+                    rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff,
+                                    widx, wval, onehot, fwd, dq, blend, winterp, acc, touched, m)
+                    if ms:
+                        miss = True
+                        break
+                    if rn < best:
+                        best = rn
+                        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+                    if best <= tol:
+                        break
+        if miss:
+            status[z, y, xi] = _MISS
+            out[z, y, xi] = default
+            residual[z, y, xi] = np.nan
+            nprev = 0
+            continue
+        residual[z, y, xi] = best if best < np.inf else np.nan
+        if best <= max_res:
+            val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
+            if ms:
+                status[z, y, xi] = _MISS
+                out[z, y, xi] = default
+                nprev = 0
+                continue
+            if inside:
+                out[z, y, xi] = val
+                status[z, y, xi] = _VALID
+                for i in range(3):
+                    prev2[i] = prev[i]
+                    prev[i] = xs[i]
+                nprev = min(nprev + 1, 2)
+                continue
+        out[z, y, xi] = default
+        status[z, y, xi] = _INVALID
+        nprev = 0
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _run_parallel(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+                  onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
+                  iterations, tol, max_res, default, segment):
+    bz, by, bx = out.shape
+    ntask = bz * by * ((bx + segment - 1) // segment)
+    for task in prange(ntask):
+        _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
+                         widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                         nearest, iterations, tol, max_res, default, segment)
+
+
+@njit(fastmath=False, cache=True)
+def _run_serial(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+                onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
+                iterations, tol, max_res, default, segment):
+    bz, by, bx = out.shape
+    ntask = bz * by * ((bx + segment - 1) // segment)
+    for task in range(ntask):
+        _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
+                         widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                         nearest, iterations, tol, max_res, default, segment)
+
+
+# ============================================================================ chunked path
+def _open_group(p: Path, what: str) -> Any:
+    import zarr
+
+    if not p.exists():
+        raise InputError(f"{what} {p} not found")
+    try:
+        return zarr.open_group(store=str(p), mode="r")
+    except Exception as exc:  # zarr raises many types for a damaged store
+        raise InputError(f"{what} {p} is not a readable zarr group: {exc}") from exc
+
+
+def _store_geometry(group: Any, p: Path, what: str) -> dict[str, Any]:
+    geom = group.attrs.get("geometry")
+    if not isinstance(geom, dict) or any(k not in geom for k in ("size", "spacing", "origin", "direction")):
+        raise InputError(f"{what} {p} has no complete 'geometry' attribute (size, spacing, origin, direction)")
+    return dict(geom)
+
+
+def _write_ome_attrs(group: Any, geom: Mapping[str, Any], *, name: str, label: bool = False) -> None:
+    """OME-Zarr 0.5 ``multiscales`` (one level, per-axis scale + translation) and ``geometry``."""
+    spacing = [float(v) for v in geom["spacing"]][::-1]
+    origin = [float(v) for v in geom["origin"]][::-1]
+    ome: dict[str, Any] = {
+        "version": "0.5",
+        "multiscales": [{
+            "name": name,
+            "axes": [{"name": a, "type": "space", "unit": "millimeter"} for a in ("z", "y", "x")],
+            "datasets": [{"path": "0", "coordinateTransformations": [
+                {"type": "scale", "scale": spacing},
+                {"type": "translation", "translation": origin},
+            ]}],
+        }],
+    }
+    if label:
+        ome["image-label"] = {"version": "0.5", "colors": [{"label-value": 1, "rgba": [0, 255, 0, 255]}]}
+    group.attrs.update({
+        "ome": ome,
+        "space": SPACE,
+        "geometry": json.loads(json.dumps(dict(geom), default=float)),
+    })
+
+
+def _block_region(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, hi: np.ndarray,
+                  grid: _Grid, pad: int, grow: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index box (zyx start, stop) of ``grid`` holding the candidate pre-images of a block."""
+    pts = []
+    for j in range(mats.forward.shape[0]):
+        if hi[j, 0] < 0:
+            continue
+        pre = corners_phys @ mats.inverse[j, :, :3].T + mats.inverse[j, :, 3]
+        u = pre @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]  # xyz continuous index, in grid
+        ulo, uhi = u.min(axis=0), u.max(axis=0)
+        if np.any(uhi < lo[j] - 1) or np.any(ulo > hi[j] + 1):
+            continue
+        pts.append(np.maximum(ulo, lo[j] - 1))
+        pts.append(np.minimum(uhi, hi[j] + 1))
+    shape = np.asarray(grid.shape[::-1])
+    if not pts:
+        return np.zeros(3, np.int64), np.zeros(3, np.int64)
+    p = np.asarray(pts)
+    start = np.clip(np.floor(p.min(axis=0)) - pad * grow, 0, shape).astype(np.int64)
+    stop = np.clip(np.ceil(p.max(axis=0)) + 1 + pad * grow, 0, shape).astype(np.int64)
+    return start[::-1], stop[::-1]
+
+
+def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: Any = None) -> np.ndarray:
+    """Deform one output block; NaN marks voxels without a pre-image."""
+    import zarr
+
+    info = block_info[0]
+    (oz0, oz1), (oy0, oy1), (ox0, ox1) = info["array-location"]
+    out_grid = _grid_from_geometry(params["out_geom"])
+    rest_grid = _grid_from_geometry(params["rest_geom"])
+    w_grid = _grid_from_geometry(params["w_geom"])
+    mats: _BoneMatrices = params["mats"]
+    corners = np.array([[x, y, z] for z in (oz0, oz1 - 1) for y in (oy0, oy1 - 1) for x in (ox0, ox1 - 1)],
+                       dtype=float)
+    corners_phys = corners @ out_grid.to_phys[:3, :3].T + out_grid.to_phys[:3, 3]
+    rest_g = zarr.open_group(store=params["rest_path"], mode="r")
+    w_g = zarr.open_group(store=params["weights_path"], mode="r")
+    shape = (oz1 - oz0, oy1 - oy0, ox1 - ox0)
+    grow = 1
+    while True:
+        ws, we = _block_region(corners_phys, mats, params["lo"], params["hi"], w_grid, params["pad"], grow)
+        rs, re_ = _block_region(corners_phys, mats, params["lo"], params["hi"], rest_grid, params["pad"], grow)
+        wsl = tuple(slice(int(a), int(b)) for a, b in zip(ws, we, strict=True))
+        rsl = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
+        idx = np.ascontiguousarray(w_g["indices"][wsl], dtype=np.uint8)
+        wv = np.ascontiguousarray(w_g["weights"][wsl], dtype=np.float32)
+        rest = np.ascontiguousarray(rest_g["0"][rsl], dtype=np.float32)
+        onehot = _one_hot_map(idx, wv) if idx.size else np.zeros((0, 0, 0), np.uint8)
+        if idx.size == 0:
+            idx = np.zeros((0, 0, 0, max(1, int(w_g["indices"].shape[3]))), np.uint8)
+            wv = np.zeros(idx.shape, np.float32)
+        out = np.empty(shape, np.float32)
+        status = np.empty(shape, np.uint8)
+        residual = np.empty(shape, np.float32)
+        _run_serial(
+            out, status, residual, np.array([oz0, oy0, ox0], np.int64),
+            np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
+            np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, np.asarray(rs, np.int64),
+            np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
+            np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+            mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"],
+            params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
+            params["max_residual"], params["default"], params["segment"],
+        )
+        full = all(int(a) == 0 for a in ws) and all(int(b) == n for b, n in zip(we, w_grid.shape, strict=True)) \
+            and all(int(a) == 0 for a in rs) and all(int(b) == n for b, n in zip(re_, rest_grid.shape, strict=True))
+        if not np.any(status == _MISS) or full or grow > 4**8:
+            break
+        grow *= 4
+    out[status != _VALID] = np.nan
+    return out
+
