@@ -114,23 +114,24 @@ def test_bones_are_rigid(phantom: Phantom) -> None:
 
 
 def test_marrow_texture_moves_with_the_bone(phantom: Phantom) -> None:
+    """Pulling a pose back with a bone's true transform matches the base marrow texture; 2 mm off does not."""
     base = phantom.images["pose0"]
     base_labels = _array(phantom.labels["pose0"])
-    for bone in ("palm", "middle_proximal", "ring_middle"):
-        label = phantom.skeleton.labels[bone]
-        interior = ndimage.binary_erosion(base_labels == label, iterations=2)
-        own, other = [], []
+    along = {j["child"]: np.asarray(j["frame"]["twist"]) for j in phantom.joints}
+    along["palm"] = along["middle_proximal"]
+    for bone in ("palm", "middle_proximal", "ring_middle", "index_distal"):
+        interior = ndimage.binary_erosion(base_labels == phantom.skeleton.labels[bone], iterations=2)
+        ref = _array(base)[interior]
         for pose in ("pose2", "pose3"):
-            pulled = {
-                key: _array(sitk.Resample(phantom.images[pose], base, sitk_from_matrix(phantom.transforms[pose][key]),
-                                          sitk.sitkLinear, 0.0))[interior]
-                for key in (bone, "index_distal" if bone != "index_distal" else "palm")
-            }
-            ref = _array(base)[interior]
-            own.append(np.corrcoef(ref, pulled[bone])[0, 1])
-            other.append(np.corrcoef(ref, list(pulled.values())[1])[0, 1])
-        assert min(own) > 0.5, (bone, own)
-        assert min(own) > max(other) + 0.3, (bone, own, other)
+            corr = []
+            for shift_mm in (0.0, 2.0):
+                offset = np.eye(4)
+                offset[:3, 3] = shift_mm * along[bone]
+                tx = sitk_from_matrix(phantom.transforms[pose][bone] @ offset)
+                pulled = _array(sitk.Resample(phantom.images[pose], base, tx, sitk.sitkLinear, 0.0))[interior]
+                corr.append(np.corrcoef(ref, pulled)[0, 1])
+            assert corr[0] > 0.5, (bone, pose, corr)
+            assert corr[1] < corr[0] - 0.3, (bone, pose, corr)
 
 
 # ----------------------------------------------------------------------------- joints
@@ -138,26 +139,24 @@ def test_joint_truth_matches_the_transforms(phantom: Phantom) -> None:
     for joint in phantom.joints:
         c = np.asarray(joint["center"], dtype=float)
         assert c.shape == (3,)
-        flex_axis = np.asarray(joint["flexion_axis"], dtype=float)
-        assert np.linalg.norm(flex_axis) == pytest.approx(1.0)
+        f, a, t = (np.asarray(joint["frame"][k], dtype=float) for k in ("flexion", "abduction", "twist"))
+        assert np.allclose(np.stack([f, a, t]) @ np.stack([f, a, t]).T, np.eye(3), atol=1e-9)
+        assert np.allclose(np.cross(f, a), t)
         if joint["kind"] == "hinge":
-            assert np.allclose(joint["axis"], flex_axis)
-            assert joint["abduction_axis"] is None
+            assert np.allclose(joint["axis"], f)
         else:
             assert joint["kind"] == "ball" and joint["axis"] is None
         for pose in phantom.images:
             rel = invert_rigid(phantom.transforms[pose][joint["parent"]]) @ phantom.transforms[pose][joint["child"]]
             assert np.linalg.norm(rel[:3, :3] @ c + rel[:3, 3] - c) < 1e-6
             angles = phantom.angles[pose][joint["name"]]
-            expected = rotation_matrix(flex_axis, math.radians(angles["flexion"]))
-            if joint["kind"] == "hinge":
-                assert np.linalg.norm(rel[:3, :3] @ flex_axis - flex_axis) < 1e-9  # the rotation axis
-                assert angles["abduction"] == 0.0
-            else:
-                abd_axis = np.asarray(joint["abduction_axis"], dtype=float)
-                assert abs(abd_axis @ flex_axis) < 1e-9
-                expected = rotation_matrix(abd_axis, math.radians(angles["abduction"])) @ expected
+            expected = (rotation_matrix(f, math.radians(angles["flexion"]))
+                        @ rotation_matrix(a, math.radians(angles["abduction"]))
+                        @ rotation_matrix(t, math.radians(angles["twist"])))
             assert np.allclose(rel[:3, :3], expected, atol=1e-9)
+            if joint["kind"] == "hinge":
+                assert np.linalg.norm(rel[:3, :3] @ f - f) < 1e-9  # the rotation axis
+                assert angles["abduction"] == 0.0
             assert angles["twist"] == 0.0
 
 

@@ -17,10 +17,11 @@ blending of the bones' pose-to-base transforms, with weights from the distance t
 
 Conventions: physical space is LPS mm; the grid has anisotropic voxels (0.78, 0.78, 1.0) mm, an
 oblique direction matrix and a non-zero origin.  A 4x4 transform maps a base-pose physical point
-to the same material point in another pose.  Joint angles are relative to the base pose:
-flexion (positive towards the palm) about ``flexion_axis`` and, for the MCP ball joints,
-abduction about ``abduction_axis``; the child's rotation relative to its parent, about the joint
-centre in base-pose space, is ``R(abduction_axis, abduction) @ R(flexion_axis, flexion)``.
+to the same material point in another pose.  Joint angles are relative to the base pose, in the
+joint frame of :mod:`volpipe.joints` / :mod:`volpipe.kinematics`: axes ``f`` (flexion, positive
+towards the palm), ``a`` (abduction, MCP ball joints only) and ``t`` (twist, along the child
+bone, always 0 here) with ``f x a = t``; the child's rotation relative to its parent, about the
+joint centre in base-pose space, is ``R(f, flexion) @ R(a, abduction) @ R(t, twist)``.
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ _MAX_TRANSLATION_MM = 4.0
 _FOV_MARGIN_MM = 3.0
 _MIN_CLEARANCE_MM = 1.0  # between bones that do not share a joint
 
+_CONVENTION = (
+    "angles in degrees relative to the base pose; the child's rotation relative to its parent, "
+    "about 'center' in base-pose space, is R(frame.flexion, flexion) @ R(frame.abduction, "
+    "abduction) @ R(frame.twist, twist); flexion is positive towards the palm, frame.twist runs "
+    "along the child bone, frame.flexion x frame.abduction = frame.twist"
+)
+
 # Noise-free T1-like intensities.
 _INTENSITY = {
     "skin": 0.70,
@@ -96,8 +104,9 @@ class Phantom:
     transforms : dict of str to dict of str to ndarray of shape (4, 4)
         Pose -> bone -> base-pose-to-pose rigid matrix (LPS mm); identity for the base pose.
     joints : list of dict
-        ``{name, parent, child, center, axis, kind, flexion_axis, abduction_axis}``; ``center``
-        (3,) in the base pose (LPS mm), ``axis`` the hinge axis (``None`` for ball joints).
+        ``{name, parent, child, center, axis, kind, frame}``; ``center`` (3,) in the base pose
+        (LPS mm), ``kind`` ``"ball"`` (MCP) or ``"hinge"``, ``axis`` the hinge axis (``None`` for
+        ball joints), ``frame`` ``{"flexion", "abduction", "twist"}`` unit axes (3,).
     angles : dict of str to dict of str to dict of str to float
         Pose -> joint -> ``{"flexion", "abduction", "twist"}`` degrees relative to the base pose.
     landmarks : dict of str to ndarray of shape (3,)
@@ -230,6 +239,7 @@ class _Anatomy:
     weight_sigma: float
     gap: float
     soft_margin: float  # thinnest soft tissue over a bone (mm)
+    muscle_depth: float  # depth under the skin (mm) where fat gives way to muscle
     soft_texture: tuple[_Texture, _Texture]  # fat, muscle
 
     def bone(self, name: str) -> _BoneModel:
@@ -239,8 +249,8 @@ class _Anatomy:
 def _scales(size: tuple[int, int, int]) -> tuple[float, float, float]:
     """Length, radius and soft-tissue scale factors for a grid of ``size`` voxels."""
     fov = np.asarray(size) * np.asarray(SPACING)
-    s_len = float(np.clip(min(fov[0] / 74.88, fov[1] / 74.88, fov[2] / 45.0), 1.0, 2.0))
-    return s_len, 1.0 + 0.3 * (s_len - 1.0), 1.0 + 0.4 * (s_len - 1.0)
+    s_len = float(np.clip(min(fov[0] / 74.88, fov[1] / 74.88, fov[2] / 45.0), 1.0, 2.2))
+    return s_len, min(1.0 + 0.3 * (s_len - 1.0), 1.35), 1.0 + 0.4 * (s_len - 1.0)
 
 
 def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anatomy:
@@ -301,7 +311,8 @@ def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anat
             offset[1, 3] = y1
     fat = _Texture.random(rng, wavelengths=(2.0 * s_t, 6.0 * s_t), n=24)
     muscle = _Texture.random(rng, wavelengths=(1.2 * s_t, 4.0 * s_t), n=24)
-    return _Anatomy(tuple(bones), 3.5 * s_t, 2.0 * s_t, gap, min(t_soft, t_palm_dorsal), (fat, muscle))
+    return _Anatomy(tuple(bones), 3.5 * s_t, 2.0 * s_t, gap, min(t_soft, t_palm_dorsal), 2.5 * s_t,
+                    (fat, muscle))
 
 
 def _skeleton(anatomy: _Anatomy) -> Skeleton:
@@ -312,11 +323,15 @@ def _skeleton(anatomy: _Anatomy) -> Skeleton:
 
 # ============================================================================ kinematics
 def _joint_rotation(kind: str, flexion: float, abduction: float) -> np.ndarray:
-    """4x4 local rotation about the joint centre: R(z, abduction) @ R(-x, flexion) (degrees)."""
+    """4x4 local rotation about the joint centre: R(-x, flexion) @ R(z, abduction) (degrees).
+
+    Flexion turns the bone's long axis (+y) towards the palm (-z); abduction, about the bone's own
+    dorsal axis, only for MCP joints.
+    """
     m = np.eye(4)
     m[:3, :3] = rotation_matrix(np.array([-1.0, 0.0, 0.0]), math.radians(flexion))
     if kind == "mcp":
-        m[:3, :3] = rotation_matrix(np.array([0.0, 0.0, 1.0]), math.radians(abduction)) @ m[:3, :3]
+        m[:3, :3] = m[:3, :3] @ rotation_matrix(np.array([0.0, 0.0, 1.0]), math.radians(abduction))
     return m
 
 
@@ -618,7 +633,7 @@ def _render_pose(
             fat = _INTENSITY["fat"] * (1.0 + 0.08 * fat_tex(rest))
             muscle = _INTENSITY["muscle"] * (1.0 + 0.10 * muscle_tex(rest))
             t_skin = _smoothstep(depth, _SKIN_MM - 0.3, _SKIN_MM + 0.3)
-            t_muscle = _smoothstep(depth, 2.5, 3.5)
+            t_muscle = _smoothstep(depth, anatomy.muscle_depth, anatomy.muscle_depth + 1.0)
             val = _INTENSITY["skin"] + (fat - _INTENSITY["skin"]) * t_skin
             val = val + (muscle - val) * t_muscle
             soft[inside] = val * _frac(body_sdf[inside])
@@ -847,20 +862,19 @@ def _joint_truth(
     for b in anatomy.bones:
         if b.joint is None:
             continue
-        frame = base[b.name]
-        flexion_axis = frame[:3, :3] @ np.array([-1.0, 0.0, 0.0])
-        # the abduction axis is attached to the parent: undo the child's own base flexion
-        attached = frame[:3, :3] @ rotation_matrix(np.array([-1.0, 0.0, 0.0]), math.radians(flexions[0][b.joint])).T
+        # base-pose axes of the child: with zero base abduction, R_rel = R(f, df) @ R(a, da)
+        rot = base[b.name][:3, :3]
+        frame = {"flexion": rot @ np.array([-1.0, 0.0, 0.0]), "abduction": rot @ np.array([0.0, 0.0, 1.0]),
+                 "twist": rot @ np.array([0.0, 1.0, 0.0])}
         ball = b.joint_kind == "mcp"
         joints.append({
             "name": b.joint,
             "parent": b.parent,
             "child": b.name,
-            "center": frame[:3, 3].copy(),
-            "axis": None if ball else flexion_axis,
+            "center": base[b.name][:3, 3].copy(),
+            "axis": None if ball else frame["flexion"],
             "kind": "ball" if ball else "hinge",
-            "flexion_axis": flexion_axis,
-            "abduction_axis": attached @ np.array([0.0, 0.0, 1.0]) if ball else None,
+            "frame": frame,
         })
     angles = {
         name: {
@@ -903,11 +917,7 @@ def write_phantom(phantom: Phantom, out_dir: str | Path) -> dict[str, Path]:
         {
             "space": SPACE,
             "base_pose": phantom.base_pose,
-            "convention": (
-                "angles in degrees relative to the base pose; the child's rotation relative to its "
-                "parent, about 'center' in base-pose space, is R(abduction_axis, abduction) @ "
-                "R(flexion_axis, flexion); flexion is positive towards the palm"
-            ),
+            "convention": _CONVENTION,
             "joints": phantom.joints,
             "angles": phantom.angles,
         },
