@@ -11,8 +11,8 @@ Initialisation is automatic:
 1. the root bone starts from a whole-body registration (all bones' dilated labels, after a
    centred moments initialisation), and from the identity; the better final metric wins;
 2. every other bone, in topological order, starts from its registered parent's transform composed
-   with the best rotation about the prior joint centre (the end of the parent's OBB nearest the
-   child) found by a coarse grid search over flexion/abduction (and, if needed, twist) angles up to
+   with the best rotations about the prior joint centre (:func:`joint_pivot`: the centre of the
+   parent's articular head on the child's axis) found by a coarse grid search over flexion/abduction (and, if needed, twist) angles up to
    ``search_deg``, scored with the mean-squares metric on smoothed images.
 
 Reproducibility: the metric sampling uses a fixed seed (``SetMetricSamplingPercentage(p, seed)``)
@@ -60,6 +60,7 @@ __all__ = [
     "registration_record",
     "region_similarity",
     "dilate_mask",
+    "joint_pivot",
 ]
 
 log = logging.getLogger(__name__)
@@ -348,7 +349,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
               threads: int | None, min_ncc: float, max_self_ratio: float,
               initial: np.ndarray | None = None) -> BoneRegistration:
-    """Register from each start in turn, keep the lowest final metric; stop at the first pass."""
+    """Register from each start, keep the lowest final metric among those passing the check."""
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
         raise InputError(f"optimizer must be one of {_OPTIMIZERS}, not {optimizer!r}")
@@ -372,15 +373,13 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
         if best is None or (not reason and best[4]) or (bool(reason) == bool(best[4]) and msd < best[0]):
             best = (msd, matrix, ncc, frac, reason)
-        if not best[4]:
-            break
     assert best is not None
     msd, matrix, ncc, frac, reason = best
     return BoneRegistration(matrix=matrix, metric=msd, initial_metric=float(m0[0]), ok=not reason,
                             reason=reason, iterations=total_it, ncc=ncc, initial_ncc=float(n0[0]),
                             seconds=time.perf_counter() - t0,
                             details={"self_similarity": self_msd, "inside": frac,
-                                     "starts_tried": min(k + 1, len(starts))})
+                                     "starts_tried": len(starts)})
 
 
 def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
@@ -456,11 +455,28 @@ def _rotation_grid(axes: list[np.ndarray], max_deg: float, step_deg: float) -> n
 
 def _search_rotations(ctx: _Context, mask: np.ndarray, parent: np.ndarray, pivot: np.ndarray,
                       axes: list[np.ndarray], *, max_deg: float, step_deg: float, sigma_mm: float,
-                      seed: int, top: int) -> list[np.ndarray]:
-    """Best ``top`` transforms ``parent @ rotation about pivot`` on a grid, scored on smoothed scans."""
+                      seed: int, top: int, core: np.ndarray | None = None,
+                      forbidden: np.ndarray | None = None) -> list[np.ndarray]:
+    """Best ``top`` transforms ``parent @ rotation about pivot`` on a grid, scored on smoothed scans.
+
+    Rotations by more than ``max_deg`` in all are left out, and so are those that would push more
+    than 5 % of the bone (``core``, base-pose voxels) into ``forbidden`` (the parent bone's
+    base-pose label): bones do not interpenetrate.
+    """
     sb, sp = ctx.smoothed(sigma_mm)
     region = _Region(sb, ctx.base, mask, max_points=1500, seed=seed)
     rots = _rotation_grid(axes, max_deg, step_deg)
+    angle = np.degrees(np.arccos(np.clip((np.trace(rots, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    rots = rots[angle <= max_deg + 1e-6]
+    if core is not None and forbidden is not None and forbidden.any():
+        pts = _Region(ctx.base_array, ctx.base, core, max_points=1000, seed=seed).points
+        moved = np.einsum("kij,nj->kni", rots, pts - pivot) + pivot
+        idx = np.rint(apply_matrix(physical_to_index_matrix(ctx.base), moved)[..., ::-1]).astype(int)
+        inside = np.all((idx >= 0) & (idx < np.array(forbidden.shape)), axis=-1)
+        hit = np.zeros(inside.shape, dtype=bool)
+        hit[inside] = forbidden[tuple(idx[inside].T)]
+        keep = hit.mean(axis=1) <= 0.05
+        rots = rots[keep] if keep.any() else rots
     mats = np.array([parent @ rigid_matrix(r, np.zeros(3), center=pivot) for r in rots])
     msd = np.empty(len(mats))
     for i in range(0, len(mats), 256):  # bounded memory
@@ -482,6 +498,62 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(c)))
 
 
+def joint_pivot(labels: sitk.Image, parent_label: int, child_label: int) -> np.ndarray:
+    """Prior centre of rotation between two bones, from the base-pose label map.
+
+    The child's principal axis is followed from the child toward the parent; the pivot is the
+    first point of that line, inside the parent, where the parent's depth (distance to its
+    surface) reaches 90 % of the largest depth along the line: the centre of the parent's
+    articular head for a condyle-like end.  If the line misses the parent, the pivot is the
+    parent's deepest point within one child radius of the point of the parent nearest the child.
+
+    Parameters
+    ----------
+    labels : SimpleITK.Image
+        Base-pose label map.
+    parent_label, child_label : int
+        Label values.
+
+    Returns
+    -------
+    ndarray of shape (3,)
+        LPS mm.
+    """
+    from scipy.spatial import cKDTree
+
+    lab = sitk.GetArrayViewFromImage(labels)
+    par, chi = lab == parent_label, lab == child_label
+    if not par.any() or not chi.any():
+        raise InputError(f"label map: label {parent_label if not par.any() else child_label} has no voxel")
+    spacing_zyx = np.asarray(labels.GetSpacing(), dtype=float)[::-1]
+    pc, cc = voxel_points(labels, par), voxel_points(labels, chi)
+    centroid = cc.mean(axis=0)
+    _, sv, vt = np.linalg.svd(cc - centroid, full_matrices=False)
+    axis = vt[0]
+    d, i = cKDTree(pc).query(cc)
+    near_c, near_p = cc[int(np.argmin(d))], pc[i[int(np.argmin(d))]]
+    if axis @ (near_p - centroid) < 0:
+        axis = -axis
+    radius = max(2.0 * float(sv[1]) / np.sqrt(len(cc)), float(spacing_zyx.min()))
+    box = _crop_box(par, int(np.ceil(3 * radius / spacing_zyx.min())) + 2)
+    depth = ndimage.distance_transform_edt(par[box], sampling=spacing_zyx)
+    origin_idx = np.array([box[2].start, box[1].start, box[0].start], dtype=float)
+    to_index = physical_to_index_matrix(labels)
+    half_len = float(np.max(np.abs((cc - centroid) @ axis)))
+    reach = half_len + float(np.linalg.norm(near_p - near_c)) + 4.0 * radius
+    steps = np.arange(0.0, reach, 0.25 * float(spacing_zyx.min()))
+    line = centroid + steps[:, None] * axis
+    idx = apply_matrix(to_index, line)[:, ::-1] - origin_idx[::-1]
+    vals = ndimage.map_coordinates(depth, idx.T, order=1, mode="constant", cval=0.0)
+    if vals.max() > 0.5 * float(spacing_zyx.min()):
+        first = int(np.argmax(vals >= 0.9 * vals.max()))
+        return line[first]
+    # the axis misses the parent: deepest parent point near the contact point
+    close = np.linalg.norm(pc - near_p, axis=1) <= 2.0 * radius
+    zyx = np.rint(apply_matrix(to_index, pc[close])[:, ::-1] - origin_idx[::-1]).astype(int)
+    return pc[close][int(np.argmax(depth[tuple(zyx.T)]))]
+
+
 def _moments_start(base: sitk.Image, pose: sitk.Image) -> np.ndarray:
     """Translation between the intensity centres of mass of the two scans, as a 4x4 matrix."""
     tx = sitk.CenteredTransformInitializer(base, pose, sitk.VersorRigid3DTransform(),
@@ -496,8 +568,8 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                   dilate_mm: float = 1.5, levels: tuple[int, ...] = (4, 2, 1),
                   sampling: float = 0.5, seed: int = 20070101, optimizer: str = "lbfgs2",
                   iterations: int = 200, threads: int | None = None, summaries: Mapping[str, dict] | None = None,
-                  search_deg: float = 100.0, search_step_deg: float = 10.0,
-                  search_sigma_mm: float = 1.5, min_ncc: float = 0.5,
+                  search_deg: float = 110.0, search_step_deg: float = 10.0,
+                  search_sigma_mm: float = 1.5, search_top: int = 4, min_ncc: float = 0.5,
                   max_self_ratio: float = 4.0) -> dict[str, BoneRegistration]:
     """Register every bone of the base pose to one pose, initialised automatically.
 
@@ -514,12 +586,17 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
     levels, sampling, seed, optimizer, iterations, threads
         See :func:`register_bone`.
     summaries : mapping, optional
-        ``volpipe.bones.bone_summaries(labels, skeleton)``; computed when omitted.  Gives the
-        prior joint centres (end of the parent's OBB nearest the child).
+        Accepted for compatibility and unused: the prior joint centres come from the label map
+        (:func:`joint_pivot`), which locates the parent's articular head better than an OBB end
+        (the palm has one head per finger).
     search_deg, search_step_deg : float
-        Range and step of the grid search over rotations about each joint prior (degrees).
+        Largest rotation and step of the grid search over rotations about each joint prior
+        (degrees); rotations that push the bone into its parent are not tried.
     search_sigma_mm : float
         Gaussian smoothing of both scans for the grid search.
+    search_top : int
+        Number of distinct best grid rotations (more than two steps apart) registered in full;
+        the lowest final metric wins.
     min_ncc, max_self_ratio : float
         Quality-check limits.
 
@@ -533,8 +610,6 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
     InputError
         If the label map does not share the base scan's grid or a bone's label is absent.
     """
-    from volpipe.joints import prior_centre
-
     if not same_geometry(base, labels):
         raise InputError("label map: its grid (size/spacing/origin/direction) differs from the base scan")
     lab = sitk.GetArrayFromImage(labels)
@@ -545,10 +620,6 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
         if not core.any():
             raise InputError(f"label map: bone {b.name!r} (label {b.label}) has no voxel")
         masks[b.name] = dilate_mask(core, spacing, dilate_mm)
-    if summaries is None:
-        from volpipe.bones import bone_summaries
-
-        summaries = bone_summaries(labels, skeleton)
     centroids = {n: voxel_points(base, lab == skeleton.bone(n).label).mean(axis=0) for n in masks}
 
     ctx = _Context.make(sitk.Cast(base, sitk.sitkFloat32), sitk.Cast(pose, sitk.sitkFloat32))
@@ -572,13 +643,14 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                             center=centroids[name], initial=np.eye(4), **opts)
         else:
             parent = out[b.parent].matrix
-            pivot = prior_centre(summaries, b.parent, name)
+            pivot = joint_pivot(labels, skeleton.bone(b.parent).label, b.label)
             t = centroids[name] - pivot
             t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else np.array([0.0, 0.0, 1.0])
             u, v = _perpendicular_axes(t)
             search = dict(max_deg=search_deg, step_deg=search_step_deg, sigma_mm=search_sigma_mm,
-                          seed=seed)
-            starts = _search_rotations(ctx, masks[name], parent, pivot, [u, v], top=2, **search)
+                          seed=seed, core=lab == b.label,
+                          forbidden=lab == skeleton.bone(b.parent).label)
+            starts = _search_rotations(ctx, masks[name], parent, pivot, [u, v], top=search_top, **search)
             res = _register(ctx, masks[name], starts, center=centroids[name], initial=parent, **opts)
             if not res.ok:  # large or twisted motion: search over all three axes, coarser
                 log.info("bone %s: %s; widening the search to twist", name, res.reason)
