@@ -163,7 +163,7 @@ def segment_bones(
         for message in messages:
             log.info("%s", message)
     elif seeds:
-        points = segment.read_seeds(seeds, skel, image)
+        points = segment.read_seeds(seeds, skel, image=image)
         log.info("segmenting %d bones by %s from %s", len(skel.bones), method, seeds)
         labels = segment.segment_bones(image, skel, points, method=method)
     else:
