@@ -24,7 +24,7 @@ Names (those of ``volpipe.phantom``'s skin landmarks, plus two): ``<f>_tip``, ``
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -373,6 +373,10 @@ def align_model(
     iterations: int = 5,
     relaxation: float = 0.5,
     project: bool = True,
+    poser: Callable[[dict[str, np.ndarray]], tuple[np.ndarray, dict[str, np.ndarray]]]
+    | None = None,
+    pose_rounds: int = 3,
+    fit_rounds: int = 10,
 ) -> AlignResult:
     """Warp a model surface onto a scan's skin: landmark TPS, then projection to the skin.
 
@@ -393,6 +397,20 @@ def align_model(
         Umbrella-operator step of each smoothing round (0 < relaxation <= 1).
     project : bool
         Whether to project onto the skin at all (False: the TPS warp alone).
+    poser : callable, optional
+        Articulates the model before the TPS (e.g. ``volpipe.handmodel.HandPoser(model)``):
+        called with the scan landmarks mapped into the model frame (by the least-squares affine
+        map from the current model landmarks: those in ``poser.anchors``, the landmarks that
+        move with the root bone, where it has at least 4 of the matched ones spanning 3-D), it
+        returns the posed model vertices (same vertex order) and landmarks.  Without it, a bent
+        scan pose must be absorbed by the TPS alone.
+    pose_rounds : int
+        Affine fit + pose fit rounds when ``poser`` is given.
+    fit_rounds : int
+        Rounds of symmetric closest-point fitting before the projection: each vertex moves
+        toward its closest skin point and toward the skin points whose closest vertex it is
+        (so that skin the warp left uncovered pulls the mesh), the displacements smoothed
+        over the mesh (0: plain projection).
 
     Returns
     -------
@@ -410,12 +428,21 @@ def align_model(
     if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
         raise InputError("align_model: model faces must be (F, 3) indices into the vertices")
     names, mp, sp = match_landmarks(model_landmarks, scan_landmarks)
-    centred = mp - mp.mean(axis=0)
-    if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-3 * max(1.0, np.abs(centred).max()):
-        raise InputError(
-            f"align_model: the {len(names)} matched landmarks {list(names)} lie in one plane or "
-            "line; the thin-plate spline needs landmarks that span 3-D"
-        )
+    _check_spread(names, mp)
+    if poser is not None:
+        anchors = [i for i, n in enumerate(names) if n in getattr(poser, "anchors", ())]
+        try:
+            _check_spread([names[i] for i in anchors], mp[anchors])
+        except InputError:
+            anchors = []
+        use = anchors if len(anchors) >= 4 else list(range(len(names)))
+        for _ in range(max(1, pose_rounds)):
+            affine = _affine_fit(mp[use], sp[use])
+            targets = (sp - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
+            v, posed_lm = poser(dict(zip(names, targets, strict=True)))
+            v = np.asarray(v, dtype=float)
+            mp = np.array([posed_lm[n] for n in names], dtype=float)
+            _check_spread(names, mp)
     warp = RBFInterpolator(mp, sp, kernel="thin_plate_spline", smoothing=tps_smoothing, degree=1)
     warped = warp(v)
     residual = float(np.linalg.norm(warp(mp) - sp, axis=1).max())
@@ -424,8 +451,9 @@ def align_model(
     tps_mean = float(np.linalg.norm(surface.closest(warped) - warped, axis=1).mean())
     out = warped
     if project:
-        out = surface.closest(warped)
         smooth = umbrella_operator(f, len(v))
+        out = _fit_to_surface(out, surf_v, surface, smooth, rounds=fit_rounds)
+        out = surface.closest(out)
         for _ in range(iterations):
             out = out + relaxation * (smooth @ out - out)
             out = surface.closest(out)
@@ -444,6 +472,50 @@ def align_model(
 
 
 # ============================================================================ internals
+def _check_spread(names: Sequence[str], points: np.ndarray) -> None:
+    centred = points - points.mean(axis=0)
+    if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-3 * max(1.0, np.abs(centred).max()):
+        raise InputError(
+            f"align_model: the {len(names)} matched landmarks {list(names)} lie in one plane or "
+            "line; the thin-plate spline needs landmarks that span 3-D"
+        )
+
+
+def _fit_to_surface(
+    vertices: np.ndarray,
+    skin_points: np.ndarray,
+    surface: _Surface,
+    smooth: Any,
+    *,
+    rounds: int,
+    smoothing_steps: int = 3,
+) -> np.ndarray:
+    """Symmetric closest-point fitting of a mesh to a surface with smoothed displacements."""
+    out = vertices.copy()
+    n = len(out)
+    for _ in range(rounds):
+        target = surface.closest(out)
+        nearest = cKDTree(out).query(skin_points)[1]
+        pull = np.zeros_like(out)
+        np.add.at(pull, nearest, skin_points)
+        count = np.bincount(nearest, minlength=n).astype(float)
+        target = (target + pull) / (1.0 + count)[:, None]
+        disp = target - out
+        for _ in range(smoothing_steps):
+            disp = 0.5 * (disp + smooth @ disp)
+        out = out + disp
+    return out
+
+
+def _affine_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares 4x4 affine map taking ``src`` (N, 3) to ``dst`` (N, 3)."""
+    h = np.hstack([src, np.ones((len(src), 1))])
+    sol = np.linalg.lstsq(h, dst, rcond=None)[0]  # (4, 3)
+    out = np.eye(4)
+    out[:3, :] = sol.T
+    return out
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     n = np.linalg.norm(v)

@@ -24,8 +24,8 @@ from skimage.measure import marching_cubes
 from volpipe.skinning import SkinnedModel, dual_quaternion_skinning
 from volpipe.spatial import rotation_matrix
 
-__all__ = ["FINGERS", "JOINT_LIMITS_DEG", "HandGeometry", "hand_geometry", "pose_hand",
-           "builtin_hand_model"]
+__all__ = ["FINGERS", "JOINT_LIMITS_DEG", "HandGeometry", "HandPoser", "hand_geometry",
+           "pose_hand", "builtin_hand_model"]
 
 FINGERS = ("index", "middle", "ring")
 
@@ -197,6 +197,102 @@ def builtin_hand_model(*, n_poses: int = 30, spacing: float = 2.5, seed: int = 0
         landmarks=surface_landmarks(frame, verts, faces),
         source="built-in hand model",
     )
+
+
+class HandPoser:
+    """Pose the built-in hand so that its landmarks reach target points (model frame).
+
+    A callable for :func:`volpipe.align.align_model`'s ``poser``: given target landmark
+    positions expressed in the model frame, it fits the 12 finger joint angles (per finger MCP
+    flexion and abduction, PIP and DIP flexion) by bounded least squares on the landmark
+    positions, with a weak pull toward the rest pose and a soft DIP = 2/3 PIP coupling (a
+    fingertip alone does not tell PIP from DIP), and returns the dual-quaternion posed surface.
+
+    Parameters
+    ----------
+    model : SkinnedModel
+        The built-in hand (:func:`builtin_hand_model`).
+    margin_deg : float
+        Widening of :data:`JOINT_LIMITS_DEG` for the fit.
+    """
+
+    def __init__(self, model: SkinnedModel, *, margin_deg: float = 15.0) -> None:
+        if model.true_weights is None or not model.landmarks:
+            raise ValueError("HandPoser needs a model with weights and landmarks")
+        self.model = model
+        self.geometry = hand_geometry()
+        if tuple(self.geometry.bone_names) != tuple(model.bone_names):
+            raise ValueError("HandPoser needs the built-in hand model's bones")
+        names = list(model.landmarks)
+        points = np.array([model.landmarks[n] for n in names])
+        nearest = np.argmin(
+            ((points[:, None, :] - model.rest_vertices[None]) ** 2).sum(axis=-1), axis=1
+        )
+        self._names = names
+        self._points = points
+        self._weights = model.true_weights[nearest]
+        # landmarks that stay put (within 10 % of the model size) in all example poses: the
+        # affine model -> scan map is fitted on these
+        moved = np.linalg.norm(model.posed_vertices[:, nearest] - model.rest_vertices[nearest],
+                               axis=-1).max(axis=0)
+        self.anchors = frozenset(n for n, d in zip(names, moved, strict=True)
+                                 if d <= 0.1 * model.diagonal)
+        lo, hi = [], []
+        for _ in FINGERS:
+            for key in ("mcp_flexion", "mcp_abduction", "pip_flexion", "dip_flexion"):
+                a, b = JOINT_LIMITS_DEG[key]
+                lo.append(np.radians(a - margin_deg))
+                hi.append(np.radians(b + margin_deg))
+        self._bounds = (np.array(lo), np.array(hi))
+        self.angles_deg: dict[str, float | tuple[float, float]] = {}
+
+    def _transforms(self, x: np.ndarray) -> np.ndarray:
+        deg = np.degrees(x).reshape(len(FINGERS), 4)
+        angles: dict[str, float | tuple[float, float]] = {}
+        for f, (mf, ma, pf, dfl) in zip(FINGERS, deg, strict=True):
+            angles[f"{f}_mcp"] = (float(mf), float(ma))
+            angles[f"{f}_pip"] = float(pf)
+            angles[f"{f}_dip"] = float(dfl)
+        return pose_hand(self.geometry, angles)
+
+    def __call__(
+        self, targets: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Fit the pose to ``targets`` (name -> (3,), model frame).
+
+        Returns
+        -------
+        vertices : ndarray of shape (V, 3)
+            The posed model surface.
+        landmarks : dict of str to ndarray of shape (3,)
+            The model's landmarks in that pose.
+        """
+        from scipy.optimize import least_squares
+
+        use = [i for i, n in enumerate(self._names) if n in targets]
+        goal = np.array([np.asarray(targets[self._names[i]], dtype=float).reshape(3) for i in use])
+        size = self.model.diagonal
+        reg, couple = 0.01 * size, 0.05 * size  # mm per radian
+
+        def residual(x: np.ndarray) -> np.ndarray:
+            t = self._transforms(x)
+            posed = dual_quaternion_skinning(self._points[use], self._weights[use], t)
+            xr = x.reshape(len(FINGERS), 4)
+            return np.concatenate([
+                (posed - goal).ravel(), reg * x, couple * (xr[:, 3] - 2.0 / 3.0 * xr[:, 2]),
+            ])
+
+        x0 = np.clip(np.zeros(4 * len(FINGERS)), *self._bounds)
+        fit = least_squares(residual, x0, bounds=self._bounds, x_scale=0.3)
+        t = self._transforms(fit.x)
+        deg = np.degrees(fit.x).reshape(len(FINGERS), 4)
+        self.angles_deg = {}
+        for f, (mf, ma, pf, dfl) in zip(FINGERS, deg, strict=True):
+            self.angles_deg.update({f"{f}_mcp": (float(mf), float(ma)), f"{f}_pip": float(pf),
+                                    f"{f}_dip": float(dfl)})
+        verts = dual_quaternion_skinning(self.model.rest_vertices, self.model.true_weights, t)
+        lms = dual_quaternion_skinning(self._points, self._weights, t)
+        return verts, dict(zip(self._names, lms, strict=True))
 
 
 # ----------------------------------------------------------------------------- internals
