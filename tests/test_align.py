@@ -13,7 +13,7 @@ from volpipe.align import (
     skin_surface,
     surface_distances,
 )
-from volpipe.handmodel import FINGERS, _hand_sdf, builtin_hand_model, hand_geometry
+from volpipe.handmodel import builtin_hand_model, hand_geometry, hand_signed_distance
 from volpipe.io import InputError, write_markups
 from volpipe.spatial import grid_points, index_to_physical_matrix, rotation_matrix
 
@@ -55,7 +55,7 @@ def scan(model):
     m = index_to_physical_matrix(img)
     img.SetOrigin(tuple(centre - m[:3, :3] @ (np.array(img.GetSize()) / 2.0)))
     pts = grid_points(img).reshape(-1, 3)
-    inside = _hand_sdf(hand_geometry(), _phi_inv(pts)) < 0
+    inside = hand_signed_distance(hand_geometry(), _phi_inv(pts)) < 0
     mask = sitk.GetImageFromArray(inside.reshape(40, 56, 80).astype(np.uint8))
     mask.CopyInformation(img)
     return mask
@@ -106,8 +106,8 @@ def test_propose_landmarks_from_bone_geometry(model, scan):
         ends = _phi(seg)
         summaries[name] = {"ends": ends, "obb": {"center": ends.mean(axis=0)}}
     summaries["palm"]["obb"]["center"] = _phi(np.array([-25.0, 0.0, 0.0]))[0]
-    joints = {"joints": [{"name": f"{f}_mcp", "center": _phi(
-        geo.joint_centres[geo.bone_names.index(f"{f}_proximal")])[0].tolist()} for f in FINGERS]}
+    joints = {"joints": [{"name": name, "center": _phi(c)[0].tolist()}
+                         for name, c in zip(geo.joint_names, geo.joint_centres, strict=True) if name]}
     proposed = propose_landmarks(summaries, joints, scan)
     expected = {k: _phi(v)[0] for k, v in model.landmarks.items()}
     assert set(proposed) == set(expected)

@@ -15,10 +15,10 @@ is ``cross(finger direction, last finger -> first finger)``: on a right hand wit
 index, middle, ring it points dorsally; on a left hand palmarly, which keeps the landmark sets
 consistent (the TPS then includes the mirroring) so that the warp never folds.
 
-Names (those of ``volpipe.phantom``'s skin landmarks, plus two): ``<f>_tip``, ``<f>_knuckle``,
+Names (those of ``volpipe.phantom``'s skin landmarks, and more): ``<f>_tip``, ``<f>_knuckle``,
 ``palm_radial_proximal``, ``palm_radial_distal``, ``palm_ulnar_proximal``, ``palm_ulnar_distal``
 (radial: the side of the first finger in anatomical order), ``wrist``, ``palm_dorsal``,
-``palm_palmar``.
+``palm_palmar``, and where PIP / DIP centres are known ``<f>_pip_dorsal``, ``<f>_dip_dorsal``.
 """
 
 from __future__ import annotations
@@ -120,6 +120,9 @@ class HandFrame:
         MCP joint centre per finger.
     tip_origin, tip_direction : dict of str to ndarray of shape (3,)
         Distal end of the distal phalanx and its unit direction, per finger.
+    pip, dip : dict of str to ndarray of shape (3,)
+        PIP and DIP joint centres per finger, where known (they add ``<f>_pip_dorsal`` and
+        ``<f>_dip_dorsal`` landmarks, cast along the finger's local back direction).
     """
 
     fingers: tuple[str, ...]
@@ -130,6 +133,8 @@ class HandFrame:
     mcp: dict[str, np.ndarray] = field(default_factory=dict)
     tip_origin: dict[str, np.ndarray] = field(default_factory=dict)
     tip_direction: dict[str, np.ndarray] = field(default_factory=dict)
+    pip: dict[str, np.ndarray] = field(default_factory=dict)
+    dip: dict[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
     def from_points(
@@ -138,6 +143,8 @@ class HandFrame:
         palm_centre: np.ndarray,
         mcp: Mapping[str, np.ndarray],
         distal: Mapping[str, np.ndarray],
+        pip: Mapping[str, np.ndarray] | None = None,
+        dip: Mapping[str, np.ndarray] | None = None,
     ) -> HandFrame:
         """Build the frame from the palm centre, MCP centres and distal phalanx ends.
 
@@ -148,6 +155,8 @@ class HandFrame:
         distal : mapping of finger name to array of shape (2, 3)
             The two ends of the distal phalanx (either order: the one farther from the MCP
             joint is the tip end).
+        pip, dip : mapping of finger name to array of shape (3,), optional
+            PIP / DIP joint centres (a finger missing from either gets no such landmarks).
         """
         fingers = _sort_fingers(list(mcp))
         if len(fingers) < 2:
@@ -172,6 +181,10 @@ class HandFrame:
             mcp={f: np.asarray(mcp[f], dtype=float) for f in fingers},
             tip_origin=origin,
             tip_direction=direction,
+            pip={f: np.asarray(pip[f], dtype=float) for f in fingers if pip and dip
+                 and f in pip and f in dip},
+            dip={f: np.asarray(dip[f], dtype=float) for f in fingers if pip and dip
+                 and f in pip and f in dip},
         )
 
     def rays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -186,6 +199,12 @@ class HandFrame:
             out[f"{f}_tip"] = (self.tip_origin[f], self.tip_direction[f])
         for f in self.fingers:
             out[f"{f}_knuckle"] = (self.mcp[f], self.normal)
+        for f in self.pip:
+            # back of the finger at a joint: across the local finger axis and the hand's width
+            chain = (self.mcp[f], self.pip[f], self.dip[f], self.tip_origin[f])
+            for k, name in ((1, "pip"), (2, "dip")):
+                axis = _unit(chain[k + 1] - chain[k - 1])
+                out[f"{f}_{name}_dorsal"] = (chain[k], _unit(np.cross(axis, self.width_axis)))
         c = self.palm_centre
         length = float(np.mean([np.dot(m - c, self.finger_axis) for m in self.mcp.values()]))
         for side, sign in (("radial", 1.0), ("ulnar", -1.0)):
@@ -235,7 +254,9 @@ def propose_landmarks(
     joints : mapping
         Joint centres (``volpipe.joints.fit_joints`` output, or ``{"joints": ...}`` of it):
         ``<f>_mcp`` -> a mapping with ``"center"`` (or ``"centre"``), or a point.  Where an MCP
-        centre is missing the proximal phalanx's end nearest the palm is used.
+        centre is missing the proximal phalanx's end nearest the palm is used; ``<f>_pip`` and
+        ``<f>_dip`` centres, where both are given, add the ``<f>_pip_dorsal`` and
+        ``<f>_dip_dorsal`` landmarks.
     body_mask : SimpleITK.Image
         Body (skin) mask of the same pose.
 
@@ -680,12 +701,18 @@ def _frame_from_summaries(summaries: Mapping[str, Mapping[str, Any]], joints: Ma
     if palm is None:
         raise InputError(f"bone summaries: no 'palm' bone; bones: {sorted(summaries)}")
     centre = _obb_centre(summaries[palm], palm)
-    mcp, distal = {}, {}
+    def centre_of(joint: str) -> np.ndarray | None:
+        return _point(table.get(joint)) if isinstance(table, Mapping) else None
+
+    mcp, distal, pip, dip = {}, {}, {}, {}
     for f in fingers:
-        c = _point(table.get(f"{f}_mcp")) if isinstance(table, Mapping) else None
+        c = centre_of(f"{f}_mcp")
         if c is None:
             ends = _bone_ends(summaries[f"{f}_proximal"], f"{f}_proximal")
             c = ends[np.argmin(np.linalg.norm(ends - centre, axis=1))]
         mcp[f] = c
         distal[f] = _bone_ends(summaries[f"{f}_distal"], f"{f}_distal")
-    return HandFrame.from_points(palm_centre=centre, mcp=mcp, distal=distal)
+        p, d = centre_of(f"{f}_pip"), centre_of(f"{f}_dip")
+        if p is not None and d is not None:
+            pip[f], dip[f] = p, d
+    return HandFrame.from_points(palm_centre=centre, mcp=mcp, distal=distal, pip=pip, dip=dip)

@@ -25,7 +25,7 @@ from volpipe.skinning import SkinnedModel, dual_quaternion_skinning
 from volpipe.spatial import rotation_matrix
 
 __all__ = ["FINGERS", "JOINT_LIMITS_DEG", "HandGeometry", "HandPoser", "hand_geometry",
-           "pose_hand", "builtin_hand_model"]
+           "hand_signed_distance", "pose_hand", "builtin_hand_model"]
 
 FINGERS = ("index", "middle", "ring")
 
@@ -183,6 +183,8 @@ def builtin_hand_model(*, n_poses: int = 30, spacing: float = 2.5, seed: int = 0
         palm_centre=_PALM_CENTRE,
         mcp={f: geo.joint_centres[geo.bone_names.index(f"{f}_proximal")] for f in FINGERS},
         distal={f: geo.segments[geo.bone_names.index(f"{f}_distal")] for f in FINGERS},
+        pip={f: geo.joint_centres[geo.bone_names.index(f"{f}_middle")] for f in FINGERS},
+        dip={f: geo.joint_centres[geo.bone_names.index(f"{f}_distal")] for f in FINGERS},
     )
     return SkinnedModel(
         rest_vertices=verts,
@@ -318,7 +320,17 @@ def _smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     return b * (1 - h) + a * h - k * h * (1 - h)
 
 
-def _hand_sdf(geo: HandGeometry, points: np.ndarray) -> np.ndarray:
+def hand_signed_distance(geometry: HandGeometry, points: np.ndarray) -> np.ndarray:
+    """Signed distance (approximate, smooth union) to the rest hand surface, shape (N,).
+
+    Parameters
+    ----------
+    geometry : HandGeometry
+    points : ndarray of shape (N, 3)
+        Model frame, mm.  Negative inside.
+    """
+    points = np.asarray(points, dtype=float)
+    geo = geometry
     d = _palm_sdf(points)
     caps = _segment_distance(points, geo.segments[1:]) - geo.radii[1:][None]
     for s in range(caps.shape[1]):
@@ -334,7 +346,7 @@ def _hand_surface(geo: HandGeometry, spacing: float, *, relax: int = 4) -> tuple
     hi = np.maximum(geo.segments.reshape(-1, 3).max(axis=0), _PALM_CENTRE + _PALM_HALF) + 15.0
     axes = [np.arange(lo[i], hi[i] + spacing, spacing) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    sdf = _hand_sdf(geo, grid.reshape(-1, 3)).reshape(grid.shape[:3])
+    sdf = hand_signed_distance(geo, grid.reshape(-1, 3)).reshape(grid.shape[:3])
     verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(spacing,) * 3)
     verts = verts + lo
     faces = faces.astype(np.int64)
@@ -347,8 +359,8 @@ def _hand_surface(geo: HandGeometry, spacing: float, *, relax: int = 4) -> tuple
     for _ in range(relax):
         verts = verts + 0.5 * (smooth @ verts - verts)
         for _ in range(2):
-            d = _hand_sdf(geo, verts)
-            grad = np.stack([(_hand_sdf(geo, verts + h * e) - d) / h for e in np.eye(3)], axis=1)
+            d = hand_signed_distance(geo, verts)
+            grad = np.stack([(hand_signed_distance(geo, verts + h * e) - d) / h for e in np.eye(3)], axis=1)
             verts = verts - (d / np.maximum((grad**2).sum(axis=1), 1e-12))[:, None] * grad
     # outward orientation: positive signed volume
     tri = verts[faces]
