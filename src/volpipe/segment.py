@@ -19,6 +19,7 @@ import maxflow
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
+from skimage.filters import threshold_multiotsu
 from skimage.segmentation import watershed
 
 from volpipe.io import InputError, image_geometry, read_image, read_markups, same_geometry
@@ -119,15 +120,33 @@ def body_mask(
 
 
 def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.ndarray:
-    """``mask`` with its 3-D holes filled and then the 2-D holes of every slice along ``slice_axes``."""
-    out = ndi.binary_fill_holes(mask)
+    """``mask`` with its 3-D holes filled and then the 2-D holes of every slice along ``slice_axes``.
+
+    Works on the mask's bounding box; a slice's hole is a background component of that slice
+    that does not touch the slice's edge.
+    """
+    if not mask.any():
+        return mask.copy()
+    nz = np.argwhere(mask)
+    lo, hi = nz.min(axis=0), nz.max(axis=0) + 1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    sub = ndi.binary_fill_holes(mask[box])
     for axis in slice_axes:
-        filled = np.empty_like(out)
-        for i in range(out.shape[axis]):
-            sl = [slice(None)] * 3
-            sl[axis] = i
-            filled[tuple(sl)] = ndi.binary_fill_holes(out[tuple(sl)])
-        out |= filled
+        structure = np.zeros((3, 3, 3), bool)
+        plane = [slice(None)] * 3
+        plane[axis] = 1
+        structure[tuple(plane)] = ndi.generate_binary_structure(2, 1)
+        lab, n = ndi.label(~sub, structure=structure)
+        if n == 0:
+            continue
+        edge = np.zeros(n + 1, bool)
+        for other in (a for a in range(3) if a != axis):
+            edge[np.take(lab, 0, axis=other)] = True
+            edge[np.take(lab, -1, axis=other)] = True
+        edge[0] = True
+        sub = sub | ~edge[lab]
+    out = mask.copy()
+    out[box] = sub
     return out
 
 
@@ -222,6 +241,7 @@ def segment_bones(
     smoothness: float = 1.0,
     seed_radius_mm: float | None = None,
     cortex_mm: float | None = None,
+    cortex_sigma_mm: float = 0.0,
 ) -> sitk.Image:
     """Label every bone of ``skeleton`` in ``image`` from seed points.
 
@@ -278,7 +298,7 @@ def segment_bones(
     ).astype(bool)
     if inside.shape != sitk.GetArrayViewFromImage(image).shape:
         raise InputError("segment_bones: the body mask is not on the image's grid")
-    intensity = _normalised(image, inside)
+    intensity = _normalised(image, inside, sigma_mm=0.5 * hmax)
 
     bone_vox = {name: _seed_voxels(image, pts[name]) for name in skeleton.names}
     all_bone = np.concatenate(list(bone_vox.values()))
@@ -314,13 +334,13 @@ def segment_bones(
     else:
         interior = ((llr > 0) | bone_seed_mask) & inside & ~bg_seed_mask
     interior = _fill_holes(_components_with(interior, bone_seed_mask)) & inside
-    cortex = _cortex(intensity, interior, inside, spacing_zyx, r_cortex)
-    # the partial-volume layer between the bright interior and the dark shell
-    reach = 1.5 * hmax
-    between = (
-        (ndi.distance_transform_edt(~interior, sampling=spacing_zyx) <= reach)
-        & (ndi.distance_transform_edt(~cortex, sampling=spacing_zyx) <= reach)
-    ) if cortex.any() else np.zeros_like(interior)
+    cortex = _cortex(
+        _normalised(image, inside, sigma_mm=cortex_sigma_mm), interior, inside, spacing_zyx,
+        r_cortex,
+    )
+    # the partial-volume layer between the bright interior and the dark shell: voxels that
+    # are face neighbours of both
+    between = ndi.binary_dilation(interior) & ndi.binary_dilation(cortex)
     bones = _fill_holes(interior | cortex | between) & inside
 
     labels = _split(bones, interior, bone_vox, skeleton, spacing_zyx, hmax)
@@ -328,11 +348,13 @@ def segment_bones(
     return _like(labels.astype(dtype), image)
 
 
-def _normalised(image: sitk.Image, inside: np.ndarray) -> np.ndarray:
-    """Lightly smoothed intensities scaled so that the body's 1st-99th percentiles map to 0-1."""
-    hmax = float(max(image.GetSpacing()))
-    smooth = sitk.SmoothingRecursiveGaussian(sitk.Cast(image, sitk.sitkFloat32), 0.5 * hmax)
-    arr = sitk.GetArrayFromImage(smooth).astype(np.float64)
+def _normalised(image: sitk.Image, inside: np.ndarray, *, sigma_mm: float) -> np.ndarray:
+    """Intensities smoothed by a Gaussian of ``sigma_mm`` (0: none) and scaled so that the
+    body's 1st-99th percentiles map to 0-1 (clipped to [-0.5, 1.5])."""
+    img = sitk.Cast(image, sitk.sitkFloat32)
+    if sigma_mm > 0:
+        img = sitk.SmoothingRecursiveGaussian(img, sigma_mm)
+    arr = sitk.GetArrayFromImage(img).astype(np.float64)
     lo, hi = np.percentile(arr[inside], [1.0, 99.0]) if inside.any() else (arr.min(), arr.max())
     return np.clip((arr - lo) / max(hi - lo, 1e-12), -0.5, 1.5)
 
@@ -463,27 +485,40 @@ def _cortex(
     spacing: np.ndarray,
     max_mm: float,
 ) -> np.ndarray:
-    """The dark shell around ``interior``: darker-than-soft-tissue voxels within ``max_mm``.
+    """The dark cortical shell around ``interior`` (at most ``max_mm`` thick).
 
-    The threshold is halfway between the dark level of the near shell (5th percentile within
-    ``max_mm``) and the soft-tissue level beyond it (median at ``max_mm`` to ``2 max_mm``).
-    Only dark voxels connected to ``interior`` through dark voxels are kept.
+    1. Core: voxels within ``max_mm`` of the interior below the lower of the two thresholds
+       of a three-class Otsu split of that band (cortex | darker soft tissue | brighter
+       tissue), connected to the interior through such voxels.
+    2. Edge: the partial-volume layer one voxel outside the core, kept where darker than
+       halfway between the cortex level (5th percentile of the band) and the level of the
+       tissue just outside (a Gaussian-weighted local mean over the two voxels beyond), so the
+       shell ends at half cortex whether muscle or fat lies outside.
     """
     if not interior.any():
         return interior
     dist = ndi.distance_transform_edt(~interior, sampling=spacing)
     near = inside & (dist > 0) & (dist <= max_mm)
-    far = inside & (dist > max_mm) & (dist <= 2 * max_mm)
-    if not near.any() or not far.any():
+    if near.sum() < 10:
         return np.zeros_like(interior)
-    dark = float(np.percentile(intensity[near], 5.0))
-    soft = float(np.median(intensity[far]))
-    if soft <= dark:
-        return np.zeros_like(interior)
-    tau = 0.5 * (dark + soft)
-    candidate = near & (intensity < tau)
-    touching = ndi.binary_dilation(interior) & candidate
-    return _components_with(candidate, touching)
+    values = intensity[near]
+    dark = float(np.percentile(values, 5.0))
+    try:
+        low = float(threshold_multiotsu(values, classes=3)[0])
+    except ValueError:
+        low = 0.5 * (dark + float(np.median(values)))
+    candidate = near & (intensity < low)
+    core = _components_with(candidate, ndi.binary_dilation(interior) & candidate)
+    solid = interior | core
+    hmax = float(spacing.max())
+    out_dist = ndi.distance_transform_edt(~solid, sampling=spacing)
+    beyond = inside & (out_dist > 0) & (out_dist <= 2.0 * hmax) & ~ndi.binary_dilation(solid)
+    sigma = hmax / spacing
+    weight = ndi.gaussian_filter(beyond.astype(np.float64), sigma, mode="constant")
+    level = ndi.gaussian_filter(np.where(beyond, intensity, 0.0), sigma, mode="constant")
+    soft = np.where(weight > 1e-3, level / np.maximum(weight, 1e-12), np.inf)
+    edge = near & ndi.binary_dilation(solid) & ~solid & (intensity < 0.5 * (dark + soft))
+    return core | edge
 
 
 def _split(
