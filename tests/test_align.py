@@ -10,6 +10,7 @@ from volpipe.align import (
     align_model,
     match_landmarks,
     propose_landmarks,
+    scan_landmarks,
     skin_surface,
     surface_distances,
 )
@@ -116,6 +117,21 @@ def test_propose_landmarks_from_bone_geometry(model, scan):
     assert np.median(err) <= 1.5 * max(scan.GetSpacing()) and err.max() <= 6.0
     mm, _ = surface_distances(np.array(list(proposed.values())), scan)
     assert mm.max() < 1e-6
+
+
+def test_user_landmarks_take_precedence(tmp_path, model, scan):
+    geo = hand_geometry()
+    summaries = {n: {"ends": _phi(seg)} for n, seg in zip(geo.bone_names, geo.segments, strict=True)}
+    summaries["palm"]["obb"] = {"center": _phi(np.array([-25.0, 0.0, 0.0]))[0]}
+    user = tmp_path / "subject.mrk.json"
+    write_markups({"index_tip": [1.0, 2.0, 3.0], "extra": [4.0, 5.0, 6.0]}, user)
+    merged = scan_landmarks(scan, landmarks_file=user, summaries=summaries)
+    assert np.allclose(merged["index_tip"], [1.0, 2.0, 3.0]) and "extra" in merged
+    assert "middle_tip" in merged and "ring_knuckle" in merged  # proposals fill the rest
+    only = scan_landmarks(scan, landmarks_file=user, summaries=summaries, fill=False)
+    assert set(only) == {"index_tip", "extra"}
+    with pytest.raises(InputError, match="landmarks file or bone summaries"):
+        scan_landmarks(scan)
 
 
 def test_too_few_matching_landmarks_names_both_files(tmp_path, model, scan):

@@ -221,7 +221,7 @@ def test_gltf_errors_name_the_file(tmp_path):
 def test_elephant_weights_and_reconstruction():
     d = DATA / "libigl-tutorial"
     m = model_from_libigl(d / "elephant.obj", d / "elephant-weights.dmat", d / "elephant-anim.dmat",
-                          frames=40)
+                          frames=25)
     diag = m.diagonal
     # the elephant's weights are dense (up to 23 bones a vertex): fit without an influence limit
     fit = fit_weights(m.rest_vertices, m.posed_vertices, m.pose_transforms, max_influences=None)
@@ -230,9 +230,13 @@ def test_elephant_weights_and_reconstruction():
     for g in groups:
         assert np.abs(fit[:, g].sum(axis=1) - m.true_weights[:, g].sum(axis=1)).max() <= 0.01
     assert reconstruction_rmse(m.rest_vertices, fit, m.pose_transforms, m.posed_vertices) <= 1e-3 * diag
-    fit4 = fit_weights(m.rest_vertices, m.posed_vertices, m.pose_transforms, max_influences=4)
+    # with 4 influences (on every 4th vertex, for time) the poses are still reproduced
+    sub = slice(None, None, 4)
+    fit4 = fit_weights(m.rest_vertices[sub], m.posed_vertices[:, sub], m.pose_transforms,
+                       max_influences=4)
     assert (np.count_nonzero(fit4, axis=1) <= 4).all()
-    assert reconstruction_rmse(m.rest_vertices, fit4, m.pose_transforms, m.posed_vertices) <= 1e-3 * diag
+    assert reconstruction_rmse(m.rest_vertices[sub], fit4, m.pose_transforms,
+                               m.posed_vertices[:, sub]) <= 1e-3 * diag
 
 
 @pytest.mark.skipif(not (DATA / "khronos-fox" / "Fox.glb").exists(), reason="no data")

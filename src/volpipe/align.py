@@ -49,6 +49,7 @@ __all__ = [
     "surface_distances",
     "surface_landmarks",
     "propose_landmarks",
+    "scan_landmarks",
     "umbrella_operator",
     "FINGER_ORDER",
 ]
@@ -268,6 +269,47 @@ def propose_landmarks(
     frame = _frame_from_summaries(summaries, joints)
     verts, faces = skin_surface(body_mask)
     return surface_landmarks(frame, verts, faces)
+
+
+def scan_landmarks(
+    body_mask: sitk.Image,
+    *,
+    landmarks_file: str | os.PathLike[str] | None = None,
+    summaries: Mapping[str, Mapping[str, Any]] | None = None,
+    joints: Mapping[str, Any] | None = None,
+    fill: bool = True,
+) -> dict[str, np.ndarray]:
+    """A subject's skin landmarks: the user's markups file takes precedence over proposals.
+
+    Parameters
+    ----------
+    body_mask : SimpleITK.Image
+    landmarks_file : path-like, optional
+        3D Slicer markups of the subject (LPS or RAS); its points win name by name.
+    summaries, joints : mapping, optional
+        Bone summaries and joint centres for :func:`propose_landmarks`.
+    fill : bool
+        With both a file and bone geometry, add proposed landmarks for the names the file
+        lacks (False: the file alone).
+
+    Returns
+    -------
+    dict of str to ndarray of shape (3,) or (N, 3)
+
+    Raises
+    ------
+    InputError
+        If there is neither a file nor bone geometry to propose from.
+    """
+    user = read_markups(landmarks_file, what="subject landmarks") if landmarks_file else None
+    if user is not None and (not fill or summaries is None):
+        return user
+    if summaries is None:
+        raise InputError(
+            "scan landmarks: give a landmarks file or bone summaries to propose them from"
+        )
+    proposed = propose_landmarks(summaries, joints or {}, body_mask)
+    return {**proposed, **(user or {})}
 
 
 def match_landmarks(
