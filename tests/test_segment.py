@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scipy import ndimage as ndi
 
-from volpipe.io import InputError
-from volpipe.segment import body_mask
-from volpipe.spatial import grid_points, rotation_matrix
+from volpipe.io import InputError, write_image, write_markups
+from volpipe.segment import BACKGROUND, body_mask, import_label_map, read_seeds, segment_bones
+from volpipe.skeleton import Bone, Skeleton
+from volpipe.spatial import grid_points, rotation_matrix, voxel_points
 
 
 # ----------------------------------------------------------------------------- synthetic data
@@ -123,3 +125,143 @@ def test_body_mask_keeps_only_the_largest_component_and_given_threshold():
     assert _dice(m, body) > 0.95
     with pytest.raises(InputError, match="threshold"):
         body_mask(img, threshold=10.0)
+
+
+# ----------------------------------------------------------------------------- segment_bones
+SKELETON = Skeleton((Bone("proximal", 1, None), Bone("distal", 2, "proximal")), source="test")
+
+
+def _seeded_scene(seed=0, **kw):
+    """The two-capsule scene with three seeds along each bone axis and six background seeds."""
+    image, body, bones, capsules = _scene(seed=seed, **kw)
+    seeds = {
+        name: np.array([a + (b - a) * t for t in (0.2, 0.5, 0.8)])
+        for name, (a, b) in zip(("proximal", "distal"), capsules.values(), strict=True)
+    }
+    rng = np.random.default_rng(seed)
+    far = ndi.distance_transform_edt(bones == 0, sampling=image.GetSpacing()[::-1]) > 3.0
+    pick = np.argwhere(body & far)
+    pick = pick[rng.choice(len(pick), 6, replace=False)]
+    mask = np.zeros(body.shape, bool)
+    mask[tuple(pick.T)] = True
+    seeds[BACKGROUND] = voxel_points(image, mask)
+    return image, bones, seeds
+
+
+@pytest.mark.parametrize("method", ["graphcut", "threshold"])
+@pytest.mark.parametrize("gap_mm", [3.0, 0.0])
+def test_segment_bones_recovers_capsules_on_an_oblique_grid(method, gap_mm):
+    image, truth, seeds = _seeded_scene(seed=4, gap_mm=gap_mm)
+    labels = segment_bones(image, SKELETON, seeds, method=method)
+    assert labels.GetPixelID() == sitk.sitkUInt8
+    assert labels.GetSize() == image.GetSize()
+    assert np.allclose(labels.GetDirection(), image.GetDirection())
+    assert np.allclose(labels.GetOrigin(), image.GetOrigin())
+    arr = sitk.GetArrayFromImage(labels)
+    assert set(np.unique(arr)) <= {0, 1, 2}
+    for value in (1, 2):
+        assert _dice(arr == value, truth == value) > 0.95
+        assert ndi.label(arr == value)[1] == 1  # one bone, one component
+
+
+def test_segment_bones_does_not_mutate_its_inputs():
+    image, _, seeds = _seeded_scene(seed=5)
+    before = sitk.GetArrayFromImage(image).copy()
+    copies = {k: v.copy() for k, v in seeds.items()}
+    segment_bones(image, SKELETON, seeds)
+    assert np.array_equal(sitk.GetArrayFromImage(image), before)
+    assert all(np.array_equal(seeds[k], copies[k]) for k in seeds)
+
+
+def test_segment_bones_rejects_bad_seeds_and_methods():
+    image, _, seeds = _seeded_scene(seed=6)
+    with pytest.raises(InputError, match="distal"):
+        segment_bones(image, SKELETON, {k: v for k, v in seeds.items() if k != "distal"})
+    with pytest.raises(InputError, match="thumb"):
+        segment_bones(image, SKELETON, {**seeds, "thumb": seeds["distal"]})
+    far = seeds["distal"] + 1000.0
+    with pytest.raises(InputError, match="outside the image"):
+        segment_bones(image, SKELETON, {**seeds, "distal": far})
+    with pytest.raises(InputError, match="method"):
+        segment_bones(image, SKELETON, seeds, method="magic")
+
+
+# ----------------------------------------------------------------------------- read_seeds
+def test_read_seeds_round_trip_and_errors(tmp_path):
+    image, _, seeds = _seeded_scene(seed=7)
+    path = write_markups(seeds, tmp_path / "seeds.mrk.json")
+    back = read_seeds(path, SKELETON, image=image)
+    assert set(back) == set(seeds)
+    for k in seeds:
+        assert np.allclose(back[k], seeds[k], atol=1e-6)
+    bad = write_markups({**seeds, "elbow": seeds["distal"]}, tmp_path / "bad.mrk.json")
+    with pytest.raises(InputError, match=r"bad\.mrk\.json.*elbow"):
+        read_seeds(bad, SKELETON)
+    none = write_markups({k: v for k, v in seeds.items() if k != "proximal"}, tmp_path / "n.mrk.json")
+    with pytest.raises(InputError, match=r"n\.mrk\.json.*proximal"):
+        read_seeds(none, SKELETON)
+    out = write_markups({**seeds, "distal": seeds["distal"] + 500.0}, tmp_path / "o.mrk.json")
+    read_seeds(out, SKELETON)  # without an image, positions are not checked
+    with pytest.raises(InputError, match=r"o\.mrk\.json.*outside"):
+        read_seeds(out, SKELETON, image=image)
+
+
+# ----------------------------------------------------------------------------- import_label_map
+def _label_truth():
+    image, _, truth, _ = _scene(seed=8)
+    labels = sitk.GetImageFromArray(truth.astype(np.uint8))
+    labels.CopyInformation(image)
+    return image, labels, truth
+
+
+def test_import_label_map_on_the_same_grid_is_exact(tmp_path):
+    image, labels, truth = _label_truth()
+    path = write_image(labels, tmp_path / "labels.nii.gz")
+    out, messages = import_label_map(path, image, SKELETON)
+    assert messages == []
+    assert np.array_equal(sitk.GetArrayFromImage(out), truth)
+    assert np.allclose(out.GetDirection(), image.GetDirection(), atol=1e-6)
+
+
+def test_import_label_map_resamples_another_grid_by_nearest_neighbour(tmp_path):
+    image, labels, truth = _label_truth()
+    # the same labels on a finer, axis-aligned grid covering the reference
+    fine = sitk.Image([96, 96, 96], sitk.sitkUInt8)
+    fine.SetSpacing((0.5, 0.5, 0.5))
+    centre = np.asarray(image.TransformContinuousIndexToPhysicalPoint(
+        [(s - 1) / 2 for s in image.GetSize()]))
+    fine.SetOrigin(tuple(centre - 0.5 * 95 * 0.5))
+    fine = sitk.Resample(labels, fine, sitk.Transform(), sitk.sitkNearestNeighbor, 0)
+    path = write_image(sitk.Cast(fine, sitk.sitkUInt16), tmp_path / "fine.nrrd")
+    out, messages = import_label_map(path, image, SKELETON)
+    assert len(messages) == 1 and "resampled" in messages[0] and "fine.nrrd" in messages[0]
+    arr = sitk.GetArrayFromImage(out)
+    assert set(np.unique(arr)) <= {0, 1, 2}  # nearest neighbour invents no label
+    for value in (1, 2):
+        covered = truth == value
+        assert _dice(arr == value, covered) > 0.85
+
+
+def test_import_label_map_errors_name_the_file_and_problem(tmp_path):
+    image, labels, truth = _label_truth()
+    arr = truth.astype(np.float32)
+    arr[arr == 2] = 1.5
+    f = sitk.GetImageFromArray(arr)
+    f.CopyInformation(image)
+    with pytest.raises(InputError, match=r"float\.nii\.gz.*non-integer"):
+        import_label_map(write_image(f, tmp_path / "float.nii.gz"), image, SKELETON)
+    extra = truth.astype(np.uint8).copy()
+    extra[0, 0, :3] = 9
+    e = sitk.GetImageFromArray(extra)
+    e.CopyInformation(image)
+    with pytest.raises(InputError, match=r"extra\.nii\.gz.*\[9\]"):
+        import_label_map(write_image(e, tmp_path / "extra.nii.gz"), image, SKELETON)
+    missing = np.where(truth == 2, 0, truth).astype(np.uint8)
+    m = sitk.GetImageFromArray(missing)
+    m.CopyInformation(image)
+    with pytest.raises(InputError, match=r"missing\.nii\.gz.*distal"):
+        import_label_map(write_image(m, tmp_path / "missing.nii.gz"), image, SKELETON)
+    away = sitk.Image(labels)
+    away.SetOrigin(tuple(np.asarray(image.GetOrigin()) + 1000.0))
+    with pytest.raises(InputError, match=r"away\.nii\.gz.*overlap"):
+        import_label_map(write_image(away, tmp_path / "away.nii.gz"), image, SKELETON)
