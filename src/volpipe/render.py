@@ -422,7 +422,20 @@ def _trilinear(vol, x, y, z):
     return c0 + fz * (c1 - c0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
+def _gradient(vol, x, y, z, gmat):
+    """Physical-space gradient by central differences of one voxel along each index axis."""
+    gx = _trilinear(vol, x + 1.0, y, z) - _trilinear(vol, x - 1.0, y, z)
+    gy = _trilinear(vol, x, y + 1.0, z) - _trilinear(vol, x, y - 1.0, z)
+    gz = _trilinear(vol, x, y, z + 1.0) - _trilinear(vol, x, y, z - 1.0)
+    return (
+        gmat[0, 0] * gx + gmat[0, 1] * gy + gmat[0, 2] * gz,
+        gmat[1, 0] * gx + gmat[1, 1] * gy + gmat[1, 2] * gz,
+        gmat[2, 0] * gx + gmat[2, 1] * gy + gmat[2, 2] * gz,
+    )
+
+
+@njit(cache=True)
 def _pixel_ray(i, j, h, w, cam, ortho, half):
     """Origin and unit direction (physical) of the ray through pixel (row i, column j)."""
     aspect = w / h
@@ -440,11 +453,11 @@ def _pixel_ray(i, j, h, w, cam, ortho, half):
     return cam[0, 0], cam[0, 1], cam[0, 2], dx / norm, dy / norm, dz / norm
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _slab(t0, t1, q, d, hi):
     """Clip the interval [t0, t1] of q + t d to 0 <= coordinate <= hi."""
     if abs(d) < 1e-12:
-        if q < 0.0 or q > hi:
+        if q < -1e-6 or q > hi + 1e-6:
             return 1.0, 0.0
         return t0, t1
     ta = (0.0 - q) / d
@@ -454,7 +467,7 @@ def _slab(t0, t1, q, d, hi):
     return max(t0, ta), min(t1, tb)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
     """Index-space origin and direction of a pixel's ray and its interval inside the volume."""
     ox, oy, oz, dx, dy, dz = _pixel_ray(i, j, h, w, cam, ortho, half)
@@ -485,7 +498,7 @@ def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
     return qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _block_exit(q, e, b, block):
     """Ray parameter increment to leave block ``b`` along one axis (inf if never)."""
     if e > 1e-12:
@@ -541,12 +554,7 @@ def _composite_kernel(
                         sg = lut[li, 1]
                         sb = lut[li, 2]
                         if shade:
-                            gx = _trilinear(vol, x + 1.0, y, z) - _trilinear(vol, x - 1.0, y, z)
-                            gy = _trilinear(vol, x, y + 1.0, z) - _trilinear(vol, x, y - 1.0, z)
-                            gz = _trilinear(vol, x, y, z + 1.0) - _trilinear(vol, x, y, z - 1.0)
-                            px = gmat[0, 0] * gx + gmat[0, 1] * gy + gmat[0, 2] * gz
-                            py = gmat[1, 0] * gx + gmat[1, 1] * gy + gmat[1, 2] * gz
-                            pz = gmat[2, 0] * gx + gmat[2, 1] * gy + gmat[2, 2] * gz
+                            px, py, pz = _gradient(vol, x, y, z, gmat)
                             mag = math.sqrt(px * px + py * py + pz * pz)
                             if mag > 1e-6:
                                 # headlight: light and half vector along the ray, two-sided
