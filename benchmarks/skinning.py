@@ -17,8 +17,10 @@ Figures printed:
 * hand: relative RMSE of the LBS fit to the dual-quaternion poses, against LBS of the true
   weights, on the fitted poses and on 20 unseen poses;
 * align: mean / max distance of the aligned hand model to the phantom's true skin (mm, voxels),
-  with the body mask estimated by ``volpipe.segment.body_mask`` and landmarks from the phantom
-  (and from ``propose_landmarks`` when ``volpipe.bones`` is present).
+  and of the true skin to the aligned mesh (coverage), with the body mask estimated by
+  ``volpipe.segment.body_mask`` and landmarks from the phantom, from ``propose_landmarks``
+  (bone summaries of the true labels, true joint centres; also compared with the phantom's
+  landmarks), and with the articulated pre-pose (``HandPoser``).
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ def hand() -> None:
           f"fit {dt:.2f} s; RMSE / diagonal (LBS of weights vs DQS poses): " + ", ".join(row))
 
 
-def align() -> None:
+def align(presets: tuple[str, ...] = ("small",)) -> None:
     try:
         from volpipe.phantom import make_phantom
         from volpipe.segment import body_mask
@@ -126,10 +128,10 @@ def align() -> None:
         print("align: volpipe.phantom / volpipe.segment absent, skipped")
         return
     from volpipe.align import align_model, propose_landmarks, skin_surface, surface_distances
-    from volpipe.handmodel import builtin_hand_model
+    from volpipe.handmodel import HandPoser, builtin_hand_model
 
-    m = builtin_hand_model(n_poses=2)
-    for preset in ("small",):
+    m = builtin_hand_model()
+    for preset in presets:
         ph = make_phantom(preset, n_poses=2)
         base = ph.base_pose
         body = body_mask(ph.images[base])
@@ -139,13 +141,21 @@ def align() -> None:
 
             summaries = bone_summaries(ph.labels[base], ph.skeleton)
             joints = {"joints": ph.joints}
-            sets["proposed landmarks"] = propose_landmarks(summaries, joints, body)
+            proposed = propose_landmarks(summaries, joints, body)
+            sets["proposed landmarks"] = proposed
+            shared = sorted(set(proposed) & set(ph.landmarks))
+            err = np.array([np.linalg.norm(proposed[n] - ph.landmarks[n]) for n in shared])
+            print(f"propose_landmarks {preset} vs the phantom's true skin landmarks "
+                  f"({len(shared)} shared names): median {np.median(err):.2f} mm, max "
+                  f"{err.max():.2f} mm ({shared[int(np.argmax(err))]})")
         except ImportError:
             pass
         true_surface = skin_surface(ph.body[base])
-        for name, lm in sets.items():
+        runs = [(name, lm, None) for name, lm in sets.items()]
+        runs.append(("phantom landmarks, HandPoser", ph.landmarks, HandPoser(m)))
+        for name, lm, poser in runs:
             t0 = time.perf_counter()
-            r = align_model(m.rest_vertices, m.faces, m.landmarks, lm, body)
+            r = align_model(m.rest_vertices, m.faces, m.landmarks, lm, body, poser=poser)
             dt = time.perf_counter() - t0
             mm, vox = surface_distances(r.vertices, ph.body[base], surface=true_surface)
             back, bvox = surface_distances(true_surface[0], ph.body[base],
@@ -161,6 +171,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=["speed", "data", "hand", "align"])
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--presets", nargs="+", default=["small"],
+                        help="phantom presets for the alignment (small, paper)")
     args = parser.parse_args()
     if args.only in (None, "speed"):
         speed(repeat=args.repeat)
@@ -169,7 +181,7 @@ def main() -> None:
     if args.only in (None, "hand"):
         hand()
     if args.only in (None, "align"):
-        align()
+        align(tuple(args.presets))
 
 
 if __name__ == "__main__":
