@@ -82,6 +82,11 @@ def test_align_recovers_a_known_warp(model, scan):
     assert np.mean(cos > 0) >= 0.99
     area_ratio = np.linalg.norm(n_out, axis=1) / np.linalg.norm(n_true, axis=1)
     assert np.percentile(area_ratio, 1) > 0.1
+    assert result.flipped_fraction <= 0.01
+    # an inside-out model is reported as such
+    inverted = align_model(model.rest_vertices, model.faces[:, ::-1], model.landmarks,
+                           scan_landmarks, scan)
+    assert inverted.flipped_fraction >= 0.9
 
 
 def test_tps_alone_interpolates_landmarks(model, scan):
@@ -168,7 +173,7 @@ def test_align_to_the_phantom(model):
     assert len(result.landmark_names) >= 10
     # judged against the phantom's true body surface, not the estimated one aligned to
     mm, vox = surface_distances(result.vertices, ph.body[base])
-    assert vox.mean() <= 1.0
+    assert vox.mean() <= 1.0 and result.flipped_fraction <= 0.02
     # and the aligned surface covers the true skin (no finger left out)
     true_v, _ = skin_surface(ph.body[base])
     back, _ = surface_distances(true_v[::5], ph.body[base], surface=(result.vertices, result.faces))

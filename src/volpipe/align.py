@@ -78,6 +78,9 @@ class AlignResult:
         Landmarks used (present in both sets).
     landmark_residual_mm : float
         Largest distance between a warped model landmark and its scan landmark.
+    flipped_fraction : float
+        Fraction of the aligned triangles facing against the skin at their closest skin
+        point (0 for a regular, fold-free result; the model must be oriented outward).
     """
 
     vertices: np.ndarray
@@ -89,6 +92,7 @@ class AlignResult:
     tps_mean_distance_mm: float
     landmark_names: tuple[str, ...]
     landmark_residual_mm: float
+    flipped_fraction: float = 0.0
 
     def summary(self) -> dict[str, Any]:
         """The scalar figures, for a QC JSON."""
@@ -100,6 +104,7 @@ class AlignResult:
             "tps_mean_distance_mm": self.tps_mean_distance_mm,
             "landmark_names": list(self.landmark_names),
             "landmark_residual_mm": self.landmark_residual_mm,
+            "flipped_fraction": self.flipped_fraction,
             "n_vertices": int(len(self.vertices)),
         }
 
@@ -392,11 +397,23 @@ class _Surface:
 
     def closest(self, points: np.ndarray) -> np.ndarray:
         """Closest surface points (N, 3) to ``points`` (N, 3)."""
+        return self.closest_with_face(points)[0]
+
+    def closest_with_face(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest surface points (N, 3) and the index (N,) of the triangle they lie on."""
         _, cand = self.tree.query(points, k=self.k)
         cand = cand.reshape(len(points), -1)
         best = _closest_on_triangles(points[:, None, :], self.tri[cand])  # (N, k, 3)
         d = np.linalg.norm(best - points[:, None, :], axis=-1)
-        return best[np.arange(len(points)), np.argmin(d, axis=1)]
+        pick = np.argmin(d, axis=1)
+        rows = np.arange(len(points))
+        return best[rows, pick], cand[rows, pick]
+
+    def face_normals(self, faces: np.ndarray) -> np.ndarray:
+        """Unit normals (N, 3) of triangles ``faces`` (N,)."""
+        t = self.tri[faces]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def surface_distances(
@@ -521,6 +538,10 @@ def align_model(
             out = out + relaxation * (smooth @ out - out)
             out = surface.closest(out)
     mm, vox = surface_distances(out, body_mask, surface=(surf_v, surf_f))
+    tri = out[f]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    _, skin_face = surface.closest_with_face(tri.mean(axis=1))
+    flipped = float(np.mean(np.einsum("fc,fc->f", normals, surface.face_normals(skin_face)) <= 0))
     return AlignResult(
         vertices=out,
         faces=f.copy(),
@@ -531,6 +552,7 @@ def align_model(
         tps_mean_distance_mm=tps_mean,
         landmark_names=names,
         landmark_residual_mm=residual,
+        flipped_fraction=flipped,
     )
 
 
