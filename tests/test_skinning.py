@@ -275,3 +275,23 @@ def test_builtin_hand_model():
                               relative=True)
     assert rel <= lbs_true and rel < 5e-3
     assert {f"{f}_tip" for f in fingers} <= set(m.landmarks)
+
+
+def test_hand_poser_recovers_joint_angles():
+    from volpipe.handmodel import FINGERS, HandPoser, builtin_hand_model, pose_hand
+
+    m = builtin_hand_model(n_poses=25)
+    poser = HandPoser(m)
+    rng = np.random.default_rng(7)
+    truth = {}
+    for f in FINGERS:
+        pip = float(rng.uniform(10, 70))
+        truth[f"{f}_mcp"] = (float(rng.uniform(0, 60)), float(rng.uniform(-10, 10)))
+        truth[f"{f}_pip"], truth[f"{f}_dip"] = pip, 2.0 / 3.0 * pip
+    t = pose_hand(poser.geometry, truth)
+    verts, landmarks = poser(poser.landmarks_at(t))
+    for joint, value in truth.items():
+        got = poser.angles_deg[joint]
+        assert np.allclose(np.atleast_1d(got), np.atleast_1d(value), atol=4.0), joint
+    assert np.abs(verts - dual_quaternion_skinning(m.rest_vertices, m.true_weights, t)).max() < 0.05 * m.diagonal
+    assert set(landmarks) == set(m.landmarks)

@@ -248,6 +248,14 @@ class HandPoser:
         self._bounds = (np.array(lo), np.array(hi))
         self.angles_deg: dict[str, float | tuple[float, float]] = {}
 
+    def landmarks_at(self, bone_transforms: np.ndarray) -> dict[str, np.ndarray]:
+        """The model's landmarks posed by ``bone_transforms`` (J, 4, 4), as the fit sees them.
+
+        Each landmark moves by dual-quaternion skinning with the weights of its nearest vertex.
+        """
+        posed = dual_quaternion_skinning(self._points, self._weights, bone_transforms)
+        return dict(zip(self._names, posed, strict=True))
+
     def _transforms(self, x: np.ndarray) -> np.ndarray:
         deg = np.degrees(x).reshape(len(FINGERS), 4)
         angles: dict[str, float | tuple[float, float]] = {}
@@ -293,8 +301,7 @@ class HandPoser:
             self.angles_deg.update({f"{f}_mcp": (float(mf), float(ma)), f"{f}_pip": float(pf),
                                     f"{f}_dip": float(dfl)})
         verts = dual_quaternion_skinning(self.model.rest_vertices, self.model.true_weights, t)
-        lms = dual_quaternion_skinning(self._points, self._weights, t)
-        return verts, dict(zip(self._names, lms, strict=True))
+        return verts, self.landmarks_at(t)
 
 
 # ----------------------------------------------------------------------------- internals
