@@ -18,6 +18,7 @@ from volpipe.skinning import (
     model_from_libigl,
     read_dmat,
     reconstruction_rmse,
+    reorder_weights,
 )
 from volpipe.spatial import rigid_matrix, rotation_matrix
 
@@ -104,6 +105,16 @@ def test_fit_rejects_bad_shapes():
     bad[0, 0, 0] = np.nan
     with pytest.raises(InputError, match="NaN"):
         fit_weights(v, bad, t)
+
+
+def test_reorder_weights():
+    w = np.array([[0.2, 0.3, 0.5], [1.0, 0.0, 0.0]])
+    out = reorder_weights(w, ["a", "b", "c"], ["c", "a", "b"])
+    assert np.array_equal(out, w[:, [2, 0, 1]])
+    part = reorder_weights(w, ["a", "b", "c"], ["b", "c"])
+    assert np.allclose(part, [[0.375, 0.625], [0.0, 0.0]])
+    with pytest.raises(InputError, match="thumb"):
+        reorder_weights(w, ["a", "b", "c"], ["a", "thumb"], source="hand model")
 
 
 # ----------------------------------------------------------------------------- deformers

@@ -36,6 +36,7 @@ __all__ = [
     "SkinnedModel",
     "fit_weights",
     "identical_bone_groups",
+    "reorder_weights",
     "lbs",
     "dual_quaternion_skinning",
     "reconstruction_errors",
@@ -383,6 +384,46 @@ def _check_fit_inputs(
         if not np.all(np.isfinite(arr)):
             raise InputError(f"fit_weights: {name} holds NaN or infinite values")
     return v, p, t
+
+
+def reorder_weights(
+    weights: np.ndarray, bone_names: Sequence[str], target_names: Sequence[str], *,
+    source: str = "model"
+) -> np.ndarray:
+    """Weight columns rearranged from ``bone_names`` order to ``target_names`` order.
+
+    Parameters
+    ----------
+    weights : ndarray of shape (V, J)
+    bone_names : sequence of str, length J
+        Bones of the weight columns (e.g. ``SkinnedModel.bone_names``).
+    target_names : sequence of str
+        Wanted order (e.g. ``Skeleton.names``); every one must be among ``bone_names``.
+    source : str
+        What the weights belong to, for the error message.
+
+    Returns
+    -------
+    ndarray of shape (V, len(target_names))
+        Rows renormalised to sum to 1 when bones were dropped.
+
+    Raises
+    ------
+    InputError
+        If a target bone is not among ``bone_names``.
+    """
+    w = np.asarray(weights, dtype=float)
+    names = list(bone_names)
+    if w.ndim != 2 or w.shape[1] != len(names):
+        raise InputError(f"{source}: weights of shape {w.shape} do not match {len(names)} bones")
+    missing = [n for n in target_names if n not in names]
+    if missing:
+        raise InputError(f"{source} has no bones {missing} (its bones: {names})")
+    out = w[:, [names.index(n) for n in target_names]]
+    total = out.sum(axis=1, keepdims=True)
+    if len(target_names) < len(names):
+        out = np.divide(out, total, out=np.zeros_like(out), where=total > 0)
+    return out
 
 
 # ============================================================================ errors
