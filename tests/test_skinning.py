@@ -220,6 +220,18 @@ def test_gltf_rig_poses_match_hand_computed(tmp_path, interpolation):
         assert np.allclose(model.posed_vertices[k], expected, atol=1e-5)
 
 
+def test_gltf_keyframe_times(tmp_path):
+    path = tmp_path / "rig.glb"
+    truth = _write_tiny_gltf(path, "LINEAR")
+    model = model_from_gltf(path, frames=30, times="keyframes")
+    assert model.n_poses == 2  # the two keyframes themselves
+    tip = rigid_matrix(rotation_matrix([0, 0, 1], np.radians(90)), np.zeros(3), center=[0, 1, 0])
+    expected = lbs(truth["pos"], truth["weights"][:, :2], np.stack([np.eye(4), tip]))
+    assert np.allclose(model.posed_vertices[1], expected, atol=1e-5)
+    with pytest.raises(InputError, match="times"):
+        model_from_gltf(path, times="every")
+
+
 def test_gltf_errors_name_the_file(tmp_path):
     bad = tmp_path / "broken.glb"
     bad.write_bytes(b"glTF" + struct.pack("<II", 2, 10))

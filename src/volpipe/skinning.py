@@ -683,7 +683,11 @@ class _Gltf:
 
 
 def model_from_gltf(
-    path: str | os.PathLike[str], *, frames: int = 30, skin: int | None = None
+    path: str | os.PathLike[str],
+    *,
+    frames: int = 30,
+    times: str = "uniform",
+    skin: int | None = None,
 ) -> SkinnedModel:
     """A skinned model from a rigged glTF 2.0 file, with example poses from its animations.
 
@@ -693,8 +697,11 @@ def model_from_gltf(
         ``.glb`` or ``.gltf``.
     frames : int
         Number of example poses, spread over all animations in proportion to their durations
-        (at least one per animation), at evenly spaced times from each one's first to its last
-        keyframe.
+        (at least one per animation).
+    times : {"uniform", "keyframes"}
+        "uniform": evenly spaced times from each animation's first to its last keyframe;
+        "keyframes": the animation's own keyframe times (union over its channels), evenly
+        thinned to its share of ``frames`` when there are more.
     skin : int or None
         Which skin to use (default: the first node with a mesh and a skin).
 
@@ -738,9 +745,10 @@ def model_from_gltf(
             a = parent_node.get(a)
         parents.append(-1 if a is None else joints.index(a))
     local_rest = {i: _node_trs(n) for i, n in enumerate(doc.nodes)}
-    times = _gltf_sample_times(g, frames)
+    if times not in ("uniform", "keyframes"):
+        raise InputError(f"model_from_gltf: times must be 'uniform' or 'keyframes', not {times!r}")
     poses = []
-    for anim_index, t in times:
+    for anim_index, t in _gltf_sample_times(g, frames, keyframes=times == "keyframes"):
         trs = {i: dict(v) for i, v in local_rest.items()}
         for ch in doc.animations[anim_index].channels:
             if ch.target.node is None or ch.target.path not in ("translation", "rotation", "scale"):
@@ -852,20 +860,22 @@ def _global_matrices(
     return out
 
 
-def _gltf_sample_times(g: _Gltf, frames: int) -> list[tuple[int, float]]:
+def _gltf_sample_times(g: _Gltf, frames: int, *, keyframes: bool) -> list[tuple[int, float]]:
     anims = g.doc.animations or []
     if not anims:
         raise InputError(f"glTF file {g.path} has no animation to take example poses from")
-    spans = []
-    for a in anims:
-        ts = np.concatenate([g.accessor(s.input)[:, 0] for s in a.samplers])
-        spans.append((float(ts.min()), float(ts.max())))
-    durations = np.array([b - a for a, b in spans])
+    keys = [np.unique(np.concatenate([g.accessor(s.input)[:, 0] for s in a.samplers]))
+            for a in anims]
+    durations = np.array([k[-1] - k[0] for k in keys])
     share = durations / durations.sum() if durations.sum() > 0 else np.full(len(anims), 1 / len(anims))
     counts = np.maximum(1, np.round(share * frames).astype(int))
     out = []
-    for i, ((a, b), n) in enumerate(zip(spans, counts, strict=True)):
-        out.extend((i, float(t)) for t in (np.linspace(a, b, n) if n > 1 else [a]))
+    for i, (k, n) in enumerate(zip(keys, counts, strict=True)):
+        if keyframes:
+            chosen = k[np.unique(np.linspace(0, len(k) - 1, min(n, len(k))).round().astype(int))]
+        else:
+            chosen = np.linspace(k[0], k[-1], n) if n > 1 else k[:1]
+        out.extend((i, float(t)) for t in chosen)
     return out
 
 
