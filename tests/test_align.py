@@ -89,6 +89,37 @@ def test_align_recovers_a_known_warp(model, scan):
     assert inverted.flipped_fraction >= 0.9
 
 
+def test_mirrored_scan_keeps_the_mesh_outward(model, scan):
+    # a left hand: the scan mirrored through a plane (the mask re-sampled on the same grid)
+    mirror = np.diag([1.0, -1.0, 1.0])
+    centre = _phi(model.rest_vertices).mean(axis=0)
+    pts = grid_points(scan).reshape(-1, 3)
+    back = (pts - centre) @ mirror + centre
+    inside = hand_signed_distance(hand_geometry(), _phi_inv(back)) < 0
+    mask = sitk.GetImageFromArray(inside.reshape(sitk.GetArrayViewFromImage(scan).shape).astype(np.uint8))
+    mask.CopyInformation(scan)
+    scan_landmarks = {k: ((_phi(v) - centre) @ mirror + centre)[0] for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, mask)
+    assert result.flipped_fraction <= 0.01
+    truth = (_phi(model.rest_vertices) - centre) @ mirror + centre
+    assert np.linalg.norm(result.vertices - truth, axis=1).mean() <= min(scan.GetSpacing())
+    # proposed landmarks on the left hand (back direction from the finger order): the map to
+    # the right-hand model does not mirror, and the result still covers the skin, outward
+    geo = hand_geometry()
+
+    def left(p):
+        return (_phi(p) - centre) @ mirror + centre
+
+    summaries = {n: {"ends": left(seg)} for n, seg in zip(geo.bone_names, geo.segments, strict=True)}
+    summaries["palm"]["obb"] = {"center": left(np.array([-25.0, 0.0, 0.0]))[0]}
+    proposed = propose_landmarks(summaries, {}, mask)
+    auto = align_model(model.rest_vertices, model.faces, model.landmarks, proposed, mask)
+    assert auto.flipped_fraction <= 0.02
+    skin_v, _ = skin_surface(mask)
+    cover, _ = surface_distances(skin_v[::4], mask, surface=(auto.vertices, auto.faces))
+    assert np.percentile(cover, 95) <= 2.0 * max(scan.GetSpacing())
+
+
 def test_tps_alone_interpolates_landmarks(model, scan):
     scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
     result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan,

@@ -68,6 +68,7 @@ class AlignResult:
     vertices : ndarray of shape (V, 3)
         Aligned vertices, LPS mm.
     faces : ndarray of shape (F, 3)
+        The model's faces, reversed where the landmark map mirrors (so that they face out).
     mean_distance_mm, max_distance_mm : float
         Distance from the aligned vertices to the scan's skin surface.
     mean_distance_voxels, max_distance_voxels : float
@@ -525,6 +526,8 @@ def align_model(
             _check_spread(names, mp)
     warp = RBFInterpolator(mp, sp, kernel="thin_plate_spline", smoothing=tps_smoothing, degree=1)
     warped = warp(v)
+    if np.linalg.det(_affine_fit(mp, sp)[:3, :3]) < 0:
+        f = f[:, ::-1].copy()  # a mirroring warp (a left scan of a right model): keep outward
     residual = float(np.linalg.norm(warp(mp) - sp, axis=1).max())
     surf_v, surf_f = skin_surface(body_mask)
     surface = _Surface(surf_v, surf_f)
