@@ -241,10 +241,16 @@ def _versor_from_matrix(matrix: np.ndarray, center: np.ndarray) -> sitk.VersorRi
     return tx
 
 
-def _usable_levels(levels: tuple[int, ...], n_voxels: int, *, min_voxels: int = 300) -> list[int]:
-    """Shrink factors that keep at least ``min_voxels`` of the region (the finest is always kept)."""
-    out = [int(lv) for lv in levels if n_voxels / float(lv) ** 3 >= min_voxels]
-    return out or [int(min(levels))]
+def _pyramid(levels: tuple[int, ...], n_voxels: int, *, min_voxels: int = 300) -> tuple[list[int], list[float]]:
+    """Shrink factors and smoothing sigmas (voxels) per level.
+
+    Level ``l`` smooths with sigma ``l / 2`` voxels (0 at 1) and shrinks by ``l`` only where that
+    keeps at least ``min_voxels`` of the region; small bones are registered on smoothed
+    full-resolution images instead, which keeps the capture range of the coarse levels.
+    """
+    shrinks = [int(lv) if n_voxels / float(lv) ** 3 >= min_voxels else 1 for lv in levels]
+    sigmas = [0.5 * lv if lv > 1 else 0.0 for lv in levels]
+    return shrinks, sigmas
 
 
 def _crop_box(mask: np.ndarray, margin: int) -> tuple[slice, slice, slice]:
@@ -265,8 +271,8 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
                       center: np.ndarray, levels: tuple[int, ...], sampling: float, seed: int,
                       optimizer: str, iterations: int, threads: int | None) -> tuple[np.ndarray, int]:
     """One SimpleITK rigid registration; returns (4x4 matrix, iterations over all levels)."""
-    shrinks = _usable_levels(levels, int(mask.sum()))
-    box = _crop_box(mask, 2 * max(shrinks) + 2)
+    shrinks, sigmas = _pyramid(levels, int(mask.sum()))
+    box = _crop_box(mask, 2 * max(max(shrinks), int(np.ceil(2 * max(sigmas)))) + 2)
     fixed = _crop(base, box)
     mask_img = sitk.GetImageFromArray(mask[box].astype(np.uint8))
     mask_img.CopyInformation(fixed)
@@ -290,7 +296,7 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
             relaxationFactor=0.6, gradientMagnitudeTolerance=1e-8)
     reg.SetOptimizerScalesFromPhysicalShift()
     reg.SetShrinkFactorsPerLevel(shrinks)
-    reg.SetSmoothingSigmasPerLevel([0.5 * s if s > 1 else 0.0 for s in shrinks])
+    reg.SetSmoothingSigmasPerLevel(sigmas)
     reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
     reg.SetInitialTransform(_versor_from_matrix(initial, center), inPlace=False)
     count = [0]
@@ -301,6 +307,64 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
         log.warning("registration failed to run: %s", str(exc).strip().splitlines()[-1])
         return np.asarray(initial, dtype=float).copy(), count[0]
     return matrix_from_sitk(out), count[0]
+
+
+def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarray, *,
+            max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
+    """Minimise the exact full-resolution metric of ``region`` from ``matrix`` (Levenberg-Marquardt).
+
+    The ITK optimisers stop early on the kinks that linear interpolation puts into the metric
+    (line-search failures), typically a few tenths of a voxel from the minimum.  This finishes the
+    job on the deterministic metric over every voxel of the region: Gauss-Newton steps on the
+    residuals ``I_pose(T x) - I_base(x)`` (pose-scan gradient by central differences, linearly
+    interpolated), damped, each accepted only if the exact metric decreases.  The step is a small
+    rotation about the moved bone centre plus a translation; rotation is scaled by the region's
+    radius of gyration so that both parts are in mm.
+    """
+    gyration = float(np.sqrt(np.mean(np.sum((region.points - center) ** 2, axis=1)))) or 1.0
+    grad = ctx.pose_gradient()
+    a = ctx.pose_index[:3, :3]
+
+    def evaluate(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        y = apply_matrix(m, region.points)
+        vals, inside = _sample(ctx.pose_array, ctx.pose_index, y)
+        r = np.where(inside, vals - region.values, 0.0)
+        cost = float(np.mean(r[inside] ** 2)) if inside.mean() >= 0.9 else float("inf")
+        return cost, r, y, inside
+
+    m = np.asarray(matrix, dtype=float)
+    cost, r, y, inside = evaluate(m)
+    lam = 1e-3
+    for _ in range(max_iterations):
+        if not np.isfinite(cost):
+            break
+        g_idx = np.stack([_sample(grad[k], ctx.pose_index, y)[0] for k in range(3)], axis=-1)
+        g = (g_idx @ a) * inside[:, None]  # physical gradient, zero outside the grid
+        c = apply_matrix(m, center)
+        jac = np.concatenate([np.cross(y - c, g) / gyration, g], axis=1)
+        hess = jac.T @ jac
+        rhs = jac.T @ r
+        improved = False
+        for _ in range(8):
+            try:
+                step = -np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-12), rhs)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            w = step[:3] / gyration
+            angle = float(np.linalg.norm(w))
+            rot = rotation_matrix(w / angle, angle) if angle > 1e-12 else np.eye(3)
+            trial = rigid_matrix(rot, step[3:], center=c) @ m
+            t_cost, t_r, t_y, t_in = evaluate(trial)
+            if t_cost < cost:
+                m, cost, r, y, inside = trial, t_cost, t_r, t_y, t_in
+                lam = max(lam / 3.0, 1e-7)
+                improved = True
+                break
+            lam *= 4.0
+        if not improved or float(np.linalg.norm(step)) < tol_mm:
+            break
+    return m
 
 
 @dataclass
@@ -314,6 +378,7 @@ class _Context:
     pose_index: np.ndarray
     smooth_base: np.ndarray | None = None
     smooth_pose: np.ndarray | None = None
+    gradient: np.ndarray | None = None
 
     @classmethod
     def make(cls, base: sitk.Image, pose: sitk.Image) -> _Context:
@@ -327,6 +392,13 @@ class _Context:
             self.smooth_base = ndimage.gaussian_filter(self.base_array, sb)
             self.smooth_pose = ndimage.gaussian_filter(self.pose_array, sp)
         return self.smooth_base, self.smooth_pose  # type: ignore[return-value]
+
+    def pose_gradient(self) -> np.ndarray:
+        """Central-difference gradient of the pose scan per voxel index, shape (3, Z, Y, X), x/y/z."""
+        if self.gradient is None:
+            gz, gy, gx = np.gradient(self.pose_array)
+            self.gradient = np.stack([gx, gy, gz]).astype(np.float32)
+        return self.gradient
 
 
 def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: float, *,
@@ -348,7 +420,7 @@ def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: fl
 def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
               threads: int | None, min_ncc: float, max_self_ratio: float,
-              initial: np.ndarray | None = None) -> BoneRegistration:
+              initial: np.ndarray | None = None, polish: bool = True) -> BoneRegistration:
     """Register from each start, keep the lowest final metric among those passing the check."""
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -366,6 +438,8 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
                                        levels=levels, sampling=sampling, seed=seed,
                                        optimizer=optimizer, iterations=iterations, threads=threads)
         total_it += it
+        if polish:
+            matrix = _polish(region, ctx, matrix, center)
         msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index,
                                                        matrix[None]))
         reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
@@ -401,8 +475,8 @@ def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initi
     center : ndarray of shape (3,)
         Centre of the VersorRigid3DTransform (the bone's centroid), LPS mm.
     levels : tuple of int
-        Shrink factors, coarse to fine; smoothing sigma = shrink / 2 voxels (0 at 1).  Levels that
-        would leave fewer than 300 voxels of the region are dropped.
+        Pyramid levels, coarse to fine: level ``l`` smooths with sigma ``l / 2`` voxels (0 at 1)
+        and shrinks by ``l`` unless that would leave fewer than 300 voxels of the region.
     sampling : float
         Fraction of the region's voxels sampled by the metric (random, fixed ``seed``); 1 = all.
     seed : int

@@ -1,0 +1,223 @@
+"""Tests of volpipe.register on small synthetic two-bone volumes made in code.
+
+The scene: an oblique, anisotropic grid with a non-zero origin; a parent capsule bone and a child
+capsule bone (each with an off-axis knob, a dark cortex and marrow textured in the bone's own
+frame), each wrapped in soft tissue that moves with it; the child rotates about the centre of the
+parent's distal end (the joint), the parent moves rigidly; blur, then Gaussian noise.  The images
+are rendered analytically from the true transforms, never resampled.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from volpipe.io import InputError, read_json, write_json
+from volpipe.register import (
+    BoneRegistration,
+    dilate_mask,
+    joint_pivot,
+    region_similarity,
+    register_bone,
+    register_pose,
+    registration_record,
+)
+from volpipe.skeleton import Bone, Skeleton
+from volpipe.spatial import (
+    apply_matrix,
+    grid_points,
+    invert_rigid,
+    rigid_matrix,
+    rotation_matrix,
+    voxel_points,
+)
+
+SKELETON = Skeleton((Bone("root", 1), Bone("child", 2, "root", "knuckle")))
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def _segment_distance(p, a, b):
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def _texture(p, k):
+    rng = np.random.default_rng(100 + k)
+    out = np.zeros(p.shape[:-1])
+    for _ in range(6):
+        w = rng.normal(size=3)
+        w *= rng.uniform(0.5, 1.2) / np.linalg.norm(w)
+        out += np.sin(p @ w + rng.uniform(0, 2 * np.pi))
+    return out / 6
+
+
+def _scene(flex_deg, *, seed=0, noise=0.03):
+    ref = sitk.Image([60, 56, 44], sitk.sitkFloat32)
+    ref.SetSpacing((0.8, 0.9, 1.2))
+    ref.SetOrigin((-21.0, 12.0, 5.0))
+    ref.SetDirection(tuple(rotation_matrix(np.array([0.3, -0.5, 0.8]), np.deg2rad(23.0)).ravel()))
+    pts = grid_points(ref)
+    c = pts.reshape(-1, 3).mean(axis=0)
+    d = rotation_matrix(np.array([0.2, 1.0, 0.1]), 0.4) @ np.array([0.0, 0.0, 1.0])
+    joint = c - 2.0 * d
+    caps = [(joint - 18.0 * d, joint, 4.0), (joint + 8.5 * d, joint + 20.0 * d, 3.5)]
+    flex_axis = _unit(np.cross(d, [1.0, 0.0, 0.0]))
+    root = rigid_matrix(rotation_matrix(_unit([0.1, 0.3, 1.0]), np.deg2rad(6.0)),
+                        np.array([1.5, -2.0, 1.0]), center=joint - 9.0 * d)
+    rel = rigid_matrix(rotation_matrix(flex_axis, np.deg2rad(flex_deg)), np.zeros(3), center=joint)
+    truth = {"root": root, "child": root @ rel}
+    rng = np.random.default_rng(seed)
+
+    def render(motions):
+        local = [apply_matrix(invert_rigid(m), pts) for m in motions]
+        flesh = np.zeros(pts.shape[:-1])
+        for q, (a, b, r) in zip(local, caps, strict=True):
+            flesh = np.maximum(flesh, np.clip((r + 6.0 - _segment_distance(q, a, b)) / 0.8 + 0.5, 0, 1))
+        img = 0.4 * flesh
+        lab = np.zeros(pts.shape[:-1], np.uint8)
+        for k, (q, (a, b, r)) in enumerate(zip(local, caps, strict=True)):
+            knob = 0.5 * (a + b) + 0.8 * r * _unit(np.cross(b - a, [0.3, 1.0, 0.2]))
+            dist = np.minimum(_segment_distance(q, a, b), np.linalg.norm(q - knob, axis=-1) + 0.5 * r)
+            occ = np.clip((r - dist) / 0.8 + 0.5, 0, 1)
+            marrow = np.clip((r - 1.0 - dist) / 0.8 + 0.5, 0, 1)
+            img = img * (1 - occ) + marrow * (0.75 + 0.2 * _texture(q, k)) + (occ - marrow) * 0.1
+            lab[dist < r] = k + 1
+        out = sitk.GetImageFromArray(img.astype(np.float32))
+        out.CopyInformation(ref)
+        out = sitk.SmoothingRecursiveGaussian(out, 0.7)
+        arr = sitk.GetArrayFromImage(out) + rng.normal(0.0, noise, img.shape).astype(np.float32)
+        image = sitk.GetImageFromArray(arr)
+        image.CopyInformation(ref)
+        labels = sitk.GetImageFromArray(lab)
+        labels.CopyInformation(ref)
+        return image, labels
+
+    base, labels = render([np.eye(4), np.eye(4)])
+    pose, _ = render([truth["root"], truth["child"]])
+    return base, pose, labels, truth, joint
+
+
+def _errors(base, labels, label, estimate, truth):
+    """Mean and max distance (voxels) between estimated and true positions of the bone's voxels."""
+    pts = voxel_points(base, sitk.GetArrayFromImage(labels) == label)
+    err = np.linalg.norm(apply_matrix(estimate, pts) - apply_matrix(truth, pts), axis=1)
+    err /= np.mean(base.GetSpacing())
+    return float(err.mean()), float(err.max())
+
+
+@pytest.fixture(scope="module")
+def flexed():
+    base, pose, labels, truth, joint = _scene(75.0)
+    results = register_pose(base, pose, labels, SKELETON, threads=1)
+    return base, pose, labels, truth, joint, results
+
+
+# ----------------------------------------------------------------------------- whole pose
+def test_register_pose_recovers_both_bones_at_75_degrees(flexed):
+    base, _, labels, truth, _, results = flexed
+    assert list(results) == ["root", "child"]
+    for name, label in (("root", 1), ("child", 2)):
+        res = results[name]
+        assert isinstance(res, BoneRegistration)
+        assert res.ok, res.reason
+        mean, worst = _errors(base, labels, label, res.matrix, truth[name])
+        assert mean <= 0.3 and worst <= 0.6, (name, mean, worst)
+        assert res.metric < res.initial_metric
+        assert res.ncc > 0.9
+        np.testing.assert_allclose(res.matrix[3], [0, 0, 0, 1])
+        np.testing.assert_allclose(res.matrix[:3, :3] @ res.matrix[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_registration_raises_ncc_over_the_unregistered_state(flexed):
+    base, pose, labels, _, _, results = flexed
+    mask = dilate_mask(sitk.GetArrayFromImage(labels) == 2, base.GetSpacing(), 1.5)
+    before = region_similarity(base, pose, mask)
+    after = region_similarity(base, pose, mask, results["child"].matrix)
+    assert after["ncc"] > before["ncc"] + 0.5
+    assert after["msd"] == pytest.approx(results["child"].metric, rel=1e-6)
+
+
+def test_registration_record_is_json_ready(flexed, tmp_path):
+    *_, results = flexed
+    rec = registration_record(results, base_pose="rest", pose="fist")
+    path = write_json(rec, tmp_path / "reg.json")
+    back = read_json(path)
+    assert back["space"] == "LPS-mm" and back["base_pose"] == "rest" and back["pose"] == "fist"
+    assert set(back["bones"]) == {"root", "child"}
+    for name, entry in back["bones"].items():
+        assert {"matrix", "metric", "initial_metric", "ok", "reason"} <= set(entry)
+        np.testing.assert_allclose(entry["matrix"], results[name].matrix, atol=1e-8)
+
+
+def test_joint_pivot_finds_the_articular_head_centre(flexed):
+    _, _, labels, _, joint, _ = flexed
+    assert np.linalg.norm(joint_pivot(labels, 1, 2) - joint) < 1.0
+
+
+# ----------------------------------------------------------------------------- one bone
+def test_register_bone_from_a_perturbed_start_is_accurate_and_reproducible():
+    base, pose, labels, truth, _ = _scene(20.0, seed=3)
+    lab = sitk.GetArrayFromImage(labels)
+    mask = dilate_mask(lab == 1, base.GetSpacing(), 1.5)
+    centre = voxel_points(base, lab == 1).mean(axis=0)
+    start = rigid_matrix(rotation_matrix(_unit([1.0, -1.0, 0.5]), np.deg2rad(4.0)),
+                         np.array([1.0, 0.8, -0.7]), center=centre) @ truth["root"]
+    a = register_bone(base, pose, mask, initial=start, center=centre, threads=1)
+    b = register_bone(base, pose, mask, initial=start, center=centre, threads=1)
+    assert a.ok, a.reason
+    mean, worst = _errors(base, labels, 1, a.matrix, truth["root"])
+    assert mean <= 0.3 and worst <= 0.6
+    np.testing.assert_array_equal(a.matrix, b.matrix)  # fixed seed, pinned threads
+    assert a.iterations > 0 and a.seconds > 0
+
+
+def test_quality_check_rejects_a_registration_to_an_unrelated_scan():
+    base, _, labels, _, _ = _scene(0.0, noise=0.03)
+    other = sitk.GetImageFromArray(np.random.default_rng(5).normal(
+        0.4, 0.2, sitk.GetArrayViewFromImage(base).shape).astype(np.float32))
+    other.CopyInformation(base)
+    lab = sitk.GetArrayFromImage(labels)
+    mask = dilate_mask(lab == 2, base.GetSpacing(), 1.5)
+    res = register_bone(base, other, mask, initial=np.eye(4),
+                        center=voxel_points(base, lab == 2).mean(axis=0), levels=(2, 1))
+    assert not res.ok
+    assert res.reason
+
+
+# ----------------------------------------------------------------------------- inputs, helpers
+def test_bad_inputs_name_the_problem():
+    base, pose, labels, _, _ = _scene(0.0)
+    shifted = sitk.Image(labels)
+    shifted.SetOrigin(tuple(np.array(labels.GetOrigin()) + 5.0))
+    with pytest.raises(InputError, match="label map"):
+        register_pose(base, pose, shifted, SKELETON)
+    no_child = sitk.BinaryThreshold(labels, 1, 1, 1, 0)
+    with pytest.raises(InputError, match="child"):
+        register_pose(base, pose, no_child, SKELETON)
+    mask = np.zeros(sitk.GetArrayViewFromImage(base).shape, bool)
+    with pytest.raises(InputError, match="empty"):
+        register_bone(base, pose, mask, initial=np.eye(4), center=np.zeros(3))
+    with pytest.raises(InputError, match="optimizer"):
+        register_bone(base, pose, sitk.GetArrayFromImage(labels) == 1, initial=np.eye(4),
+                      center=np.zeros(3), optimizer="lbfgsb")
+
+
+def test_dilate_mask_uses_physical_distance():
+    mask = np.zeros((15, 21, 25), bool)
+    mask[7, 10, 12] = True
+    spacing_xyz = (0.5, 1.0, 2.0)
+    out = dilate_mask(mask, spacing_xyz, 3.0)
+    zyx = np.argwhere(out) - np.array([7, 10, 12])
+    dist = np.linalg.norm(zyx * np.array(spacing_xyz)[::-1], axis=1)
+    assert dist.max() <= 3.0 + 1e-9
+    # every voxel within the radius is in
+    grid = np.argwhere(np.ones_like(mask)) - np.array([7, 10, 12])
+    inside = np.linalg.norm(grid * np.array(spacing_xyz)[::-1], axis=1) <= 3.0
+    assert inside.sum() == out.sum()
+    assert not mask[0, 0, 0] and mask.sum() == 1  # input untouched
