@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import SimpleITK as sitk
+from numba import njit
 from scipy import ndimage
 from scipy.interpolate import RBFInterpolator
 from scipy.sparse import coo_matrix, diags
@@ -392,7 +393,7 @@ class _Surface:
     """Closest points on a triangle mesh (candidates from a centroid k-d tree)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, candidates: int = 12) -> None:
-        self.tri = vertices[faces]  # (M, 3, 3)
+        self.tri = np.ascontiguousarray(vertices[faces], dtype=float)  # (M, 3, 3)
         self.tree = cKDTree(self.tri.mean(axis=1))
         self.k = min(candidates, len(faces))
 
@@ -402,13 +403,13 @@ class _Surface:
 
     def closest_with_face(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest surface points (N, 3) and the index (N,) of the triangle they lie on."""
-        _, cand = self.tree.query(points, k=self.k)
-        cand = cand.reshape(len(points), -1)
-        best = _closest_on_triangles(points[:, None, :], self.tri[cand])  # (N, k, 3)
-        d = np.linalg.norm(best - points[:, None, :], axis=-1)
-        pick = np.argmin(d, axis=1)
-        rows = np.arange(len(points))
-        return best[rows, pick], cand[rows, pick]
+        pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
+        _, cand = self.tree.query(pts, k=self.k)
+        cand = np.ascontiguousarray(cand.reshape(len(pts), -1), dtype=np.int64)
+        out = np.empty_like(pts)
+        face = np.empty(len(pts), dtype=np.int64)
+        _closest_kernel(pts, self.tri, cand, out, face)
+        return out, face
 
     def face_normals(self, faces: np.ndarray) -> np.ndarray:
         """Unit normals (N, 3) of triangles ``faces`` (N,)."""
@@ -656,46 +657,57 @@ def _ray_hit(verts: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction
     return verts[pool[np.argmin(dist[pool])]].copy()
 
 
-def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Closest points on triangles (..., 3, 3) to points (..., 3) (Ericson, RTCD 5.1.5)."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("...c,...c->...", ab, ap)
-    d2 = np.einsum("...c,...c->...", ac, ap)
-    bp = p - b
-    d3 = np.einsum("...c,...c->...", ab, bp)
-    d4 = np.einsum("...c,...c->...", ac, bp)
-    cp = p - c
-    d5 = np.einsum("...c,...c->...", ab, cp)
-    d6 = np.einsum("...c,...c->...", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
-    v = vb / denom
-    w = vc / denom
-    out = a + v[..., None] * ab + w[..., None] * ac  # interior
-    e = np.finfo(float).tiny
-
-    def _set(mask: np.ndarray, value: np.ndarray) -> None:
-        nonlocal out
-        out = np.where(mask[..., None], value, out)
-
-    # edges (assigned before vertices so that vertex regions win)
-    m_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-    t_bc = (d4 - d3) / np.maximum((d4 - d3) + (d5 - d6), e)
-    _set(m_bc, b + t_bc[..., None] * (c - b))
-    m_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    t_ac = d2 / np.maximum(d2 - d6, e)
-    _set(m_ac, a + t_ac[..., None] * ac)
-    m_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    t_ab = d1 / np.maximum(d1 - d3, e)
-    _set(m_ab, a + t_ab[..., None] * ab)
-    _set((d6 >= 0) & (d5 <= d6), c)
-    _set((d3 >= 0) & (d4 <= d3), b)
-    _set((d1 <= 0) & (d2 <= 0), a)
-    return out
+@njit(cache=True)
+def _closest_kernel(
+    points: np.ndarray, tri: np.ndarray, cand: np.ndarray, out: np.ndarray, face: np.ndarray
+) -> None:
+    """Per point, the closest point over candidate triangles (Ericson, RTCD 5.1.5)."""
+    q = np.empty(3)
+    for i in range(points.shape[0]):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        best = np.inf
+        for k in range(cand.shape[1]):
+            f = cand[i, k]
+            ax, ay, az = tri[f, 0, 0], tri[f, 0, 1], tri[f, 0, 2]
+            abx, aby, abz = tri[f, 1, 0] - ax, tri[f, 1, 1] - ay, tri[f, 1, 2] - az
+            acx, acy, acz = tri[f, 2, 0] - ax, tri[f, 2, 1] - ay, tri[f, 2, 2] - az
+            apx, apy, apz = px - ax, py - ay, pz - az
+            d1 = abx * apx + aby * apy + abz * apz
+            d2 = acx * apx + acy * apy + acz * apz
+            bpx, bpy, bpz = apx - abx, apy - aby, apz - abz
+            d3 = abx * bpx + aby * bpy + abz * bpz
+            d4 = acx * bpx + acy * bpy + acz * bpz
+            cpx, cpy, cpz = apx - acx, apy - acy, apz - acz
+            d5 = abx * cpx + aby * cpy + abz * cpz
+            d6 = acx * cpx + acy * cpy + acz * cpz
+            va = d3 * d6 - d5 * d4
+            vb = d5 * d2 - d1 * d6
+            vc = d1 * d4 - d3 * d2
+            if d1 <= 0.0 and d2 <= 0.0:
+                v, w = 0.0, 0.0
+            elif d3 >= 0.0 and d4 <= d3:
+                v, w = 1.0, 0.0
+            elif d6 >= 0.0 and d5 <= d6:
+                v, w = 0.0, 1.0
+            elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+                v, w = d1 / max(d1 - d3, 1e-300), 0.0
+            elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+                v, w = 0.0, d2 / max(d2 - d6, 1e-300)
+            elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+                w = (d4 - d3) / max((d4 - d3) + (d5 - d6), 1e-300)
+                v = 1.0 - w
+            else:
+                den = va + vb + vc
+                den = den if abs(den) > 1e-300 else 1e-300
+                v, w = vb / den, vc / den
+            q[0] = ax + v * abx + w * acx
+            q[1] = ay + v * aby + w * acy
+            q[2] = az + v * abz + w * acz
+            d = (q[0] - px) ** 2 + (q[1] - py) ** 2 + (q[2] - pz) ** 2
+            if d < best:
+                best = d
+                out[i, 0], out[i, 1], out[i, 2] = q[0], q[1], q[2]
+                face[i] = f
 
 
 def umbrella_operator(faces: np.ndarray, n: int) -> Any:
