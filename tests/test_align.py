@@ -89,6 +89,19 @@ def test_align_recovers_a_known_warp(model, scan):
     assert inverted.flipped_fraction >= 0.9
 
 
+def test_normal_projection(model, scan):
+    scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan,
+                         projection="normal")
+    voxel = min(scan.GetSpacing())
+    assert result.mean_distance_voxels < 0.01 and result.flipped_fraction <= 0.01
+    err = np.linalg.norm(result.vertices - _phi(model.rest_vertices), axis=1)
+    assert err.mean() <= 1.0 * voxel
+    with pytest.raises(InputError, match="projection"):
+        align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan,
+                    projection="radial")
+
+
 def test_mirrored_scan_keeps_the_mesh_outward(model, scan):
     # a left hand: the scan mirrored through a plane (the mask re-sampled on the same grid)
     mirror = np.diag([1.0, -1.0, 1.0])

@@ -411,6 +411,35 @@ class _Surface:
         _closest_kernel(pts, self.tri, cand, out, face)
         return out, face
 
+    def along_lines(
+        self, points: np.ndarray, directions: np.ndarray, max_distance: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest surface crossing of the line through each point along its direction.
+
+        Parameters
+        ----------
+        points, directions : ndarray of shape (N, 3)
+        max_distance : float
+            Crossings farther than this (either way along the line) are ignored.
+
+        Returns
+        -------
+        crossing : ndarray of shape (N, 3)
+            The crossing point (the point itself where none was found).
+        found : ndarray of shape (N,), bool
+        """
+        pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
+        dirs = np.ascontiguousarray(directions, dtype=float).reshape(-1, 3)
+        edge = float(np.linalg.norm(self.tri - self.tri.mean(axis=1, keepdims=True), axis=2).max())
+        lists = self.tree.query_ball_point(pts, r=max_distance + edge)
+        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        flat = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(offsets[-1]))
+        out = pts.copy()
+        found = np.zeros(len(pts), dtype=np.bool_)
+        _line_kernel(pts, dirs, self.tri, offsets, flat, float(max_distance), out, found)
+        return out, found
+
     def face_normals(self, faces: np.ndarray) -> np.ndarray:
         """Unit normals (N, 3) of triangles ``faces`` (N,)."""
         t = self.tri[faces]
@@ -459,6 +488,8 @@ def align_model(
     | None = None,
     pose_rounds: int = 3,
     fit_rounds: int = 10,
+    projection: str = "nearest",
+    normal_max_mm: float | None = None,
 ) -> AlignResult:
     """Warp a model surface onto a scan's skin: landmark TPS, then projection to the skin.
 
@@ -493,6 +524,12 @@ def align_model(
         toward its closest skin point and toward the skin points whose closest vertex it is
         (so that skin the warp left uncovered pulls the mesh), the displacements smoothed
         over the mesh (0: plain projection).
+    projection : {"nearest", "normal"}
+        How vertices go onto the skin after that: to the nearest skin point, or along the
+        mesh's vertex normal (the nearest crossing either way within ``normal_max_mm``;
+        vertices without one go to the nearest point).
+    normal_max_mm : float, optional
+        Reach of the normal projection (default: 3 voxels of the coarsest spacing).
 
     Returns
     -------
@@ -534,13 +571,25 @@ def align_model(
     surface = _Surface(surf_v, surf_f)
     tps_mean = float(np.linalg.norm(surface.closest(warped) - warped, axis=1).mean())
     out = warped
+    if projection not in ("nearest", "normal"):
+        raise InputError(f"align_model: projection must be 'nearest' or 'normal', not {projection!r}")
+    reach = normal_max_mm if normal_max_mm is not None else 3.0 * max(body_mask.GetSpacing())
+
+    def to_skin(points: np.ndarray) -> np.ndarray:
+        if projection == "nearest":
+            return surface.closest(points)
+        hit, found = surface.along_lines(points, _vertex_normals(points, f), reach)
+        if not found.all():
+            hit[~found] = surface.closest(points[~found])
+        return hit
+
     if project:
         smooth = umbrella_operator(f, len(v))
         out = _fit_to_surface(out, surf_v, surface, smooth, rounds=fit_rounds)
-        out = surface.closest(out)
+        out = to_skin(out)
         for _ in range(iterations):
             out = out + relaxation * (smooth @ out - out)
-            out = surface.closest(out)
+            out = to_skin(out)
     mm, vox = surface_distances(out, body_mask, surface=(surf_v, surf_f))
     tri = out[f]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -568,6 +617,16 @@ def _check_spread(names: Sequence[str], points: np.ndarray) -> None:
             f"align_model: the {len(names)} matched landmarks {list(names)} lie in one plane or "
             "line; the thin-plate spline needs landmarks that span 3-D"
         )
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (V, 3) (not normalised; zero for unused vertices)."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(out, faces[:, k], fn)
+    return out
 
 
 def _fit_to_surface(
@@ -655,6 +714,44 @@ def _ray_hit(verts: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction
     cone = rel @ d > np.cos(np.radians(30.0)) * dist
     pool = np.flatnonzero(cone) if cone.any() else np.arange(len(verts))
     return verts[pool[np.argmin(dist[pool])]].copy()
+
+
+@njit(cache=True)
+def _line_kernel(
+    points: np.ndarray, dirs: np.ndarray, tri: np.ndarray, offsets: np.ndarray, cand: np.ndarray,
+    max_t: float, out: np.ndarray, found: np.ndarray,
+) -> None:
+    """Per point, the crossing of its line with candidate triangles nearest to it (|t| <= max_t)."""
+    for i in range(points.shape[0]):
+        ox, oy, oz = points[i, 0], points[i, 1], points[i, 2]
+        n = np.sqrt(dirs[i, 0] ** 2 + dirs[i, 1] ** 2 + dirs[i, 2] ** 2)
+        if n == 0.0:
+            continue
+        dx, dy, dz = dirs[i, 0] / n, dirs[i, 1] / n, dirs[i, 2] / n
+        best = max_t
+        for k in range(offsets[i], offsets[i + 1]):
+            f = cand[k]
+            ax, ay, az = tri[f, 0, 0], tri[f, 0, 1], tri[f, 0, 2]
+            e1x, e1y, e1z = tri[f, 1, 0] - ax, tri[f, 1, 1] - ay, tri[f, 1, 2] - az
+            e2x, e2y, e2z = tri[f, 2, 0] - ax, tri[f, 2, 1] - ay, tri[f, 2, 2] - az
+            px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+            det = e1x * px + e1y * py + e1z * pz
+            if abs(det) < 1e-14:
+                continue
+            inv = 1.0 / det
+            tx, ty, tz = ox - ax, oy - ay, oz - az
+            u = (tx * px + ty * py + tz * pz) * inv
+            if u < 0.0 or u > 1.0:
+                continue
+            qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
+            v = (dx * qx + dy * qy + dz * qz) * inv
+            if v < 0.0 or u + v > 1.0:
+                continue
+            t = (e2x * qx + e2y * qy + e2z * qz) * inv
+            if abs(t) <= best:
+                best = abs(t)
+                out[i, 0], out[i, 1], out[i, 2] = ox + t * dx, oy + t * dy, oz + t * dz
+                found[i] = True
 
 
 @njit(cache=True)
