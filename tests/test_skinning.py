@@ -79,6 +79,20 @@ def test_fit_respects_influence_limit_and_constraints():
     assert np.all(sq_err(fit) <= sq_err(greedy) * (1 + 1e-9))
 
 
+def test_fit_with_noisy_poses_stays_valid_and_denoises():
+    rng = np.random.default_rng(6)
+    v, w, t, p = _random_rig(rng, 200, 8, 12, 3)
+    sigma = 0.5
+    noisy = p + rng.normal(scale=sigma, size=p.shape)
+    fit = fit_weights(v, noisy, t, max_influences=4)
+    assert np.all(fit >= 0) and np.allclose(fit.sum(axis=1), 1.0)
+    assert (np.count_nonzero(fit, axis=1) <= 4).all()
+    # a few weights per vertex against 36 noisy coordinates: the fit is closer to the clean
+    # poses than the noisy data are
+    clean_rmse = reconstruction_rmse(v, fit, t, p)
+    assert clean_rmse <= 0.6 * sigma * np.sqrt(3)
+
+
 def test_identical_bones_are_grouped_and_their_sum_recovered():
     rng = np.random.default_rng(3)
     v, w, t, _ = _random_rig(rng, 100, 6, 8, 3)
