@@ -833,9 +833,7 @@ def _node_trs(node: object) -> dict[str, np.ndarray]:
 
 
 def _trs_matrix(trs: dict[str, np.ndarray]) -> np.ndarray:
-    if "matrix" in trs and not {"translation", "rotation", "scale"} & set(trs):
-        return trs["matrix"]
-    if "matrix" in trs:  # an animated matrix node: decompose is not needed by glTF (forbidden)
+    if "matrix" in trs:  # glTF forbids animating a node given by a matrix
         return trs["matrix"]
     x, y, z, w = trs["rotation"] / np.linalg.norm(trs["rotation"])
     m = np.eye(4)
