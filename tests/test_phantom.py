@@ -94,6 +94,16 @@ def test_skeleton_and_bone_sizes(phantom: Phantom) -> None:
             assert ndimage.label(_array(image) == label)[1] == 1
 
 
+def test_bones_never_touch(phantom: Phantom) -> None:
+    """A cartilage gap (>= 1.5 mm) separates every joint: voxels of two bones are never neighbours."""
+    cube = np.ones((3, 3, 3), bool)
+    for pose, image in phantom.labels.items():
+        labels = _array(image)
+        for label in range(1, 11):
+            ring = ndimage.binary_dilation(labels == label, structure=cube)
+            assert not np.any(ring & (labels > 0) & (labels != label)), (pose, label)
+
+
 def test_bones_are_rigid(phantom: Phantom) -> None:
     base_labels = _array(phantom.labels["pose0"])
     for pose, image in phantom.labels.items():
@@ -113,25 +123,37 @@ def test_bones_are_rigid(phantom: Phantom) -> None:
             assert hit.mean() >= 0.97, (pose, bone.name, hit.mean())
 
 
+def _standardised(values: np.ndarray) -> np.ndarray:
+    return (values - values.mean()) / values.std()
+
+
 def test_marrow_texture_moves_with_the_bone(phantom: Phantom) -> None:
-    """Pulling a pose back with a bone's true transform matches the base marrow texture; 2 mm off does not."""
+    """A pose pulled back by a bone's true transform matches the base marrow texture; 2 mm off
+    along the bone it does not (the texture is fixed in the bone, not in the scanner)."""
     base = phantom.images["pose0"]
     base_labels = _array(phantom.labels["pose0"])
     along = {j["child"]: np.asarray(j["frame"]["twist"]) for j in phantom.joints}
     along["palm"] = along["middle_proximal"]
-    for bone in ("palm", "middle_proximal", "ring_middle", "index_distal"):
-        interior = ndimage.binary_erosion(base_labels == phantom.skeleton.labels[bone], iterations=2)
-        ref = _array(base)[interior]
-        for pose in ("pose2", "pose3"):
-            corr = []
-            for shift_mm in (0.0, 2.0):
+    for pose in ("pose2", "pose3"):
+        corr = {}
+        for shift_mm in (0.0, 2.0):
+            fingers_ref, fingers_pulled = [], []
+            for bone, direction in along.items():
+                interior = ndimage.binary_erosion(base_labels == phantom.skeleton.labels[bone], iterations=2)
                 offset = np.eye(4)
-                offset[:3, 3] = shift_mm * along[bone]
+                offset[:3, 3] = shift_mm * direction
                 tx = sitk_from_matrix(phantom.transforms[pose][bone] @ offset)
                 pulled = _array(sitk.Resample(phantom.images[pose], base, tx, sitk.sitkLinear, 0.0))[interior]
-                corr.append(np.corrcoef(ref, pulled)[0, 1])
-            assert corr[0] > 0.5, (bone, pose, corr)
-            assert corr[1] < corr[0] - 0.3, (bone, pose, corr)
+                ref = _array(base)[interior]
+                if bone == "palm":
+                    corr["palm", shift_mm] = np.corrcoef(ref, pulled)[0, 1]
+                else:  # finger bones are thin: pool them, each standardised
+                    fingers_ref.append(_standardised(ref))
+                    fingers_pulled.append(_standardised(pulled))
+            corr["fingers", shift_mm] = np.corrcoef(np.concatenate(fingers_ref), np.concatenate(fingers_pulled))[0, 1]
+        for part in ("palm", "fingers"):
+            assert corr[part, 0.0] > 0.6, (pose, corr)
+            assert corr[part, 2.0] < 0.3, (pose, corr)
 
 
 # ----------------------------------------------------------------------------- joints

@@ -161,6 +161,9 @@ class _Capsule:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.minimum(self.a, self.b) - self.radius, np.maximum(self.a, self.b) + self.radius
 
+    def envelope(self, pad: float) -> np.ndarray:
+        return np.concatenate([c + (self.radius + pad) * _SPHERE for c in (self.a, self.b)])
+
 
 @dataclass(frozen=True)
 class _RoundedBox:
@@ -173,6 +176,11 @@ class _RoundedBox:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.center - self.half, self.center + self.half
+
+    def envelope(self, pad: float) -> np.ndarray:
+        inner = self.half - self.rounding
+        corners = [self.center + inner * (2 * np.array(s) - 1) for s in np.ndindex(2, 2, 2)]
+        return np.concatenate([c + (self.rounding + pad) * _SPHERE for c in corners])
 
 
 @dataclass(frozen=True)
@@ -187,6 +195,22 @@ class _Union:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = zip(*(p.bounds() for p in self.parts), strict=True)
         return np.min(lo, axis=0), np.max(hi, axis=0)
+
+    def envelope(self, pad: float) -> np.ndarray:
+        return np.concatenate([p.envelope(pad) for p in self.parts])
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit vectors (n, 3)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (1.0 + 5.0**0.5) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+# Directions for convex envelopes, inflated so that their bounding boxes cover the spheres.
+_SPHERE = _fibonacci_sphere(200) * 1.02
 
 
 def _smin(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
@@ -284,7 +308,7 @@ def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anat
     palm_seeds += [m.b for m in metacarpals]
     bones.append(_BoneModel(
         "palm", 1, None, None, None, _Union((box, *metacarpals)), palm_soft, r_meta, np.eye(4),
-        np.array(palm_seeds), _Texture.random(rng, wavelengths=(1.5 * s_r, 5.0 * s_r)),
+        np.array(palm_seeds), _Texture.random(rng, wavelengths=(1.8 * s_r, 4.0 * s_r)),
     ))
     label = 2
     for f, finger in enumerate(FINGERS):
@@ -303,7 +327,7 @@ def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anat
             axis_pts = np.stack([np.zeros(7), np.linspace(y0, y1, 7), np.zeros(7)], axis=1)
             bones.append(_BoneModel(
                 f"{finger}_{phalanx}", label, parent, f"{finger}_{kind}", kind, shape, soft, r,
-                offset, axis_pts, _Texture.random(rng, wavelengths=(1.5 * s_r, 5.0 * s_r)),
+                offset, axis_pts, _Texture.random(rng, wavelengths=(1.8 * s_r, 4.0 * s_r)),
             ))
             label += 1
             parent, parent_head = f"{finger}_{phalanx}", r
@@ -403,15 +427,13 @@ def _grid(size: tuple[int, int, int], rng: np.random.Generator) -> sitk.Image:
 
 
 def _envelope_points(anatomy: _Anatomy, frames: dict[str, np.ndarray]) -> np.ndarray:
-    """Corners of every bone's local soft-tissue bounds, in the frames' space (conservative hull)."""
-    pts = []
-    for b in anatomy.bones:
-        lo, hi = b.soft.bounds()
-        pad = anatomy.smooth_k * 0.5 + 1.0
-        corners = np.array([[x, y, z] for x in (lo[0] - pad, hi[0] + pad)
-                            for y in (lo[1] - pad, hi[1] + pad) for z in (lo[2] - pad, hi[2] + pad)])
-        pts.append(apply_matrix(frames[b.name], corners))
-    return np.concatenate(pts)
+    """Points whose bounding box, in any orientation, covers the body of the pose ``frames``.
+
+    The body lies within the union of the soft-tissue shapes grown by the smooth union's
+    fillet (at most ``k / 4`` per blend; ``k / 2`` is used) and the partial-volume ramp.
+    """
+    pad = 0.5 * anatomy.smooth_k + _EDGE_MM
+    return np.concatenate([apply_matrix(frames[b.name], b.soft.envelope(pad)) for b in anatomy.bones])
 
 
 def _place(
@@ -443,11 +465,12 @@ def _place(
     for k in range(1, len(hand_frames)):
         hull = apply_matrix(placement, hulls[k])
         pivot = hull.mean(axis=0)
-        for _ in range(200):
+        for attempt in range(300):
+            scale = 1.0 - attempt / 400.0  # smaller motions when large ones do not fit
             axis = rng.normal(size=3)
-            angle = math.radians(rng.uniform(1.0, _MAX_ROTATION_DEG))
+            angle = math.radians(scale * rng.uniform(1.0, _MAX_ROTATION_DEG))
             shift = rng.normal(size=3)
-            shift *= rng.uniform(0.5, _MAX_TRANSLATION_MM) / np.linalg.norm(shift)
+            shift *= scale * rng.uniform(0.5, _MAX_TRANSLATION_MM) / np.linalg.norm(shift)
             m = np.eye(4)
             m[:3, :3] = rotation_matrix(axis, angle)
             m[:3, 3] = pivot - m[:3, :3] @ pivot + shift
