@@ -39,6 +39,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import scipy.ndimage as ndi
 import scipy.sparse as sp
@@ -59,7 +60,7 @@ __all__ = [
 
 METHODS = ("harmonic", "rbf")
 _SEED = 0
-_SLAB_BYTES = 64 * 2**20
+_CUTOFF = 1e-6  # weights below this are dropped before renormalising
 
 
 @dataclass(frozen=True)
@@ -347,8 +348,6 @@ def _harmonic(
     stiffness: float,
 ) -> np.ndarray:
     """Harmonic weights on the domain cells; returns (Zc*Yc*Xc, J) float32 (0 off the domain)."""
-    import pyamg
-
     n_cells = int(np.prod(grid.shape))
     dom = grid.domain.ravel()
     is_fixed = np.zeros(n_cells, dtype=bool)
@@ -410,14 +409,13 @@ def _harmonic(
     lonely = diag == 0
     if np.any(lonely):
         matrix = matrix + sp.diags(lonely.astype(float))
-    solver = pyamg.smoothed_aggregation_solver(matrix, symmetry="symmetric", max_coarse=500)
+    precondition = _amg_preconditioner(matrix)
     guess = _nearest_fixed(grid)[free]
     solution = np.zeros((n_free, grid.n_bones))
     for j in range(grid.n_bones):
-        if not np.any(rhs[:, j]):
-            continue
-        solution[:, j] = solver.solve(rhs[:, j], x0=guess[:, j], tol=tolerance, accel="cg",
-                                      maxiter=500)
+        if np.any(rhs[:, j]):
+            solution[:, j] = _pcg(matrix, rhs[:, j], guess[:, j], precondition,
+                                  tolerance=tolerance, maxiter=500)
     solution = np.clip(solution, 0.0, 1.0)
     total = solution.sum(axis=1, keepdims=True)
     bad = total[:, 0] <= 1e-12
@@ -425,6 +423,63 @@ def _harmonic(
     total[bad] = 1.0
     out[free] = solution / total
     return out
+
+
+def _amg_preconditioner(matrix: sp.csr_matrix):
+    """One V-cycle of a pyamg smoothed-aggregation hierarchy, as a function of the residual.
+
+    The hierarchy's operators are converted to CSR (pyamg's BSR Gauss-Seidel with 1x1 blocks is
+    an order of magnitude slower), the prolongation smoother's weight is local (no eigenvalue
+    estimate) and the coarsest level is solved by sparse LU: nothing calls multi-threaded
+    BLAS/LAPACK, which stalls when the cores are shared.
+    """
+    import pyamg
+    from scipy.sparse.linalg import splu
+
+    smoother = ("gauss_seidel", {"sweep": "symmetric"})
+    ml = pyamg.smoothed_aggregation_solver(
+        matrix, symmetry="symmetric", max_coarse=500, smooth=("jacobi", {"weighting": "local"}),
+        presmoother=smoother, postsmoother=smoother,
+    )
+    levels = ml.levels
+    ops = [(sp.csr_matrix(lv.A), sp.csr_matrix(lv.P), sp.csr_matrix(lv.R), lv.presmoother,
+            lv.postsmoother) for lv in levels[:-1]]
+    coarse = splu(sp.csc_matrix(levels[-1].A))
+
+    def cycle(level: int, b: np.ndarray) -> np.ndarray:
+        if level == len(ops):
+            return coarse.solve(b)
+        a, p, r, pre, post = ops[level]
+        x = np.zeros_like(b)
+        pre(a, x, b)
+        x += p @ cycle(level + 1, r @ (b - a @ x))
+        post(a, x, b)
+        return x
+
+    return lambda residual: cycle(0, residual)
+
+
+def _pcg(matrix: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precondition, *, tolerance: float,
+         maxiter: int) -> np.ndarray:
+    """Preconditioned conjugate gradients to a relative residual ``tolerance``; shape (n,)."""
+    x = x0.astype(float, copy=True)
+    r = b - matrix @ x
+    limit = tolerance * (float(np.sqrt((b * b).sum())) or 1.0)
+    z = precondition(r)
+    p = z.copy()
+    rz = float((r * z).sum())
+    for _ in range(maxiter):
+        if float(np.sqrt((r * r).sum())) <= limit:
+            break
+        q = matrix @ p
+        alpha = rz / float((p * q).sum())
+        x += alpha * p
+        r -= alpha * q
+        z = precondition(r)
+        rz_next = float((r * z).sum())
+        p = z + (rz_next / rz) * p
+        rz = rz_next
+    return x
 
 
 def _feature_cells(
@@ -556,64 +611,77 @@ def _linear_axis(n_fine: int, n_coarse: int, f: int) -> tuple[np.ndarray, np.nda
     return i0, i1, (u - i0).astype(np.float32)
 
 
-def _interp_axis(a: np.ndarray, taps: tuple[np.ndarray, np.ndarray, np.ndarray], axis: int) -> np.ndarray:
-    i0, i1, t = taps
-    shape = [1] * a.ndim
-    shape[axis] = len(t)
-    t = t.reshape(shape)
-    lo = np.take(a, i0, axis=axis)
-    return lo + t * (np.take(a, i1, axis=axis) - lo)
-
-
 def _assemble(
     field: np.ndarray, grid: _Grid, bone_index: np.ndarray, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Trilinear upsampling to the full grid, one-hot bones, top-``k``; slab by slab."""
-    nz, ny, nx = grid.fine_shape
-    j = grid.n_bones
+    """Trilinear upsampling to the full grid, one-hot bones, top-``k``, renormalised.
+
+    Returns
+    -------
+    indices : ndarray of shape (Z, Y, X, k), uint8
+    weights : ndarray of shape (Z, Y, X, k), float32
+    """
     taps = [_linear_axis(n, c, grid.factor) for n, c in zip(grid.fine_shape, grid.shape, strict=True)]
-    indices = np.empty((nz, ny, nx, k), dtype=np.uint8)
-    weights = np.empty((nz, ny, nx, k), dtype=np.float32)
-    slab = max(1, _SLAB_BYTES // max(ny * nx * j * 4, 1))
-    i0z, i1z, tz = taps[0]
-    for z0 in range(0, nz, slab):
-        z1 = min(nz, z0 + slab)
-        w = _interp_axis(field, (i0z[z0:z1], i1z[z0:z1], tz[z0:z1]), 0)
-        w = _interp_axis(_interp_axis(w, taps[1], 1), taps[2], 2)
-        bones = bone_index[z0:z1]
-        on_bone = bones >= 0
-        w[on_bone] = 0.0
-        w[on_bone, bones[on_bone]] = 1.0
-        idx, top = _top_k(w, k)
-        indices[z0:z1] = idx
-        weights[z0:z1] = top
+    indices = np.empty((*grid.fine_shape, k), dtype=np.uint8)
+    weights = np.empty((*grid.fine_shape, k), dtype=np.float32)
+    _assemble_kernel(np.ascontiguousarray(field, dtype=np.float32), *taps[0], *taps[1], *taps[2],
+                     np.ascontiguousarray(bone_index), indices, weights)
     return indices, weights
 
 
-def _top_k(w: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` largest weights (renormalised) and their bones, by decreasing weight.
-
-    ``w`` has shape (..., J) with non-negative rows of positive sum; slots beyond the bones with
-    weight point at the best bone with weight 0.
-    """
-    j = w.shape[-1]
-    if j > k:
-        part = np.argpartition(-w, k - 1, axis=-1)[..., :k]
-    else:
-        part = np.broadcast_to(np.arange(j), (*w.shape[:-1], j))
-    vals = np.take_along_axis(w, part, axis=-1)
-    order = np.argsort(-vals, axis=-1, kind="stable")
-    part = np.take_along_axis(part, order, axis=-1)
-    vals = np.take_along_axis(vals, order, axis=-1)
-    vals = np.where(vals < 1e-6, 0.0, vals).astype(np.float32)
-    total = vals.sum(axis=-1, keepdims=True)
-    vals /= total
-    part = np.where(vals > 0, part, part[..., :1])
-    if j < k:
-        pad = k - j
-        vals = np.concatenate([vals, np.zeros((*vals.shape[:-1], pad), np.float32)], axis=-1)
-        part = np.concatenate([part, np.repeat(part[..., :1], pad, axis=-1)], axis=-1)
-    return part.astype(np.uint8), vals
+@numba.njit(parallel=True, cache=True)
+def _assemble_kernel(field, z0, z1, tz, y0, y1, ty, x0, x1, tx, bone_index, indices, weights):  # pragma: no cover - numba
+    nz, ny, nx, k = indices.shape
+    nj = field.shape[3]
+    for z in numba.prange(nz):
+        acc = np.empty(nj, dtype=np.float32)
+        for y in range(ny):
+            for x in range(nx):
+                b = bone_index[z, y, x]
+                if b >= 0:
+                    for s in range(k):
+                        indices[z, y, x, s] = b
+                        weights[z, y, x, s] = 0.0
+                    weights[z, y, x, 0] = 1.0
+                    continue
+                acc[:] = 0.0
+                for cz in range(2):
+                    wz = tz[z] if cz else 1.0 - tz[z]
+                    iz = z1[z] if cz else z0[z]
+                    for cy in range(2):
+                        wy = wz * (ty[y] if cy else 1.0 - ty[y])
+                        iy = y1[y] if cy else y0[y]
+                        for cx in range(2):
+                            w = wy * (tx[x] if cx else 1.0 - tx[x])
+                            if w <= 0.0:
+                                continue
+                            ix = x1[x] if cx else x0[x]
+                            for j in range(nj):
+                                acc[j] += w * field[iz, iy, ix, j]
+                total = 0.0
+                best = 0
+                for s in range(k):
+                    m = -1.0
+                    arg = 0
+                    for j in range(nj):
+                        if acc[j] > m:
+                            m = acc[j]
+                            arg = j
+                    if s == 0:
+                        best = arg
+                    if m < _CUTOFF:  # no further bone: the slot points at the best one
+                        indices[z, y, x, s] = best
+                        weights[z, y, x, s] = 0.0
+                        continue
+                    indices[z, y, x, s] = arg
+                    weights[z, y, x, s] = m
+                    total += m
+                    acc[arg] = -1.0
+                if total <= 0.0:  # cannot happen for convex fields; keep the voxel valid anyway
+                    weights[z, y, x, 0] = 1.0
+                    total = 1.0
+                for s in range(k):
+                    weights[z, y, x, s] = weights[z, y, x, s] / total
 
 
 # ============================================================================ the store
