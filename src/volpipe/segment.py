@@ -150,6 +150,34 @@ def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.n
     return out
 
 
+def _fill_capped(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with its 3-D holes filled, counting the grid's faces as closed.
+
+    Where the mask touches a face of the grid (a bone cut by the field of view), the face is
+    capped by the face slice with its 2-D holes filled, so that the marrow of a cut bone is a
+    hole too; nothing else is filled slice by slice.
+    """
+    if not mask.any():
+        return mask.copy()
+    nz = np.argwhere(mask)
+    lo, hi = nz.min(axis=0), nz.max(axis=0) + 1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    sub = np.pad(mask[box], 1)
+    for axis in range(3):
+        for side, at_edge in ((0, lo[axis] == 0), (-1, hi[axis] == mask.shape[axis])):
+            if not at_edge:
+                continue
+            inner = [slice(None)] * 3
+            inner[axis] = 1 if side == 0 else -2
+            cap = [slice(None)] * 3
+            cap[axis] = 0 if side == 0 else -1
+            sub[tuple(cap)] = ndi.binary_fill_holes(sub[tuple(inner)])
+    filled = ndi.binary_fill_holes(sub)[1:-1, 1:-1, 1:-1]
+    out = mask.copy()
+    out[box] = filled
+    return out
+
+
 # ----------------------------------------------------------------------------- seeds
 def read_seeds(
     path: str | os.PathLike[str],
@@ -315,16 +343,28 @@ def segment_bones(
     surface = inside & ~ndi.binary_erosion(inside)
 
     # intensity models from the seeds' neighbourhoods (and the skin band for the background)
-    skin_band = inside & (ndi.distance_transform_edt(inside, sampling=spacing_zyx) <= 2.0 * hmax)
+    depth = ndi.distance_transform_edt(inside, sampling=spacing_zyx)
+    skin_band = inside & (depth <= 1.5 * hmax)
     bone_train = _balls(inside.shape, all_bone, spacing_zyx, r_seed) & inside
     bg_train = (_balls(inside.shape, bg_vox, spacing_zyx, r_seed) | skin_band) & inside
     bg_train &= ~bone_train
     llr = _log_likelihood_ratio(intensity, intensity[bone_train], intensity[bg_train])
 
     if method == "graphcut":
-        speed = _edge_speed(intensity, image, inside)
-        t_bone = _geodesic(speed, bone_seed_mask, image)
-        t_bg = _geodesic(speed, bg_seed_mask | surface, image)
+        # the bone front is slowed by dark voxels (the cortex) as well as by edges; the
+        # background front, which must cross dark muscle and tendons, by edges only
+        dark = float(np.percentile(intensity[inside], 1.0))
+        marrow = float(np.percentile(intensity[bone_train], 25.0))
+        t_bone = _geodesic(
+            _edge_speed(intensity, image, inside, dark_below=0.5 * (dark + marrow),
+                        dark_level=dark),
+            bone_seed_mask, image,
+        )
+        # the background front starts on the body surface and crosses the skin's own edge
+        # (air to tissue) freely
+        bg_speed = _edge_speed(intensity, image, inside)
+        bg_speed[inside & (depth <= 1.5 * hmax)] = 1.0
+        t_bg = _geodesic(bg_speed, bg_seed_mask | surface, image)
         p_geo = np.clip(t_bg / np.maximum(t_bone + t_bg, 1e-12), 1e-3, 1 - 1e-3)
         logit = np.clip(llr, -3.0, 3.0) + np.log(p_geo / (1.0 - p_geo))
         interior = _graph_cut(
@@ -333,7 +373,7 @@ def segment_bones(
         )
     else:
         interior = ((llr > 0) | bone_seed_mask) & inside & ~bg_seed_mask
-    interior = _fill_holes(_components_with(interior, bone_seed_mask)) & inside
+    interior = _fill_capped(_components_with(interior, bone_seed_mask)) & inside
     cortex = _cortex(
         _normalised(image, inside, sigma_mm=cortex_sigma_mm), interior, inside, spacing_zyx,
         r_cortex,
@@ -341,7 +381,7 @@ def segment_bones(
     # the partial-volume layer between the bright interior and the dark shell: voxels that
     # are face neighbours of both
     between = ndi.binary_dilation(interior) & ndi.binary_dilation(cortex)
-    bones = _fill_holes(interior | cortex | between) & inside
+    bones = _fill_capped(interior | cortex | between) & inside
 
     labels = _split(bones, interior, bone_vox, skeleton, spacing_zyx, hmax)
     dtype = np.uint8 if max(skeleton.labels.values()) < 256 else np.uint16
@@ -390,29 +430,55 @@ def _log_likelihood_ratio(values: np.ndarray, bone: np.ndarray, background: np.n
     return np.log(density(bone)[k]) - np.log(density(background)[k])
 
 
-def _edge_speed(intensity: np.ndarray, image: sitk.Image, inside: np.ndarray) -> np.ndarray:
-    """Front speed of the geodesic distances: slow across strong intensity gradients."""
+def _edge_speed(
+    intensity: np.ndarray,
+    image: sitk.Image,
+    inside: np.ndarray,
+    *,
+    dark_below: float | None = None,
+    dark_level: float = 0.0,
+) -> np.ndarray:
+    """Front speed of the geodesic distances: slow across strong intensity gradients and, when
+    ``dark_below`` is given, in voxels darker than it (down to a tenth of the speed at
+    ``dark_level``), so that a front started in the marrow stops at the dark cortex."""
     img = sitk.GetImageFromArray(intensity.astype(np.float32))
     img.CopyInformation(image)
     grad = sitk.GetArrayFromImage(sitk.GradientMagnitude(img)).astype(np.float64)
-    g0 = max(float(np.median(grad[inside])), 1e-9) if inside.any() else 1.0
-    speed = 1.0 / (1.0 + (grad / g0) ** 2)
+    g0 = max(float(np.percentile(grad[inside], 90.0)), 1e-9) if inside.any() else 1.0
+    cost = 1.0 + np.minimum((grad / g0) ** 2, 100.0)
+    if dark_below is not None and dark_below > dark_level:
+        cost += (3.0 * np.clip(dark_below - intensity, 0.0, None) / (dark_below - dark_level)) ** 2
+    speed = 1.0 / cost
     speed[~inside] = 1e-3
     return speed
 
 
+_GEODESIC_VOXELS = 250_000
+
+
 def _geodesic(speed: np.ndarray, sources: np.ndarray, reference: sitk.Image) -> np.ndarray:
-    """Arrival time (mm / speed) of a front started at ``sources``; large where unreached."""
+    """Arrival time (mm / speed) of a fast-marching front started at ``sources``.
+
+    Large grids are binned (block means of the speed) to at most about 250 000 voxels for the
+    march and the times interpolated back; the result is a soft feature, not a boundary.
+    """
     big = 1e6
     if not sources.any():
         return np.full(speed.shape, big)
     img = sitk.GetImageFromArray(speed.astype(np.float32))
     img.CopyInformation(reference)
+    factor = max(1, int(np.ceil((speed.size / _GEODESIC_VOXELS) ** (1.0 / 3.0))))
+    coarse = sitk.BinShrink(img, [factor] * 3) if factor > 1 else img
+    shape_xyz = np.asarray(coarse.GetSize())
+    pts = np.unique(np.minimum(np.argwhere(sources)[:, ::-1] // factor, shape_xyz - 1), axis=0)
     fm = sitk.FastMarchingImageFilter()
-    fm.SetTrialPoints([tuple(int(v) for v in p[::-1]) for p in np.argwhere(sources)])
+    fm.SetTrialPoints([tuple(int(v) for v in p) for p in pts])
     fm.SetStoppingValue(big)
-    t = sitk.GetArrayFromImage(fm.Execute(img)).astype(np.float64)
-    return np.minimum(t, big)
+    t = fm.Execute(coarse)
+    if factor > 1:
+        t = sitk.Resample(t, img, sitk.Transform(), sitk.sitkLinear, big, sitk.sitkFloat32,
+                          True)
+    return np.minimum(sitk.GetArrayFromImage(t).astype(np.float64), big)
 
 
 def _graph_cut(
@@ -549,7 +615,7 @@ def _split(
     out = labels.copy()
     for name in skeleton.names:
         value = skeleton.labels[name]
-        filled = _fill_holes(labels == value)
+        filled = _fill_capped(labels == value)
         out[filled & (out == 0)] = value
     return out
 
