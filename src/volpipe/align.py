@@ -513,8 +513,8 @@ def align_model(
     poser : callable, optional
         Articulates the model before the TPS (e.g. ``volpipe.handmodel.HandPoser(model)``):
         called with the scan landmarks mapped into the model frame (by the least-squares affine
-        map from the current model landmarks: those in ``poser.anchors``, the landmarks that
-        move with the root bone, where it has at least 4 of the matched ones spanning 3-D), it
+        map from the current model landmarks: those in ``poser.anchors``, landmarks that barely
+        move with the joints, where it has at least 4 of the matched ones spanning 3-D), it
         returns the posed model vertices (same vertex order) and landmarks.  Without it, a bent
         scan pose must be absorbed by the TPS alone.
     pose_rounds : int
@@ -546,6 +546,9 @@ def align_model(
         raise InputError(f"align_model: model vertices must have shape (V, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
         raise InputError("align_model: model faces must be (F, 3) indices into the vertices")
+    if projection not in ("nearest", "normal"):
+        raise InputError(f"align_model: projection must be 'nearest' or 'normal', not {projection!r}")
+    n_vertices = len(v)
     names, mp, sp = match_landmarks(model_landmarks, scan_landmarks)
     _check_spread(names, mp)
     if poser is not None:
@@ -560,6 +563,11 @@ def align_model(
             targets = (sp - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
             v, posed_lm = poser(dict(zip(names, targets, strict=True)))
             v = np.asarray(v, dtype=float)
+            if v.shape != (n_vertices, 3):
+                raise InputError(
+                    f"align_model: the poser returned vertices of shape {v.shape}, not "
+                    f"({n_vertices}, 3): it must pose the model whose vertices were given"
+                )
             mp = np.array([posed_lm[n] for n in names], dtype=float)
             _check_spread(names, mp)
     warp = RBFInterpolator(mp, sp, kernel="thin_plate_spline", smoothing=tps_smoothing, degree=1)
@@ -571,8 +579,6 @@ def align_model(
     surface = _Surface(surf_v, surf_f)
     tps_mean = float(np.linalg.norm(surface.closest(warped) - warped, axis=1).mean())
     out = warped
-    if projection not in ("nearest", "normal"):
-        raise InputError(f"align_model: projection must be 'nearest' or 'normal', not {projection!r}")
     reach = normal_max_mm if normal_max_mm is not None else 3.0 * max(body_mask.GetSpacing())
 
     def to_skin(points: np.ndarray) -> np.ndarray:
