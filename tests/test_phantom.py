@@ -29,6 +29,13 @@ def phantom() -> Phantom:
     return make_phantom("small", seed=0, n_poses=5)
 
 
+@pytest.fixture(scope="module")
+def clean() -> tuple[Phantom, Phantom]:
+    """Noise-free phantoms of another seed, without and with the bias field."""
+    return (make_phantom("small", seed=2, n_poses=2, snr=None, bias=0.0),
+            make_phantom("small", seed=2, n_poses=2, snr=None, bias=0.15))
+
+
 def _array(image: sitk.Image) -> np.ndarray:
     return sitk.GetArrayFromImage(image)
 
@@ -156,6 +163,30 @@ def test_marrow_texture_moves_with_the_bone(phantom: Phantom) -> None:
             assert corr[part, 2.0] < 0.3, (pose, corr)
 
 
+def test_soft_tissue_texture_follows_the_palm(clean: tuple[Phantom, Phantom]) -> None:
+    """Soft tissue next to the palm and far from the fingers moves with the palm (blended
+    dual-quaternion rest coordinates), 2 mm off it does not match."""
+    flat = clean[0]
+    base = flat.images["pose0"]
+    labels = _array(flat.labels["pose0"])
+    body = _array(flat.body["pose0"]) > 0
+    sampling = (1.0, 0.78, 0.78)
+    near_palm = ndimage.distance_transform_edt(labels != 1, sampling=sampling)
+    far_fingers = ndimage.distance_transform_edt(labels <= 1, sampling=sampling) > 8.0
+    under_skin = ndimage.distance_transform_edt(body, sampling=sampling) > 1.5
+    region = (near_palm > 0.8) & (near_palm < 3.0) & far_fingers & under_skin
+    assert region.sum() > 500
+    along = np.asarray(next(j for j in flat.joints if j["name"] == "middle_mcp")["frame"]["twist"])
+    corr = []
+    for shift_mm in (0.0, 2.0):
+        offset = np.eye(4)
+        offset[:3, 3] = shift_mm * along
+        tx = sitk_from_matrix(flat.transforms["pose1"]["palm"] @ offset)
+        pulled = _array(sitk.Resample(flat.images["pose1"], base, tx, sitk.sitkLinear, 0.0))[region]
+        corr.append(np.corrcoef(_array(base)[region], pulled)[0, 1])
+    assert corr[0] > 0.85 and corr[1] < corr[0] - 0.3, corr
+
+
 # ----------------------------------------------------------------------------- joints
 def test_joint_truth_matches_the_transforms(phantom: Phantom) -> None:
     for joint in phantom.joints:
@@ -221,9 +252,8 @@ def test_snr_about_20_in_tissue(phantom: Phantom) -> None:
     assert ratio == pytest.approx(math.sqrt(math.pi / 2) / math.sqrt(2 - math.pi / 2), rel=0.05)
 
 
-def test_bias_field_is_smooth_and_about_15_percent() -> None:
-    flat = make_phantom("small", seed=2, n_poses=2, snr=None, bias=0.0)
-    biased = make_phantom("small", seed=2, n_poses=2, snr=None, bias=0.15)
+def test_bias_field_is_smooth_and_about_15_percent(clean: tuple[Phantom, Phantom]) -> None:
+    flat, biased = clean
     a, b = _array(flat.images["pose0"]), _array(biased.images["pose0"])
     body = _array(flat.body["pose0"]) > 0
     strong = body & (a > 0.2)
