@@ -9,6 +9,7 @@ import SimpleITK as sitk
 from volpipe.align import (
     align_model,
     match_landmarks,
+    model_surface_weights,
     propose_landmarks,
     scan_landmarks,
     skin_surface,
@@ -131,6 +132,21 @@ def test_mirrored_scan_keeps_the_mesh_outward(model, scan):
     skin_v, _ = skin_surface(mask)
     cover, _ = surface_distances(skin_v[::4], mask, surface=(auto.vertices, auto.faces))
     assert np.percentile(cover, 95) <= 2.0 * max(scan.GetSpacing())
+
+
+def test_model_surface_weights(model, scan):
+    scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    order = ["palm", "ring_distal", "index_proximal"]
+    points, weights, result = model_surface_weights(model, scan_landmarks, scan, order)
+    assert points.shape == (model.n_vertices, 3) and weights.shape == (model.n_vertices, 3)
+    assert np.allclose(weights.sum(axis=1)[weights.sum(axis=1) > 0], 1.0)
+    # the ring fingertip vertices carry the ring distal weight, the palm's the palm weight
+    tip = np.argmin(np.linalg.norm(model.rest_vertices - model.landmarks["ring_tip"], axis=1))
+    back = np.argmin(np.linalg.norm(model.rest_vertices - model.landmarks["palm_dorsal"], axis=1))
+    assert weights[tip, 1] > 0.9 and weights[back, 0] > 0.9
+    assert result.mean_distance_voxels < 1e-6
+    with pytest.raises(InputError, match="thumb_distal"):
+        model_surface_weights(model, scan_landmarks, scan, ["palm", "thumb_distal"])
 
 
 def test_tps_alone_interpolates_landmarks(model, scan):

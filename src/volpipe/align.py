@@ -27,7 +27,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import SimpleITK as sitk
@@ -41,10 +41,14 @@ from skimage.measure import marching_cubes
 from volpipe.io import InputError, read_markups
 from volpipe.spatial import index_to_physical_matrix
 
+if TYPE_CHECKING:
+    from volpipe.skinning import SkinnedModel
+
 __all__ = [
     "AlignResult",
     "HandFrame",
     "align_model",
+    "model_surface_weights",
     "match_landmarks",
     "skin_surface",
     "surface_distances",
@@ -613,6 +617,53 @@ def align_model(
         landmark_residual_mm=residual,
         flipped_fraction=flipped,
     )
+
+
+def model_surface_weights(
+    model: SkinnedModel,
+    scan_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
+    body_mask: sitk.Image,
+    bone_names: Sequence[str],
+    *,
+    max_influences: int = 4,
+    **options: Any,
+) -> tuple[np.ndarray, np.ndarray, AlignResult]:
+    """Surface points and weights for per-voxel weights: fit, align, reorder, in one call.
+
+    Fits the model's LBS weights from its example poses (:func:`volpipe.skinning.fit_weights`),
+    aligns its rest surface to the scan (:func:`align_model` with the model's own landmarks)
+    and puts the weight columns in ``bone_names`` order.
+
+    Parameters
+    ----------
+    model : SkinnedModel
+        E.g. ``volpipe.handmodel.builtin_hand_model()``.
+    scan_landmarks : mapping or markups path
+        The subject's skin landmarks (see :func:`scan_landmarks`).
+    body_mask : SimpleITK.Image
+    bone_names : sequence of str
+        The subject skeleton's bones (``Skeleton.names``); all must be bones of the model.
+    max_influences : int
+        Influence limit of the fit.
+    **options
+        Keyword options of :func:`align_model`.
+
+    Returns
+    -------
+    points : ndarray of shape (V, 3)
+        Aligned vertices, LPS mm.
+    weights : ndarray of shape (V, len(bone_names))
+    result : AlignResult
+    """
+    from volpipe.skinning import fit_weights, reorder_weights
+
+    reorder_weights(np.eye(model.n_bones), model.bone_names, bone_names, source=model.source)
+    weights = fit_weights(model.rest_vertices, model.posed_vertices, model.pose_transforms,
+                          max_influences=max_influences)
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks,
+                         body_mask, **options)
+    return result.vertices, reorder_weights(weights, model.bone_names, bone_names,
+                                            source=model.source), result
 
 
 # ============================================================================ internals
