@@ -182,6 +182,9 @@ def _write_tiny_gltf(path: Path, interpolation: str = "LINEAR") -> dict:
     times = np.array([0.0, 1.0], dtype="<f4")
     half = np.radians(90) / 2
     rots = np.array([[0, 0, 0, 1], [0, 0, np.sin(half), np.cos(half)]], dtype="<f4")  # xyzw
+    if interpolation == "CUBICSPLINE":  # (in-tangent, value, out-tangent) per key, tangents 0
+        zero = np.zeros(4, dtype="<f4")
+        rots = np.array([zero, rots[0], zero, zero, rots[1], zero], dtype="<f4")
     blobs = [pos, idx, joints, weights, ibm, times, rots]
     data, views, offset = b"", [], 0
     for b in blobs:
@@ -197,7 +200,7 @@ def _write_tiny_gltf(path: Path, interpolation: str = "LINEAR") -> dict:
         g.Accessor(bufferView=3, componentType=5126, count=4, type="VEC4"),
         g.Accessor(bufferView=4, componentType=5126, count=2, type="MAT4"),
         g.Accessor(bufferView=5, componentType=5126, count=2, type="SCALAR", max=[1.0], min=[0.0]),
-        g.Accessor(bufferView=6, componentType=5126, count=2, type="VEC4"),
+        g.Accessor(bufferView=6, componentType=5126, count=len(rots), type="VEC4"),
     ]
     doc = g.GLTF2(
         scene=0,
@@ -219,7 +222,18 @@ def _write_tiny_gltf(path: Path, interpolation: str = "LINEAR") -> dict:
     return {"pos": pos.astype(float), "weights": weights.astype(float)}
 
 
-@pytest.mark.parametrize("interpolation", ["LINEAR", "STEP"])
+def _expected_angle(interpolation: str, u: float) -> float:
+    """Rotation angle (rad) of the tiny rig's tip at normalised time u."""
+    full = np.radians(90)
+    if interpolation == "LINEAR":  # slerp: uniform in angle
+        return full * u
+    if interpolation == "STEP":
+        return full * float(u >= 1.0)
+    s = 3 * u**2 - 2 * u**3  # Hermite with zero tangents, then normalised
+    return 2 * np.arctan2(s * np.sin(full / 2), (1 - s) + s * np.cos(full / 2))
+
+
+@pytest.mark.parametrize("interpolation", ["LINEAR", "STEP", "CUBICSPLINE"])
 def test_gltf_rig_poses_match_hand_computed(tmp_path, interpolation):
     path = tmp_path / "rig.glb"
     truth = _write_tiny_gltf(path, interpolation)
@@ -228,7 +242,7 @@ def test_gltf_rig_poses_match_hand_computed(tmp_path, interpolation):
     assert np.allclose(model.true_weights, truth["weights"][:, :2])
     assert model.n_poses == 5
     for k, time in enumerate(np.linspace(0.0, 1.0, 5)):
-        angle = np.radians(90) * (time if interpolation == "LINEAR" else float(time >= 1.0))
+        angle = _expected_angle(interpolation, time)
         tip = rigid_matrix(rotation_matrix([0, 0, 1], angle), np.zeros(3), center=[0, 1, 0])
         expected = lbs(truth["pos"], truth["weights"][:, :2], np.stack([np.eye(4), tip]))
         assert np.allclose(model.posed_vertices[k], expected, atol=1e-5)
