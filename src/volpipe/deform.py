@@ -67,6 +67,7 @@ BLENDS = ("linear", "dq")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _NOT_ONE_HOT = 255
 _ONE_HOT_EPS = 1e-6
+_STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
 
@@ -539,6 +540,7 @@ def _deform_array(
     mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
     w_grid = _grid_from_geometry(weights.geometry)
     onehot = _one_hot_map(idx, w)
+    field = _field_for(idx, w, mats, blend, weight_interpolation)
     lo, hi = _influence_boxes(idx, w, len(weights.bones), segment)
     out = np.empty(out_grid.shape, np.float32)
     status = np.empty(out_grid.shape, np.uint8)
@@ -549,13 +551,25 @@ def _deform_array(
         np.ascontiguousarray(out_grid.to_index[:3, :3]),
         np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
         np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
-        idx, w, onehot, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+        idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
         mats.forward, mats.inverse, mats.dual_quat, lo, hi,
         BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
         bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
         float(default), int(segment),
     )
     return out, status, residual
+
+
+def _field_for(idx: np.ndarray, w: np.ndarray, mats: _BoneMatrices, blend: str,
+               weight_interpolation: str) -> np.ndarray:
+    """Per-voxel blend matrices for trilinear linear blending; an empty array otherwise."""
+    if blend == "linear" and weight_interpolation == "linear" and idx.size:
+        return _matrix_field(idx, w, mats.forward)
+    return np.zeros((0, 0, 0, 12), np.float32)
+
+
+def _blend_name(code: int) -> str:
+    return BLENDS[code]
 
 
 def _image_like(array: np.ndarray, grid_image: sitk.Image) -> sitk.Image:
@@ -639,6 +653,41 @@ def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 @njit(parallel=True, fastmath=False, cache=True)
+def _matrix_field(idx: np.ndarray, w: np.ndarray, fwd: np.ndarray) -> np.ndarray:
+    """Linear-blend matrix of every voxel, ``sum_k w_k T_k`` (weights renormalised; a voxel with
+    no positive weight takes its first bone): shape (Z, Y, X, 12) float32, rows of the 3x4."""
+    nz, ny, nx, k = idx.shape
+    out = np.empty((nz, ny, nx, 12), np.float32)
+    for z in prange(nz):
+        acc = np.empty(12)
+        for y in range(ny):
+            for x in range(nx):
+                total = 0.0
+                for s in range(k):
+                    if w[z, y, x, s] > 0:
+                        total += w[z, y, x, s]
+                for i in range(12):
+                    acc[i] = 0.0
+                if total > 0.0:
+                    for s in range(k):
+                        wv = w[z, y, x, s]
+                        if wv > 0:
+                            b = idx[z, y, x, s]
+                            a = wv / total
+                            for r in range(3):
+                                for c in range(4):
+                                    acc[r * 4 + c] += a * fwd[b, r, c]
+                else:
+                    b = idx[z, y, x, 0]
+                    for r in range(3):
+                        for c in range(4):
+                            acc[r * 4 + c] = fwd[b, r, c]
+                for i in range(12):
+                    out[z, y, x, i] = acc[i]
+    return out
+
+
+@njit(parallel=True, fastmath=False, cache=True)
 def _presence(idx: np.ndarray, w: np.ndarray, nbones: int, block: int) -> np.ndarray:
     """Whether each bone has positive weight in each block: (BZ, BY, BX, J) bool."""
     nz, ny, nx, k = idx.shape
@@ -695,7 +744,8 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int, where: Path) -> t
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, fwd, dq, blend, winterp, acc, touched, m):
+def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                touched, m):
     """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
 
     Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
@@ -738,6 +788,16 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, fwd, dq, blend
             for c in range(4):
                 m[r * 4 + c] = fwd[b, r, c]
         return int(b)
+    if field.shape[0] > 0:
+        gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+        c0, c1, c2, c3 = gz * gy * gx, gz * gy * fx, gz * fy * gx, gz * fy * fx
+        c4, c5, c6, c7 = fz * gy * gx, fz * gy * fx, fz * fy * gx, fz * fy * fx
+        for i in range(12):
+            m[i] = (c0 * field[iz0, iy0, ix0, i] + c1 * field[iz0, iy0, ix1, i]
+                    + c2 * field[iz0, iy1, ix0, i] + c3 * field[iz0, iy1, ix1, i]
+                    + c4 * field[iz1, iy0, ix0, i] + c5 * field[iz1, iy0, ix1, i]
+                    + c6 * field[iz1, iy1, ix0, i] + c7 * field[iz1, iy1, ix1, i])
+        return -1
     k = widx.shape[3]
     nt = 0
     for corner in range(8):
@@ -848,12 +908,13 @@ def _invert_apply(m, y0, y1, y2, x):
 
 @njit(fastmath=False, cache=True, inline="always")
 def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
-           fwd, dq, blend, winterp, acc, touched, m):
+           field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss)."""
     best = np.inf
+    last = np.inf
     for it in range(iterations + 1):
-        code = _eval_blend(x[0], x[1], x[2], wpi, wfull, woff, widx, wval, onehot, fwd, dq,
-                           blend, winterp, acc, touched, m)
+        code = _eval_blend(x[0], x[1], x[2], wpi, wfull, woff, widx, wval, onehot, field, fwd,
+                           dq, blend, winterp, acc, touched, m)
         if code == -2:
             return best, True
         r0 = m[0] * x[0] + m[1] * x[1] + m[2] * x[2] + m[3] - y0
@@ -868,6 +929,9 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
             xb[0], xb[1], xb[2] = x[0], x[1], x[2]
         if rn <= tol or it == iterations:
             break
+        if it >= 2 and rn > _STALL * last:
+            break  # not contracting: this start does not lead to a pre-image
+        last = rn
         if not _invert_apply(m, y0, y1, y2, x):
             break
     return best, False
@@ -914,7 +978,7 @@ def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
 
 @njit(fastmath=False, cache=True)
 def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                     widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                     widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
                      nearest, iterations, tol, max_res, default, segment):
     """One row segment of the output block: voxels [x0, x1) of row (z, y) (block coordinates)."""
     bz, by, bx = out.shape
@@ -933,6 +997,7 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
     prev = np.empty(3)
     prev2 = np.empty(3)
     nprev = 0
+    bound = -np.inf  # lower estimate of the residual of the last failed search, minus steps since
     gz = z + ooff[0]
     gy = y + ooff[1]
     for xi in range(sg * segment, min(bx, sg * segment + segment)):
@@ -950,12 +1015,17 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
                 for i in range(3):
                     x[i] = prev[i]
             rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
-                            onehot, fwd, dq, blend, winterp, acc, touched, m)
+                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
             miss = miss or ms
             if rn < best:
                 best = rn
                 xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
-        if best > tol and not miss:
+        bound -= 1.0  # the distance from y to the posed grid is 1-Lipschitz along the row
+        search = best > tol and not miss
+        if search and nprev == 0 and bound > max_res + 1.0:
+            search = False  # deep inside a region without pre-image: skip the search
+        tried = False
+        if search:
             # candidate bones; pass 0: bones with weight at the nearest voxel of their start
             for pss in range(2):
                 if miss or best <= tol or (pss == 1 and best <= max_res):
@@ -983,8 +1053,10 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
                             has = True
                     if has != (pss == 0):
                         continue
+                    tried = True
                     rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff,
-                                    widx, wval, onehot, fwd, dq, blend, winterp, acc, touched, m)
+                                    widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                                    touched, m)
                     if ms:
                         miss = True
                         break
@@ -1000,6 +1072,8 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
             nprev = 0
             continue
         residual[z, y, xi] = best if best < np.inf else np.nan
+        if tried and best > max_res:
+            bound = best
         if best <= max_res:
             val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
             if ms:
@@ -1022,25 +1096,25 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
 
 @njit(parallel=True, fastmath=False, cache=True)
 def _run_parallel(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-                  onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
+                  onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
                   iterations, tol, max_res, default, segment):
     bz, by, bx = out.shape
     ntask = bz * by * ((bx + segment - 1) // segment)
     for task in prange(ntask):
         _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
                          nearest, iterations, tol, max_res, default, segment)
 
 
 @njit(fastmath=False, cache=True)
 def _run_serial(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-                onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
+                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
                 iterations, tol, max_res, default, segment):
     bz, by, bx = out.shape
     ntask = bz * by * ((bx + segment - 1) // segment)
     for task in range(ntask):
         _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
                          nearest, iterations, tol, max_res, default, segment)
 
 
@@ -1135,10 +1209,9 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
         idx = np.ascontiguousarray(w_g["indices"][wsl], dtype=np.uint8)
         wv = np.ascontiguousarray(w_g["weights"][wsl], dtype=np.float32)
         rest = np.ascontiguousarray(rest_g["0"][rsl], dtype=np.float32)
-        onehot = _one_hot_map(idx, wv) if idx.size else np.zeros((0, 0, 0), np.uint8)
-        if idx.size == 0:
-            idx = np.zeros((0, 0, 0, max(1, int(w_g["indices"].shape[3]))), np.uint8)
-            wv = np.zeros(idx.shape, np.float32)
+        onehot = _one_hot_map(idx, wv)
+        field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
+                           _WEIGHT_INTERPOLATIONS[params["winterp"]])
         out = np.empty(shape, np.float32)
         status = np.empty(shape, np.uint8)
         residual = np.empty(shape, np.float32)
@@ -1147,7 +1220,7 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
             np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
             np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, np.asarray(rs, np.int64),
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
-            np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+            field, np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"],
             params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
             params["max_residual"], params["default"], params["segment"],
