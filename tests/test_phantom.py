@@ -103,12 +103,12 @@ def test_skeleton_and_bone_sizes(phantom: Phantom) -> None:
 
 def test_bones_never_touch(phantom: Phantom) -> None:
     """A cartilage gap (>= 1.5 mm) separates every joint: voxels of two bones are never neighbours."""
-    cube = np.ones((3, 3, 3), bool)
     for pose, image in phantom.labels.items():
-        labels = _array(image)
-        for label in range(1, 11):
-            ring = ndimage.binary_dilation(labels == label, structure=cube)
-            assert not np.any(ring & (labels > 0) & (labels != label)), (pose, label)
+        labels = _array(image).astype(np.int16)
+        highest = ndimage.maximum_filter(labels, size=3)  # over the 26-neighbourhood
+        lowest_bone = ndimage.minimum_filter(np.where(labels > 0, labels, 99), size=3)
+        bone = labels > 0
+        assert not np.any(bone & ((highest > labels) | (lowest_bone < labels))), pose
 
 
 def test_bones_are_rigid(phantom: Phantom) -> None:
@@ -307,9 +307,9 @@ def test_landmarks_on_the_skin_and_seeds_inside(phantom: Phantom) -> None:
 
 
 # ----------------------------------------------------------------------------- reproducibility
-def test_same_seed_same_arrays_other_seed_different(phantom: Phantom) -> None:
+def test_same_seed_same_arrays_other_seed_different(phantom: Phantom, clean: tuple[Phantom, Phantom]) -> None:
     again = make_phantom("small", seed=0, n_poses=5)
-    other = make_phantom("small", seed=1, n_poses=2)
+    other = clean[0]  # seed 2
     for pose in phantom.images:
         assert np.array_equal(_array(again.images[pose]), _array(phantom.images[pose]))
         assert np.array_equal(_array(again.labels[pose]), _array(phantom.labels[pose]))
@@ -319,7 +319,8 @@ def test_same_seed_same_arrays_other_seed_different(phantom: Phantom) -> None:
     assert again.images["pose0"].GetDirection() == phantom.images["pose0"].GetDirection()
     assert all(np.array_equal(again.seeds[k], v) for k, v in phantom.seeds.items())
     assert all(np.array_equal(again.landmarks[k], v) for k, v in phantom.landmarks.items())
-    assert not np.array_equal(_array(other.images["pose0"]), _array(phantom.images["pose0"]))
+    assert not np.array_equal(_array(other.labels["pose0"]), _array(phantom.labels["pose0"]))
+    assert other.images["pose0"].GetDirection() != phantom.images["pose0"].GetDirection()
     assert not np.allclose(other.transforms["pose1"]["index_distal"], phantom.transforms["pose1"]["index_distal"])
 
 

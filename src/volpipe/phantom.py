@@ -967,7 +967,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--poses", type=int, default=5, help="number of poses (>= 2)")
     args = parser.parse_args(argv)
-    paths = write_phantom(make_phantom(args.preset, seed=args.seed, n_poses=args.poses), args.out_dir)
+    try:
+        phantom = make_phantom(args.preset, seed=args.seed, n_poses=args.poses)
+    except InputError as exc:
+        parser.error(str(exc))
+    paths = write_phantom(phantom, args.out_dir)
     print(f"phantom written to {args.out_dir} ({len(paths['poses'])} poses)")
     return 0
 
