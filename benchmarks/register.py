@@ -5,7 +5,8 @@ against the phantom's truth over the bone's base-pose voxels (distance between `
 ``T_true x``, in voxel units: mm divided by the mean spacing; mean and max), the quality check and
 the wall time; then the joint-fit errors (ball: centre distance; hinge: distance perpendicular to
 the true axis, and the axis angle), all in voxels.  Targets: mean <= 0.3 and max <= 0.6 voxel at
-every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Usage::
+every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Times are wall clock and process
+(CPU) time per bone, the latter being the honest figure on a machine shared with other jobs.  Usage::
 
     python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1]
 """
@@ -61,9 +62,9 @@ def main() -> None:
     mean_spacing = float(np.mean(base.GetSpacing()))
     summaries = _summaries(labels, ph.skeleton)
     estimates: dict[str, dict[str, np.ndarray]] = {}
-    worst_mean = worst_max = worst_time = 0.0
+    worst_mean = worst_max = worst_time = worst_cpu = 0.0
     failed = 0
-    print(f"{'pose':6s} {'bone':16s} {'mean':>6s} {'max':>6s} {'time s':>7s} {'ncc':>6s} ok")
+    print(f"{'pose':6s} {'bone':16s} {'mean':>6s} {'max':>6s} {'wall s':>7s} {'cpu s':>6s} {'ncc':>6s} ok")
     for pose in ph.images:
         if pose == ph.base_pose:
             continue
@@ -77,13 +78,15 @@ def main() -> None:
             err = np.linalg.norm(apply_matrix(r.matrix, pts) - apply_matrix(ph.transforms[pose][bone], pts),
                                  axis=1) / mean_spacing
             worst_mean, worst_max = max(worst_mean, err.mean()), max(worst_max, err.max())
-            worst_time = max(worst_time, r.seconds)
+            cpu = r.details.get("cpu_seconds", float("nan"))
+            worst_time, worst_cpu = max(worst_time, r.seconds), max(worst_cpu, cpu)
             failed += not r.ok
             print(f"{pose:6s} {bone:16s} {err.mean():6.3f} {err.max():6.3f} {r.seconds:7.2f} "
-                  f"{r.ncc:6.3f} {'yes' if r.ok else 'NO: ' + r.reason}")
+                  f"{cpu:6.2f} {r.ncc:6.3f} {'yes' if r.ok else 'NO: ' + r.reason}")
         print(f"{pose:6s} {'(all bones)':16s} {'':6s} {'':6s} {total:7.2f}")
     print(f"worst bone-pose error: mean {worst_mean:.3f} voxel, max {worst_max:.3f} voxel "
-          f"(targets 0.3 / 0.6); slowest bone-pose {worst_time:.2f} s (target 5); "
+          f"(targets 0.3 / 0.6); slowest bone-pose {worst_time:.2f} s wall, {worst_cpu:.2f} s CPU "
+          f"(target 5); "
           f"failed checks {failed}")
 
     record = fit_joints(ph.skeleton, estimates, summaries, base_pose=ph.base_pose)

@@ -194,10 +194,24 @@ def test_fit_joints_bad_input():
         fit_joints(skel, transforms, bad, base_pose="base")
 
 
-def test_prior_centre_is_the_parent_end_nearest_the_child():
+def test_prior_centre_is_the_child_end_next_to_the_parent():
     _, _, summaries, _, _ = _chain()
-    np.testing.assert_allclose(prior_centre(summaries, "palm", "prox"), [0.0, 32.0, 5.0])
-    obb_only = {"a": {"centroid": [0, 0, 0], "obb": {"center": [0, 0, 0], "axes": np.eye(3),
-                                                       "extents": [10.0, 2.0, 2.0]}},
-                "b": {"centroid": [-9.0, 0, 0]}}
-    np.testing.assert_allclose(prior_centre(obb_only, "a", "b"), [-5.0, 0.0, 0.0])
+    np.testing.assert_allclose(prior_centre(summaries, "palm", "prox"), [0.0, 33.0, 5.0])
+    np.testing.assert_allclose(prior_centre(summaries, "prox", "dist"), [0.0, 58.0, 5.0])
+    # a wide parent with the child off its long axis: the child's end, not the parent's
+    obb_only = {"palm": {"centroid": [0, 0, 0], "obb": {"center": [0, 0, 0], "axes": np.eye(3),
+                                                          "extents": [40.0, 20.0, 8.0]}},
+                "finger": {"centroid": [14.0, 20.0, 0.0],
+                           "obb": {"center": [14.0, 20.0, 0.0], "axes": np.eye(3)[[1, 0, 2]],
+                                   "extents": [16.0, 5.0, 5.0]}}}
+    np.testing.assert_allclose(prior_centre(obb_only, "palm", "finger"), [14.0, 12.0, 0.0])
+
+
+def test_explicit_priors_place_a_hinge_centre_on_its_axis():
+    skel, transforms, summaries, (_, j2, axis), _ = _chain()
+    two = {"base": transforms["base"], "p2": transforms["p2"]}
+    target = j2 + np.array([3.0, 0.0, 0.0])  # on the pip axis (x), 3 mm off
+    rec = fit_joints(skel, two, summaries, base_pose="base", priors={"pip": target})
+    pip = rec["joints"][1]
+    np.testing.assert_allclose(pip["prior"], target)
+    np.testing.assert_allclose(pip["center"], target, atol=1e-6)

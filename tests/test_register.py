@@ -83,7 +83,7 @@ def _scene(flex_deg, *, seed=0, noise=0.03):
         lab = np.zeros(pts.shape[:-1], np.uint8)
         for k, (q, (a, b, r)) in enumerate(zip(local, caps, strict=True)):
             knob = 0.5 * (a + b) + 0.8 * r * _unit(np.cross(b - a, [0.3, 1.0, 0.2]))
-            dist = np.minimum(_segment_distance(q, a, b), np.linalg.norm(q - knob, axis=-1) + 0.5 * r)
+            dist = np.minimum(_segment_distance(q, a, b), np.linalg.norm(q - knob, axis=-1) + 0.3 * r)
             occ = np.clip((r - dist) / 0.8 + 0.5, 0, 1)
             marrow = np.clip((r - 1.0 - dist) / 0.8 + 0.5, 0, 1)
             img = img * (1 - occ) + marrow * (0.75 + 0.2 * _texture(q, k)) + (occ - marrow) * 0.1

@@ -3,7 +3,7 @@
 For a joint between ``parent`` and ``child`` and each pose ``k``, the child's motion relative to
 its parent, in base-pose space, is ``M_k = inv(T_parent,k) @ T_child,k = [R_k | t_k]``.  A joint
 centre ``c`` stays put: ``R_k c + t_k = c``.  Stacking ``(R_k - I) c = -t_k`` over the poses and
-writing ``c = p0 + delta`` about the prior ``p0`` (the end of the parent's OBB nearest the child)
+writing ``c = p0 + delta`` about the prior ``p0`` (:func:`prior_centre`: the child's proximal end)
 gives ``(R_k - I) delta = -(R_k p0 + t_k - p0)``, solved by a truncated SVD.
 
 Rank decision (documented threshold)
@@ -73,7 +73,15 @@ def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
 
 
 def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child: str) -> np.ndarray:
-    """Prior joint centre: the end of the parent's OBB nearest the child's centroid.
+    """Prior joint centre from the bones' oriented boxes.
+
+    The child's proximal end (the end of the child's OBB long axis nearer the parent's OBB end
+    that is nearest the child).  Rhee et al. take the end of the parent's OBB nearest the child;
+    that is a good prior for a long parent (a phalanx) but not for a wide one (the palm carries
+    one joint per finger, spread across its short axis), whereas the child's proximal end lies
+    next to its joint for any parent shape: it sits on the child's axis, a cartilage gap and a
+    head radius from the centre, so for a hinge (where only the position along the axis comes
+    from the prior) its projection onto the axis is close to the true centre.
 
     Parameters
     ----------
@@ -90,9 +98,11 @@ def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child:
     for name in (parent, child):
         if name not in summaries:
             raise InputError(f"bone summaries: no entry for bone {name!r}")
-    ends = _bone_ends(summaries[parent], parent)
-    target = np.asarray(summaries[child]["centroid"], dtype=float)
-    return ends[int(np.argmin(np.linalg.norm(ends - target, axis=1)))]
+    parent_ends = _bone_ends(summaries[parent], parent)
+    child_ends = _bone_ends(summaries[child], child)
+    child_centroid = np.asarray(summaries[child]["centroid"], dtype=float)
+    parent_end = parent_ends[int(np.argmin(np.linalg.norm(parent_ends - child_centroid, axis=1)))]
+    return child_ends[int(np.argmin(np.linalg.norm(child_ends - parent_end, axis=1)))]
 
 
 # ----------------------------------------------------------------------------- centre fit
@@ -231,7 +241,8 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
                summaries: Mapping[str, Mapping[str, Any]], *, base_pose: str,
                rank_tol: float = 0.1, min_motion_deg: float = 2.0,
                kinds: Mapping[str, str] | None = None, margin_deg: float = 30.0,
-               hinge_band_deg: float = 5.0) -> dict[str, Any]:
+               hinge_band_deg: float = 5.0,
+               priors: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Fit every joint of ``skeleton`` from per-bone transforms over the poses.
 
     Parameters
@@ -256,6 +267,9 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
         Widening of the observed angle ranges into limits (kept within +-180).
     hinge_band_deg : float
         Half-width added to a hinge's observed abduction and twist ranges.
+    priors : mapping of joint name to ndarray of shape (3,), optional
+        Prior centres overriding :func:`prior_centre` (``volpipe.register.joint_pivot`` gives
+        the centre of the parent's articular head from the label map).
 
     Returns
     -------
@@ -280,7 +294,10 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
                 par = np.asarray(tp[jt.parent], dtype=float)
                 chi = np.asarray(tp[jt.child], dtype=float)
                 rels[pose] = invert_rigid(par) @ chi
-        prior = prior_centre(summaries, jt.parent, jt.child)
+        if priors is not None and jt.name in priors:
+            prior = np.asarray(priors[jt.name], dtype=float).reshape(3)
+        else:
+            prior = prior_centre(summaries, jt.parent, jt.child)
         want = kinds.get(jt.name)
         fit = fit_centre([m for p, m in rels.items() if p != base_pose], prior, rank_tol=rank_tol,
                          min_motion_deg=min_motion_deg, force_hinge=want == "hinge")

@@ -90,7 +90,10 @@ class BoneRegistration:
     ncc, initial_ncc : float
         Normalised cross-correlation inside the region, final and at the start.
     seconds : float
-        Wall time of the registration.
+        Wall time of the registration (:func:`register_pose`: including the initialisation).
+    details : dict
+        Diagnostics: ``self_similarity``, ``inside`` (fraction of the region inside the pose
+        scan), ``starts_tried``, and from :func:`register_pose` ``cpu_seconds`` (process time).
     """
 
     matrix: np.ndarray
@@ -420,8 +423,13 @@ def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: fl
 def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
               threads: int | None, min_ncc: float, max_self_ratio: float,
-              initial: np.ndarray | None = None, polish: bool = True) -> BoneRegistration:
-    """Register from each start, keep the lowest final metric among those passing the check."""
+              initial: np.ndarray | None = None, polish: bool = True,
+              keep: int = 2) -> BoneRegistration:
+    """Register from the best starts, keep the lowest final metric among those passing the check.
+
+    With several starts, each is first registered over the coarse levels only; the ``keep`` best
+    by the exact metric go on to the finest level and the polish.
+    """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
         raise InputError(f"optimizer must be one of {_OPTIMIZERS}, not {optimizer!r}")
@@ -431,12 +439,27 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     self_msd = _self_similarity(ctx.base_array, mask)
     init = np.asarray(starts[0] if initial is None else initial, dtype=float)
     m0, n0, _ = _scores(region, ctx.pose_array, ctx.pose_index, init[None])
-    best: tuple[float, np.ndarray, float, float, str] | None = None
+    opts = dict(center=center, sampling=sampling, seed=seed, optimizer=optimizer,
+                iterations=iterations, threads=threads)
     total_it = 0
-    for k, start in enumerate(starts):
-        matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start, center=center,
-                                       levels=levels, sampling=sampling, seed=seed,
-                                       optimizer=optimizer, iterations=iterations, threads=threads)
+    # screening: the coarse levels from every start, ranked by the exact metric
+    coarse = tuple(levels[:-1])
+    screened = []
+    for start in starts:
+        matrix = np.asarray(start, dtype=float)
+        if len(starts) > 1 and coarse:
+            matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=matrix,
+                                           levels=coarse, **opts)
+            total_it += it
+        screened.append((float(_scores(region, ctx.pose_array, ctx.pose_index, matrix[None])[0][0]),
+                         len(screened), matrix))
+    screened.sort(key=lambda e: (e[0], e[1]))
+    finalists = screened[:keep]
+    best: tuple[float, np.ndarray, float, float, str] | None = None
+    for _, k, start in finalists:
+        levels_here = tuple(levels[-1:]) if len(starts) > 1 and coarse else tuple(levels)
+        matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start, levels=levels_here,
+                                       **opts)
         total_it += it
         if polish:
             matrix = _polish(region, ctx, matrix, center)
@@ -702,7 +725,7 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                 max_self_ratio=max_self_ratio)
     out: dict[str, BoneRegistration] = {}
     for b in skeleton.topological():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         name = b.name
         if b.parent is None:
             body = np.logical_or.reduce([masks[n] for n in masks])
@@ -735,7 +758,8 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                                  **opts)
                 if res2.ok or res2.metric < res.metric:
                     res = replace(res2, iterations=res.iterations + res2.iterations)
-        res = replace(res, seconds=time.perf_counter() - t0)
+        res = replace(res, seconds=time.perf_counter() - t0,
+                      details={**res.details, "cpu_seconds": time.process_time() - c0})
         out[name] = res
         log.info("bone %s: metric %.4g -> %.4g, NCC %.3f -> %.3f, %d it, %.2fs%s", name,
                  res.initial_metric, res.metric, res.initial_ncc, res.ncc, res.iterations,
