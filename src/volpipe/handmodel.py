@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from skimage.measure import marching_cubes
 
+from volpipe.io import InputError
 from volpipe.skinning import SkinnedModel, dual_quaternion_skinning
 from volpipe.spatial import rotation_matrix
 
@@ -220,11 +221,11 @@ class HandPoser:
 
     def __init__(self, model: SkinnedModel, *, margin_deg: float = 15.0) -> None:
         if model.true_weights is None or not model.landmarks:
-            raise ValueError("HandPoser needs a model with weights and landmarks")
+            raise InputError(f"{model.source}: HandPoser needs a model with weights and landmarks")
         self.model = model
         self.geometry = hand_geometry()
         if tuple(self.geometry.bone_names) != tuple(model.bone_names):
-            raise ValueError("HandPoser needs the built-in hand model's bones")
+            raise InputError(f"{model.source}: HandPoser needs the built-in hand model's bones")
         names = list(model.landmarks)
         points = np.array([model.landmarks[n] for n in names])
         nearest = np.argmin(
