@@ -19,7 +19,6 @@ import maxflow
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
-from skimage.filters import threshold_multiotsu
 from skimage.segmentation import watershed
 
 from volpipe.io import InputError, image_geometry, read_image, read_markups, same_geometry
@@ -454,6 +453,8 @@ def _edge_speed(
 
 
 _GEODESIC_VOXELS = 250_000
+_EDGE_LAYERS = 2
+_EDGE_SMOOTHNESS = 0.25
 
 
 def _geodesic(speed: np.ndarray, sources: np.ndarray, reference: sitk.Image) -> np.ndarray:
@@ -553,9 +554,10 @@ def _cortex(
 ) -> np.ndarray:
     """The dark cortical shell around ``interior`` (at most ``max_mm`` thick).
 
-    1. Core: voxels within ``max_mm`` of the interior below the lower of the two thresholds
-       of a three-class Otsu split of that band (cortex | darker soft tissue | brighter
-       tissue), connected to the interior through such voxels.
+    1. Core: voxels within ``max_mm`` of the interior darker than halfway between the cortex
+       level (5th percentile of that band: cortical bone gives almost no MR signal) and the
+       body's lower quartile (the darker soft tissue), connected to the interior through
+       such voxels.
     2. Edge: the partial-volume layer one voxel outside the core, kept where darker than
        halfway between the cortex level (5th percentile of the band) and the level of the
        tissue just outside (a Gaussian-weighted local mean over the two voxels beyond), so the
@@ -569,22 +571,35 @@ def _cortex(
         return np.zeros_like(interior)
     values = intensity[near]
     dark = float(np.percentile(values, 5.0))
-    try:
-        low = float(threshold_multiotsu(values, classes=3)[0])
-    except ValueError:
-        low = 0.5 * (dark + float(np.median(values)))
+    low = 0.5 * (dark + float(np.percentile(intensity[inside], 25.0)))
     candidate = near & (intensity < low)
     core = _components_with(candidate, ndi.binary_dilation(interior) & candidate)
     solid = interior | core
     hmax = float(spacing.max())
-    out_dist = ndi.distance_transform_edt(~solid, sampling=spacing)
-    beyond = inside & (out_dist > 0) & (out_dist <= 2.0 * hmax) & ~ndi.binary_dilation(solid)
     sigma = hmax / spacing
+    ring = ndi.binary_dilation(solid) & ~solid
+    band = ndi.binary_dilation(solid, iterations=_EDGE_LAYERS) & ~solid & near
+    out_dist = ndi.distance_transform_edt(~solid, sampling=spacing)
+    beyond = inside & (out_dist <= (_EDGE_LAYERS + 2.0) * hmax) & ~ring & ~solid
     weight = ndi.gaussian_filter(beyond.astype(np.float64), sigma, mode="constant")
     level = ndi.gaussian_filter(np.where(beyond, intensity, 0.0), sigma, mode="constant")
-    soft = np.where(weight > 1e-3, level / np.maximum(weight, 1e-12), np.inf)
-    edge = near & ndi.binary_dilation(solid) & ~solid & (intensity < 0.5 * (dark + soft))
-    return core | edge
+    soft = np.where(weight > 1e-3, level / np.maximum(weight, 1e-12), dark + 1.0)
+    soft = np.maximum(soft, dark + 1e-3)
+    if not band.any():
+        return core
+    # a small graph cut decides the partial-volume band: bone where darker than halfway
+    # between the cortex and the local outside level, with boundaries drawn to the edges
+    lo = np.maximum(np.argwhere(band).min(axis=0) - 1, 0)
+    hi = np.minimum(np.argwhere(band).max(axis=0) + 2, band.shape)
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    logit = 4.0 * (0.5 * (dark + soft[box]) - intensity[box]) / (soft[box] - dark)
+    cut = _graph_cut(
+        intensity[box], np.clip(logit, -4.0, 4.0), spacing, inside[box],
+        bone=solid[box], background=~(band[box] | solid[box]), smoothness=_EDGE_SMOOTHNESS,
+    )
+    out = core.copy()
+    out[box] |= cut & band[box]
+    return out
 
 
 def _split(
