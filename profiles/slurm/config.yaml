@@ -15,8 +15,12 @@ retries: 1                 # one resubmission (node failure, preemption)
 default-resources:
   mem_mb: 2000
   runtime: 30              # minutes
-# All jobs of one subject (group "subject" in every per-subject rule) run in one Slurm job, so a
-# subject costs one queue wait instead of ~15; inside it Snakemake runs the subject's jobs in
-# parallel on the allocation's cores.  subject=1: one subject per Slurm job.
+# Every per-subject rule declares group "subject": all jobs of one subject run in one Slurm job
+# (one queue wait per subject instead of ~15, intermediate files stay on one node's view), and
+# Snakemake runs them inside it in parallel on the allocation.  subject=1: one subject per Slurm
+# job, subjects in parallel; raise it (subject=4) to pack several small subjects into one job.
+# The group job asks for the widest layer of the subject's DAG (at most 8 cores for the default
+# config, the memory of the jobs that run side by side, the runtimes along the DAG), capped by
+# --cores (default: this submit host's cores): pass --cores N to cap one subject's job at N cores.
+# write_provenance (not per subject) is its own small Slurm job.
 group-components: [subject=1]
-# Keep the cluster job's cores within a node (a subject's widest layer would ask for more).
