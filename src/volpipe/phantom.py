@@ -430,9 +430,10 @@ def _envelope_points(anatomy: _Anatomy, frames: dict[str, np.ndarray]) -> np.nda
     """Points whose bounding box, in any orientation, covers the body of the pose ``frames``.
 
     The body lies within the union of the soft-tissue shapes grown by the smooth union's
-    fillet (at most ``k / 4`` per blend; ``k / 2`` is used) and the partial-volume ramp.
+    fillet (at most ``k / 4`` where two shapes meet); the image's partial-volume ramp adds half
+    its width.
     """
-    pad = 0.5 * anatomy.smooth_k + _EDGE_MM
+    pad = 0.25 * anatomy.smooth_k + 0.5 * _EDGE_MM
     return np.concatenate([apply_matrix(frames[b.name], b.soft.envelope(pad)) for b in anatomy.bones])
 
 
@@ -453,14 +454,22 @@ def _place(
     size = np.array(grid.GetSize(), dtype=float)
     half_fov = (size - 1) * np.asarray(SPACING) / 2
     center_phys = apply_matrix(to_phys, (size - 1) / 2)
-    tilt = rotation_matrix(np.array([0.0, 0.0, 1.0]), math.radians(rng.uniform(-3, 3)))
+    limit = half_fov - _FOV_MARGIN_MM
     hulls = [_envelope_points(anatomy, f) for f in hand_frames]
-    allpts = np.concatenate(hulls) @ tilt.T
-    mid = (allpts.min(axis=0) + allpts.max(axis=0)) / 2
+    allpts = np.concatenate(hulls)
+    for attempt in range(21):  # a random tilt of the hand against the grid axes, up to 6 degrees
+        scale = 1.0 - attempt / 20.0
+        tilt = rotation_matrix(rng.normal(size=3), math.radians(scale * rng.uniform(2.0, 6.0)))
+        tilted = allpts @ tilt.T
+        lo, hi = tilted.min(axis=0), tilted.max(axis=0)
+        if np.all((hi - lo) / 2 <= limit - 0.5):  # leave room for the global motions
+            break
+    else:
+        raise RuntimeError("phantom: the hand does not fit in the field of view")
+    mid = (lo + hi) / 2
     placement = np.eye(4)
     placement[:3, :3] = direction @ tilt
     placement[:3, 3] = center_phys - direction @ mid
-    limit = half_fov - _FOV_MARGIN_MM
     motions = [np.eye(4)]
     for k in range(1, len(hand_frames)):
         hull = apply_matrix(placement, hulls[k])
