@@ -265,7 +265,7 @@ def segment_bones(
     *,
     method: str = "graphcut",
     body: sitk.Image | None = None,
-    smoothness: float = 1.0,
+    smoothness: float = 0.25,
     seed_radius_mm: float | None = None,
     cortex_mm: float | None = None,
     cortex_sigma_mm: float = 0.0,
@@ -455,6 +455,7 @@ def _edge_speed(
 _GEODESIC_VOXELS = 250_000
 _EDGE_LAYERS = 2
 _EDGE_SMOOTHNESS = 0.25
+_CLOSING = True
 
 
 def _geodesic(speed: np.ndarray, sources: np.ndarray, reference: sitk.Image) -> np.ndarray:
@@ -630,8 +631,24 @@ def _split(
     out = labels.copy()
     for name in skeleton.names:
         value = skeleton.labels[name]
-        filled = _fill_capped(labels == value)
+        mask = labels == value
+        if _CLOSING and mask.any():
+            mask = _closed(mask)
+        filled = _fill_capped(mask)
         out[filled & (out == 0)] = value
+    return out
+
+
+def _closed(mask: np.ndarray) -> np.ndarray:
+    """Morphological closing by the 3x3x3 cube (fills one-voxel notches), on a padded crop."""
+    nz = np.argwhere(mask)
+    lo, hi = nz.min(axis=0), nz.max(axis=0) + 1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    sub = np.pad(mask[box], 2)
+    cube = np.ones((3, 3, 3), bool)
+    sub = ndi.binary_erosion(ndi.binary_dilation(sub, cube), cube)[2:-2, 2:-2, 2:-2]
+    out = mask.copy()
+    out[box] |= sub
     return out
 
 
