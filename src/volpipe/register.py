@@ -420,6 +420,11 @@ def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: fl
     return ""
 
 
+def _max_shift(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Largest distance (mm) between the images of ``points`` under two transforms."""
+    return float(np.max(np.linalg.norm(apply_matrix(a, points) - apply_matrix(b, points), axis=1)))
+
+
 def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
               threads: int | None, min_ncc: float, max_self_ratio: float,
@@ -428,7 +433,8 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
-    by the exact metric go on to the finest level and the polish.
+    distinct results (more than 1 mm apart somewhere in the region) by the exact metric go on to
+    the finest level and the polish.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -454,7 +460,12 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         screened.append((float(_scores(region, ctx.pose_array, ctx.pose_index, matrix[None])[0][0]),
                          len(screened), matrix))
     screened.sort(key=lambda e: (e[0], e[1]))
-    finalists = screened[:keep]
+    finalists: list[tuple[float, int, np.ndarray]] = []
+    for entry in screened:  # distinct solutions only: starts that met count once
+        if len(finalists) >= keep:
+            break
+        if all(_max_shift(region.points, entry[2], f[2]) > 1.0 for f in finalists):
+            finalists.append(entry)
     best: tuple[float, np.ndarray, float, float, str] | None = None
     for _, k, start in finalists:
         levels_here = tuple(levels[-1:]) if len(starts) > 1 and coarse else tuple(levels)
