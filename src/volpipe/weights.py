@@ -60,6 +60,7 @@ __all__ = [
 
 METHODS = ("harmonic", "rbf")
 _SEED = 0
+_AUTO_UNKNOWNS = {"harmonic": 250_000, "rbf": 40_000}
 _CUTOFF = 1e-6  # weights below this are dropped before renormalising
 
 
@@ -110,7 +111,7 @@ def compute_weights(
     surface_weights: np.ndarray | None = None,
     max_influences: int = 4,
     factor: int | None = None,
-    max_unknowns: int = 250_000,
+    max_unknowns: int | None = None,
     tolerance: float = 1e-6,
     surface_stiffness: float = 1.0,
     outside_sigma_mm: float | None = None,
@@ -140,17 +141,19 @@ def compute_weights(
     max_influences : int
         ``K``, the number of bones kept per voxel (1..255).
     factor : int, optional
-        Coarsening factor of the solve grid; by default the smallest that leaves at most
-        ``max_unknowns`` body cells.
-    max_unknowns : int
-        Budget of body cells for the automatic ``factor``.
+        Coarsening factor of the solve grid (cells of factor**3 voxels, weights interpolated
+        trilinearly); by default the smallest that leaves at most ``max_unknowns`` body cells.
+    max_unknowns : int, optional
+        Budget of body cells for the automatic ``factor``: 250 000 for ``harmonic`` (AMG
+        unknowns), 40 000 for ``rbf`` (RBF evaluations).
     tolerance : float
         Relative residual of the CG solves (``harmonic``).
     surface_stiffness : float
         Weight of a surface feature's penalty relative to the stencil's diagonal (``harmonic``).
     outside_sigma_mm : float, optional
-        Gaussian width of the smoothing of the weights outside the body; default twice the
-        largest coarse spacing; 0 keeps plain nearest-body-cell values.
+        Gaussian width of the smoothing of the weights outside the body, reached over
+        ``2 * sigma`` from the skin; default twice the spacing of the smoothing grid (the solve
+        grid coarsened to at most 400 000 cells); 0 keeps plain nearest-body-cell values.
     rbf_centers : int
         Largest number of RBF centres (feature points are subsampled, every bone keeps some).
     rbf_neighbors : int, optional
@@ -193,15 +196,15 @@ def compute_weights(
 
     spacing_zyx = np.array(labels.GetSpacing(), dtype=float)[::-1]
     if factor is None:
-        factor = _auto_factor(int(np.count_nonzero(body_mask)), max_unknowns)
+        budget = max_unknowns if max_unknowns is not None else _AUTO_UNKNOWNS[method]
+        factor = _auto_factor(int(np.count_nonzero(body_mask)), int(budget))
     grid = _coarse_grid(bone_index, body_mask, n_bones, factor, spacing_zyx)
     if method == "harmonic":
         values = _harmonic(grid, labels, features, tolerance=tolerance, stiffness=surface_stiffness)
     else:
         values = _rbf(grid, labels, features, bone_index, centers=rbf_centers,
                       neighbors=rbf_neighbors, kernel=rbf_kernel, smoothing=rbf_smoothing)
-    sigma = 2.0 * float(grid.spacing.max()) if outside_sigma_mm is None else float(outside_sigma_mm)
-    field = _extend_outside(values, grid, sigma_mm=sigma)
+    field = _outside_field(values, grid, sigma_mm=outside_sigma_mm)
     del values
     indices, weights = _assemble(field, grid, bone_index, max_influences)
     return VoxelWeights(indices=indices, weights=weights, bones=list(names),
@@ -276,16 +279,24 @@ def _auto_factor(n_body: int, max_unknowns: int) -> int:
 # ---------------------------------------------------------------------------- coarse grid
 @dataclass(frozen=True)
 class _Grid:
-    """The solve grid: the full grid coarsened by ``factor`` (cells of factor**3 voxels)."""
+    """The solve grid: the full grid coarsened by ``factor`` (cells of factor**3 voxels).
+
+    Weights are solved at the ``domain`` cells (body cells connected to a bone); ``row`` numbers
+    them.  Every cell knows its nearest domain cell (``nearest``, a row) and its distance to the
+    domain (``distance``, mm).
+    """
 
     factor: int
     fine_shape: tuple[int, int, int]
     shape: tuple[int, int, int]
     spacing: np.ndarray  # (3,) zyx, mm
     n_bones: int
-    domain: np.ndarray  # (Zc, Yc, Xc) bool: body cells where weights are solved
-    fixed: np.ndarray  # (F,) flat indices of cells containing bone voxels
-    composition: np.ndarray  # (F, J) float: bone fractions of those cells (rows sum to 1)
+    domain: np.ndarray  # (Zc, Yc, Xc) bool
+    cells: np.ndarray  # (D,) flat indices of the domain cells
+    fixed: np.ndarray  # (F,) rows of the domain cells that contain bone voxels
+    composition: np.ndarray  # (F, J) bone fractions of those cells (rows sum to 1)
+    nearest: np.ndarray  # (Zc, Yc, Xc) int32: row of the nearest domain cell
+    distance: np.ndarray  # (Zc, Yc, Xc) float32: mm to the nearest domain cell
 
     def fine_index_of(self, flat: np.ndarray) -> np.ndarray:
         """Continuous fine (x, y, z) index of the centres of the given flat cells, shape (N, 3)."""
@@ -307,35 +318,50 @@ def _coarse_grid(
     bone_index: np.ndarray, body_mask: np.ndarray, n_bones: int, f: int, spacing_zyx: np.ndarray
 ) -> _Grid:
     shape = tuple(-(-n // f) for n in bone_index.shape)
+    spacing = spacing_zyx * f
     zyx = np.nonzero(bone_index >= 0)
     flat = np.ravel_multi_index(tuple(c // f for c in zyx), shape)
     key = flat.astype(np.int64) * n_bones + bone_index[zyx]
     uniq, counts = np.unique(key, return_counts=True)
-    fixed, row = np.unique(uniq // n_bones, return_inverse=True)
-    comp = np.zeros((len(fixed), n_bones))
-    np.add.at(comp, (row, uniq % n_bones), counts)
+    fixed_cells, row_of_key = np.unique(uniq // n_bones, return_inverse=True)
+    comp = np.zeros((len(fixed_cells), n_bones))
+    np.add.at(comp, (row_of_key, uniq % n_bones), counts)
     comp /= comp.sum(axis=1, keepdims=True)
     body = _block_sum(body_mask, f) >= 0.5 * f**3
-    body.ravel()[fixed] = True
+    body.ravel()[fixed_cells] = True
     # body cells in components that hold no bone have nothing to be harmonic about: they are
-    # filled like the outside (nearest reached cell)
+    # filled like the outside (nearest domain cell)
     comps, _ = ndi.label(body)
-    reached = np.unique(comps.ravel()[fixed])
+    reached = np.unique(comps.ravel()[fixed_cells])
     domain = np.isin(comps, reached[reached > 0])
+    del comps, body
+    cells = np.flatnonzero(domain)
+    row = np.full(domain.size, -1, dtype=np.int64)
+    row[cells] = np.arange(len(cells))
+    dist, idx = ndi.distance_transform_edt(~domain, sampling=spacing, return_indices=True)
+    nearest = row[np.ravel_multi_index(tuple(idx), shape)].astype(np.int32)
     return _Grid(factor=f, fine_shape=tuple(bone_index.shape), shape=shape,  # type: ignore[arg-type]
-                 spacing=spacing_zyx * f, n_bones=n_bones, domain=domain, fixed=fixed,
-                 composition=comp)
+                 spacing=spacing, n_bones=n_bones, domain=domain, cells=cells,
+                 fixed=row[fixed_cells], composition=comp, nearest=nearest,
+                 distance=dist.astype(np.float32))
 
 
-def _nearest_fixed(grid: _Grid) -> np.ndarray:
-    """Composition of the nearest bone cell for every cell, shape (Zc*Yc*Xc, J)."""
-    is_fixed = np.zeros(grid.shape, dtype=bool)
-    is_fixed.ravel()[grid.fixed] = True
-    _, idx = ndi.distance_transform_edt(~is_fixed, sampling=grid.spacing, return_indices=True)
-    nearest = np.ravel_multi_index(tuple(idx), grid.shape).ravel()
-    row = np.full(int(np.prod(grid.shape)), -1, dtype=np.int64)
-    row[grid.fixed] = np.arange(len(grid.fixed))
-    return grid.composition[row[nearest]]
+def _nearest_fixed(grid: _Grid, rows: np.ndarray) -> np.ndarray:
+    """Composition of the bone cell nearest to each of the given domain rows, shape (N, J)."""
+    lo = np.array([c.min() for c in np.unravel_index(grid.cells, grid.shape)])
+    hi = np.array([c.max() + 1 for c in np.unravel_index(grid.cells, grid.shape)])
+    not_fixed = np.ones(tuple(hi - lo), dtype=bool)
+    fixed_zyx = np.unravel_index(grid.cells[grid.fixed], grid.shape)
+    not_fixed[tuple(c - o for c, o in zip(fixed_zyx, lo, strict=True))] = False
+    _, idx = ndi.distance_transform_edt(not_fixed, sampling=grid.spacing, return_indices=True)
+    del not_fixed
+    zyx = np.unravel_index(grid.cells[rows], grid.shape)
+    local = tuple(c - o for c, o in zip(zyx, lo, strict=True))
+    near_zyx = tuple(idx[a][local] + lo[a] for a in range(3))
+    fixed_row = np.full(len(grid.cells), -1, dtype=np.int64)
+    fixed_row[grid.fixed] = np.arange(len(grid.fixed))
+    rows_of_near = np.searchsorted(grid.cells, np.ravel_multi_index(near_zyx, grid.shape))
+    return grid.composition[fixed_row[rows_of_near]]
 
 
 # ---------------------------------------------------------------------------- harmonic
@@ -347,39 +373,39 @@ def _harmonic(
     tolerance: float,
     stiffness: float,
 ) -> np.ndarray:
-    """Harmonic weights on the domain cells; returns (Zc*Yc*Xc, J) float32 (0 off the domain)."""
-    n_cells = int(np.prod(grid.shape))
-    dom = grid.domain.ravel()
-    is_fixed = np.zeros(n_cells, dtype=bool)
+    """Harmonic weights at the domain cells, shape (D, J) float32, rows summing to 1."""
+    n_dom = len(grid.cells)
+    is_fixed = np.zeros(n_dom, dtype=bool)
     is_fixed[grid.fixed] = True
-    free = dom & ~is_fixed
-    n_free = int(np.count_nonzero(free))
-    out = np.zeros((n_cells, grid.n_bones), dtype=np.float32)
+    out = np.zeros((n_dom, grid.n_bones), dtype=np.float32)
     out[grid.fixed] = grid.composition
+    free = np.flatnonzero(~is_fixed)
+    n_free = len(free)
     if n_free == 0:
         return out
-    uid = np.full(n_cells, -1, dtype=np.int64)
+    uid = np.full(n_dom, -1, dtype=np.int64)
     uid[free] = np.arange(n_free)
-    fid = np.full(n_cells, -1, dtype=np.int64)
+    fid = np.full(n_dom, -1, dtype=np.int64)
     fid[grid.fixed] = np.arange(len(grid.fixed))
+    row = np.full(grid.domain.shape, -1, dtype=np.int64)
+    row.ravel()[grid.cells] = np.arange(n_dom)
 
     diag = np.zeros(n_free)
     rows, cols, vals = [], [], []
     b_rows, b_cols, b_vals = [], [], []
-    flat = np.arange(n_cells).reshape(grid.shape)
     for axis in range(3):
         c = 1.0 / grid.spacing[axis] ** 2
         lo = [slice(None)] * 3
         hi = [slice(None)] * 3
         lo[axis] = slice(None, -1)
         hi[axis] = slice(1, None)
-        both = grid.domain[tuple(lo)] & grid.domain[tuple(hi)]
-        p = flat[tuple(lo)][both]
-        q = flat[tuple(hi)][both]
+        p, q = row[tuple(lo)], row[tuple(hi)]
+        both = (p >= 0) & (q >= 0)
+        p, q = p[both], q[both]
         for a, b in ((p, q), (q, p)):
-            fa = free[a]
-            np.add.at(diag, uid[a[fa]], c)
-            ff = fa & free[b]
+            fa = ~is_fixed[a]
+            diag += np.bincount(uid[a[fa]], minlength=n_free) * c
+            ff = fa & ~is_fixed[b]
             rows.append(uid[a[ff]])
             cols.append(uid[b[ff]])
             vals.append(np.full(int(np.count_nonzero(ff)), -c))
@@ -387,14 +413,15 @@ def _harmonic(
             b_rows.append(uid[a[fx]])
             b_cols.append(fid[b[fx]])
             b_vals.append(np.full(int(np.count_nonzero(fx)), c))
+    del row
     coupling = sp.csr_matrix(
         (np.concatenate(b_vals), (np.concatenate(b_rows), np.concatenate(b_cols))),
         shape=(n_free, len(grid.fixed)),
     )
     rhs = np.asarray(coupling @ grid.composition)
     if features is not None:
-        cells, targets = _feature_cells(grid, reference, features)
-        keep = free[cells]
+        cells, targets = _feature_rows(grid, reference, features)
+        keep = ~is_fixed[cells]
         if np.any(keep):
             lam = stiffness * 2.0 * float(np.sum(1.0 / grid.spacing**2))
             np.add.at(diag, uid[cells[keep]], lam)
@@ -404,13 +431,13 @@ def _harmonic(
         (np.concatenate([*vals, diag]), (np.concatenate([*rows, n]), np.concatenate([*cols, n]))),
         shape=(n_free, n_free),
     )
-    # a free cell whose every neighbour is outside the domain has a zero row: give it an identity
-    # row (its value is then 0 and it is replaced by the extension's renormalisation)
+    # a free cell whose every neighbour is off the domain has a zero row: give it an identity
+    # row (its value is then 0 and it is replaced by the nearest bone's below)
     lonely = diag == 0
     if np.any(lonely):
         matrix = matrix + sp.diags(lonely.astype(float))
     precondition = _amg_preconditioner(matrix)
-    guess = _nearest_fixed(grid)[free]
+    guess = _nearest_fixed(grid, free)
     solution = np.zeros((n_free, grid.n_bones))
     for j in range(grid.n_bones):
         if np.any(rhs[:, j]):
@@ -482,25 +509,23 @@ def _pcg(matrix: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precondition, *, 
     return x
 
 
-def _feature_cells(
+def _feature_rows(
     grid: _Grid, reference: sitk.Image, features: tuple[np.ndarray, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Domain cells nearest to the surface points and the mean weights of the points per cell.
+    """Domain rows nearest to the surface points and the mean weights of the points per row.
 
-    Points more than two coarse cells from the domain are dropped.
+    Points off the grid or more than two coarse cells from the domain are dropped.
     """
     points, weights = features
     ijk = apply_matrix(physical_to_index_matrix(reference), points)[:, ::-1]  # zyx, fine
     c = np.rint((ijk - (grid.factor - 1) / 2.0) / grid.factor).astype(np.int64)
     inside = np.all((c >= 0) & (c < np.array(grid.shape)), axis=1)
     c, weights = c[inside], weights[inside]
-    dist, idx = ndi.distance_transform_edt(~grid.domain, sampling=grid.spacing, return_indices=True)
     cz, cy, cx = c.T
-    near = dist[cz, cy, cx] <= 2.0 * float(grid.spacing.max())
-    cells = np.ravel_multi_index((idx[0][cz, cy, cx], idx[1][cz, cy, cx], idx[2][cz, cy, cx]),
-                                 grid.shape)[near]
+    near = grid.distance[cz, cy, cx] <= 2.0 * float(grid.spacing.max())
+    rows = grid.nearest[cz, cy, cx][near].astype(np.int64)
     weights = weights[near]
-    uniq, inv = np.unique(cells, return_inverse=True)
+    uniq, inv = np.unique(rows, return_inverse=True)
     sums = np.zeros((len(uniq), weights.shape[1]))
     np.add.at(sums, inv, weights)
     return uniq, sums / np.bincount(inv)[:, None]
@@ -518,19 +543,12 @@ def _rbf(
     kernel: str,
     smoothing: float,
 ) -> np.ndarray:
-    """RBF-interpolated weights on the domain cells, clipped and renormalised; (cells, J)."""
+    """RBF-interpolated weights at the domain cells, clipped and renormalised; (D, J) float32."""
     from scipy.interpolate import RBFInterpolator
 
-    n_cells = int(np.prod(grid.shape))
     to_phys = index_to_physical_matrix(reference)
-    # bone iso-surface voxels: bone voxels with a 6-neighbour of another label
-    surface = np.zeros(bone_index.shape, dtype=bool)
-    for axis in range(3):
-        for shift in (1, -1):
-            surface |= np.roll(bone_index, shift, axis=axis) != bone_index
-    surface &= bone_index >= 0
-    zyx = np.argwhere(surface)
-    bone_of = bone_index[surface]
+    zyx = np.argwhere(_iso_surface(bone_index))
+    bone_of = bone_index[tuple(zyx.T)]
     rng = np.random.default_rng(_SEED)
     n_feat = 0 if features is None else len(features[0])
     budget = max(int(centers) - min(n_feat, int(centers) // 2), grid.n_bones)
@@ -546,22 +564,36 @@ def _rbf(
     vals = vals[first]
     interp = RBFInterpolator(pts, vals, kernel=kernel, smoothing=smoothing, neighbors=neighbors)
 
-    out = np.zeros((n_cells, grid.n_bones), dtype=np.float32)
-    is_fixed = np.zeros(n_cells, dtype=bool)
+    n_dom = len(grid.cells)
+    out = np.zeros((n_dom, grid.n_bones), dtype=np.float32)
+    is_fixed = np.zeros(n_dom, dtype=bool)
     is_fixed[grid.fixed] = True
-    free = np.flatnonzero(grid.domain.ravel() & ~is_fixed)
-    guess = _nearest_fixed(grid)
+    free = np.flatnonzero(~is_fixed)
     chunk = max(1, 2_000_000 // max(len(pts), 1))
     for start in range(0, len(free), chunk):
-        cells = free[start:start + chunk]
-        w = np.clip(interp(apply_matrix(to_phys, grid.fine_index_of(cells))), 0.0, 1.0)
+        rows = free[start:start + chunk]
+        w = np.clip(interp(apply_matrix(to_phys, grid.fine_index_of(grid.cells[rows]))), 0.0, 1.0)
         total = w.sum(axis=1, keepdims=True)
         bad = total[:, 0] <= 1e-6
-        w[bad] = guess[cells[bad]]
-        total[bad] = 1.0
-        out[cells] = w / total
+        if np.any(bad):
+            w[bad] = _nearest_fixed(grid, rows[bad])
+            total[bad] = 1.0
+        out[rows] = w / total
     out[grid.fixed] = grid.composition
     return out
+
+
+def _iso_surface(bone_index: np.ndarray) -> np.ndarray:
+    """Bone voxels with a 6-neighbour of another label (or on the grid's faces), (Z, Y, X) bool."""
+    padded = np.pad(bone_index, 1, constant_values=-2)
+    inner = padded[1:-1, 1:-1, 1:-1]
+    surface = np.zeros(bone_index.shape, dtype=bool)
+    for axis in range(3):
+        for shift in (0, 2):
+            sl = [slice(1, -1)] * 3
+            sl[axis] = slice(shift, shift + bone_index.shape[axis])
+            surface |= padded[tuple(sl)] != inner
+    return surface & (bone_index >= 0)
 
 
 def _stratified(bone_of: np.ndarray, n_bones: int, budget: int, rng: np.random.Generator) -> np.ndarray:
@@ -578,29 +610,51 @@ def _stratified(bone_of: np.ndarray, n_bones: int, budget: int, rng: np.random.G
 
 
 # ---------------------------------------------------------------------------- outside, assembly
-def _extend_outside(values: np.ndarray, grid: _Grid, *, sigma_mm: float) -> np.ndarray:
-    """Fill the cells off the domain from the nearest domain cell, smoothed away from the skin.
+@dataclass(frozen=True)
+class _Field:
+    """Weights on the whole grid without a dense (cells x bones) array.
 
-    Returns
-    -------
-    ndarray of shape (Zc, Yc, Xc, J), float32
-        Convex weights everywhere (each cell's weights sum to 1).
+    The weight of a solve cell ``c`` is ``(1 - alpha[c]) * values[nearest[c]] + alpha[c] * far``
+    where ``far`` is a Gaussian-smoothed copy of the nearest-domain-cell extension held on a
+    grid coarser by ``far_factor`` (fine voxels per far cell) and ``alpha`` rises from 0 at the
+    domain to 1 a few ``sigma`` away.
     """
-    dist, idx = ndi.distance_transform_edt(~grid.domain, sampling=grid.spacing, return_indices=True)
-    nearest = np.ravel_multi_index(tuple(idx), grid.shape).ravel()
-    field = values[nearest].reshape(*grid.shape, grid.n_bones)
-    if sigma_mm > 0 and not np.all(grid.domain):
-        sigma = sigma_mm / grid.spacing
-        blend = np.clip(dist / (2.0 * sigma_mm), 0.0, 1.0).astype(np.float32)
-        blend = blend * blend * (3.0 - 2.0 * blend)  # smoothstep: 0 at the skin, 1 far out
+
+    values: np.ndarray  # (D, J) float32
+    nearest: np.ndarray  # (Zc, Yc, Xc) int32
+    alpha: np.ndarray  # (Zc, Yc, Xc) float32
+    far: np.ndarray  # (Zf, Yf, Xf, J) float32
+    far_factor: int
+
+
+def _outside_field(values: np.ndarray, grid: _Grid, *, sigma_mm: float | None, max_far_cells: int = 400_000) -> _Field:
+    """Extend the domain's weights to the whole grid, smoothly away from the skin."""
+    n_cells = int(np.prod(grid.shape))
+    m = 1
+    while n_cells > max_far_cells * m**3:
+        m += 1
+    g = grid.factor * m
+    far_shape = tuple(-(-n // g) for n in grid.fine_shape)
+    far_spacing = grid.spacing * m
+    sigma = 2.0 * float(far_spacing.max()) if sigma_mm is None else float(sigma_mm)
+    # far cell centres -> the solve cells they fall in -> nearest domain row
+    axes = [np.clip(np.rint((np.arange(nf) * g + (g - 1) / 2.0 - (grid.factor - 1) / 2.0)
+                            / grid.factor).astype(np.int64), 0, nc - 1)
+            for nf, nc in zip(far_shape, grid.shape, strict=True)]
+    near = grid.nearest[np.ix_(*axes)]
+    far = values[near]
+    if sigma > 0 and not np.all(grid.domain):
         for j in range(grid.n_bones):
-            channel = field[..., j]
-            if not np.any(channel):
-                continue
-            smooth = ndi.gaussian_filter(channel, sigma, mode="nearest")
-            field[..., j] = channel + blend * (smooth - channel)
-        field /= field.sum(axis=-1, keepdims=True)
-    return field
+            if np.any(far[..., j]):
+                far[..., j] = ndi.gaussian_filter(far[..., j], sigma / far_spacing, mode="nearest",
+                                                  truncate=3.0)
+        far /= far.sum(axis=-1, keepdims=True)
+        ramp = np.clip(grid.distance / (2.0 * sigma), 0.0, 1.0)
+        alpha = (ramp * ramp * (3.0 - 2.0 * ramp)).astype(np.float32)  # smoothstep
+    else:
+        alpha = np.zeros(grid.shape, dtype=np.float32)
+    return _Field(values=np.ascontiguousarray(values, dtype=np.float32), nearest=grid.nearest,
+                  alpha=alpha, far=np.ascontiguousarray(far, dtype=np.float32), far_factor=g)
 
 
 def _linear_axis(n_fine: int, n_coarse: int, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -611,9 +665,7 @@ def _linear_axis(n_fine: int, n_coarse: int, f: int) -> tuple[np.ndarray, np.nda
     return i0, i1, (u - i0).astype(np.float32)
 
 
-def _assemble(
-    field: np.ndarray, grid: _Grid, bone_index: np.ndarray, k: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _assemble(field: _Field, grid: _Grid, bone_index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Trilinear upsampling to the full grid, one-hot bones, top-``k``, renormalised.
 
     Returns
@@ -622,17 +674,25 @@ def _assemble(
     weights : ndarray of shape (Z, Y, X, k), float32
     """
     taps = [_linear_axis(n, c, grid.factor) for n, c in zip(grid.fine_shape, grid.shape, strict=True)]
+    far_taps = [_linear_axis(n, c, field.far_factor)
+                for n, c in zip(grid.fine_shape, field.far.shape[:3], strict=True)]
     indices = np.empty((*grid.fine_shape, k), dtype=np.uint8)
     weights = np.empty((*grid.fine_shape, k), dtype=np.float32)
-    _assemble_kernel(np.ascontiguousarray(field, dtype=np.float32), *taps[0], *taps[1], *taps[2],
-                     np.ascontiguousarray(bone_index), indices, weights)
+    _assemble_kernel(field.values, field.nearest, field.alpha, field.far,
+                     tuple(taps), tuple(far_taps), np.ascontiguousarray(bone_index), indices, weights)
     return indices, weights
 
 
 @numba.njit(parallel=True, cache=True)
-def _assemble_kernel(field, z0, z1, tz, y0, y1, ty, x0, x1, tx, bone_index, indices, weights):  # pragma: no cover - numba
+def _assemble_kernel(values, nearest, alpha, far, taps, far_taps, bone_index, indices, weights):  # pragma: no cover - numba
     nz, ny, nx, k = indices.shape
-    nj = field.shape[3]
+    nj = values.shape[1]
+    z0, z1, tz = taps[0]
+    y0, y1, ty = taps[1]
+    x0, x1, tx = taps[2]
+    fz0, fz1, ftz = far_taps[0]
+    fy0, fy1, fty = far_taps[1]
+    fx0, fx1, ftx = far_taps[2]
     for z in numba.prange(nz):
         acc = np.empty(nj, dtype=np.float32)
         for y in range(ny):
@@ -645,6 +705,7 @@ def _assemble_kernel(field, z0, z1, tz, y0, y1, ty, x0, x1, tx, bone_index, indi
                     weights[z, y, x, 0] = 1.0
                     continue
                 acc[:] = 0.0
+                far_share = 0.0
                 for cz in range(2):
                     wz = tz[z] if cz else 1.0 - tz[z]
                     iz = z1[z] if cz else z0[z]
@@ -656,8 +717,26 @@ def _assemble_kernel(field, z0, z1, tz, y0, y1, ty, x0, x1, tx, bone_index, indi
                             if w <= 0.0:
                                 continue
                             ix = x1[x] if cx else x0[x]
+                            a = alpha[iz, iy, ix]
+                            far_share += w * a
+                            r = nearest[iz, iy, ix]
+                            wn = w * (1.0 - a)
                             for j in range(nj):
-                                acc[j] += w * field[iz, iy, ix, j]
+                                acc[j] += wn * values[r, j]
+                if far_share > 0.0:
+                    for cz in range(2):
+                        wz = ftz[z] if cz else 1.0 - ftz[z]
+                        iz = fz1[z] if cz else fz0[z]
+                        for cy in range(2):
+                            wy = wz * (fty[y] if cy else 1.0 - fty[y])
+                            iy = fy1[y] if cy else fy0[y]
+                            for cx in range(2):
+                                w = far_share * wy * (ftx[x] if cx else 1.0 - ftx[x])
+                                if w <= 0.0:
+                                    continue
+                                ix = fx1[x] if cx else fx0[x]
+                                for j in range(nj):
+                                    acc[j] += w * far[iz, iy, ix, j]
                 total = 0.0
                 best = 0
                 for s in range(k):
