@@ -24,6 +24,7 @@ include: "workflow/rules/joints.smk"
 include: "workflow/rules/weights.smk"
 include: "workflow/rules/deform.smk"
 include: "workflow/rules/render.smk"
+include: "workflow/rules/qc.smk"
 include: "workflow/rules/provenance.smk"
 
 

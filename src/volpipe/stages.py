@@ -454,3 +454,72 @@ def write_provenance(*, out_provenance: PathLike, config: str | Mapping[str, Any
     write_json({"space": SPACE, "config": resolved, "versions": versions,
                 "python": platform.python_version(), "platform": platform.platform(terse=True)},
                out_provenance)
+
+
+# ----------------------------------------------------------------------------- QC figures
+def plot_segmentation(*, base: PathLike, labels: PathLike, skeleton: PathLike, out_figure: PathLike) -> None:
+    """Bone label contours over three orthogonal base-pose slices."""
+    import SimpleITK as sitk
+
+    from volpipe import report
+    from volpipe.skeleton import read_skeleton
+
+    skel = read_skeleton(skeleton)
+    report.segmentation_overlay(read_image(base, what="base pose scan"),
+                                read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16),
+                                out_figure, names={b.label: b.name for b in skel.bones})
+
+
+def plot_registration(*, base: PathLike, scan: PathLike, labels: PathLike, skeleton: PathLike,
+                      registration: PathLike, out_figure: PathLike) -> None:
+    """The pose scan over the base scan before and after each bone's registration."""
+    import SimpleITK as sitk
+
+    from volpipe import report
+    from volpipe.skeleton import read_skeleton
+
+    transforms, record = _registration_transforms(registration)
+    report.registration_overlay(
+        read_image(base, what="base pose scan"), read_image(scan, what="pose scan"), out_figure,
+        transforms=transforms,
+        labels=read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16),
+        bone_labels=read_skeleton(skeleton).labels,
+        title=f"registration {record['base_pose']} -> {record['pose']}")
+
+
+def plot_skeleton(*, base: PathLike, skeleton: PathLike, out_figure: PathLike) -> None:
+    """The fitted joint centres and axes drawn over a rendering of the base scan."""
+    from volpipe import report
+
+    report.skeleton_overlay(read_image(base, what="base pose scan"),
+                            read_json(skeleton, what="skeleton.json"), out_figure)
+
+
+def plot_weights(*, base: PathLike, weights: PathLike, out_figure: PathLike) -> None:
+    """Weight maps of a few bones on a base-pose slice."""
+    from volpipe import report
+    from volpipe.weights import read_weights
+
+    report.weight_maps(read_image(base, what="base pose scan"), read_weights(weights), out_figure)
+
+
+def plot_reposed(*, image: PathLike, scan: PathLike, figures: PathLike, out_figure: PathLike) -> None:
+    """Reposed volume minus the scan of that pose, with the agreement figures in the title."""
+    from volpipe import report
+
+    record = read_json(figures, what="reposed figures")
+    report.difference_image(read_image(image, what="reposed volume"), read_image(scan, what="pose scan"),
+                            out_figure, figures=record.get("ssd"),
+                            title=f"reposed {record['base_pose']} -> {record['pose']} vs scan")
+
+
+def plot_animation(*, frames: PathLike, out_figure: PathLike) -> None:
+    """A montage of sample frames of an animation."""
+    import imageio.v3 as iio
+
+    from volpipe import report
+
+    paths = sorted(Path(frames).glob("frame-*.png"))
+    if not paths:
+        raise InputError(f"no frames in {frames}")
+    report.frame_montage([iio.imread(p) for p in paths], out_figure, title=Path(frames).name)

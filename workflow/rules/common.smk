@@ -87,4 +87,8 @@ def all_targets():
         targets += [f"{root}/registration/{p}.json" for p in subject.poses]
         targets += [f"{root}/reposed/{p}.json" for p in subject.other_poses]
         targets += [f"{root}/animation/{name}.gif" for name in animations()]
+        targets += [f"{root}/qc/{name}.png" for name in ("segmentation", "skeleton", "weights")]
+        targets += [f"{root}/qc/registration-{p}.png" for p in subject.other_poses]
+        targets += [f"{root}/qc/reposed-{p}.png" for p in subject.other_poses]
+        targets += [f"{root}/qc/animation-{name}.png" for name in animations()]
     return targets
