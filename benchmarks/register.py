@@ -91,7 +91,10 @@ def main() -> None:
 
     record = fit_joints(ph.skeleton, estimates, summaries, base_pose=ph.base_pose)
     truth = {j["name"]: j for j in ph.joints}
-    print(f"{'joint':12s} {'kind':6s} {'rank':>4s} {'centre err':>10s} {'axis deg':>8s} {'resid mm':>8s}")
+    print(f"{'joint':12s} {'kind':6s} {'rank':>4s} {'centre err':>10s} {'axis deg':>8s} {'resid mm':>8s}"
+          "  s3/s1 (true transforms)")
+    true_rec = fit_joints(ph.skeleton, ph.transforms, summaries, base_pose=ph.base_pose)
+    true_ratio = {j["name"]: j["singular_values"][2] / j["singular_values"][0] for j in true_rec["joints"]}
     for j in record["joints"]:
         tj = truth[j["name"]]
         d = np.asarray(j["center"]) - np.asarray(tj["center"])
@@ -102,7 +105,8 @@ def main() -> None:
             if j["axis"] is not None:
                 axis_deg = float(np.degrees(np.arccos(min(1.0, abs(float(np.dot(a, j["axis"])))))))
         print(f"{j['name']:12s} {j['kind']:6s} {j['rank']:4d} {np.linalg.norm(d) / mean_spacing:10.3f} "
-              f"{axis_deg:8.2f} {j['residual_mm']:8.3f}  (true {tj['kind']})")
+              f"{axis_deg:8.2f} {j['residual_mm']:8.3f}  {j['singular_values'][2] / j['singular_values'][0]:.3f} "
+              f"({true_ratio[j['name']]:.3f})  (true {tj['kind']})")
 
 
 if __name__ == "__main__":

@@ -76,6 +76,21 @@ def test_noisy_hinge_stays_rank_two_with_small_centre_error():
     assert np.degrees(np.arccos(min(1.0, abs(fit["axis"] @ axis)))) < 3.0
 
 
+def test_registration_noise_does_not_turn_a_small_hinge_into_a_ball():
+    rng = np.random.default_rng(11)
+    centre, axis = np.array([1.0, 2.0, 3.0]), _unit([0.0, 1.0, 0.2])
+    rels = [_jitter(_about(centre, axis, a), rng, rot_deg=2.0, trans_mm=0.05)
+            for a in (8.0, 12.0, 16.0)]
+    fit = fit_centre(rels, centre)
+    s = fit["singular_values"]
+    assert s[2] / s[0] > 0.1  # the noise alone passes the relative threshold
+    assert fit["rank"] == 2
+    # an off-axis motion well above the noise is a ball
+    ball = [_about(centre, rotation_matrix([1.0, 0, 0], np.deg2rad(b)) @ axis, a)
+            for a, b in ((10.0, 0.0), (20.0, 25.0), (30.0, -30.0))]
+    assert fit_centre(ball, centre)["rank"] == 3
+
+
 def test_no_motion_returns_the_prior():
     prior = np.array([1.0, 2.0, 3.0])
     fit = fit_centre([np.eye(4), _about(prior + 5, [0, 0, 1], 0.5)], prior)

@@ -6,16 +6,23 @@ centre ``c`` stays put: ``R_k c + t_k = c``.  Stacking ``(R_k - I) c = -t_k`` ov
 writing ``c = p0 + delta`` about the prior ``p0`` (:func:`prior_centre`: the child's proximal end)
 gives ``(R_k - I) delta = -(R_k p0 + t_k - p0)``, solved by a truncated SVD.
 
-Rank decision (documented threshold)
-------------------------------------
-With singular values ``s1 >= s2 >= s3`` of the stacked ``(R_k - I)``, a direction counts when
-``s_i >= rank_tol * s1`` (``rank_tol = 0.1``).  A single rotation by ``theta`` about axis ``n``
-has singular values ``2 sin(theta/2)`` (twice) and 0 along ``n``; rotation errors of ``e`` rad
-raise the third one to about ``e`` while ``s1 ~ 2 sin(theta/2)``, so for ``e ~ 1 deg`` and a range
-of motion of 30 deg or more a hinge stays under 0.04 * s1, well below the threshold, while a ball
-joint whose rotation axes spread by more than about 6 deg (``sin 6 deg ~ 0.1``) is rank 3.  If
-``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did not move (rank 0): the centre is the
-prior.
+Rank decision (documented thresholds)
+-------------------------------------
+With singular values ``s1 >= s2 >= s3`` of the stacked ``(R_k - I)`` over ``K`` moved poses, a
+single rotation by ``theta`` about ``n`` has singular values ``2 sin(theta/2)`` (twice) and 0 along
+``n``; for rotations about slightly different axes, ``s3 ~ sqrt(K) * rms(phi)`` where ``phi`` is
+the off-axis part of each rotation (the rotation about directions other than the common axis) and
+``s1 ~ sqrt(K) * rms(theta)``.  The joint is a ball (rank 3) only when both
+
+* ``s3 >= rank_tol * s1`` (``rank_tol = 0.1``): the off-axis motion is at least a tenth of the
+  motion, and
+* ``s3 / sqrt(K) >= 2 sin(noise_deg / 2)`` (``noise_deg = 3``): the RMS off-axis rotation is
+  larger than the rotation noise of rigid registration of a small bone (a 0.1-0.2 voxel error at
+  the ends of a 10 mm phalanx is 1-2 degrees), so registration noise alone cannot make a hinge
+  look like a ball.
+
+Otherwise it is a hinge (rank 2).  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
+not move (rank 0): the centre is the prior.
 
 * rank 3: a ball joint, ``c = p0 + V S^-1 U^T b``;
 * rank 2: a hinge: axis = the null-space direction ``v3``; the centre is the minimum-norm
@@ -107,7 +114,8 @@ def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child:
 
 # ----------------------------------------------------------------------------- centre fit
 def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: float = 0.1,
-               min_motion_deg: float = 2.0, force_hinge: bool = False) -> dict[str, Any]:
+               noise_deg: float = 3.0, min_motion_deg: float = 2.0,
+               force_hinge: bool = False) -> dict[str, Any]:
     """Least-squares centre of rotation of a list of relative rigid motions (eq. 2).
 
     Parameters
@@ -118,6 +126,8 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
         Prior centre ``p0`` (the solution is sought as ``p0 + delta``).
     rank_tol : float
         Relative singular-value threshold (module docstring).
+    noise_deg : float
+        Rotation noise of the transforms: off-axis motion below it does not make a ball joint.
     min_motion_deg : float
         Below this much motion the joint is taken as not observed (rank 0).
     force_hinge : bool
@@ -141,7 +151,8 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
     # s2 >= s1 / sqrt(2) for any stack of rotations, so a moving joint has rank 2 or 3
     if s[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
         rank = 0
-    elif s[2] >= rank_tol * s[0] and not force_hinge:
+    elif (not force_hinge and s[2] >= rank_tol * s[0]
+          and s[2] / np.sqrt(len(mats)) >= 2.0 * np.sin(np.deg2rad(noise_deg) / 2.0)):
         rank = 3
     else:
         rank = 2
@@ -239,7 +250,7 @@ def _limits(observed: list[dict[str, float]], *, hinge: bool, margin_deg: float,
 # ----------------------------------------------------------------------------- skeleton record
 def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndarray]],
                summaries: Mapping[str, Mapping[str, Any]], *, base_pose: str,
-               rank_tol: float = 0.1, min_motion_deg: float = 2.0,
+               rank_tol: float = 0.1, noise_deg: float = 3.0, min_motion_deg: float = 2.0,
                kinds: Mapping[str, str] | None = None, margin_deg: float = 30.0,
                hinge_band_deg: float = 5.0,
                priors: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
@@ -258,7 +269,7 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
         twist directions).
     base_pose : str
         Name of the base pose.
-    rank_tol, min_motion_deg : float
+    rank_tol, noise_deg, min_motion_deg : float
         Rank decision (see the module docstring and :func:`fit_centre`).
     kinds : mapping of joint name to "ball" or "hinge", optional
         Known joint kinds: a "hinge" is fitted with rank at most 2; a "ball" fitted with rank < 3
@@ -300,7 +311,8 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
             prior = prior_centre(summaries, jt.parent, jt.child)
         want = kinds.get(jt.name)
         fit = fit_centre([m for p, m in rels.items() if p != base_pose], prior, rank_tol=rank_tol,
-                         min_motion_deg=min_motion_deg, force_hinge=want == "hinge")
+                         noise_deg=noise_deg, min_motion_deg=min_motion_deg,
+                         force_hinge=want == "hinge")
         kind = want or ("ball" if fit["rank"] == 3 else "hinge")
         note = ""
         if fit["rank"] < 3:
