@@ -7,12 +7,18 @@ Uses ``volpipe.phantom.make_phantom(preset)`` when that module exists (its base-
 and skeleton); otherwise a synthetic hand built here (16 capsule bones: palm, 5 fingers of 3
 phalanges) on an oblique, anisotropic grid with a non-zero origin.
 
-Figures printed per method: wall time of ``compute_weights`` (and of ``write_weights``), the
-largest deviation of the weight sums from 1, the range of the weights, the Dirichlet energy
-(mean over body voxels of sum_j |grad w_j|^2, mm^-2, on the 6-neighbour stencil) and the
-Laplacian energy (mean over interior soft-tissue voxels of sum_j (lap w_j)^2, mm^-4).  Both
-energies are lower for smoother weights; harmonic weights minimise the first one.
-If ``volpipe.deform.deform_volume`` is available, the reposing error is printed as well.
+Figures printed per method: wall and CPU time of ``compute_weights`` (and wall time of
+``write_weights``), the largest deviation of the weight sums from 1, the range of the weights,
+the Dirichlet energy (mean over body voxels of sum_j |grad w_j|^2, mm^-2, on the 6-neighbour
+stencil) and the Laplacian energy (mean over interior soft-tissue voxels of sum_j (lap w_j)^2,
+mm^-4).  Both energies are lower for smoother weights; harmonic weights minimise the first one.
+
+Reposing error (phantom only, it has ground-truth poses): the noise-free base scan is deformed
+with ``volpipe.deform.deform_volume`` and the phantom's true bone transforms of pose 1 (and
+more with ``--poses``); printed are the mean absolute intensity error inside the true pose's
+body (in units of the pose's mean body intensity) and the Dice of the deformed body mask with
+the pose's body mask, with the rigid nearest-bone baseline (``deform.piecewise_rigid``) next to
+them.  Wall times are unreliable when other jobs share the cores: compare the CPU times too.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -86,15 +93,39 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
 
 
-def load_case(preset: str) -> tuple[sitk.Image, sitk.Image, Skeleton, str]:
-    """Base-pose labels, body, skeleton from the phantom if available, else the synthetic hand."""
-    try:
-        from volpipe.phantom import make_phantom
-    except ImportError:
+def load_case(preset: str, *, synthetic: bool, n_poses: int):
+    """Base-pose labels, body, skeleton, description and the phantom (None for the synthetic hand)."""
+    if not synthetic:
+        try:
+            from volpipe.phantom import make_phantom
+        except ImportError:
+            synthetic = True
+    if synthetic:
         lab, body, skel = synthetic_hand(PRESETS[preset])
-        return lab, body, skel, "synthetic hand (volpipe.phantom not available)"
-    ph = make_phantom(preset, seed=0)
-    return ph.labels[ph.base_pose], ph.body[ph.base_pose], ph.skeleton, f"phantom preset {preset!r}"
+        return lab, body, skel, "synthetic capsule hand", None
+    ph = make_phantom(preset, seed=0, n_poses=n_poses + 1, snr=None, bias=0.0)
+    base = ph.base_pose
+    return ph.labels[base], ph.body[base], ph.skeleton, f"phantom preset {preset!r} (seed 0, noise-free)", ph
+
+
+def reposing_errors(ph, deform_with: Callable[[str], sitk.Image]) -> list[tuple[float, float]]:
+    """(mean |intensity error| / mean body intensity, body Dice) for every non-base pose."""
+    out = []
+    for pose in ph.images:
+        if pose == ph.base_pose:
+            continue
+        moved = sitk.GetArrayFromImage(deform_with(pose))
+        truth = sitk.GetArrayFromImage(ph.images[pose])
+        body = sitk.GetArrayFromImage(ph.body[pose]) > 0
+        scale = float(truth[body].mean())
+        err = float(np.abs(moved[body] - truth[body]).mean()) / scale
+        # the deformed body: voxels brighter than half the base pose's body intensity
+        base = sitk.GetArrayFromImage(ph.images[ph.base_pose])
+        threshold = 0.5 * float(base[sitk.GetArrayFromImage(ph.body[ph.base_pose]) > 0].mean())
+        moved_body = moved > threshold
+        dice = 2.0 * np.count_nonzero(moved_body & body) / (moved_body.sum() + body.sum())
+        out.append((err, float(dice)))
+    return out
 
 
 def bone_channel(vw: VoxelWeights, j: int) -> np.ndarray:
@@ -137,32 +168,47 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--synthetic", action="store_true", help="use the synthetic capsule hand")
+    parser.add_argument("--poses", type=int, default=1, help="non-base poses for the reposing error")
     args = parser.parse_args()
-    labels, body, skeleton, source = load_case(args.preset)
+    labels, body, skeleton, source, ph = load_case(args.preset, synthetic=args.synthetic,
+                                                   n_poses=args.poses)
     lab = sitk.GetArrayFromImage(labels)
     bmask = (sitk.GetArrayFromImage(body) > 0) | (lab > 0)
     spacing = np.array(labels.GetSpacing())[::-1]
     print(f"case: {source}; grid {labels.GetSize()} (x,y,z), spacing {np.round(labels.GetSpacing(), 3)} mm, "
           f"{len(skeleton.bones)} bones, {int(bmask.sum())} body voxels, {int((lab > 0).sum())} bone voxels")
+    compute_weights(labels, body, skeleton, factor=8)  # warm-up: numba kernels (cached after 1st run)
+    deform = None
+    if ph is not None:
+        try:
+            from volpipe import deform
+        except ImportError:
+            print("reposing error: not measured (volpipe.deform not available)")
     for method in args.methods:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         vw = compute_weights(labels, body, skeleton, method=method)
-        t_compute = time.perf_counter() - t0
+        t_compute, c_compute = time.perf_counter() - t0, time.process_time() - c0
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             write_weights(vw, Path(tmp) / "weights.zarr")
             t_write = time.perf_counter() - t0
         sums = vw.weights.sum(axis=-1, dtype=np.float64)
         e_dir, e_lap = energies(vw, bmask, lab > 0, spacing)
-        print(f"{method:9s} compute {t_compute:6.2f} s  write {t_write:5.2f} s  "
+        print(f"{method:9s} compute {t_compute:6.2f} s (cpu {c_compute:5.2f} s)  write {t_write:5.2f} s  "
               f"|sum-1|max {np.abs(sums - 1).max():.2e}  range [{vw.weights.min():.3g}, {vw.weights.max():.3g}]  "
               f"dirichlet {e_dir:.5f} mm^-2  laplacian {e_lap:.6f} mm^-4")
-    try:
-        from volpipe.deform import deform_volume  # noqa: F401
-    except ImportError:
-        print("reposing error: not measured (volpipe.deform not available)")
-    else:
-        print("reposing error: volpipe.deform exists but is not wired into this benchmark yet")
+        if deform is not None:
+            errs = reposing_errors(ph, lambda pose, vw=vw: deform.deform_volume(
+                ph.images[ph.base_pose], vw, ph.transforms[pose], reference=ph.images[pose]).image)
+            print(f"{'':9s} reposing: mean |error| {np.mean([e for e, _ in errs]):.4f} of body "
+                  f"intensity, body Dice {np.mean([d for _, d in errs]):.4f}  ({len(errs)} poses)")
+    if deform is not None:
+        errs = reposing_errors(ph, lambda pose: deform.piecewise_rigid(
+            ph.images[ph.base_pose], labels, ph.transforms[pose], reference=ph.images[pose],
+            bone_labels=skeleton.labels).image)
+        print(f"{'rigid':9s} reposing: mean |error| {np.mean([e for e, _ in errs]):.4f} of body "
+              f"intensity, body Dice {np.mean([d for _, d in errs]):.4f}  (nearest-bone baseline)")
 
 
 if __name__ == "__main__":
