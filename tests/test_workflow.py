@@ -20,7 +20,8 @@ def _snakemake(*args, cwd=ROOT, check=False):
 
 def _config(tmp_path, **extra):
     cfg = {"results": str(tmp_path / "results"), "subjects": {"phantom": {"phantom": {}}},
-           "animations": {"fist": str(ROOT / "config/animations/fist.yaml")}}
+           "animations": {"fist": str(ROOT / "tests/configs/fist-short.yaml")},
+           "render": {"size": [96, 96]}}
     cfg.update(extra)
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -80,6 +81,38 @@ def test_end_to_end_on_the_small_phantom(tmp_path):
     frames = sorted((res / "animation/fist").glob("frame-*.png"))
     assert frames and (res / "animation/fist.gif").stat().st_size > 0
     assert (tmp_path / "results/provenance.json").exists()
+
+    # registration against the phantom's truth: error over each bone's base-pose voxels
+    import SimpleITK as sitk
+
+    from volpipe.spatial import apply_matrix, voxel_points
+
+    truth_tx = json.loads((res / "phantom/truth/transforms.json").read_text())["poses"]
+    labels = sitk.ReadImage(str(res / "phantom/truth/labels-pose0.nii.gz"))
+    label_array = sitk.GetArrayFromImage(labels)
+    voxel = float(np.mean(labels.GetSpacing()))
+    for p in range(1, 5):
+        reg = json.loads((res / f"registration/pose{p}.json").read_text())["bones"]
+        for bone, entry in reg.items():
+            pts = voxel_points(labels, label_array == bones["bones"][bone]["label"])
+            err = np.linalg.norm(apply_matrix(np.array(entry["matrix"]), pts)
+                                 - apply_matrix(np.array(truth_tx[f"pose{p}"][bone]), pts), axis=1)
+            assert err.mean() / voxel < 0.5, (p, bone, err.mean() / voxel)
+
+    # weights in [0, 1], summing to 1, one-hot in bone voxels
+    import zarr
+
+    store = zarr.open_group(str(res / "weights.zarr"), mode="r")
+    w = np.asarray(store["weights"][:])
+    assert w.min() >= 0 and w.max() <= 1
+    np.testing.assert_allclose(w.sum(axis=-1), 1.0, atol=1e-4)
+    seg = sitk.GetArrayFromImage(sitk.ReadImage(str(res / "segmentation/labels.nii.gz")))
+    assert np.all(w[seg > 0][:, 0] == 1.0)
+
+    # the reposed volume matches the scan in the bones
+    for p in range(1, 5):
+        figures = json.loads((res / f"reposed/pose{p}.json").read_text())
+        assert figures["ssd"]["bone_dice_mean"] > 0.8, (p, figures["ssd"])
 
     # joint centres against the phantom's truth
     truth = json.loads((res / "phantom/truth/joints.json").read_text())

@@ -77,9 +77,15 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     snakefile = find_snakefile()
     config = load_config(args.configfile or snakefile.parent / "config" / "config.yaml")
-    out = args.out or f"{config['results']}/report.html"
+    results = config["results"]
+    for i, arg in enumerate(args.snakemake_args):  # --config results=... overrides the file
+        if arg.startswith("results="):
+            results = arg.split("=", 1)[1]
+        elif arg == "--config" and i + 1 < len(args.snakemake_args) and args.snakemake_args[i + 1].startswith("results="):
+            results = args.snakemake_args[i + 1].split("=", 1)[1]
+    out = args.out or f"{results}/report.html"
     cmd = snakemake_command(snakefile=snakefile, configfile=args.configfile, profile=args.profile,
-                            extra=["--report", out])
+                            extra=["--report", out, *args.snakemake_args])
     print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
     code = subprocess.call(cmd)
     if code == 0:
@@ -171,6 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--configfile")
     report.add_argument("--profile")
     report.add_argument("--out", help="report path (default: <results>/report.html)")
+    report.add_argument("snakemake_args", nargs=argparse.REMAINDER, help="more Snakemake arguments")
     report.set_defaults(func=_cmd_report)
 
     ph = sub.add_parser("phantom", help="write a synthetic hand phantom subject")
