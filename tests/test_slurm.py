@@ -103,6 +103,50 @@ def _tiny_results(workdir: Path) -> dict[str, tuple[int, str]]:
     return found
 
 
+# ------------------------------------------------------------------ the scripts' refusals
+def _as_nobody() -> list[str] | None:
+    """Command prefix that runs as an unprivileged user (None when that is not possible)."""
+    if os.geteuid() != 0:
+        return []
+    runuser = shutil.which("runuser") or shutil.which("setpriv")
+    if runuser is None:
+        return None
+    if runuser.endswith("runuser"):
+        return [runuser, "-u", "nobody", "--"]
+    return [runuser, "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+def test_start_script_refuses_without_root_and_touches_nothing(tmp_path):
+    prefix = _as_nobody()
+    if prefix is None:
+        pytest.skip("no runuser/setpriv to drop root")
+    state = tmp_path / "state"
+    out = subprocess.run([*prefix, "bash", str(SCRIPTS / "start_slurm.sh"), str(state)],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2, out.stderr
+    assert "needs root" in out.stderr
+    assert not state.exists()
+
+
+def test_start_script_names_a_bad_accounting_setting(tmp_path):
+    if os.geteuid() != 0:
+        pytest.skip("the root check comes first")
+    env = dict(os.environ, VOLPIPE_SLURM_ACCOUNTING="flatfile")
+    out = subprocess.run(["bash", str(SCRIPTS / "start_slurm.sh"), str(tmp_path / "state")],
+                         env=env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert "VOLPIPE_SLURM_ACCOUNTING=flatfile" in out.stderr
+
+
+def test_stop_script_is_harmless_on_a_folder_it_did_not_start(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "slurmd.pid").write_text("999999999\n")  # no such process
+    out = subprocess.run(["bash", str(SCRIPTS / "stop_slurm.sh"), str(tmp_path)],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert not (tmp_path / "run" / "slurmd.pid").exists()
+
+
 # ----------------------------------------------------------------------------------- tiny check
 def test_tiny_workflow_runs_through_slurm_one_job_per_group(slurm, tmp_path):
     samples = ["a", "b", "c"]

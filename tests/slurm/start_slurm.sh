@@ -34,6 +34,12 @@ failed() {
 [ "$(id -u)" -eq 0 ] || cannot "needs root (daemons and apt-get), running as uid $(id -u)"
 case $ACCOUNTING in slurmdbd|none) ;; *) cannot "VOLPIPE_SLURM_ACCOUNTING=$ACCOUNTING (use slurmdbd or none)";; esac
 
+# ---------------------------------------------------------------- layout
+mkdir -p "$STATE" || cannot "cannot create $STATE"
+STATE=$(cd "$STATE" && pwd)
+mkdir -p "$STATE"/{etc,log,run,spool/ctld,spool/d,munge}
+chmod 700 "$STATE/munge"
+
 # ---------------------------------------------------------------- packages
 need=(slurmctld slurmd slurm-client munge)
 [ "$ACCOUNTING" = slurmdbd ] && need+=(slurmdbd mariadb-server)
@@ -44,22 +50,27 @@ done
 if [ ${#missing[@]} -gt 0 ]; then
     command -v apt-get >/dev/null || cannot "apt-get not found (need: ${missing[*]})"
     export DEBIAN_FRONTEND=noninteractive
+    # Keep the packages' own service scripts from starting system-wide daemons while installing.
+    POLICY=/usr/sbin/policy-rc.d
+    made_policy=
+    if [ ! -e "$POLICY" ]; then
+        printf '#!/bin/sh\nexit 101\n' >"$POLICY" && chmod 755 "$POLICY" && made_policy=1
+    fi
     install() { timeout 600 apt-get install -y -q --no-install-recommends "${missing[@]}"; }
     echo "start_slurm: apt-get install ${missing[*]}" >&2
-    if ! install >"$STATE.apt.log" 2>&1; then
-        timeout 300 apt-get update -q >>"$STATE.apt.log" 2>&1
-        install >>"$STATE.apt.log" 2>&1 || cannot "apt-get install ${missing[*]} failed (log: $STATE.apt.log)"
+    ok=1
+    if ! install >"$STATE/log/apt.log" 2>&1; then
+        timeout 300 apt-get update -q >>"$STATE/log/apt.log" 2>&1
+        install >>"$STATE/log/apt.log" 2>&1 || ok=
     fi
+    [ -n "$made_policy" ] && rm -f "$POLICY"
+    [ -n "$ok" ] || cannot "apt-get install ${missing[*]} failed (log: $STATE/log/apt.log)"
 fi
-for exe in munged slurmctld slurmd sinfo sbatch squeue sacct; do
-    command -v "$exe" >/dev/null || cannot "$exe not found after installing ${need[*]}"
+exes=(munged slurmctld slurmd sinfo sbatch squeue sacct python3)
+[ "$ACCOUNTING" = slurmdbd ] && exes+=(slurmdbd sacctmgr mariadb-install-db mariadbd mariadb)
+for exe in "${exes[@]}"; do
+    command -v "$exe" >/dev/null || cannot "$exe not found (packages: ${need[*]})"
 done
-
-# ---------------------------------------------------------------- layout
-mkdir -p "$STATE" || cannot "cannot create $STATE"
-STATE=$(cd "$STATE" && pwd)
-mkdir -p "$STATE"/{etc,log,run,spool/ctld,spool/d,munge}
-chmod 700 "$STATE/munge"
 
 # Free TCP ports (another Slurm on this machine would hold the default ones).
 read -r CTLD_PORT D_PORT DBD_PORT DB_PORT < <(python3 - <<'EOF'
@@ -69,7 +80,8 @@ for s in socks:
     s.bind(("127.0.0.1", 0))
 print(*(s.getsockname()[1] for s in socks))
 EOF
-) || cannot "python3 is needed to pick free ports"
+)
+[ -n "${DB_PORT:-}" ] || failed "could not pick free TCP ports"
 
 HOST=$(hostname -s)
 # `slurmd -C` prints this node's real figures: "NodeName=... CPUs=... RealMemory=..." (+ UpTime).

@@ -12,7 +12,8 @@ for name in slurmd slurmctld slurmdbd mariadbd munged; do
     pidfile=$STATE/run/$name.pid
     [ -s "$pidfile" ] || continue
     pid=$(cat "$pidfile")
-    if kill -0 "$pid" 2>/dev/null; then
+    # only a live process of that name (a stale pid file may name someone else's process now)
+    if [ "$(cat "/proc/$pid/comm" 2>/dev/null)" = "$name" ]; then
         kill -TERM "$pid" 2>/dev/null
         for _ in $(seq 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.2; done
         kill -0 "$pid" 2>/dev/null && kill -KILL "$pid" 2>/dev/null
