@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
-from volpipe.io import InputError, write_image, write_markups
+from volpipe.io import InputError, read_image, write_image, write_markups
 from volpipe.segment import BACKGROUND, body_mask, import_label_map, read_seeds, segment_bones
-from volpipe.skeleton import Bone, Skeleton
-from volpipe.spatial import grid_points, rotation_matrix, voxel_points
+from volpipe.skeleton import Bone, Skeleton, read_skeleton
+from volpipe.spatial import (
+    grid_points,
+    physical_to_continuous_index,
+    rotation_matrix,
+    voxel_points,
+)
 
 
 # ----------------------------------------------------------------------------- synthetic data
@@ -265,3 +272,53 @@ def test_import_label_map_errors_name_the_file_and_problem(tmp_path):
     away.SetOrigin(tuple(np.asarray(image.GetOrigin()) + 1000.0))
     with pytest.raises(InputError, match=r"away\.nii\.gz.*overlap"):
         import_label_map(write_image(away, tmp_path / "away.nii.gz"), image, SKELETON)
+
+
+# ----------------------------------------------------------------------------- the phantom
+def test_segment_bones_on_the_small_phantom_reaches_dice_090_for_every_bone():
+    phantom_module = pytest.importorskip("volpipe.phantom")
+    ph = phantom_module.make_phantom("small", seed=0, n_poses=2)
+    base = ph.base_pose
+    labels = sitk.GetArrayFromImage(segment_bones(ph.images[base], ph.skeleton, ph.seeds))
+    truth = sitk.GetArrayFromImage(ph.labels[base])
+    dice = {n: _dice(labels == v, truth == v) for n, v in ph.skeleton.labels.items()}
+    assert min(dice.values()) >= 0.90, dice
+
+
+# ----------------------------------------------------------------------------- the real knee
+KNEE = Path(__file__).resolve().parents[2] / "shared" / "data" / "knee-mri-2poses"
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+@pytest.mark.skipif(not (KNEE / "dataT.nii.gz").exists(), reason="real knee MRI not available")
+def test_segment_bones_gives_three_plausible_bones_on_the_real_knee():
+    image = read_image(KNEE / "dataT.nii.gz")
+    skeleton = read_skeleton(FIXTURES / "knee-skeleton.yaml")
+    seeds = read_seeds(FIXTURES / "knee-seeds.mrk.json", skeleton, image=image)
+    labels = segment_bones(image, skeleton, seeds)
+    arr = sitk.GetArrayFromImage(labels)
+    voxel = float(np.prod(image.GetSpacing()))
+    body = sitk.GetArrayFromImage(body_mask(image)).astype(bool)
+    volume, centroid = {}, {}
+    for name, value in skeleton.labels.items():
+        mask = arr == value
+        assert ndi.label(mask)[1] == 1, f"{name} is not one connected component"
+        assert mask[body].sum() == mask.sum()
+        idx = np.rint(physical_to_continuous_index(image, seeds[name])).astype(int)
+        assert np.all(arr[idx[:, 2], idx[:, 1], idx[:, 0]] == value), f"{name} misses a seed"
+        volume[name] = mask.sum() * voxel
+        centroid[name] = voxel_points(image, mask).mean(axis=0)
+    idx = np.rint(physical_to_continuous_index(image, seeds[BACKGROUND])).astype(int)
+    assert np.all(arr[idx[:, 2], idx[:, 1], idx[:, 0]] == 0)
+    body_volume = body.sum() * voxel
+    for name in ("femur", "tibia"):
+        assert 0.03 * body_volume < volume[name] < 0.3 * body_volume, (name, volume, body_volume)
+    assert 500.0 < volume["patella"] < min(volume["femur"], volume["tibia"]) / 3
+    # LPS: +z is superior; the femur lies above the tibia
+    assert centroid["femur"][2] > centroid["tibia"][2] + 20.0
+    # the patella rides on the femur, not on the tibia
+    patella = voxel_points(image, arr == 3)
+    femur = voxel_points(image, arr == 1)[::7]
+    tibia = voxel_points(image, arr == 2)[::7]
+    c = patella.mean(axis=0)
+    assert np.min(np.linalg.norm(femur - c, axis=1)) < np.min(np.linalg.norm(tibia - c, axis=1))

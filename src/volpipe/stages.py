@@ -25,6 +25,7 @@ __all__ = [
     "run_from_snakemake",
     "make_phantom",
     "segment_bones",
+    "align_model",
     "describe_bones",
     "register_pose",
     "fit_joints",
@@ -279,19 +280,106 @@ def fit_joints(
 
 
 # ----------------------------------------------------------------------------- stage 4: weights
+def align_model(
+    *,
+    base: PathLike,
+    bones: PathLike,
+    skeleton: PathLike,
+    joints: PathLike,
+    out_mesh: PathLike,
+    out_surface: PathLike,
+    out_alignment: PathLike,
+    landmarks: PathLike | None = None,
+) -> None:
+    """The paper's surface chain: generic skinned model -> NNLS surface weights -> aligned to the scan.
+
+    The built-in hand model's weights are fitted to its example poses (non-negative least squares),
+    the model is warped onto the scan's skin by a thin-plate-spline from landmark pairs (the
+    subject's landmark file, completed by landmarks proposed from the bones) and projected onto
+    the skin.  Writes the aligned mesh (PLY, mm), its vertices with their weights (``.npz``,
+    columns in skeleton order) and the alignment figures (JSON).  A subject whose bones are not
+    the built-in model's gets an alignment record saying so and empty surface features: its
+    weights then come from the bones alone.
+    """
+    from volpipe import align, segment, skinning
+    from volpipe.handmodel import HandPoser, builtin_hand_model
+    from volpipe.io import atomic_path, read_markups, write_ply
+    from volpipe.skeleton import read_skeleton
+    from volpipe.spatial import physical_to_continuous_index
+
+    skel = read_skeleton(skeleton)
+    image = read_image(base, what="base pose scan")
+    if landmarks:
+        user = read_markups(landmarks, what="landmark file")
+        size = np.array(image.GetSize())
+        for name, pts in user.items():
+            idx = physical_to_continuous_index(image, pts)
+            if np.any(idx < -0.5) or np.any(idx > size - 0.5):
+                raise InputError(
+                    f"landmark file {landmarks}: landmark {name!r} at {np.round(pts, 1).tolist()} mm "
+                    "is outside the base scan"
+                )
+    model = builtin_hand_model()
+    record: dict[str, Any] = {"space": SPACE, "model": model.source, "used": False}
+    missing = sorted(set(skel.names) - set(model.bone_names))
+    vertices = np.zeros((0, 3))
+    faces = np.zeros((0, 3), dtype=np.int64)
+    surface_weights = np.zeros((0, len(skel.names)))
+    if missing:
+        record["reason"] = (f"the subject's bones {missing} are not in the built-in hand model; "
+                            "weights come from the bones alone")
+        log.info("%s", record["reason"])
+        if landmarks:
+            log.warning("landmark file %s is not used: %s", landmarks, record["reason"])
+    else:
+        start = time.perf_counter()
+        fitted = skinning.fit_weights(model.rest_vertices, model.posed_vertices, model.pose_transforms)
+        rmse = skinning.reconstruction_rmse(model.rest_vertices, fitted, model.pose_transforms,
+                                            model.posed_vertices)
+        body = segment.body_mask(image)
+        scan_points = align.scan_landmarks(body, landmarks_file=landmarks,
+                                           summaries=_read_summaries(bones),
+                                           joints=read_json(joints, what="skeleton.json"))
+        if landmarks:
+            align.match_landmarks(model.landmarks, read_markups(landmarks, what="landmark file"))
+        result = align.align_model(model.rest_vertices, model.faces, model.landmarks, scan_points,
+                                   body, poser=HandPoser(model))
+        vertices, faces = result.vertices, result.faces
+        surface_weights = skinning.reorder_weights(fitted, model.bone_names, skel.names)
+        record.update({
+            "used": True, "seconds": time.perf_counter() - start,
+            "example_poses": model.n_poses, "fit_rmse_mm": rmse,
+            "landmarks": list(result.landmark_names),
+            "landmarks_from": "file and proposals" if landmarks else "proposals",
+            "landmark_residual_mm": result.landmark_residual_mm,
+            "tps_mean_distance_mm": result.tps_mean_distance_mm,
+            "mean_distance_mm": result.mean_distance_mm, "max_distance_mm": result.max_distance_mm,
+            "mean_distance_voxels": result.mean_distance_voxels,
+            "max_distance_voxels": result.max_distance_voxels,
+        })
+        log.info("model aligned: mean %.2f voxels to the skin (max %.2f), %d landmarks",
+                 result.mean_distance_voxels, result.max_distance_voxels, len(result.landmark_names))
+    write_ply(vertices, faces, out_mesh)
+    with atomic_path(out_surface) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, points=vertices, weights=surface_weights, bones=np.array(skel.names))
+    write_json(record, out_alignment)
+
+
 def compute_weights(
     *,
     base: PathLike,
     labels: PathLike,
     skeleton: PathLike,
     out_weights: PathLike,
-    joints: PathLike | None = None,
-    bones: PathLike | None = None,
-    landmarks: PathLike | None = None,
+    surface: PathLike | None = None,
     options: Mapping[str, Any] | None = None,
     threads: int = 1,
 ) -> None:
-    """Per-voxel skinning weights on the base grid; writes ``weights.zarr``."""
+    """Per-voxel skinning weights on the base grid; writes ``weights.zarr``.
+
+    The features are the bones (one-hot) and, where :func:`align_model` aligned a skinned
+    model, its vertices carrying their surface weights (``surface``, a ``.npz``).
+    """
     import SimpleITK as sitk
 
     from volpipe import segment, weights
@@ -304,8 +392,15 @@ def compute_weights(
     label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
     body = segment.body_mask(image)
     method = opts.get("method", "harmonic")
-    log.info("computing %s weights for %d bones", method, len(skel.bones))
+    points = values = None
+    if surface:
+        with np.load(surface) as data:
+            if len(data["points"]):
+                points, values = data["points"], data["weights"]
+    log.info("computing %s weights for %d bones%s", method, len(skel.bones),
+             f" with {len(points)} surface features" if points is not None else " from the bones alone")
     result = weights.compute_weights(label_image, body, skel, method=method,
+                                     surface_points=points, surface_weights=values,
                                      max_influences=int(opts.get("max_influences", 4)))
     weights.write_weights(result, out_weights, chunks=int(opts.get("chunk", 64)))
 

@@ -1,14 +1,40 @@
-# Stage 4: per-voxel skinning weights on the base-pose grid (bone voxels one-hot).
+# Stage 4: the generic skinned model aligned to the scan, then per-voxel skinning weights on the
+# base-pose grid (bone voxels one-hot).
+
+
+rule align_model:
+    input:
+        base=base_scan,
+        bones=rules.describe_bones.output.bones,
+        skeleton=skeleton_file,
+        joints=rules.fit_joints.output.skeleton,
+        landmarks=optional_input("landmarks"),
+    output:
+        mesh=f"{RESULTS}/{{subject}}/model/aligned.ply",
+        surface=f"{RESULTS}/{{subject}}/model/surface-weights.npz",
+        alignment=f"{RESULTS}/{{subject}}/model/alignment.json",
+    log:
+        f"{RESULTS}/{{subject}}/logs/align_model.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/{{subject}}/align_model.tsv"
+    threads: 1
+    resources:
+        mem_mb=3000,
+        runtime=20,
+    group:
+        "subject"
+    conda:
+        "../envs/volpipe.yaml"
+    script:
+        "../scripts/align_model.py"
 
 
 rule compute_weights:
     input:
         base=base_scan,
         labels=rules.segment_bones.output.labels,
-        bones=rules.describe_bones.output.bones,
         skeleton=skeleton_file,
-        joints=rules.fit_joints.output.skeleton,
-        landmarks=optional_input("landmarks"),
+        surface=rules.align_model.output.surface,
     output:
         weights=directory(f"{RESULTS}/{{subject}}/weights.zarr"),
     params:
