@@ -149,12 +149,13 @@ def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.n
     return out
 
 
-def _fill_capped(mask: np.ndarray) -> np.ndarray:
+def _fill_capped(mask: np.ndarray, keep_out: np.ndarray | None = None) -> np.ndarray:
     """``mask`` with its 3-D holes filled, counting the grid's faces as closed.
 
     Where the mask touches a face of the grid (a bone cut by the field of view), the face is
     capped by the face slice with its 2-D holes filled, so that the marrow of a cut bone is a
-    hole too; nothing else is filled slice by slice.
+    hole too; nothing else is filled slice by slice.  A hole holding a ``keep_out`` voxel (a
+    background seed) is not filled.
     """
     if not mask.any():
         return mask.copy()
@@ -172,6 +173,10 @@ def _fill_capped(mask: np.ndarray) -> np.ndarray:
             cap[axis] = 0 if side == 0 else -1
             sub[tuple(cap)] = ndi.binary_fill_holes(sub[tuple(inner)])
     filled = ndi.binary_fill_holes(sub)[1:-1, 1:-1, 1:-1]
+    if keep_out is not None and keep_out[box].any():
+        holes, _ = ndi.label(filled & ~mask[box])
+        banned = np.unique(holes[keep_out[box]])
+        filled &= ~np.isin(holes, banned[banned > 0])
     out = mask.copy()
     out[box] = filled
     return out
@@ -372,7 +377,7 @@ def segment_bones(
         )
     else:
         interior = ((llr > 0) | bone_seed_mask) & inside & ~bg_seed_mask
-    interior = _fill_capped(_components_with(interior, bone_seed_mask)) & inside
+    interior = _fill_capped(_components_with(interior, bone_seed_mask), bg_seed_mask) & inside
     cortex = _cortex(
         _normalised(image, inside, sigma_mm=cortex_sigma_mm), interior, inside, spacing_zyx,
         r_cortex,
@@ -380,9 +385,9 @@ def segment_bones(
     # the partial-volume layer between the bright interior and the dark shell: voxels that
     # are face neighbours of both
     between = ndi.binary_dilation(interior) & ndi.binary_dilation(cortex)
-    bones = _fill_capped(interior | cortex | between) & inside
+    bones = _fill_capped(interior | cortex | between, bg_seed_mask) & inside & ~bg_seed_mask
 
-    labels = _split(bones, interior, bone_vox, skeleton, spacing_zyx, hmax)
+    labels = _split(bones, interior, inside & ~bg_seed_mask, bone_vox, skeleton, spacing_zyx, hmax)
     dtype = np.uint8 if max(skeleton.labels.values()) < 256 else np.uint16
     return _like(labels.astype(dtype), image)
 
@@ -606,6 +611,7 @@ def _cortex(
 def _split(
     bones: np.ndarray,
     interior: np.ndarray,
+    inside: np.ndarray,
     bone_vox: Mapping[str, np.ndarray],
     skeleton: Skeleton,
     spacing: np.ndarray,
@@ -617,7 +623,8 @@ def _split(
     map (touching interiors part at their narrowest neck); every other bone voxel (the
     cortex) then joins the labelled interior that reaches it first inside the mask (a watershed
     of the distance to the interiors), so the dark wall between two marrows is shared at its
-    middle.  Each label's holes are filled with background voxels only.
+    middle.  Each label is closed (one-voxel notches) and its holes are filled, with
+    background voxels of the body only.
     """
     markers = np.zeros(bones.shape, np.int32)
     for name in skeleton.names:
@@ -634,7 +641,7 @@ def _split(
         mask = labels == value
         if _CLOSING and mask.any():
             mask = _closed(mask)
-        filled = _fill_capped(mask)
+        filled = _fill_capped(mask, ~inside) & inside
         out[filled & (out == 0)] = value
     return out
 
