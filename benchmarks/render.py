@@ -5,7 +5,7 @@ rendered at 512 x 512 with the same camera, transfer function, step and shading 
 renderers on the same cores.  Prints each time, the ratio, and the grey-level SSIM of the two
 images.  Usage::
 
-    python benchmarks/render.py [--size 256] [--pixels 512] [--transfer mri-skin] [--repeats 3]
+    python benchmarks/render.py [--size 256] [--pixels 512] [--transfer mri-skin] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import SimpleITK as sitk
 from scipy import ndimage
 from skimage.metrics import structural_similarity
 
-from volpipe.render import Camera, render, render_vtk
+from volpipe.render import Camera, prepare_volume, render, render_vtk
 
 
 def synthetic_volume(n: int, *, seed: int = 0) -> sitk.Image:
@@ -46,41 +46,63 @@ def main() -> None:
     parser.add_argument("--pixels", type=int, default=512, help="image edge (pixels)")
     parser.add_argument("--transfer", default="mri-skin")
     parser.add_argument("--step", type=float, default=0.5, help="sample distance (mm)")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved measurement rounds")
     parser.add_argument("--projection", default="orthographic")
     args = parser.parse_args()
 
     image = synthetic_volume(args.size)
     camera = Camera(azimuth=30.0, elevation=15.0, projection=args.projection)
+    orbit = Camera(azimuth=30.001, elevation=15.0, projection=args.projection)
     size = (args.pixels, args.pixels)
-    opts = dict(camera=camera, transfer=args.transfer, size=size, step_mm=args.step)
+    opts = dict(transfer=args.transfer, size=size, step_mm=args.step)
+    threads = numba.get_num_threads()
     print(f"volume {args.size}^3, image {args.pixels}^2, transfer {args.transfer}, "
-          f"step {args.step} mm, {args.projection}, numba threads {numba.get_num_threads()}")
+          f"step {args.step} mm, {args.projection}, threads {threads} (numba and VTK)")
 
-    render(synthetic_volume(16), **opts)  # compile (or load the cached kernels)
-    ours = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        rgb = render(image, **opts)
-        ours.append(time.perf_counter() - start)
-    try:
-        ref, vtk_times = render_vtk(image, **opts, threads=numba.get_num_threads(),
-                                    repeats=args.repeats + 1)
-    except (ImportError, RuntimeError) as exc:
-        print(f"VTK unavailable ({exc}); volpipe median {statistics.median(ours):.3f} s")
-        return
-    t_ours = statistics.median(ours)
-    t_vtk_first = vtk_times[0]
-    t_vtk = statistics.median(vtk_times[1:])
-    grey = [im.astype(float).mean(axis=-1) for im in (rgb, ref)]
-    ssim = structural_similarity(grey[0], grey[1], data_range=255)
-    print(f"volpipe.render           : {t_ours:.3f} s (median of {args.repeats}; "
-          f"all {', '.join(f'{t:.3f}' for t in ours)})")
-    print(f"VTK fixed-point, 1st     : {t_vtk_first:.3f} s (includes its preprocessing)")
-    print(f"VTK fixed-point, repeated: {t_vtk:.3f} s (median of {len(vtk_times) - 1})")
-    print(f"ratio volpipe / VTK 1st      : {t_ours / t_vtk_first:.2f}")
-    print(f"ratio volpipe / VTK repeated : {t_ours / t_vtk:.2f}")
-    print(f"grey SSIM volpipe vs VTK     : {ssim:.3f}")
+    render(synthetic_volume(16), camera=camera, **opts)  # compile (or load the cached kernels)
+    results: dict[str, dict[str, list[float]]] = {}
+    ssim = []
+    for _ in range(args.rounds):
+        for clock_name, clock in (("wall", time.perf_counter), ("cpu", time.process_time)):
+            rec = results.setdefault(clock_name, {})
+            # one frame of a volume never seen before: everything included
+            start = clock()
+            rgb = render(image, camera=camera, **opts)
+            rec.setdefault("new", []).append(clock() - start)
+            # another view of an already prepared volume (VTK's repeated renders likewise
+            # reuse its gradients and min-max blocks)
+            volume = prepare_volume(image)
+            start = clock()
+            render(volume, camera=orbit, **opts)
+            rec.setdefault("prepared", []).append(clock() - start)
+            try:
+                ref, times = render_vtk(image, camera=camera, threads=threads, repeats=3,
+                                        clock=clock, **opts)
+            except (ImportError, RuntimeError) as exc:
+                print(f"VTK unavailable ({exc}); volpipe {statistics.median(rec['new']):.3f} s")
+                return
+            rec.setdefault("vtk_first", []).append(times[0])
+            rec.setdefault("vtk_again", []).append(statistics.median(times[1:]))
+            grey = [im.astype(float).mean(axis=-1) for im in (rgb, ref)]
+            ssim.append(structural_similarity(grey[0], grey[1], data_range=255))
+
+    labels = {
+        "new": "volpipe.render, new volume",
+        "prepared": "volpipe.render, prepared volume, new view",
+        "vtk_first": "VTK fixed-point, first render",
+        "vtk_again": "VTK fixed-point, repeated render",
+    }
+    for clock_name, rec in results.items():
+        print(f"-- {clock_name} time (cpu: all threads of this process)")
+        med = {}
+        for key, label in labels.items():
+            med[key] = statistics.median(rec[key])
+            values = ", ".join(f"{v:.3f}" for v in rec[key])
+            print(f"{label:<44}: {med[key]:.3f} s (median; {values})")
+        print(f"ratio volpipe new / VTK first            : {med['new'] / med['vtk_first']:.2f}")
+        print(f"ratio volpipe prepared / VTK repeated    : {med['prepared'] / med['vtk_again']:.2f}")
+        print(f"ratio volpipe new / VTK repeated         : {med['new'] / med['vtk_again']:.2f}")
+    print(f"grey SSIM volpipe vs VTK                 : {statistics.median(ssim):.3f}")
 
 
 if __name__ == "__main__":

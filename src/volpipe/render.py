@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +47,8 @@ __all__ = [
     "transfer_function",
     "view_geometry",
     "project_points",
+    "PreparedVolume",
+    "prepare_volume",
     "render",
     "render_vtk",
     "write_png",
@@ -54,7 +56,7 @@ __all__ = [
 ]
 
 _LUT_SIZE = 1024
-_BLOCK = 8
+_SHIFT = 2  # empty-space blocks of 2**2 = 4 voxels
 _SHADING = (0.2, 0.7, 0.25, 16.0)  # ambient, diffuse, specular, specular power
 
 
@@ -149,7 +151,7 @@ class TransferFunction:
         return lo, hi
 
 
-def _subsample(values: np.ndarray, limit: int = 1 << 21) -> np.ndarray:
+def _subsample(values: np.ndarray, limit: int = 1 << 18) -> np.ndarray:
     """A regular (deterministic) subsample of at most about ``limit`` voxels, for percentiles."""
     flat = np.asarray(values).reshape(-1)
     stride = max(1, flat.size // limit) | 1  # odd: no aliasing with even grid sizes
@@ -498,24 +500,34 @@ def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
     return qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1
 
 
-@njit(cache=True)
-def _block_exit(q, e, b, block):
-    """Ray parameter increment to leave block ``b`` along one axis (inf if never)."""
+@njit(cache=True, inline="always")
+def _empty_exit(q, e, b, reach, shift):
+    """Ray parameter increment to leave blocks ``b - reach + 1 .. b + reach - 1`` on one axis."""
     if e > 1e-12:
-        return ((b + 1) * block - q) / e
+        return (((b + reach) << shift) - q) / e
     if e < -1e-12:
-        return (b * block - q) / e
+        return (((b - reach + 1) << shift) - q) / e
+    return 1e30
+
+
+@njit(cache=True, inline="always")
+def _block_exit(q, e, b, shift):
+    """Ray parameter increment to leave block ``b`` (of ``2**shift`` voxels) along one axis."""
+    if e > 1e-12:
+        return (((b + 1) << shift) - q) / e
+    if e < -1e-12:
+        return ((b << shift) - q) / e
     return 1e30
 
 
 @njit(parallel=True, cache=True, fastmath=True)
 def _composite_kernel(
-    vol, occupied, block, lut, mat, gmat, cam, ortho, half, clip, step, shading, termination,
-    rows, out,
+    vol, lo, scale, skip, shift, lut, mat, gmat, cam, ortho, half, clip, step, shading,
+    termination, rows, out,
 ):
     h, w = out.shape[0], out.shape[1]
     shape = vol.shape
-    nbz, nby, nbx = occupied.shape
+    nbz, nby, nbx = skip.shape
     nl = lut.shape[0] - 1
     ka, kd, ks, power = shading[0], shading[1], shading[2], shading[3]
     shade = shading[4] > 0.5
@@ -535,18 +547,21 @@ def _composite_kernel(
                     x = qx + t * ex
                     y = qy + t * ey
                     z = qz + t * ez
-                    bx = min(max(int(x) // block, 0), nbx - 1)
-                    by = min(max(int(y) // block, 0), nby - 1)
-                    bz = min(max(int(z) // block, 0), nbz - 1)
-                    if not occupied[bz, by, bx]:
+                    bx = min(max(int(x) >> shift, 0), nbx - 1)
+                    by = min(max(int(y) >> shift, 0), nby - 1)
+                    bz = min(max(int(z) >> shift, 0), nbz - 1)
+                    reach = skip[bz, by, bx]
+                    if reach > 0:
+                        # every block within ``reach - 1`` blocks (chessboard) is empty too
                         dt = min(
-                            _block_exit(x, ex, bx, block),
-                            min(_block_exit(y, ey, by, block), _block_exit(z, ez, bz, block)),
+                            _empty_exit(x, ex, bx, reach, shift),
+                            min(_empty_exit(y, ey, by, reach, shift),
+                                _empty_exit(z, ez, bz, reach, shift)),
                         )
                         t_next = math.ceil((t + dt) / step) * step
                         t = t_next if t_next > t else t + step
                         continue
-                    v = _trilinear(vol, x, y, z)
+                    v = min(max((_trilinear(vol, x, y, z) - lo) * scale, 0.0), 1.0)
                     li = int(v * nl + 0.5)
                     a = lut[li, 3]
                     if a > 0.0:
@@ -583,7 +598,7 @@ def _composite_kernel(
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def _mip_kernel(vol, block_max, block, mat, cam, ortho, half, clip, step, rows, out):
+def _mip_kernel(vol, lo, scale, block_max, shift, mat, cam, ortho, half, clip, step, rows, out):
     h, w = out.shape[0], out.shape[1]
     shape = vol.shape
     nbz, nby, nbx = block_max.shape
@@ -593,20 +608,22 @@ def _mip_kernel(vol, block_max, block, mat, cam, ortho, half, clip, step, rows, 
             qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1 = _ray_setup(
                 i, j, h, w, cam, ortho, half, mat, clip, shape
             )
-            best = -1.0
+            best = -1e38
+            hit = 0.0
             if t0 <= t1:
                 t = math.ceil(t0 / step) * step
                 while t <= t1:
                     x = qx + t * ex
                     y = qy + t * ey
                     z = qz + t * ez
-                    bx = min(max(int(x) // block, 0), nbx - 1)
-                    by = min(max(int(y) // block, 0), nby - 1)
-                    bz = min(max(int(z) // block, 0), nbz - 1)
+                    bx = min(max(int(x) >> shift, 0), nbx - 1)
+                    by = min(max(int(y) >> shift, 0), nby - 1)
+                    bz = min(max(int(z) >> shift, 0), nbz - 1)
+                    hit = 1.0
                     if block_max[bz, by, bx] <= best:
                         dt = min(
-                            _block_exit(x, ex, bx, block),
-                            min(_block_exit(y, ey, by, block), _block_exit(z, ez, bz, block)),
+                            _block_exit(x, ex, bx, shift),
+                            min(_block_exit(y, ey, by, shift), _block_exit(z, ez, bz, shift)),
                         )
                         t_next = math.ceil((t + dt) / step) * step
                         t = t_next if t_next > t else t + step
@@ -615,41 +632,114 @@ def _mip_kernel(vol, block_max, block, mat, cam, ortho, half, clip, step, rows, 
                     if v > best:
                         best = v
                     t += step
-            hit = 1.0 if best >= 0.0 else 0.0
-            g = max(best, 0.0)
+            g = min(max((best - lo) * scale, 0.0), 1.0) if hit > 0.0 else 0.0
             out[i, j, 0] = g
             out[i, j, 1] = g
             out[i, j, 2] = g
             out[i, j, 3] = hit
 
 
-@njit(parallel=True, cache=True)
-def _normalise(arr, lo, scale, out):
-    flat_in = arr.reshape(-1)
-    flat_out = out.reshape(-1)
-    for k in prange(flat_in.size):
-        v = (flat_in[k] - lo) * scale
-        flat_out[k] = min(max(v, 0.0), 1.0)
-
-
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath=True)
 def _block_min_max(vol, block, out_min, out_max):
-    """Min and max of each block of ``block``^3 voxels, extended by one voxel on the high side."""
+    """Min and max of each block of ``block``^3 voxels, extended by one voxel on the high side
+    (the voxels a trilinear sample inside the block reads).
+
+    Separable, reducing z first, then y (both over contiguous rows, vectorised), then x over
+    the small remaining array.
+    """
     nz, ny, nx = vol.shape
     nbz, nby, nbx = out_min.shape
+    zmin = np.empty((nbz, ny, nx), dtype=np.float32)
+    zmax = np.empty((nbz, ny, nx), dtype=np.float32)
+    for bz in prange(nbz):
+        k0 = bz * block
+        k1 = min(k0 + block + 1, nz)
+        for j in range(ny):
+            for i in range(nx):
+                zmin[bz, j, i] = vol[k0, j, i]
+                zmax[bz, j, i] = vol[k0, j, i]
+            for k in range(k0 + 1, k1):
+                for i in range(nx):
+                    v = vol[k, j, i]
+                    zmin[bz, j, i] = min(zmin[bz, j, i], v)
+                    zmax[bz, j, i] = max(zmax[bz, j, i], v)
+    ymin = np.empty((nbz, nby, nx), dtype=np.float32)
+    ymax = np.empty((nbz, nby, nx), dtype=np.float32)
+    for bz in prange(nbz):
+        for by in range(nby):
+            j0 = by * block
+            j1 = min(j0 + block + 1, ny)
+            for i in range(nx):
+                ymin[bz, by, i] = zmin[bz, j0, i]
+                ymax[bz, by, i] = zmax[bz, j0, i]
+            for j in range(j0 + 1, j1):
+                for i in range(nx):
+                    ymin[bz, by, i] = min(ymin[bz, by, i], zmin[bz, j, i])
+                    ymax[bz, by, i] = max(ymax[bz, by, i], zmax[bz, j, i])
     for bz in prange(nbz):
         for by in range(nby):
             for bx in range(nbx):
-                lo = 1e30
-                hi = -1e30
-                for k in range(bz * block, min((bz + 1) * block + 1, nz)):
-                    for j in range(by * block, min((by + 1) * block + 1, ny)):
-                        for i in range(bx * block, min((bx + 1) * block + 1, nx)):
-                            v = vol[k, j, i]
-                            lo = min(lo, v)
-                            hi = max(hi, v)
+                i0 = bx * block
+                lo = ymin[bz, by, i0]
+                hi = ymax[bz, by, i0]
+                for i in range(i0 + 1, min(i0 + block + 1, nx)):
+                    lo = min(lo, ymin[bz, by, i])
+                    hi = max(hi, ymax[bz, by, i])
                 out_min[bz, by, bx] = lo
                 out_max[bz, by, bx] = hi
+
+
+@njit(cache=True)
+def _chessboard_reach(occupied, cap):
+    """Chessboard distance (in blocks, at most ``cap``) from each block to an occupied one."""
+    nz, ny, nx = occupied.shape
+    d = np.empty((nz, ny, nx), dtype=np.int32)
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                d[k, j, i] = 0 if occupied[k, j, i] else cap
+    # two raster passes over the 26-neighbourhood are exact for the chessboard metric
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                best = d[k, j, i]
+                for dk in range(-1, 1):
+                    for dj in range(-1, 2):
+                        for di in range(-1, 2):
+                            if dk == 0 and (dj > 0 or (dj == 0 and di >= 0)):
+                                continue
+                            kk, jj, ii = k + dk, j + dj, i + di
+                            if 0 <= kk < nz and 0 <= jj < ny and 0 <= ii < nx:
+                                best = min(best, d[kk, jj, ii] + 1)
+                d[k, j, i] = best
+    for k in range(nz - 1, -1, -1):
+        for j in range(ny - 1, -1, -1):
+            for i in range(nx - 1, -1, -1):
+                best = d[k, j, i]
+                for dk in range(0, 2):
+                    for dj in range(-1, 2):
+                        for di in range(-1, 2):
+                            if dk == 0 and (dj < 0 or (dj == 0 and di <= 0)):
+                                continue
+                            kk, jj, ii = k + dk, j + dj, i + di
+                            if 0 <= kk < nz and 0 <= jj < ny and 0 <= ii < nx:
+                                best = min(best, d[kk, jj, ii] + 1)
+                d[k, j, i] = best
+    return d
+
+
+@njit(parallel=True, cache=True)
+def _to_uint8(out, bg, alpha, result):
+    """Composite premultiplied RGBA over ``bg`` and quantise to uint8."""
+    h, w = out.shape[0], out.shape[1]
+    for i in prange(h):
+        for j in range(w):
+            a = out[i, j, 3]
+            for c in range(3):
+                v = (out[i, j, c] + (1.0 - a) * bg[c]) * 255.0 + 0.5
+                result[i, j, c] = min(max(v, 0.0), 255.0)
+            if alpha:
+                result[i, j, 3] = min(max(a * 255.0 + 0.5, 0.0), 255.0)
 
 
 # ----------------------------------------------------------------------------- render
@@ -680,8 +770,63 @@ def _clip_array(clip_plane, what: str = "clip_plane") -> np.ndarray:
     return clip
 
 
+@dataclass(frozen=True, eq=False)
+class PreparedVolume:
+    """A volume ready for repeated rendering: its voxels, grid and empty-space blocks.
+
+    Build it with :func:`prepare_volume` and pass it to :func:`render` in place of the image to
+    render several views of one volume (an orbit, say) without redoing this work.
+
+    Attributes
+    ----------
+    image : SimpleITK.Image
+        The volume (its origin, spacing and direction are used).
+    voxels : ndarray of shape (Z, Y, X), float32
+        Its intensities, C-contiguous (a view of the image's buffer when it is float32).
+    block_min, block_max : ndarray of shape (ceil((Z-1)/B), ceil((Y-1)/B), ceil((X-1)/B))
+        Intensity range of each block of ``B = 8`` voxels, extended by the voxels a trilinear
+        sample in the block reads.
+    sample : ndarray of shape (N,)
+        A regular subsample of the voxels for percentile windows.
+    """
+
+    image: sitk.Image
+    voxels: np.ndarray
+    block_min: np.ndarray
+    block_max: np.ndarray
+    sample: np.ndarray
+
+    def window(self, transfer: TransferFunction) -> tuple[float, float]:
+        """Intensities mapped to 0 and 1 by ``transfer``'s window."""
+        return transfer.intensity_window(self.sample)
+
+
+def prepare_volume(image: sitk.Image) -> PreparedVolume:
+    """Prepare ``image`` for :func:`render` (see :class:`PreparedVolume`).
+
+    Raises
+    ------
+    InputError
+        If the image is not a scalar 3-D volume or holds non-finite values.
+    """
+    if not isinstance(image, sitk.Image):
+        raise InputError(f"render: expected a SimpleITK image, got {type(image).__name__}")
+    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError("render: the image must be a scalar 3-D volume")
+    if image.GetPixelID() != sitk.sitkFloat32:
+        image = sitk.Cast(image, sitk.sitkFloat32)
+    voxels = np.ascontiguousarray(sitk.GetArrayViewFromImage(image))
+    nb = [-((-max(n - 1, 1)) >> _SHIFT) for n in voxels.shape]
+    bmin = np.empty(nb, dtype=np.float32)
+    bmax = np.empty(nb, dtype=np.float32)
+    _block_min_max(voxels, 1 << _SHIFT, bmin, bmax)
+    if not (np.all(np.isfinite(bmin)) and np.all(np.isfinite(bmax))):
+        raise InputError("render: the image holds NaN or infinite voxels")
+    return PreparedVolume(image, voxels, bmin, bmax, _subsample(voxels).copy())
+
+
 def render(
-    image: sitk.Image,
+    image: sitk.Image | PreparedVolume,
     *,
     camera: Camera = Camera(),
     transfer: str | TransferFunction = "mri-skin",
@@ -698,8 +843,9 @@ def render(
 
     Parameters
     ----------
-    image : SimpleITK.Image
-        Scalar 3-D volume with any origin, spacing and direction.
+    image : SimpleITK.Image or PreparedVolume
+        Scalar 3-D volume with any origin, spacing and direction, or one prepared by
+        :func:`prepare_volume` for repeated rendering.
     camera : Camera
         Orbit camera (LPS mm).
     transfer : str or TransferFunction
@@ -730,8 +876,6 @@ def render(
     """
     if mode not in ("composite", "mip"):
         raise InputError(f"render: mode must be 'composite' or 'mip', not {mode!r}")
-    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
-        raise InputError("render: the image must be a scalar 3-D volume")
     try:
         h, w = (int(v) for v in size)
     except (TypeError, ValueError):
@@ -739,48 +883,54 @@ def render(
     if h < 1 or w < 1:
         raise InputError(f"render: size must be positive, not {size!r}")
     tf = transfer if isinstance(transfer, TransferFunction) else transfer_function(transfer)
-    spacing = np.array(image.GetSpacing(), dtype=float)
-    step = float(0.5 * spacing.min() if step_mm is None else step_mm)
-    if not (step > 0 and np.isfinite(step)):
-        raise InputError(f"render: step_mm must be positive, not {step_mm}")
     if not (0.0 < termination <= 1.0):
         raise InputError(f"render: termination must lie in (0, 1], not {termination}")
     bg = np.asarray(background, dtype=np.float32)
     if bg.shape != (3,):
         raise InputError(f"render: background must be (r, g, b), not {background!r}")
-
-    arr = sitk.GetArrayViewFromImage(image)
-    lo, hi = tf.intensity_window(arr)
-    vol = np.empty(arr.shape, dtype=np.float32)
-    _normalise(np.ascontiguousarray(arr, dtype=np.float32), np.float32(lo),
-               np.float32(1.0 / (hi - lo)), vol)
-
-    view = view_geometry(camera, image)
-    cam = np.array([view.eye, view.forward, view.right, view.up], dtype=np.float64)
-    to_index = physical_to_index_matrix(image)
-    mat = np.ascontiguousarray(to_index[:3, :4])
     clip = _clip_array(clip_plane)
-    nb = [-(-max(n - 1, 1) // _BLOCK) for n in vol.shape]
-    bmin = np.empty(nb, dtype=np.float32)
-    bmax = np.empty(nb, dtype=np.float32)
-    _block_min_max(vol, _BLOCK, bmin, bmax)
+    volume = image if isinstance(image, PreparedVolume) else prepare_volume(image)
+    spacing = np.array(volume.image.GetSpacing(), dtype=float)
+    step = float(0.5 * spacing.min() if step_mm is None else step_mm)
+    if not (step > 0 and np.isfinite(step)):
+        raise InputError(f"render: step_mm must be positive, not {step_mm}")
+
+    lo, hi = volume.window(tf)
+    scale = 1.0 / (hi - lo)
+    view = view_geometry(camera, volume.image)
+    cam = np.array([view.eye, view.forward, view.right, view.up], dtype=np.float64)
+    to_index = physical_to_index_matrix(volume.image)
+    mat = np.ascontiguousarray(to_index[:3, :4])
     rows = _row_order(h)
     out = np.empty((h, w, 4), dtype=np.float32)
     if mode == "composite":
         table = tf.table(_LUT_SIZE)
         # opacity per unit_mm -> opacity per step
         table[:, 3] = 1.0 - np.power(1.0 - np.minimum(table[:, 3], 1.0 - 1e-7), step / tf.unit_mm)
-        occupied = _occupancy(bmin, bmax, table[:, 3])
-        gmat = np.ascontiguousarray(to_index[:3, :3].T * 0.5)  # central difference: /2
+        occupied = _occupancy((volume.block_min - lo) * scale, (volume.block_max - lo) * scale,
+                              table[:, 3])
+        skip = _empty_reach(occupied)
+        gmat = np.ascontiguousarray(to_index[:3, :3].T * (0.5 * scale))  # central differences
         shade = np.array([*_SHADING, 1.0 if shading else 0.0], dtype=np.float64)
-        _composite_kernel(vol, occupied, _BLOCK, table, mat, gmat, cam, view.orthographic,
-                          view.half_height, clip, step, shade, float(termination), rows, out)
+        _composite_kernel(volume.voxels, lo, scale, skip, _SHIFT, table, mat, gmat, cam,
+                          view.orthographic, view.half_height, clip, step, shade,
+                          float(termination), rows, out)
     else:
-        _mip_kernel(vol, bmax, _BLOCK, mat, cam, view.orthographic, view.half_height, clip,
-                    step, rows, out)
-    rgb = out[..., :3] + (1.0 - out[..., 3:4]) * bg
-    result = np.concatenate([rgb, out[..., 3:4]], axis=-1) if alpha else rgb
-    return np.clip(result * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        _mip_kernel(volume.voxels, lo, scale, volume.block_max, _SHIFT, mat, cam,
+                    view.orthographic, view.half_height, clip, step, rows, out)
+    result = np.empty((h, w, 4 if alpha else 3), dtype=np.uint8)
+    _to_uint8(out, bg, bool(alpha), result)
+    return result
+
+
+def _empty_reach(occupied: np.ndarray, *, cap: int = 16) -> np.ndarray:
+    """Per block, the chessboard distance (in blocks, at most ``cap``) to the nearest occupied
+    block; 0 inside.
+
+    Every block closer than that to an empty block is empty too, so a ray may leap over the
+    whole cube of them at once.
+    """
+    return _chessboard_reach(np.ascontiguousarray(occupied), cap)
 
 
 def _occupancy(bmin: np.ndarray, bmax: np.ndarray, opacity: np.ndarray) -> np.ndarray:
@@ -803,6 +953,7 @@ def render_vtk(
     shading: bool = True,
     threads: int | None = None,
     repeats: int = 1,
+    clock: Callable[[], float] | None = None,
 ) -> tuple[np.ndarray, list[float]]:
     """The same scene rendered by VTK's ``vtkFixedPointVolumeRayCastMapper`` (offscreen).
 
@@ -816,13 +967,16 @@ def render_vtk(
     repeats : int
         Renders to time; the first includes VTK's gradient and min-max preprocessing, later
         ones orbit the camera by a tiny azimuth so that they are not cached images.
+    clock : callable, optional
+        Timer for the renders (default ``time.perf_counter``; ``time.process_time`` gives the
+        CPU time of all threads).
 
     Returns
     -------
     rgb : ndarray of shape (height, width, 3), uint8
         The first render, row 0 at the top.
     seconds : list of float
-        Wall time of each render.
+        Time of each render by ``clock``.
 
     Raises
     ------
@@ -834,6 +988,8 @@ def render_vtk(
     import time
 
     import vtk
+
+    clock = time.perf_counter if clock is None else clock
     from vtk.util import numpy_support
 
     tf = transfer if isinstance(transfer, TransferFunction) else transfer_function(transfer)
@@ -916,9 +1072,9 @@ def render_vtk(
     for k in range(max(1, repeats)):
         if k:
             vcam.Azimuth(1e-3)
-        start = time.perf_counter()
+        start = clock()
         window.Render()
-        seconds.append(time.perf_counter() - start)
+        seconds.append(clock() - start)
         if first is None:
             if not window.IsCurrent() and window.GetGenericContext() is None:
                 raise RuntimeError("VTK could not open an offscreen render window")
