@@ -68,7 +68,7 @@ def test_align_recovers_a_known_warp(model, scan):
     result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan)
     voxel = min(scan.GetSpacing())
     assert result.mean_distance_voxels < 1e-6 and result.max_distance_mm < 1e-6
-    assert result.landmark_residual_mm < 1e-6
+    assert result.landmark_residual_mm < voxel  # the default TPS smooths a little
     truth = _phi(model.rest_vertices)
     err = np.linalg.norm(result.vertices - truth, axis=1)
     assert err.mean() <= 1.0 * voxel and np.percentile(err, 99) <= 3.0 * voxel
@@ -88,6 +88,18 @@ def test_align_recovers_a_known_warp(model, scan):
     inverted = align_model(model.rest_vertices, model.faces[:, ::-1], model.landmarks,
                            scan_landmarks, scan)
     assert inverted.flipped_fraction >= 0.9
+
+
+def test_imprecise_landmarks(model, scan):
+    # landmarks clicked 1.5 mm off (a ~70 mm hand): the result still lies on the skin, in
+    # correspondence and without folds
+    rng = np.random.default_rng(11)
+    noisy = {k: _phi(v)[0] + rng.normal(scale=1.5, size=3) for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, noisy, scan)
+    voxel = min(scan.GetSpacing())
+    err = np.linalg.norm(result.vertices - _phi(model.rest_vertices), axis=1)
+    assert err.mean() <= 2.0 * voxel
+    assert result.flipped_fraction <= 0.02 and result.mean_distance_voxels < 1e-6
 
 
 def test_normal_projection(model, scan):
@@ -152,7 +164,7 @@ def test_model_surface_weights(model, scan):
 def test_tps_alone_interpolates_landmarks(model, scan):
     scan_landmarks = {k: _phi(v)[0] for k, v in model.landmarks.items()}
     result = align_model(model.rest_vertices, model.faces, model.landmarks, scan_landmarks, scan,
-                         project=False)
+                         project=False, tps_smoothing=0.0)
     assert result.landmark_residual_mm < 1e-6
     assert result.mean_distance_mm == pytest.approx(result.tps_mean_distance_mm)
     assert result.mean_distance_mm > 0.05  # the TPS alone does not lie on the skin

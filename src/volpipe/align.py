@@ -484,13 +484,14 @@ def align_model(
     scan_landmarks: Mapping[str, np.ndarray] | str | os.PathLike[str],
     body_mask: sitk.Image,
     *,
-    tps_smoothing: float = 0.0,
+    tps_smoothing: float = 1.0,
     iterations: int = 5,
     relaxation: float = 0.5,
     project: bool = True,
     poser: Callable[[dict[str, np.ndarray]], tuple[np.ndarray, dict[str, np.ndarray]]]
     | None = None,
     pose_rounds: int = 3,
+    affine_rounds: int = 10,
     fit_rounds: int = 10,
     projection: str = "nearest",
     normal_max_mm: float | None = None,
@@ -507,7 +508,9 @@ def align_model(
     body_mask : SimpleITK.Image
         The scan's body mask (non-zero inside); its geometry defines LPS mm and voxels.
     tps_smoothing : float
-        ``RBFInterpolator`` smoothing (0: the warp passes through the landmarks).
+        ``RBFInterpolator`` smoothing, with both landmark sets scaled to unit RMS spread (so
+        that it does not depend on the size of the hand); 0: the warp passes through the
+        landmarks; larger values tend to the affine fit (imprecise landmarks).
     iterations : int
         Smoothing + re-projection rounds after the first projection.
     relaxation : float
@@ -523,6 +526,9 @@ def align_model(
         scan pose must be absorbed by the TPS alone.
     pose_rounds : int
         Affine fit + pose fit rounds when ``poser`` is given.
+    affine_rounds : int
+        Rounds of symmetric closest-point affine refinement of the warped mesh (corrects a
+        warp skewed by imprecise landmarks; 0: none).
     fit_rounds : int
         Rounds of symmetric closest-point fitting before the projection: each vertex moves
         toward its closest skin point and toward the skin points whose closest vertex it is
@@ -574,7 +580,7 @@ def align_model(
                 )
             mp = np.array([posed_lm[n] for n in names], dtype=float)
             _check_spread(names, mp)
-    warp = RBFInterpolator(mp, sp, kernel="thin_plate_spline", smoothing=tps_smoothing, degree=1)
+    warp = _tps(mp, sp, tps_smoothing)
     warped = warp(v)
     if np.linalg.det(_affine_fit(mp, sp)[:3, :3]) < 0:
         f = f[:, ::-1].copy()  # a mirroring warp (a left scan of a right model): keep outward
@@ -595,6 +601,7 @@ def align_model(
 
     if project:
         smooth = umbrella_operator(f, len(v))
+        out = _affine_icp(out, surf_v, surface, rounds=affine_rounds)
         out = _fit_to_surface(out, surf_v, surface, smooth, rounds=fit_rounds)
         out = to_skin(out)
         for _ in range(iterations):
@@ -683,6 +690,35 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out = np.zeros_like(vertices)
     for k in range(3):
         np.add.at(out, faces[:, k], fn)
+    return out
+
+
+def _tps(src: np.ndarray, dst: np.ndarray, smoothing: float) -> Callable[[np.ndarray], np.ndarray]:
+    """Thin-plate-spline map ``src`` -> ``dst`` (N, 3), fitted in unit-spread coordinates."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    ss = float(np.sqrt(((src - cs) ** 2).sum(axis=1).mean())) or 1.0
+    sd = float(np.sqrt(((dst - cd) ** 2).sum(axis=1).mean())) or 1.0
+    rbf = RBFInterpolator((src - cs) / ss, (dst - cd) / sd, kernel="thin_plate_spline",
+                          smoothing=smoothing, degree=1)
+
+    def warp(points: np.ndarray) -> np.ndarray:
+        return rbf((np.asarray(points, dtype=float) - cs) / ss) * sd + cd
+
+    return warp
+
+
+def _affine_icp(
+    vertices: np.ndarray, skin_points: np.ndarray, surface: _Surface, *, rounds: int
+) -> np.ndarray:
+    """Symmetric closest-point ICP with a global affine map (both correspondence directions)."""
+    out = vertices.copy()
+    for _ in range(rounds):
+        fwd = surface.closest(out)
+        nearest = cKDTree(out).query(skin_points)[1]
+        src = np.concatenate([out, out[nearest]])
+        dst = np.concatenate([fwd, skin_points])
+        m = _affine_fit(src, dst)
+        out = out @ m[:3, :3].T + m[:3, 3]
     return out
 
 
