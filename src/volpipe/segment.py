@@ -376,7 +376,10 @@ def segment_bones(
             bone=bone_seed_mask, background=bg_seed_mask, smoothness=smoothness,
         )
     else:
-        interior = ((llr > 0) | bone_seed_mask) & inside & ~bg_seed_mask
+        interior = _threshold_interior(
+            intensity, image, inside,
+            bone=bone_seed_mask, background=bg_seed_mask | skin_band, train=bone_train,
+        )
     interior = _fill_capped(_components_with(interior, bone_seed_mask), bg_seed_mask) & inside
     cortex = _cortex(
         _normalised(image, inside, sigma_mm=cortex_sigma_mm), interior, inside, spacing_zyx,
@@ -390,6 +393,35 @@ def segment_bones(
     labels = _split(bones, interior, inside & ~bg_seed_mask, bone_vox, skeleton, spacing_zyx, hmax)
     dtype = np.uint8 if max(skeleton.labels.values()) < 256 else np.uint16
     return _like(labels.astype(dtype), image)
+
+
+def _threshold_interior(
+    intensity: np.ndarray,
+    image: sitk.Image,
+    inside: np.ndarray,
+    *,
+    bone: np.ndarray,
+    background: np.ndarray,
+    train: np.ndarray,
+) -> np.ndarray:
+    """Bright interiors by threshold, seeds and watershed (the ``"threshold"`` method).
+
+    A marker-controlled watershed of the gradient magnitude, from the bone seeds (one basin)
+    and the background seeds and skin (another), puts its dams on the strongest edges, the
+    walls of the cortex even where partial volume makes it faint; the bone basin is then
+    thresholded halfway between the body's dark level (1st percentile: the cortex) and the
+    lower quartile of the bone seeds' neighbourhoods.
+    """
+    img = sitk.GetImageFromArray(intensity.astype(np.float32))
+    img.CopyInformation(image)
+    grad = sitk.GetArrayFromImage(sitk.GradientMagnitude(img))
+    markers = np.zeros(intensity.shape, np.int32)
+    markers[background & inside] = 2
+    markers[bone] = 1
+    basins = watershed(grad, markers=markers, mask=inside)
+    dark = float(np.percentile(intensity[inside], 1.0))
+    marrow = float(np.percentile(intensity[train], 25.0)) if train.any() else 1.0
+    return ((basins == 1) & (intensity > 0.5 * (dark + marrow))) | bone
 
 
 def _normalised(image: sitk.Image, inside: np.ndarray, *, sigma_mm: float) -> np.ndarray:
