@@ -164,7 +164,8 @@ def align(presets: tuple[str, ...] = ("small",)) -> None:
                   f"true skin: mean {mm.mean():.3f} mm = {vox.mean():.3f} voxels (target <= 1), "
                   f"max {mm.max():.2f} mm; TPS alone mean {r.tps_mean_distance_mm:.2f} mm; "
                   f"true skin -> aligned mesh: mean {back.mean():.3f} mm, p95 "
-                  f"{np.percentile(back, 95):.2f} mm, max {back.max():.2f} mm")
+                  f"{np.percentile(back, 95):.2f} mm, max {back.max():.2f} mm; flipped triangles "
+                  f"{r.flipped_fraction:.4f}")
 
 
 def main() -> None:
