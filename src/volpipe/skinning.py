@@ -25,6 +25,7 @@ import base64
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -351,8 +352,6 @@ def _fit_one(
 
 def _subsets(order: np.ndarray, limit: int) -> list[np.ndarray]:
     """The heaviest ``limit`` bones first, then every other ``limit``-subset of ``order``."""
-    from itertools import combinations
-
     first = order[:limit]
     rest = [np.array(c) for c in combinations(order, limit) if set(c) != set(first)]
     return [first, *rest]
