@@ -57,12 +57,55 @@ def test_malformed_config_stops_with_a_clear_message(tmp_path, extra, message):
     assert message in out.stdout + out.stderr
 
 
-@pytest.mark.e2e
-def test_end_to_end_on_the_small_phantom(tmp_path):
-    """The whole workflow on the small phantom: every contract file, figures against the truth."""
-    cfg = _config(tmp_path)
-    out = _snakemake("--configfile", str(cfg), "--cores", "2")
+def _copy_workflow(dest: Path) -> Path:
+    """A copy of the workflow's code (Snakefile, rules, scripts, profile) to edit in tests."""
+    import shutil
+
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy(ROOT / "Snakefile", dest / "Snakefile")
+    for folder in ("workflow", "profiles", "config"):
+        shutil.copytree(ROOT / folder, dest / folder, symlinks=True)
+    schema = dest / "workflow/schemas/config.schema.yaml"
+    schema.unlink()
+    shutil.copy(ROOT / "src/volpipe/config.schema.yaml", schema)
+    return dest / "Snakefile"
+
+
+def _snakemake_copy(run, *args):
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(run["snakefile"]),
+           "--directory", str(run["dir"]), *args]
+    return subprocess.run(cmd, cwd=run["dir"], capture_output=True, text=True, timeout=1800)
+
+
+def _planned(out) -> dict[str, int]:
+    """Rule -> job count from a dry-run's "Job stats" table."""
+    text = out.stdout + out.stderr
+    if "Nothing to be done" in text:
+        return {}
+    lines = text.split("Job stats:")[1].splitlines()[3:]
+    counts = {}
+    for line in lines:
+        parts = line.split()
+        if len(parts) != 2 or parts[0] == "total":
+            break
+        counts[parts[0]] = int(parts[1])
+    return counts
+
+
+@pytest.fixture(scope="module")
+def completed_run(tmp_path_factory):
+    """One complete run of the workflow (from a copy of its code) on the small phantom."""
+    tmp_path = tmp_path_factory.mktemp("e2e")
+    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": _copy_workflow(tmp_path / "code")}
+    out = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2")
     assert out.returncode == 0, (out.stdout + out.stderr)[-5000:]
+    return run
+
+
+@pytest.mark.e2e
+def test_end_to_end_on_the_small_phantom(completed_run):
+    """The whole workflow on the small phantom: every contract file, figures against the truth."""
+    tmp_path, cfg = completed_run["dir"], completed_run["config"]
     res = tmp_path / "results" / "phantom"
     assert (res / "segmentation/labels.nii.gz").exists()
     bones = json.loads((res / "bones/bones.json").read_text())
@@ -126,6 +169,81 @@ def test_end_to_end_on_the_small_phantom(tmp_path):
         assert err < 1.5, (j["name"], err)
 
     # a second run has nothing to do
-    again = _snakemake("--configfile", str(cfg), "--cores", "2", "--dry-run")
+    again = _snakemake_copy(completed_run, "--configfile", str(cfg), "--cores", "2", "--dry-run")
     assert again.returncode == 0
     assert "Nothing to be done" in again.stdout + again.stderr
+
+
+@pytest.mark.e2e
+def test_rerun_policy(completed_run):
+    """Render options rerun rendering only; registration options rerun registration and what
+    depends on it; a comment edited in a script reruns nothing."""
+    cfg = str(completed_run["config"])
+    render = _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1",
+                                      "--config", "render={size: [64, 64]}"))
+    assert set(render) == {"render_animation", "plot_animation", "all"}, render
+    reg = _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1",
+                                   "--config", "registration={dilate_mm: 2.0}"))
+    assert {"register_pose", "fit_joints", "compute_weights", "repose_scan", "render_animation"} <= set(reg)
+    assert "segment_bones" not in reg and "make_phantom_phantom" not in reg
+    script = completed_run["snakefile"].parent / "workflow/scripts/compute_weights.py"
+    script.write_text(script.read_text() + "# an edited comment\n")
+    assert _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1")) == {}
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    import hashlib
+
+    skip = ("logs", "benchmarks")
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not any(part in skip for part in p.relative_to(root).parts)
+    }
+
+
+@pytest.mark.e2e
+def test_two_runs_from_scratch_give_identical_bytes(completed_run, tmp_path):
+    """NIfTI, JSON, PNG, PLY and zarr chunks: the same bytes from a second run from scratch."""
+    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": completed_run["snakefile"]}
+    out = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2")
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    first = _tree_digest(completed_run["dir"] / "results")
+    second = _tree_digest(tmp_path / "results")
+    assert first.keys() == second.keys()
+    differ = [k for k in first if first[k] != second[k] and not k.endswith("provenance.json")]
+    assert not differ, differ
+    prov = json.loads((tmp_path / "results/provenance.json").read_text())
+    assert prov["versions"]["snakemake"] and prov["versions"]["SimpleITK"] and prov["config"]["subjects"]
+
+
+@pytest.mark.e2e
+def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path):
+    """SIGKILL the run while it writes weights.zarr: nothing half-written is taken as complete,
+    and rerunning the documented command gives the uninterrupted result."""
+    import os
+    import shutil
+    import signal
+    import time
+
+    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": completed_run["snakefile"]}
+    shutil.copytree(completed_run["dir"] / "results", tmp_path / "results")
+    shutil.rmtree(tmp_path / "results/.snakemake", ignore_errors=True)
+    reference = _tree_digest(completed_run["dir"] / "results/phantom/weights.zarr")
+    res = tmp_path / "results/phantom"
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(run["snakefile"]), "--directory",
+           str(tmp_path), "--configfile", str(run["config"]), "--cores", "2", "--forcerun",
+           "compute_weights", "--until", "compute_weights"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and not list(res.glob(".weights.partial-*")):
+        time.sleep(0.05)
+    assert list(res.glob(".weights.partial-*")), "the weights store was never being written"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    # what is at the final name is either absent or the old complete store, never a partial one
+    again = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2", "--until",
+                            "compute_weights")
+    assert again.returncode == 0, (again.stdout + again.stderr)[-3000:]
+    assert _tree_digest(res / "weights.zarr") == reference

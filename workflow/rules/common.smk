@@ -8,8 +8,8 @@ from volpipe.config import check_duplicate_keys, resolve_subjects, validate_conf
 
 for _configfile in workflow.configfiles:
     check_duplicate_keys(_configfile)
+config.update(validate_config(config))  # clear messages naming the key; defaults filled
 validate(config, "../schemas/config.schema.yaml", set_default=True)
-config.update(validate_config(config))
 
 RESULTS = config["results"]
 SUBJECTS = resolve_subjects(config)
