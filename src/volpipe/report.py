@@ -298,7 +298,7 @@ def weight_maps(
     *,
     bones: Sequence[str] | None = None,
     n_bones: int = 4,
-    plane: int = 0,
+    plane: int | None = None,
     index: int | None = None,
     size: tuple[int, int] = (400, 1200),
 ) -> Path:
@@ -313,10 +313,11 @@ def weight_maps(
     path : path-like
     bones : sequence of str, optional
         Bones to show; default the ``n_bones`` bones with the most weight in the slice.
-    plane : {0, 1, 2}
-        Grid plane: 0 axial ``[k]``, 1 coronal ``[:, j]``, 2 sagittal ``[:, :, i]``.
+    plane : {0, 1, 2}, optional
+        Grid plane: 0 axial ``[k]``, 1 coronal ``[:, j]``, 2 sagittal ``[:, :, i]``; default
+        the plane (with ``index``) that cuts the most bones.
     index : int, optional
-        Slice index; default the middle of the grid.
+        Slice index; default the slice of ``plane`` that cuts the most bones.
     size : (height, width)
     """
     arr = _array(image)
@@ -325,10 +326,14 @@ def weight_maps(
             f"weight_maps: weights grid {tuple(weights.indices.shape[:3])} differs from the scan "
             f"grid {arr.shape}"
         )
+    if plane is None or index is None:
+        best_plane, best_index = _most_bones_slice(weights, plane)
+        plane = best_plane if plane is None else plane
+        index = best_index if index is None else int(index)
     if plane not in (0, 1, 2):
         raise InputError(f"weight_maps: plane must be 0, 1 or 2, not {plane!r}")
     n = arr.shape[plane]
-    index = n // 2 if index is None else int(index)
+    index = int(index)
     if not 0 <= index < n:
         raise InputError(f"weight_maps: slice index {index} outside 0..{n - 1}")
     take = [slice(None)] * 3
@@ -361,6 +366,25 @@ def weight_maps(
         fig.colorbar(shown, ax=list(axes[0]), fraction=0.02, pad=0.01)
     fig.suptitle(f"skinning weights, {_PLANES[plane]} = {index}", fontsize=10)
     return _save(fig, path)
+
+
+def _most_bones_slice(weights: Any, plane: int | None) -> tuple[int, int]:
+    """The (plane, index) whose slice holds voxels dominated (weight > 0.9) by the most bones."""
+    top = np.where(weights.weights[..., 0] > 0.9, weights.indices[..., 0].astype(np.int64), -1)
+    n_bones = len(weights.bones)
+    best = (-1, 0, 0)
+    for axis in (0, 1, 2) if plane is None else (plane,):
+        if axis not in (0, 1, 2):
+            raise InputError(f"weight_maps: plane must be 0, 1 or 2, not {axis!r}")
+        moved = np.moveaxis(top, axis, 0).reshape(top.shape[axis], -1)
+        present = np.zeros((moved.shape[0], n_bones + 1), dtype=bool)
+        rows = np.repeat(np.arange(moved.shape[0]), moved.shape[1])
+        present[rows, moved.ravel() + 1] = True
+        counts = present[:, 1:].sum(axis=1)
+        k = int(np.argmax(counts))
+        if counts[k] > best[0]:
+            best = (int(counts[k]), axis, k)
+    return best[1], best[2]
 
 
 def difference_image(
