@@ -761,15 +761,25 @@ def _landmarks(anatomy: _Anatomy, frames: dict[str, np.ndarray]) -> dict[str, np
     return dict(zip(rays, points, strict=True))
 
 
-def _seeds(anatomy: _Anatomy, frames: dict[str, np.ndarray], grid: sitk.Image, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def _seeds(
+    anatomy: _Anatomy, frames: dict[str, np.ndarray], grid: sitk.Image, rng: np.random.Generator, *, n_background: int = 10
+) -> dict[str, np.ndarray]:
+    """Seed points of the pose ``frames``: along each bone's axis, and ``2 * n_background``
+    background points (half in soft tissue >= 1.5 mm from every bone, half in air >= 3 mm out)."""
     out = {b.name: apply_matrix(frames[b.name], b.axis_points) for b in anatomy.bones}
     to_phys = index_to_physical_matrix(grid)
     size = np.array(grid.GetSize(), dtype=float)
-    cand = apply_matrix(to_phys, rng.uniform(4, size - 5, size=(4000, 3)))
-    body = _body_sdf_points(anatomy, frames, cand)
-    bone = _bone_sdf_points(anatomy, frames, cand).min(axis=0)
-    tissue = cand[(body < -0.8) & (bone > 1.5)][:10]
-    air = cand[body > 3.0][:10]
+    tissue, air = np.empty((0, 3)), np.empty((0, 3))
+    for _ in range(50):
+        cand = apply_matrix(to_phys, rng.uniform(4, size - 5, size=(4000, 3)))
+        body = _body_sdf_points(anatomy, frames, cand)
+        bone = _bone_sdf_points(anatomy, frames, cand).min(axis=0)
+        tissue = np.concatenate([tissue, cand[(body < -0.8) & (bone > 1.5)]])[:n_background]
+        air = np.concatenate([air, cand[body > 3.0]])[:n_background]
+        if len(tissue) == len(air) == n_background:
+            break
+    else:  # pragma: no cover - the hand always has soft tissue and air around it
+        raise RuntimeError("phantom: could not place the background seeds")
     out["background"] = np.concatenate([tissue, air])
     return out
 
