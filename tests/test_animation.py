@@ -253,3 +253,18 @@ def test_shipped_animations_read_against_phantom_joints(name):
     for frame in (rots[0], rots[-1]):
         for r in frame.values():
             np.testing.assert_allclose(r, np.eye(3), atol=1e-9)
+
+
+def test_clamp_mode_keeps_angles_inside_fitted_limits(tmp_path, caplog):
+    skel = _skeleton()  # index_pip is a hinge: abduction within +-5 deg, flexion within [-30, 90]
+    path = _write(tmp_path, _basic(keyframes=[
+        {"t": 0, "angles": {}},
+        {"t": 1, "angles": {"index_pip": {"flexion": 120, "abduction": -15}}}]))
+    with pytest.raises(InputError, match="outside the joint's limits"):
+        read_animation(path, skel)
+    with caplog.at_level("WARNING"):
+        anim = read_animation(path, skel, out_of_limits="clamp")
+    assert anim.keyframes[1]["index_pip"] == {"flexion": 90.0, "abduction": -5.0}
+    assert "clamped" in caplog.text and str(path) in caplog.text
+    with pytest.raises(InputError, match="out_of_limits"):
+        read_animation(path, skel, out_of_limits="ignore")

@@ -26,6 +26,7 @@ stays on the geodesic between neighbouring keyframes.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -41,6 +42,8 @@ from volpipe.kinematics import ANGLES, joint_rotation
 from volpipe.render import Camera, transfer_function
 
 __all__ = ["Animation", "read_animation", "sample_rotations", "joint_records"]
+
+log = logging.getLogger(__name__)
 
 _TOP_KEYS = {"name", "frames", "fps", "duration", "keyframes", "camera", "transfer",
              "clip_plane", "interpolation", "description"}
@@ -106,7 +109,9 @@ def joint_records(skeleton: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------- reading
-def read_animation(path: str | os.PathLike[str], skeleton: Mapping[str, Any]) -> Animation:
+def read_animation(
+    path: str | os.PathLike[str], skeleton: Mapping[str, Any], *, out_of_limits: str = "error"
+) -> Animation:
     """Read and validate an animation YAML file against a skeleton.
 
     Parameters
@@ -115,6 +120,10 @@ def read_animation(path: str | os.PathLike[str], skeleton: Mapping[str, Any]) ->
         Animation YAML (see the module docstring).
     skeleton : mapping
         ``skeleton.json`` record (joint frames and limits from :func:`volpipe.joints.fit_joints`).
+    out_of_limits : {"error", "clamp"}
+        What an angle outside its joint's limits does: raise, or be clamped into the limits
+        with a logged warning (an angle about an axis the joint lacks becomes 0).  Use "clamp"
+        when one animation file serves subjects whose fitted limits differ.
 
     Returns
     -------
@@ -141,9 +150,12 @@ def read_animation(path: str | os.PathLike[str], skeleton: Mapping[str, Any]) ->
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise InputError(f"{where}: unknown key(s) {unknown}; known: {sorted(_TOP_KEYS)}")
+    if out_of_limits not in ("error", "clamp"):
+        raise InputError(f"read_animation: out_of_limits must be 'error' or 'clamp', not {out_of_limits!r}")
     joints = joint_records(skeleton)
     fps, n_frames, duration = _frame_count(data, where)
-    times, keyframes = _keyframes(data.get("keyframes"), joints, duration, where)
+    times, keyframes = _keyframes(data.get("keyframes"), joints, duration, where,
+                                  clamp=out_of_limits == "clamp")
     interpolation = str(data.get("interpolation", "spline"))
     if interpolation not in ("spline", "slerp"):
         raise InputError(f"{where}: interpolation must be 'spline' or 'slerp', not {interpolation!r}")
@@ -197,7 +209,8 @@ def _frame_count(data: Mapping[str, Any], where: str) -> tuple[float, int, float
 
 
 def _keyframes(
-    raw: Any, joints: Mapping[str, Mapping[str, Any]], duration: float | None, where: str
+    raw: Any, joints: Mapping[str, Mapping[str, Any]], duration: float | None, where: str,
+    *, clamp: bool = False,
 ) -> tuple[tuple[float, ...], tuple[dict[str, dict[str, float]], ...]]:
     if not isinstance(raw, list) or len(raw) < 2:
         n = len(raw) if isinstance(raw, list) else 0
@@ -227,7 +240,7 @@ def _keyframes(
         if not np.isfinite(t) or t < 0 or (not uses_seconds and t > 1):
             raise InputError(f"{what}: time {value!r} must lie in [0, 1] for 't', >= 0 for 'time'")
         times.append(t)
-        keys.append(_angles(key.get("angles"), joints, what))
+        keys.append(_angles(key.get("angles"), joints, what, clamp=clamp))
     if any(b <= a for a, b in zip(times, times[1:], strict=False)):
         raise InputError(f"{where}: keyframe times must be strictly increasing, got {times}")
     if seconds:
@@ -241,7 +254,7 @@ def _keyframes(
 
 
 def _angles(
-    raw: Any, joints: Mapping[str, Mapping[str, Any]], what: str
+    raw: Any, joints: Mapping[str, Mapping[str, Any]], what: str, *, clamp: bool = False
 ) -> dict[str, dict[str, float]]:
     if raw is None:
         return {}
@@ -256,11 +269,35 @@ def _angles(
         entry = {} if entry is None else entry
         if not isinstance(entry, dict):
             raise InputError(f"{what}: joint {name!r} must map angle names {list(ANGLES)} to degrees")
+        if clamp:
+            entry = _clamped(joints[name], entry, f"{what}: joint {name!r}")
         try:
             joint_rotation(joints[name], entry)  # checks names, numbers, axes and limits
         except InputError as exc:
             raise InputError(f"{what}: {exc}") from None
         out[str(name)] = {str(k): float(v) for k, v in entry.items()}
+    return out
+
+
+def _clamped(record: Mapping[str, Any], entry: Mapping[str, Any], what: str) -> dict[str, Any]:
+    """``entry`` with numeric angles clamped into the joint's limits (warnings logged)."""
+    limits = record.get("limits_deg") or {}
+    frame = record.get("frame") or {}
+    out = dict(entry)
+    for key, value in entry.items():
+        if key not in ANGLES or isinstance(value, bool):
+            continue
+        try:
+            deg = float(value)
+        except (TypeError, ValueError):
+            continue  # joint_rotation reports it
+        lo, hi = (float(v) for v in limits.get(key) or (-np.inf, np.inf))
+        if frame.get(key) is None and key in frame:
+            lo = hi = 0.0
+        if not lo <= deg <= hi:
+            new = float(np.clip(deg, lo, hi))
+            log.warning("%s: %s %g deg clamped to %g (limits [%g, %g])", what, key, deg, new, lo, hi)
+            out[key] = new
     return out
 
 
