@@ -67,6 +67,7 @@ BLENDS = ("linear", "dq")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _NOT_ONE_HOT = 255
 _ONE_HOT_EPS = 1e-6
+_EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
@@ -315,6 +316,11 @@ def deform_chunked(
             raise InputError(f"weights store {weights_p} has no {name!r} array")
     if "0" not in rest_group:
         raise InputError(f"rest volume store {rest_p} has no image array '0'")
+    if tuple(rest_group["0"].shape) != tuple(int(n) for n in rest_geom["size"][::-1]):
+        raise InputError(f"rest volume store {rest_p}: array '0' of shape {rest_group['0'].shape} does not "
+                         f"match the geometry size {rest_geom['size']} (x, y, z)")
+    if tuple(weights_group["indices"].shape[:3]) != tuple(int(n) for n in w_geom["size"][::-1]):
+        raise InputError(f"weights store {weights_p}: arrays do not match the geometry size {w_geom['size']}")
     if isinstance(reference, sitk.Image):
         out_geom = image_geometry(reference)
     else:
@@ -927,8 +933,8 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
         if rn < best:
             best = rn
             xb[0], xb[1], xb[2] = x[0], x[1], x[2]
-        if rn <= tol or it == iterations:
-            break
+        if (rn <= tol and (code < 0 or rn <= _EXACT)) or it == iterations:
+            break  # accepted; in a one-hot cell one more step lands on the exact T_b^-1 y
         if it >= 2 and rn > _STALL * last:
             break  # not contracting: this start does not lead to a pre-image
         last = rn
@@ -997,7 +1003,7 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
     prev = np.empty(3)
     prev2 = np.empty(3)
     nprev = 0
-    bound = -np.inf  # lower estimate of the residual of the last failed search, minus steps since
+    bound = -np.inf  # residual of the last failed search minus the steps since (linear weights)
     gz = z + ooff[0]
     gy = y + ooff[1]
     for xi in range(sg * segment, min(bx, sg * segment + segment)):
@@ -1007,8 +1013,42 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
         y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
         best = np.inf
         miss = False
-        if nprev > 0:
-            if nprev >= 2:
+        tried = False
+        bound -= 1.0  # the distance from y to the posed grid is 1-Lipschitz along the row
+        # starts: -1 = extrapolation of the previous pre-images; j in [0, nb) = bone j's
+        # T_j^-1 y when bone j has weight at its nearest voxel; j in [nb, 2 nb) = the other bones
+        first = -1 if nprev > 0 else 0
+        if nprev == 0 and winterp == 0 and bound > max_res + 1.0:
+            first = 2 * nb  # deep inside a region without pre-image: skip the search
+        for cand in range(first, 2 * nb):
+            if cand >= 0:
+                if best <= tol or (cand >= nb and best <= max_res):
+                    break
+                j = cand % nb
+                x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
+                x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
+                x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
+                ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
+                uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
+                uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
+                if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
+                        or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+                    continue
+                jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
+                jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
+                jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
+                if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
+                        or jz >= widx.shape[0]):
+                    miss = True
+                    break
+                has = False
+                for s in range(widx.shape[3]):
+                    if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
+                        has = True
+                if has != (cand < nb):
+                    continue
+                tried = True
+            elif nprev >= 2:
                 for i in range(3):
                     x[i] = 2.0 * prev[i] - prev2[i]
             else:
@@ -1016,55 +1056,12 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
                     x[i] = prev[i]
             rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
                             onehot, field, fwd, dq, blend, winterp, acc, touched, m)
-            miss = miss or ms
+            if ms:
+                miss = True
+                break
             if rn < best:
                 best = rn
                 xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
-        bound -= 1.0  # the distance from y to the posed grid is 1-Lipschitz along the row
-        search = best > tol and not miss
-        if search and nprev == 0 and bound > max_res + 1.0:
-            search = False  # deep inside a region without pre-image: skip the search
-        tried = False
-        if search:
-            # candidate bones; pass 0: bones with weight at the nearest voxel of their start
-            for pss in range(2):
-                if miss or best <= tol or (pss == 1 and best <= max_res):
-                    break
-                for j in range(nb):
-                    x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
-                    x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
-                    x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
-                    ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
-                    uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
-                    uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
-                    if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
-                            or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
-                        continue
-                    jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
-                    jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
-                    jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
-                    if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
-                            or jz >= widx.shape[0]):
-                        miss = True
-                        break
-                    has = False
-                    for s in range(widx.shape[3]):
-                        if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
-                            has = True
-                    if has != (pss == 0):
-                        continue
-                    tried = True
-                    rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff,
-                                    widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
-                                    touched, m)
-                    if ms:
-                        miss = True
-                        break
-                    if rn < best:
-                        best = rn
-                        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
-                    if best <= tol:
-                        break
         if miss:
             status[z, y, xi] = _MISS
             out[z, y, xi] = default

@@ -1,0 +1,313 @@
+"""Volume SSD by backward mapping: exactness on bones, residuals, masks, chunked/distributed paths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+import SimpleITK as sitk
+
+from volpipe import deform
+from volpipe.io import InputError, image_geometry
+from volpipe.spatial import (
+    grid_points,
+    invert_rigid,
+    physical_to_continuous_index,
+    rigid_matrix,
+    rotation_matrix,
+    sitk_from_matrix,
+)
+from volpipe.weights import VoxelWeights, dense_weights, write_weights
+
+SIZE = (30, 26, 22)  # x, y, z
+BLEND_HALF_MM = 7.0
+
+
+def _grid(size=SIZE, spacing=(0.9, 0.7, 1.2), origin=(12.0, -7.0, 4.0), angle=0.35) -> sitk.Image:
+    img = sitk.Image(list(size), sitk.sitkFloat32)
+    img.SetSpacing(spacing)
+    img.SetOrigin(origin)
+    img.SetDirection(tuple(rotation_matrix([1.0, 2.0, 3.0], angle).ravel()))
+    return img
+
+
+def _texture(points: np.ndarray) -> np.ndarray:
+    p = points
+    return (100 + 30 * np.sin(0.45 * p[..., 0]) * np.cos(0.3 * p[..., 1]) + 20 * np.sin(0.5 * p[..., 2])
+            + 0.8 * p[..., 0]).astype(np.float32)
+
+
+class Scene:
+    """Two bones ("a" then "b") along the grid's x axis, smooth blend of width 2*BLEND_HALF_MM."""
+
+    def __init__(self, grid: sitk.Image | None = None):
+        self.grid = _grid() if grid is None else grid
+        pts = grid_points(self.grid)
+        d = np.array(self.grid.GetDirection()).reshape(3, 3)
+        nx, ny, nz = self.grid.GetSize()
+        self.center = pts[nz // 2, ny // 2, nx // 2]
+        self.axis = d[:, 0]
+        self.normal = d[:, 2]
+        self.s = (pts - self.center) @ self.axis
+        self.rest = self.image(_texture(pts))
+        t = np.clip((self.s + BLEND_HALF_MM) / (2 * BLEND_HALF_MM), 0.0, 1.0)
+        wb = (3 * t**2 - 2 * t**3).astype(np.float32)
+        wa = (1 - wb).astype(np.float32)
+        first_b = wb > wa
+        idx = np.stack([np.where(first_b, 1, 0), np.where(first_b, 0, 1)], -1).astype(np.uint8)
+        w = np.stack([np.maximum(wa, wb), np.minimum(wa, wb)], -1).astype(np.float32)
+        idx[..., 1] = np.where(w[..., 1] > 0, idx[..., 1], idx[..., 0])
+        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        labels = np.zeros(self.s.shape, np.uint16)
+        labels[self.s < -BLEND_HALF_MM] = 1
+        labels[self.s > BLEND_HALF_MM] = 2
+        self.labels = self.image(labels)
+
+    def image(self, array: np.ndarray) -> sitk.Image:
+        img = sitk.GetImageFromArray(array)
+        img.CopyInformation(self.grid)
+        return img
+
+    def flex(self, degrees: float, shift=(0.0, 0.0, 0.0)) -> dict[str, np.ndarray]:
+        r = rotation_matrix(self.normal, np.radians(degrees))
+        return {"a": np.eye(4), "b": rigid_matrix(r, np.asarray(shift), center=self.center)}
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene()
+
+
+def _rigid_reference(image: sitk.Image, t: np.ndarray, grid: sitk.Image, interp=sitk.sitkLinear) -> np.ndarray:
+    """SimpleITK resample of ``image`` moved rigidly by ``t`` (base -> pose) onto ``grid``."""
+    out = sitk.Resample(image, grid, sitk_from_matrix(invert_rigid(t)), interp, 0.0, image.GetPixelID())
+    return sitk.GetArrayFromImage(out)
+
+
+def _deep_in(scene: Scene, t: np.ndarray, grid: sitk.Image, smin: float) -> np.ndarray:
+    """Output voxels whose rigid pre-image under ``t`` has s > smin and lies 1 voxel inside the grid."""
+    pts = grid_points(grid)
+    pre = pts @ invert_rigid(t)[:3, :3].T + invert_rigid(t)[:3, 3]
+    s = (pre - scene.center) @ scene.axis
+    u = physical_to_continuous_index(scene.grid, pre)
+    inside = np.all((u >= 1) & (u <= np.array(scene.grid.GetSize()) - 2), axis=-1)
+    return inside & (s > smin)
+
+
+@pytest.mark.parametrize("blend", deform.BLENDS)
+def test_identity_transforms_give_the_rest_volume(scene, blend):
+    ident = {"a": np.eye(4), "b": np.eye(4)}
+    res = deform.deform_volume(scene.rest, scene.weights, ident, blend=blend, return_residual=True)
+    np.testing.assert_allclose(sitk.GetArrayFromImage(res.image), sitk.GetArrayFromImage(scene.rest), atol=1e-4)
+    assert np.all(sitk.GetArrayFromImage(res.valid) == 1)
+    assert float(np.nanmax(res.residual_vox)) < 1e-6
+    for key in ("GetOrigin", "GetSpacing", "GetDirection", "GetSize"):
+        assert getattr(res.image, key)() == getattr(scene.rest, key)()
+
+
+@pytest.mark.parametrize("blend", deform.BLENDS)
+def test_bone_voxels_move_exactly_rigidly(scene, blend):
+    tr = scene.flex(25.0, shift=(0.6, -0.4, 0.3))
+    res = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend)
+    got = sitk.GetArrayFromImage(res.image)
+    expected = _rigid_reference(scene.rest, tr["b"], scene.grid)
+    deep = _deep_in(scene, tr["b"], scene.grid, BLEND_HALF_MM + 1.5)
+    assert deep.sum() > 500
+    assert np.all(sitk.GetArrayFromImage(res.valid)[deep] == 1)
+    np.testing.assert_allclose(got[deep], expected[deep], atol=2e-3)
+    # bone "a" did not move: its voxels are the rest volume
+    still = (scene.s < -BLEND_HALF_MM - 1.5) & _deep_in(scene, np.eye(4), scene.grid, -np.inf)
+    still &= ~_deep_in(scene, tr["b"], scene.grid, -BLEND_HALF_MM)  # not covered by moved material
+    np.testing.assert_allclose(got[still], sitk.GetArrayFromImage(scene.rest)[still], atol=1e-4)
+
+
+def test_residual_small_in_tissue_checked_independently(scene):
+    """Deform the coordinate functions (trilinear is exact for them) to read back every pre-image x,
+    then check |M(x) x - y| with an independent numpy blend of the dense weights."""
+    tr = scene.flex(40.0)
+    pts = grid_points(scene.grid)
+    pre = []
+    for k in range(3):
+        r = deform.deform_volume(scene.image(pts[..., k].astype(np.float32)), scene.weights, tr,
+                                 return_residual=True)
+        pre.append(sitk.GetArrayFromImage(r.image).astype(float))
+    x = np.stack(pre, -1)
+    valid = sitk.GetArrayFromImage(r.valid) == 1
+    u = physical_to_continuous_index(scene.grid, x)
+    interior = valid & np.all((u >= 1) & (u <= np.array(SIZE) - 2), axis=-1)
+    assert interior.mean() > 0.5
+    dense = dense_weights(scene.weights)  # (Z, Y, X, 2)
+    coords = u[interior][:, ::-1].T  # z, y, x
+    w = np.stack([ndi.map_coordinates(dense[..., j], coords, order=1) for j in range(2)], -1)
+    xi = x[interior]
+    moved = sum(w[:, j:j + 1] * (xi @ tr[b][:3, :3].T + tr[b][:3, 3]) for j, b in enumerate("ab"))
+    resid_mm = moved - pts[interior]
+    a_out = np.array(scene.grid.GetDirection()).reshape(3, 3) * np.array(scene.grid.GetSpacing())
+    resid_vox = np.linalg.norm(resid_mm @ np.linalg.inv(a_out).T, axis=-1)
+    assert np.percentile(resid_vox, 99) < 0.05
+    assert resid_vox.max() < 0.5
+    # the kernel's own residual agrees with the independent one
+    np.testing.assert_allclose(r.residual_vox[interior], resid_vox, atol=2e-3)
+
+
+def test_voxels_without_pre_image_are_masked(scene):
+    shift = 2.7 * scene.grid.GetSpacing()[0] * scene.axis  # 2.7 voxels along the grid's x axis
+    t = rigid_matrix(np.eye(3), shift)
+    res = deform.deform_volume(scene.rest, scene.weights, {"a": t, "b": t}, default=-5.0)
+    valid = sitk.GetArrayFromImage(res.valid)
+    assert valid.dtype == np.uint8
+    assert np.all(valid[:, :, :3] == 0)
+    assert np.all(valid[:, :, 3:] == 1)
+    assert np.all(sitk.GetArrayFromImage(res.image)[:, :, :3] == -5.0)
+
+
+def test_output_on_another_oblique_anisotropic_grid(scene):
+    ref = _grid(size=(24, 20, 30), spacing=(0.6, 1.1, 0.8), origin=(14.0, -5.0, 6.0), angle=-0.5)
+    t = rigid_matrix(rotation_matrix([0.2, -1.0, 0.4], 0.3), np.array([1.0, 0.5, -0.7]),
+                     center=scene.center)
+    res = deform.deform_volume(scene.rest, scene.weights, {"a": t, "b": t}, reference=ref)
+    assert res.image.GetSize() == ref.GetSize()
+    assert res.image.GetDirection() == ref.GetDirection()
+    expected = _rigid_reference(scene.rest, t, ref)
+    pts = grid_points(ref)
+    u = physical_to_continuous_index(scene.grid, pts @ invert_rigid(t)[:3, :3].T + invert_rigid(t)[:3, 3])
+    inside = np.all((u >= 0.5) & (u <= np.array(SIZE) - 1.5), axis=-1)
+    outside = np.any((u < -0.6) | (u > np.array(SIZE) - 0.4), axis=-1)
+    assert inside.sum() > 1000 and outside.sum() > 100
+    np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[inside], expected[inside], atol=2e-3)
+    valid = sitk.GetArrayFromImage(res.valid)
+    assert np.all(valid[inside] == 1) and np.all(valid[outside] == 0)
+
+
+def test_dq_and_linear_agree_for_small_rotations(scene):
+    tr = scene.flex(3.0)
+    lin = deform.deform_volume(scene.rest, scene.weights, tr, blend="linear")
+    dq = deform.deform_volume(scene.rest, scene.weights, tr, blend="dq")
+    both = (sitk.GetArrayFromImage(lin.valid) == 1) & (sitk.GetArrayFromImage(dq.valid) == 1)
+    a, b = sitk.GetArrayFromImage(lin.image)[both], sitk.GetArrayFromImage(dq.image)[both]
+    span = float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
+    assert np.max(np.abs(a - b)) < 0.01 * span
+    # and they differ for a large rotation in the blend zone (dq keeps volume, linear shrinks)
+    big_l = sitk.GetArrayFromImage(deform.deform_volume(scene.rest, scene.weights, scene.flex(70.0)).image)
+    big_d = sitk.GetArrayFromImage(deform.deform_volume(scene.rest, scene.weights, scene.flex(70.0), blend="dq").image)
+    assert np.max(np.abs(big_l - big_d)) > 0.05 * span
+
+
+def test_labels_follow_the_same_mapping(scene):
+    tr = scene.flex(30.0)
+    moved = deform.deform_labels(scene.labels, scene.weights, tr)
+    assert moved.GetPixelID() == scene.labels.GetPixelID()
+    got = sitk.GetArrayFromImage(moved)
+    expected = _rigid_reference(scene.labels, tr["b"], scene.grid, sitk.sitkNearestNeighbor)
+    deep = _deep_in(scene, tr["b"], scene.grid, BLEND_HALF_MM + 1.5)
+    assert np.all(got[deep] == 2)
+    np.testing.assert_array_equal(got[deep], expected[deep])
+    assert set(np.unique(got).tolist()) <= {0, 1, 2}
+
+
+def test_piecewise_rigid_baseline(scene):
+    tr = scene.flex(30.0)
+    res = deform.piecewise_rigid(scene.rest, scene.labels, tr, bone_labels={"a": 1, "b": 2})
+    got = sitk.GetArrayFromImage(res.image)
+    expected = _rigid_reference(scene.rest, tr["b"], scene.grid)
+    # output voxels reached only by material nearer to bone b than to bone a (a stays at s < 0)
+    near_b = _deep_in(scene, tr["b"], scene.grid, 1.0) & (scene.s > 1.0)
+    np.testing.assert_allclose(got[near_b], expected[near_b], atol=2e-3)
+    from_weights = deform.piecewise_rigid(scene.rest, scene.weights, tr)
+    np.testing.assert_allclose(sitk.GetArrayFromImage(from_weights.image)[near_b], expected[near_b], atol=2e-3)
+    with pytest.raises(InputError, match="bone_labels"):
+        deform.piecewise_rigid(scene.rest, scene.labels, tr)
+
+
+def test_bad_inputs_raise_clear_errors(scene):
+    with pytest.raises(InputError, match=r"lack bone\(s\) \['b'\]"):
+        deform.deform_volume(scene.rest, scene.weights, {"a": np.eye(4)})
+    shear = np.eye(4)
+    shear[0, 1] = 0.3
+    with pytest.raises(InputError, match="bone 'b'.*not rigid"):
+        deform.deform_volume(scene.rest, scene.weights, {"a": np.eye(4), "b": shear})
+    with pytest.raises(InputError, match="blend"):
+        deform.deform_volume(scene.rest, scene.weights, scene.flex(1.0), blend="cubic")
+    with pytest.raises(InputError, match="4x4"):
+        deform.deform_volume(scene.rest, scene.weights, {"a": np.eye(4), "b": np.eye(3)})
+
+
+# ----------------------------------------------------------------------------- chunked path
+@pytest.fixture(scope="module")
+def stores(scene, tmp_path_factory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("stores")
+    rest = deform.write_volume_zarr(scene.rest, d / "rest.zarr", chunks=16)
+    weights = write_weights(scene.weights, d / "weights.zarr", chunks=16)
+    return rest, weights
+
+
+def test_volume_zarr_round_trip_and_ome_metadata(scene, stores):
+    back = deform.read_volume_zarr(stores[0])
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(back), sitk.GetArrayFromImage(scene.rest))
+    assert back.GetDirection() == pytest.approx(scene.rest.GetDirection())
+    import zarr
+
+    ome = zarr.open_group(store=str(stores[0]), mode="r").attrs["ome"]
+    assert ome["version"] == "0.5"
+    scale = ome["multiscales"][0]["datasets"][0]["coordinateTransformations"][0]
+    assert scale == {"type": "scale", "scale": list(scene.rest.GetSpacing())[::-1]}
+
+
+@pytest.mark.parametrize("blend", deform.BLENDS)
+def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16)
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, blend=blend,
+                                nifti=tmp_path / "out.nii.gz")
+    img = deform.read_volume_zarr(out)
+    valid = deform.read_volume_zarr(out, array="labels/valid/0")
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(valid), sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(img), sitk.GetArrayFromImage(mem.image), atol=1e-5)
+    nii = sitk.ReadImage(str(tmp_path / "out.nii.gz"))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(nii), sitk.GetArrayFromImage(mem.image), atol=1e-5)
+    assert np.allclose(nii.GetDirection(), scene.rest.GetDirection(), atol=1e-6)
+
+
+def test_local_cluster_path_equals_default(scene, stores, tmp_path):
+    from distributed import Client, LocalCluster
+
+    tr = scene.flex(20.0)
+    default = deform.read_volume_zarr(deform.deform_chunked(*stores, tr, tmp_path / "a.zarr", chunks=16))
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        dist = deform.read_volume_zarr(deform.deform_chunked(*stores, tr, tmp_path / "b.zarr", chunks=16,
+                                                             scheduler=client))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(dist), sitk.GetArrayFromImage(default))
+
+
+def test_failed_chunked_run_leaves_no_store(scene, stores, tmp_path):
+    import shutil
+
+    rest = tmp_path / "rest.zarr"
+    shutil.copytree(stores[0], rest)
+    tr = scene.flex(10.0)
+    dest = tmp_path / "out.zarr"
+    deform.deform_chunked(rest, stores[1], tr, dest, chunks=16)
+    before = sitk.GetArrayFromImage(deform.read_volume_zarr(dest))
+    chunk = next(p for p in sorted((rest / "0").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(b"not a zstd chunk")
+    with pytest.raises(Exception):  # noqa: B017 - whatever the codec raises
+        deform.deform_chunked(rest, stores[1], tr, dest, chunks=16)
+    # the previous store is untouched and no partial store is left beside it
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(dest)), before)
+    assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
+    fresh = tmp_path / "fresh.zarr"
+    with pytest.raises(Exception):  # noqa: B017
+        deform.deform_chunked(rest, stores[1], tr, fresh, chunks=16)
+    assert not fresh.exists()
+
+
+def test_chunked_bad_stores(scene, stores, tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        deform.deform_chunked(tmp_path / "nope.zarr", stores[1], scene.flex(1.0), tmp_path / "o.zarr")
+    with pytest.raises(InputError, match="rest volume store"):
+        deform.deform_chunked(stores[1] / "indices", stores[1], scene.flex(1.0), tmp_path / "o.zarr")
+    with pytest.raises(InputError, match="rest volume store.*no image array '0'"):
+        deform.deform_chunked(stores[1], stores[1], scene.flex(1.0), tmp_path / "o.zarr")
