@@ -202,7 +202,7 @@ class HandFrame:
     def rays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Landmark name -> (origin, unit direction) of the ray cast to the skin.
 
-        The palm's side rays start on the palm axis at ``-0.6`` (proximal) and ``+0.4``
+        The palm's side rays start on the palm axis at ``-0.8`` (proximal) and ``+0.4``
         (distal) of the palm-centre-to-knuckles distance, and go across the palm: toward the
         first finger ("radial" for index-middle-ring) and toward the last ("ulnar").
         """
@@ -220,7 +220,7 @@ class HandFrame:
         c = self.palm_centre
         length = float(np.mean([np.dot(m - c, self.finger_axis) for m in self.mcp.values()]))
         for side, sign in (("radial", 1.0), ("ulnar", -1.0)):
-            for end, at in (("proximal", -0.6), ("distal", 0.4)):
+            for end, at in (("proximal", -0.8), ("distal", 0.4)):
                 out[f"palm_{side}_{end}"] = (c + at * length * self.finger_axis, sign * self.width_axis)
         out["wrist"] = (c, -self.finger_axis)
         out["palm_dorsal"] = (c, self.normal)
