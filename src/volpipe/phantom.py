@@ -31,6 +31,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import SimpleITK as sitk
@@ -133,18 +134,40 @@ def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     a = a.astype(points.dtype)
     ab = b.astype(points.dtype) - a
     rel = points - a
-    t = np.clip((rel @ ab) / (ab @ ab), 0.0, 1.0)
+    t = np.clip(_dot(rel, ab) / (ab @ ab), 0.0, 1.0)
     rel -= t[:, None] * ab
-    return np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    return np.sqrt(_dot(rel, rel))
+
+
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (N, 3) with (N, 3) or (3,), without BLAS (fast for thin arrays)."""
+    v = np.broadcast_to(v, u.shape)
+    return u[:, 0] * v[:, 0] + u[:, 1] * v[:, 1] + u[:, 2] * v[:, 2]
 
 
 def _rounded_box_sdf(points: np.ndarray, center: np.ndarray, half: np.ndarray, rounding: float) -> np.ndarray:
     """Signed distance (N,) to a box of half extents ``half`` with edges rounded by ``rounding``."""
     q = np.abs(points - center.astype(points.dtype)) - (half - rounding).astype(points.dtype)
     pos = np.maximum(q, 0.0)
-    outside = np.sqrt(np.einsum("ij,ij->i", pos, pos))
+    outside = np.sqrt(_dot(pos, pos))
     inside = np.minimum(q.max(axis=1), 0.0)
     return outside + inside - rounding
+
+
+class _Shape(Protocol):
+    """A solid given by its signed distance in its own (bone-local) coordinates, mm."""
+
+    def sdf(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (N,) of points (N, 3); negative inside."""
+        ...
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds (lo, hi), each (3,)."""
+        ...
+
+    def envelope(self, pad: float) -> np.ndarray:
+        """Points (M, 3) whose convex hull covers the solid grown by ``pad``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -187,7 +210,7 @@ class _RoundedBox:
 class _Union:
     """Hard union of shapes."""
 
-    parts: tuple
+    parts: tuple[_Shape, ...]
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         return np.min([p.sdf(points) for p in self.parts], axis=0)
@@ -235,7 +258,9 @@ class _Texture:
         return cls(directions * (2 * np.pi / lam)[:, None], rng.uniform(0, 2 * np.pi, size=n))
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        phase = np.asarray(points, np.float32) @ self.wavevectors.T.astype(np.float32)
+        p = np.asarray(points, np.float32)
+        k = self.wavevectors.astype(np.float32)
+        phase = p[:, :1] * k[:, 0] + p[:, 1:2] * k[:, 1] + p[:, 2:3] * k[:, 2]
         phase += self.phases.astype(np.float32)
         return np.cos(phase).sum(axis=1) * np.float32(math.sqrt(2.0 / len(self.phases)))
 
@@ -248,8 +273,8 @@ class _BoneModel:
     parent: str | None
     joint: str | None
     joint_kind: str | None  # "mcp" | "pip" | "dip"
-    shape: object  # bone SDF in the bone's local frame
-    soft: object  # soft-tissue SDF in the bone's local frame
+    shape: _Shape  # the bone, in its local frame
+    soft: _Shape  # its soft-tissue shape, in the same frame
     head_radius: float  # radius of the distal hemispherical end (joint surface for children)
     rest: np.ndarray  # (4, 4) parent-local -> bone-local offset at zero angles (K)
     axis_points: np.ndarray  # (P, 3) local points well inside the bone (seeds)
@@ -281,7 +306,7 @@ def _make_anatomy(size: tuple[int, int, int], rng: np.random.Generator) -> _Anat
     """The hand at zero joint angles, in the hand frame (x across, y along the fingers, z dorsal)."""
     s_len, s_r, s_t = _scales(size)
     gap = 1.5 * (1.0 + 0.2 * (s_len - 1.0))
-    jitter = rng.uniform(0.95, 1.03, size=(3, 4))  # per finger: length, radius... kept mild
+    jitter = rng.uniform(0.95, 1.03, size=(3, 4))  # per finger: 3 phalanx lengths, radius (^0.3)
     r_meta = 2.8 * s_r
     finger_x = np.array([-11.0, 0.0, 11.0]) * s_r * (1.0 + 0.15 * (s_len - 1.0))
     mcp_y = np.array([8.5, 9.5, 8.0]) * s_len
@@ -545,8 +570,10 @@ def _dqb_apply(blend: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 # ============================================================================ rendering
 def _transform32(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 affine matrix to float32 points (N, 3), in float32."""
-    return points @ matrix[:3, :3].T.astype(np.float32) + matrix[:3, 3].astype(np.float32)
+    """Apply a 4x4 affine matrix to float32 points (N, 3), in float32 (no BLAS: thin arrays)."""
+    m = matrix.astype(np.float32)
+    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
+    return x * m[:3, 0] + y * m[:3, 1] + z * m[:3, 2] + m[:3, 3]
 
 
 def _frac(sdf: np.ndarray) -> np.ndarray:
@@ -652,7 +679,7 @@ def _render_pose(
             if sl is None:
                 continue
             rel = _transform32(to_phys, idx) - c.astype(np.float32)
-            d = (np.sqrt(np.einsum("ij,ij->i", rel, rel)) - r).reshape(cart_frac[sl].shape)
+            d = (np.sqrt(_dot(rel, rel)) - r).reshape(cart_frac[sl].shape)
             cart_frac[sl] = np.maximum(cart_frac[sl], _frac(d))
 
         inside = body_sdf < _EDGE_MM
