@@ -77,7 +77,7 @@ def test_harmonic_weights_correlate_with_bender():
     labels, body, reference = (_crop(im, lo, hi) for im in (labels, body, reference))
 
     vw = compute_weights(labels, body, skeleton, method="harmonic", factor=3)
-    ours = dense_weights(vw)[..., vw.bones.index("bone0")]
+    ours = dense_weights(vw, bones=["bone0"])[..., 0]
     theirs = sitk.GetArrayFromImage(reference)
     inside = theirs >= 0
     r = float(np.corrcoef(ours[inside], theirs[inside])[0, 1])

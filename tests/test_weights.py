@@ -219,6 +219,35 @@ def test_top_k_keeps_the_largest_and_renormalises():
     np.testing.assert_allclose(ratio_two, ratio_full, atol=1e-5)
 
 
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_detached_tissue_missing_bone_and_bone_outside_body(oblique_rod, method):
+    """Robustness: a body blob without bone, a skeleton bone without voxels, bone off the mask."""
+    labels, body, centre, axis = oblique_rod
+    lab = sitk.GetArrayFromImage(labels)
+    bmask = sitk.GetArrayFromImage(body)
+    bmask[1:4, 1:4, 1:4] = 1  # detached tissue in a corner
+    bmask[lab == 7] = 0  # the lower bone sticks out of the body mask
+    three = Skeleton((*TWO.bones, Bone("ghost", 11, parent="upper")), source="three bones")
+    vw = compute_weights(labels, _on(labels, bmask), three, method=method, factor=1)
+    _check_invariants(vw, labels, three)
+    ghost = three.names.index("ghost")
+    assert not np.any((vw.indices == ghost) & (vw.weights > 0))
+    d = dense_weights(vw)
+    assert np.all(d[lab == 7, three.names.index("lower")] == 1.0)
+    # the detached blob takes the weights of the nearest tissue: the rod's end nearest to it
+    corner = np.array(labels.TransformContinuousIndexToPhysicalPoint((2.0, 2.0, 2.0)))
+    nearer = "upper" if np.dot(corner - centre, axis) < 0 else "lower"
+    assert d[2, 2, 2, three.names.index(nearer)] > 0.5
+
+
+def test_dense_weights_of_chosen_bones(rod_weights):
+    full = dense_weights(rod_weights)
+    assert full.shape == (*rod_weights.shape, 2)
+    np.testing.assert_array_equal(dense_weights(rod_weights, bones=["lower"])[..., 0], full[..., 1])
+    with pytest.raises(InputError, match="unknown bones"):
+        dense_weights(rod_weights, bones=["tail"])
+
+
 def test_bad_inputs_raise_input_error(oblique_rod):
     labels, body, _, _ = oblique_rod
     with pytest.raises(InputError, match="method"):

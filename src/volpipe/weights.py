@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -764,21 +765,29 @@ def _assemble_kernel(values, nearest, alpha, far, taps, far_taps, bone_index, in
 
 
 # ============================================================================ the store
-def dense_weights(weights: VoxelWeights) -> np.ndarray:
+def dense_weights(weights: VoxelWeights, *, bones: Sequence[str] | None = None) -> np.ndarray:
     """Full weight per bone for every voxel.
+
+    Parameters
+    ----------
+    weights : VoxelWeights
+    bones : sequence of str, optional
+        The bones to return (default all, in ``weights.bones`` order); one bone of a large
+        volume costs one (Z, Y, X) float32 array instead of J of them.
 
     Returns
     -------
-    ndarray of shape (Z, Y, X, J), float32
-        ``J = len(weights.bones)``.
+    ndarray of shape (Z, Y, X, len(bones)), float32
     """
-    out = np.zeros((*weights.shape, len(weights.bones)), dtype=np.float32)
-    flat = out.reshape(-1, len(weights.bones))
-    idx = weights.indices.reshape(-1, weights.max_influences).astype(np.int64)
-    w = weights.weights.reshape(-1, weights.max_influences)
-    rows = np.arange(len(flat))
-    for slot in range(weights.max_influences):
-        flat[rows, idx[:, slot]] += w[:, slot]  # (row, bone) pairs are unique within a slot
+    names = list(weights.bones) if bones is None else list(bones)
+    unknown = [b for b in names if b not in weights.bones]
+    if unknown:
+        raise InputError(f"dense_weights: unknown bones {unknown} (bones: {weights.bones})")
+    out = np.zeros((*weights.shape, len(names)), dtype=np.float32)
+    for c, name in enumerate(names):
+        j = weights.bones.index(name)
+        # unused slots hold weight 0, so summing every slot that names bone j is exact
+        out[..., c] = np.sum(np.where(weights.indices == j, weights.weights, 0.0), axis=-1)
     return out
 
 
