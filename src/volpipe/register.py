@@ -46,6 +46,7 @@ from volpipe.skeleton import Skeleton
 from volpipe.spatial import (
     apply_matrix,
     index_to_physical_matrix,
+    invert_rigid,
     matrix_from_sitk,
     physical_to_index_matrix,
     rigid_matrix,
@@ -425,16 +426,36 @@ def _max_shift(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.linalg.norm(apply_matrix(a, points) - apply_matrix(b, points), axis=1)))
 
 
+def _differs(region: _Region, ctx: _Context, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether the metric of ``a`` exceeds that of ``b`` by more than 3 paired standard errors."""
+    ra = _sample(ctx.pose_array, ctx.pose_index, apply_matrix(a, region.points))[0] - region.values
+    rb = _sample(ctx.pose_array, ctx.pose_index, apply_matrix(b, region.points))[0] - region.values
+    d = ra**2 - rb**2
+    return float(d.mean()) > 3.0 * float(d.std()) / np.sqrt(len(d))
+
+
+def _twist_deg(parent: np.ndarray, matrix: np.ndarray, axis: np.ndarray) -> float:
+    """Twist (degrees) about unit ``axis`` of the rotation of ``matrix`` relative to ``parent``."""
+    from scipy.spatial.transform import Rotation
+
+    rel = (invert_rigid(parent) @ matrix)[:3, :3]
+    x, y, z, w = Rotation.from_matrix(rel).as_quat()
+    return float(np.degrees(2.0 * np.arctan2(np.dot([x, y, z], axis), w)))
+
+
 def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, center: np.ndarray,
               levels: tuple[int, ...], sampling: float, seed: int, optimizer: str, iterations: int,
               threads: int | None, min_ncc: float, max_self_ratio: float,
               initial: np.ndarray | None = None, polish: bool = True,
-              keep: int = 2) -> BoneRegistration:
+              keep: int = 3,
+              twist: tuple[np.ndarray, np.ndarray] | None = None) -> BoneRegistration:
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
     distinct results (more than 1 mm apart somewhere in the region) by the exact metric go on to
-    the finest level and the polish.
+    the finest level and the polish.  ``twist = (parent matrix, bone axis)`` breaks ties between
+    final results whose metrics do not differ significantly by the least twist about the bone's
+    axis relative to the parent.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -466,7 +487,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
             break
         if all(_max_shift(region.points, entry[2], f[2]) > 1.0 for f in finalists):
             finalists.append(entry)
-    best: tuple[float, np.ndarray, float, float, str] | None = None
+    done = []
     for _, k, start in finalists:
         levels_here = tuple(levels[-1:]) if len(starts) > 1 and coarse else tuple(levels)
         matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start, levels=levels_here,
@@ -479,9 +500,14 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
                         max_self_ratio=max_self_ratio)
         log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
-        if best is None or (not reason and best[4]) or (bool(reason) == bool(best[4]) and msd < best[0]):
-            best = (msd, matrix, ncc, frac, reason)
-    assert best is not None
+        done.append((msd, matrix, ncc, frac, reason))
+    passing = [d for d in done if not d[4]] or done
+    best = min(passing, key=lambda d: d[0])
+    if twist is not None and len(passing) > 1:
+        # metrics equal within their noise: the metric cannot tell (a nearly axisymmetric bone
+        # leaves its twist loosely determined), so take the least twist relative to the parent
+        ties = [d for d in passing if d is best or not _differs(region, ctx, d[1], best[1])]
+        best = min(ties, key=lambda d: (abs(_twist_deg(twist[0], d[1], twist[1])), d[0]))
     msd, matrix, ncc, frac, reason = best
     return BoneRegistration(matrix=matrix, metric=msd, initial_metric=float(m0[0]), ok=not reason,
                             reason=reason, iterations=total_it, ncc=ncc, initial_ncc=float(n0[0]),
@@ -543,6 +569,11 @@ def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initi
 
 
 # ----------------------------------------------------------------------------- initialisation
+def _principal_axis(points: np.ndarray) -> np.ndarray:
+    """Unit direction of largest spread of ``points`` (N, 3)."""
+    return np.linalg.svd(points - points.mean(axis=0), full_matrices=False)[2][0]
+
+
 def _perpendicular_axes(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors completing unit ``t`` to a right-handed orthonormal frame."""
     helper = np.eye(3)[int(np.argmin(np.abs(t)))]
@@ -759,14 +790,16 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                           seed=seed, core=lab == b.label,
                           forbidden=lab == skeleton.bone(b.parent).label)
             starts = _search_rotations(ctx, masks[name], parent, pivot, [u, v], top=search_top, **search)
-            res = _register(ctx, masks[name], starts, center=centroids[name], initial=parent, **opts)
+            twist = (parent, _principal_axis(voxel_points(base, lab == b.label)))
+            res = _register(ctx, masks[name], starts, center=centroids[name], initial=parent,
+                            twist=twist, **opts)
             if not res.ok:  # large or twisted motion: search over all three axes, coarser
                 log.info("bone %s: %s; widening the search to twist", name, res.reason)
                 search["step_deg"] = 2 * search_step_deg
                 wide = _search_rotations(ctx, masks[name], parent, pivot, [u, v, t], top=3,
                                          **search)
                 res2 = _register(ctx, masks[name], wide, center=centroids[name], initial=parent,
-                                 **opts)
+                                 twist=twist, **opts)
                 if res2.ok or res2.metric < res.metric:
                     res = replace(res2, iterations=res.iterations + res2.iterations)
         res = replace(res, seconds=time.perf_counter() - t0,
