@@ -396,7 +396,7 @@ def skin_surface(
 class _Surface:
     """Closest points on a triangle mesh (candidates from a centroid k-d tree)."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, candidates: int = 12) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, candidates: int = 8) -> None:
         self.tri = np.ascontiguousarray(vertices[faces], dtype=float)  # (M, 3, 3)
         self.tree = cKDTree(self.tri.mean(axis=1))
         self.k = min(candidates, len(faces))
