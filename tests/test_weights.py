@@ -87,11 +87,13 @@ def _check_invariants(vw: VoxelWeights, labels: sitk.Image, skeleton: Skeleton) 
         assert np.all(vw.indices[bone, 0] == j) and np.all(vw.weights[bone, 0] == 1.0)
 
 
-@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+@pytest.mark.parametrize("method", ["harmonic", "rbf", "rbf-local"])
 @pytest.mark.parametrize("factor", [1, 2])
 def test_invariants_on_oblique_grid(oblique_rod, method, factor):
     labels, body, _, _ = oblique_rod
-    vw = compute_weights(labels, body, TWO, method=method, factor=factor)
+    local = {"rbf_neighbors": 40} if method == "rbf-local" else {}
+    method = method.removesuffix("-local")
+    vw = compute_weights(labels, body, TWO, method=method, factor=factor, **local)
     assert vw.bones == TWO.names and vw.geometry["size"] == list(labels.GetSize())
     _check_invariants(vw, labels, TWO)
 
@@ -181,16 +183,18 @@ def test_harmonic_has_lower_dirichlet_energy_than_rbf(oblique_rod):
     assert e_h < e_r
 
 
-def test_surface_features_pull_the_weights(oblique_rod):
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_surface_features_pull_the_weights(oblique_rod, method):
     labels, body, centre, axis = oblique_rod
     side = np.cross(axis, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     ring = np.array([centre + 5.5 * (np.cos(t) * side + np.sin(t) * np.cross(axis, side))
                      for t in np.linspace(0, 2 * np.pi, 24, endpoint=False)])
     sw = np.tile([0.9, 0.1], (len(ring), 1))
-    plain = dense_weights(compute_weights(labels, body, TWO, factor=1))
-    pulled = dense_weights(compute_weights(labels, body, TWO, factor=1, surface_points=ring,
-                                           surface_weights=sw, surface_stiffness=10.0))
+    plain = dense_weights(compute_weights(labels, body, TWO, method=method, factor=1))
+    pulled = dense_weights(compute_weights(labels, body, TWO, method=method, factor=1,
+                                           surface_points=ring, surface_weights=sw,
+                                           surface_stiffness=10.0))
     ijk = np.rint(physical_to_continuous_index(labels, ring)).astype(int)
     at_plain = plain[ijk[:, 2], ijk[:, 1], ijk[:, 0], 0]
     at_pulled = pulled[ijk[:, 2], ijk[:, 1], ijk[:, 0], 0]
@@ -347,6 +351,10 @@ def test_unreadable_stores_raise_input_error(rod_weights, tmp_path):
     assert meta["shape"][-1] == 4
     with pytest.raises(InputError, match=r"w\.zarr.*sum to 1"):
         read_weights(path)
+    nan = VoxelWeights(indices=rod_weights.indices, weights=np.full_like(rod_weights.weights, np.nan),
+                       bones=rod_weights.bones, geometry=rod_weights.geometry)
+    with pytest.raises(InputError, match=r"nan\.zarr.*outside \[0, 1\]"):
+        read_weights(write_weights(nan, tmp_path / "nan.zarr"))
     (path / "indices" / "zarr.json").unlink()
     with pytest.raises(InputError, match=r"w\.zarr"):
         read_weights(path)

@@ -868,9 +868,13 @@ def read_weights(path: str | os.PathLike[str]) -> VoxelWeights:
     if int(attrs["max_influences"]) != vw.max_influences:
         raise InputError(f"{what}: max_influences {attrs['max_influences']} but arrays have "
                          f"{vw.max_influences} slots")
-    err = float(np.max(np.abs(weights.sum(axis=-1, dtype=np.float64) - 1.0))) if weights.size else 0.0
-    if err > 1e-3:
-        raise InputError(f"{what}: weights do not sum to 1 (off by up to {err:.3g}); incomplete store?")
+    if weights.size:
+        lo, hi = float(weights.min()), float(weights.max())
+        if not (lo >= 0.0 and hi <= 1.0 + 1e-6):  # also catches NaN
+            raise InputError(f"{what}: weights outside [0, 1] (range {lo:.3g}..{hi:.3g})")
+        err = float(np.max(np.abs(weights.sum(axis=-1, dtype=np.float64) - 1.0)))
+        if not err <= 1e-3:
+            raise InputError(f"{what}: weights do not sum to 1 (off by up to {err:.3g}); incomplete store?")
     return vw
 
 
