@@ -41,6 +41,7 @@ def body_mask(
     smoothing_mm: float | None = None,
     opening_mm: float = 2.0,
     slice_axes: Sequence[int] = (0, 1, 2),
+    refine: bool = True,
 ) -> sitk.Image:
     """Mask of the body (everything inside the skin).
 
@@ -62,6 +63,10 @@ def body_mask(
         Array axes (``[z, y, x]`` order) along which holes are also filled slice by slice, so
         that dark tissue open to the edge of the field of view (a limb cut by the scan) is
         still inside the body.  ``()`` fills 3-D holes only.
+    refine : bool
+        With the default threshold, move the skin to half-way between the air level and the
+        tissue under the skin (the low threshold alone puts it on the air side of the
+        partial-volume ramp).
 
     Returns
     -------
@@ -86,11 +91,15 @@ def body_mask(
     if sigma > 0:
         img = sitk.SmoothingRecursiveGaussian(img, sigma)
     arr = sitk.GetArrayFromImage(img)
+    threshold_given = threshold
     if threshold is None:
         threshold = _log_otsu(arr)
     tissue = arr > threshold
     if not tissue.any():
         raise InputError(f"body_mask: no voxel is above the threshold {threshold:g}")
+    # noise punches holes in the thresholded tissue; filled first, they cannot seed the
+    # erosion below from inside a finger
+    tissue = ndi.binary_fill_holes(tissue)
     # an opening cuts bridges of noise (ghosting) between the body and the air; the largest
     # component is then grown back inside the thresholded voxels by the opening's radius
     cross = ndi.generate_binary_structure(3, 1)
@@ -103,19 +112,45 @@ def body_mask(
         if steps else tissue
     )
     core = opened if opened.any() else tissue
-    lab, n = ndi.label(core)
-    if n > 1:
-        sizes = np.bincount(lab.ravel())
-        sizes[0] = 0
-        core = lab == int(np.argmax(sizes))
+    core = _largest(core)
     if steps:
         core = ndi.binary_dilation(core, structure=cross, iterations=2 * steps, mask=tissue)
-    tissue = core
     for axis in slice_axes:
         if axis not in (0, 1, 2):
             raise InputError(f"body_mask: slice_axes must be array axes 0, 1 or 2, got {axis!r}")
-    mask = _fill_holes(tissue, slice_axes)
+    mask = _fill_holes(core, slice_axes)
+    if refine and threshold_given is None:
+        mask = _refine_skin(mask, arr, np.asarray(image.GetSpacing(), dtype=float)[::-1])
+        mask = _fill_holes(_largest(mask), slice_axes)
     return _like(mask.astype(np.uint8), image)
+
+
+def _largest(mask: np.ndarray) -> np.ndarray:
+    """The largest face-connected component of ``mask``."""
+    lab, n = ndi.label(mask)
+    if n <= 1:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes))
+
+
+def _refine_skin(mask: np.ndarray, arr: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Move the skin to the half-way level between the air and the tissue under the skin.
+
+    The low (logarithmic) threshold that keeps dark tissue inside places the boundary in the
+    air side of the partial-volume ramp; within two voxels of the surface, voxels below the
+    mean of the air's median and the median of the tissue two to four voxels deep are dropped.
+    """
+    if mask.all() or not mask.any():
+        return mask
+    h = float(spacing.max())
+    depth = ndi.distance_transform_edt(mask, sampling=spacing)
+    under = mask & (depth > 2 * h) & (depth <= 4 * h)
+    if not under.any():
+        return mask
+    level = 0.5 * (float(np.median(arr[~mask])) + float(np.median(arr[under])))
+    return mask & ~((depth <= 2 * h) & (arr < level))
 
 
 def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.ndarray:
