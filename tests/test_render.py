@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -15,6 +16,7 @@ from volpipe.render import (
     TRANSFER_PRESETS,
     Camera,
     TransferFunction,
+    prepare_volume,
     project_points,
     render,
     render_vtk,
@@ -288,5 +290,38 @@ def test_matches_vtk_fixed_point_ray_cast(camera, transfer, direction):
     size = (96, 112)
     ours = render(image, camera=camera, transfer=transfer, size=size)
     ref, _ = render_vtk(image, camera=camera, transfer=transfer, size=size)
+    grey = [im.astype(float).mean(axis=-1) for im in (ours, ref)]
+    assert structural_similarity(grey[0], grey[1], data_range=255) >= 0.9
+
+
+def test_prepared_volume_renders_the_same_and_checks_input():
+    image = _sampled(_grid((30, 26, 22), (1.0, 1.2, 0.9), direction=OBLIQUE), _sphere(8.0, inner=4.0))
+    volume = prepare_volume(image)
+    for mode in ("composite", "mip"):
+        for cam in (Camera(azimuth=10.0), Camera(azimuth=70.0, projection="perspective")):
+            direct = render(image, camera=cam, mode=mode, size=(40, 40))
+            again = render(volume, camera=cam, mode=mode, size=(40, 40))
+            assert np.array_equal(direct, again)
+    labels = sitk.Cast(image > 25.0, sitk.sitkUInt8)  # integer images are rendered as float
+    assert render(labels, transfer="mri-skin", size=(24, 24)).max() > 0
+    with pytest.raises(InputError, match="SimpleITK image"):
+        prepare_volume(np.zeros((4, 4, 4)))
+
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+KNEE = SHARED / "knee-mri-2poses" / "dataT.nii.gz"
+
+
+@pytest.mark.skipif(not KNEE.exists(), reason="shared knee MRI not present")
+@pytest.mark.parametrize("transfer", ["mri-skin", "mri-soft-tissue"])
+def test_real_knee_mri_matches_vtk(transfer):
+    _vtk_or_skip()
+    from volpipe.io import read_image
+
+    image = read_image(KNEE, what="knee MRI")
+    camera = Camera(azimuth=30.0, elevation=20.0, projection="perspective")
+    ours = render(image, camera=camera, transfer=transfer, size=(128, 128))
+    ref, _ = render_vtk(image, camera=camera, transfer=transfer, size=(128, 128))
+    assert ours.mean() > 5.0  # the knee is there
     grey = [im.astype(float).mean(axis=-1) for im in (ours, ref)]
     assert structural_similarity(grey[0], grey[1], data_range=255) >= 0.9
