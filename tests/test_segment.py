@@ -322,3 +322,13 @@ def test_segment_bones_gives_three_plausible_bones_on_the_real_knee():
     tibia = voxel_points(image, arr == 2)[::7]
     c = patella.mean(axis=0)
     assert np.min(np.linalg.norm(femur - c, axis=1)) < np.min(np.linalg.norm(tibia - c, axis=1))
+
+
+def test_body_mask_matches_the_phantom_body():
+    phantom_module = pytest.importorskip("volpipe.phantom")
+    ph = phantom_module.make_phantom("small", seed=1, n_poses=2, snr=10.0)
+    base = ph.base_pose
+    mask = sitk.GetArrayFromImage(body_mask(ph.images[base])).astype(bool)
+    truth = sitk.GetArrayFromImage(ph.body[base]).astype(bool)
+    assert _dice(mask, truth) > 0.97
+    assert mask[sitk.GetArrayFromImage(ph.labels[base]) > 0].all()
