@@ -256,6 +256,10 @@ def test_bad_inputs_raise_input_error(oblique_rod):
     labels, body, _, _ = oblique_rod
     with pytest.raises(InputError, match="method"):
         compute_weights(labels, body, TWO, method="heat")
+    with pytest.raises(InputError, match="max_influences"):
+        compute_weights(labels, body, TWO, max_influences=0)
+    with pytest.raises(InputError, match="tolerance"):
+        compute_weights(labels, body, TWO, tolerance=-1.0)
     stray = sitk.GetArrayFromImage(labels)
     stray[0, 0, 0] = 9
     with pytest.raises(InputError, match=r"labels \[9\]"):

@@ -24,12 +24,15 @@ Two methods fill in the soft tissue between the features:
     the feature points, evaluated on the (coarse) grid inside the body, then clipped to [0, 1]
     and renormalised, which fixes the overshoot of the plain RBF.
 
-Outside the body the weights are extended with the values of the nearest body cell, blended
-into a Gaussian-smoothed copy away from the skin; then the field is interpolated to the full
-grid, bone voxels are set one-hot, the ``K`` largest weights are kept and renormalised.
+Outside the body (and in body parts that hold no bone) the weights are those of the nearest
+domain cell, blended into a Gaussian-smoothed copy held on a coarser grid as the distance from
+the skin grows; then the field is interpolated trilinearly to the full grid, bone voxels are set
+one-hot, the ``K`` largest weights are kept and renormalised (one numba pass).
 
-Memory: the coarse field holds ``coarse_cells x J`` float32 values; the full-resolution field is
-never held for all bones at once (it is built slab by slab and reduced to the top ``K``).
+Memory: the solve grid holds one (bones) row per domain cell plus one int32 and two float32
+values per cell; no (voxels x bones) array is ever built.  On the 255 x 255 x 100 phantom
+(factor 1, 6.5 M cells) the peak is about 0.4 GB above the 124 MB of the result.
+The solver avoids multi-threaded BLAS/LAPACK calls, whose threads stall on shared cores.
 """
 
 from __future__ import annotations
@@ -179,8 +182,11 @@ def compute_weights(
         raise InputError(f"weights option 'max_influences' must be an integer in 1..255, got {max_influences!r}")
     if factor is not None and (isinstance(factor, bool) or not isinstance(factor, int) or factor < 1):
         raise InputError(f"weights option 'factor' must be a positive integer, got {factor!r}")
-    if not tolerance > 0:
-        raise InputError(f"weights option 'tolerance' must be positive, got {tolerance!r}")
+    for key, value in (("tolerance", tolerance), ("surface_stiffness", surface_stiffness),
+                       ("max_unknowns", 1 if max_unknowns is None else max_unknowns),
+                       ("rbf_centers", rbf_centers)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise InputError(f"weights option {key!r} must be a positive number, got {value!r}")
     if not same_geometry(labels, body):
         raise InputError(
             "weights: the bone label map and the body mask are on different grids "
