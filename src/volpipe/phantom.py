@@ -705,16 +705,23 @@ def _render_pose(
 
 
 def _bias_field(grid: sitk.Image, rng: np.random.Generator, amplitude: float) -> np.ndarray:
-    """Smooth multiplicative field (Z, Y, X) in [1 - amplitude, 1 + amplitude], fixed in the scanner."""
+    """Smooth multiplicative field (Z, Y, X) in [1 - amplitude, 1 + amplitude], fixed in the scanner.
+
+    A few plane waves of wavelength 1-2 field-of-view diagonals, evaluated at the voxels'
+    physical points (each wave's phase is linear in the voxel index, so it is summed per axis).
+    """
     nx, ny, nz = grid.GetSize()
     fov = np.linalg.norm(np.array([nx, ny, nz]) * np.asarray(SPACING))
     tex = _Texture.random(rng, wavelengths=(1.0 * fov, 2.0 * fov), n=6)
     to_phys = index_to_physical_matrix(grid)
-    field = np.empty((nz, ny, nx), np.float32)
-    yy, xx = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
-    for z in range(nz):
-        idx = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z)], axis=1).astype(float)
-        field[z] = tex(apply_matrix(to_phys, idx)).reshape(ny, nx)
+    field = np.zeros((nz, ny, nx), np.float32)
+    for k, phase0 in zip(tex.wavevectors, tex.phases, strict=True):
+        per_index = k @ to_phys[:3, :3]  # phase change per voxel step along x, y, z
+        start = float(k @ to_phys[:3, 3] + phase0)
+        phase = (start + per_index[2] * np.arange(nz, dtype=np.float32)[:, None, None]
+                 + per_index[1] * np.arange(ny, dtype=np.float32)[None, :, None]
+                 + per_index[0] * np.arange(nx, dtype=np.float32)[None, None, :])
+        field += np.cos(phase.astype(np.float32))
     lo, hi = float(field.min()), float(field.max())
     return (1.0 + amplitude * (2.0 * (field - lo) / max(hi - lo, 1e-9) - 1.0)).astype(np.float32)
 
