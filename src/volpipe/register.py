@@ -452,7 +452,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
-    distinct results (more than 1 mm apart somewhere in the region) by the exact metric go on to
+    distinct results (more than 0.2 mm apart somewhere in the region) by the exact metric go on to
     the finest level and the polish.  ``twist = (parent matrix, bone axis)`` breaks ties between
     final results whose metrics do not differ significantly by the least twist about the bone's
     axis relative to the parent.
@@ -485,7 +485,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     for entry in screened:  # distinct solutions only: starts that met count once
         if len(finalists) >= keep:
             break
-        if all(_max_shift(region.points, entry[2], f[2]) > 1.0 for f in finalists):
+        if all(_max_shift(region.points, entry[2], f[2]) > 0.2 for f in finalists):
             finalists.append(entry)
     done = []
     for _, k, start in finalists:
