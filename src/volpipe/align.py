@@ -435,13 +435,11 @@ class _Surface:
         pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
         dirs = np.ascontiguousarray(directions, dtype=float).reshape(-1, 3)
         edge = float(np.linalg.norm(self.tri - self.tri.mean(axis=1, keepdims=True), axis=2).max())
-        lists = self.tree.query_ball_point(pts, r=max_distance + edge)
-        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        flat = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(offsets[-1]))
+        _, cand = self.tree.query(pts, k=min(64, len(self.tri)), distance_upper_bound=max_distance + edge)
+        cand = np.ascontiguousarray(cand.reshape(len(pts), -1), dtype=np.int64)  # len(tri): none
         out = pts.copy()
         found = np.zeros(len(pts), dtype=np.bool_)
-        _line_kernel(pts, dirs, self.tri, offsets, flat, float(max_distance), out, found)
+        _line_kernel(pts, dirs, self.tri, cand, float(max_distance), out, found)
         return out, found
 
     def face_normals(self, faces: np.ndarray) -> np.ndarray:
@@ -811,10 +809,13 @@ def _ray_hit(verts: np.ndarray, faces: np.ndarray, origin: np.ndarray, direction
 
 @njit(cache=True)
 def _line_kernel(
-    points: np.ndarray, dirs: np.ndarray, tri: np.ndarray, offsets: np.ndarray, cand: np.ndarray,
-    max_t: float, out: np.ndarray, found: np.ndarray,
+    points: np.ndarray, dirs: np.ndarray, tri: np.ndarray, cand: np.ndarray, max_t: float,
+    out: np.ndarray, found: np.ndarray,
 ) -> None:
-    """Per point, the crossing of its line with candidate triangles nearest to it (|t| <= max_t)."""
+    """Per point, the crossing of its line with candidate triangles nearest to it (|t| <= max_t).
+
+    ``cand`` (N, k) holds triangle indices; ``len(tri)`` marks no candidate.
+    """
     for i in range(points.shape[0]):
         ox, oy, oz = points[i, 0], points[i, 1], points[i, 2]
         n = np.sqrt(dirs[i, 0] ** 2 + dirs[i, 1] ** 2 + dirs[i, 2] ** 2)
@@ -822,8 +823,10 @@ def _line_kernel(
             continue
         dx, dy, dz = dirs[i, 0] / n, dirs[i, 1] / n, dirs[i, 2] / n
         best = max_t
-        for k in range(offsets[i], offsets[i + 1]):
-            f = cand[k]
+        for k in range(cand.shape[1]):
+            f = cand[i, k]
+            if f >= tri.shape[0]:
+                break
             ax, ay, az = tri[f, 0, 0], tri[f, 0, 1], tri[f, 0, 2]
             e1x, e1y, e1z = tri[f, 1, 0] - ax, tri[f, 1, 1] - ay, tri[f, 1, 2] - az
             e2x, e2y, e2z = tri[f, 2, 0] - ax, tri[f, 2, 1] - ay, tri[f, 2, 2] - az
