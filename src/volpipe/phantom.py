@@ -15,6 +15,16 @@ minimum) of per-bone soft-tissue shapes posed with each bone, so flexed joints g
 and bulges; the soft-tissue texture is sampled at a rest-space point obtained by dual-quaternion
 blending of the bones' pose-to-base transforms, with weights from the distance to each posed bone.
 
+Poses: the base pose (``pose0``) has a mild natural flexion; every other pose draws absolute
+flexions inside the joint limits (MCP 0-70, PIP 0-80, DIP 0-50 degrees; one strongly flexed and,
+from three poses on, one nearly straight pose per joint, so that every joint spans >= 30 degrees),
+MCP abductions within +-12 degrees of the base (reduced if two fingers' bones would come within
+1 mm), and a global rigid motion of the whole hand (<= 5 degrees about the hand's centre, <= 4 mm),
+shrunk where needed so that the hand stays >= 3 mm inside the field of view.  The hand (a right
+hand) is tilted by a few degrees against the grid axes.  The noise standard deviation is the mean
+noise-free soft-tissue signal of the base pose divided by ``snr``.  Every random draw comes from
+``numpy.random.default_rng([seed, stream])``; nothing uses global state.
+
 Conventions: physical space is LPS mm; the grid has anisotropic voxels (0.78, 0.78, 1.0) mm, an
 oblique direction matrix and a non-zero origin.  A 4x4 transform maps a base-pose physical point
 to the same material point in another pose.  Joint angles are relative to the base pose, in the
