@@ -401,35 +401,66 @@ def project_points(
 
 # ----------------------------------------------------------------------------- numba kernels
 @njit(cache=True, inline="always")
-def _trilinear(vol, x, y, z):
-    nz, ny, nx = vol.shape
-    x = min(max(x, 0.0), nx - 1.0)
-    y = min(max(y, 0.0), ny - 1.0)
-    z = min(max(z, 0.0), nz - 1.0)
-    i0 = min(int(x), nx - 2) if nx > 1 else 0
-    j0 = min(int(y), ny - 2) if ny > 1 else 0
-    k0 = min(int(z), nz - 2) if nz > 1 else 0
-    i1 = min(i0 + 1, nx - 1)
-    j1 = min(j0 + 1, ny - 1)
-    k1 = min(k0 + 1, nz - 1)
-    fx = x - i0
-    fy = y - j0
-    fz = z - k0
-    c00 = vol[k0, j0, i0] + fx * (vol[k0, j0, i1] - vol[k0, j0, i0])
-    c01 = vol[k0, j1, i0] + fx * (vol[k0, j1, i1] - vol[k0, j1, i0])
-    c10 = vol[k1, j0, i0] + fx * (vol[k1, j0, i1] - vol[k1, j0, i0])
-    c11 = vol[k1, j1, i0] + fx * (vol[k1, j1, i1] - vol[k1, j1, i0])
+def _cell(n, x):
+    """Lower and upper voxel index and fraction of continuous index ``x`` on an axis of ``n``."""
+    x = min(max(x, 0.0), n - 1.0)
+    i0 = min(int(x), n - 2) if n > 1 else 0
+    return i0, min(i0 + 1, n - 1), x - i0
+
+
+@njit(cache=True, inline="always")
+def _lerp3(fx, fy, fz, c000, c001, c010, c011, c100, c101, c110, c111):
+    """Trilinear interpolation of corner values ``c[z][y][x]`` at fractions (fx, fy, fz)."""
+    c00 = c000 + fx * (c001 - c000)
+    c01 = c010 + fx * (c011 - c010)
+    c10 = c100 + fx * (c101 - c100)
+    c11 = c110 + fx * (c111 - c110)
     c0 = c00 + fy * (c01 - c00)
     c1 = c10 + fy * (c11 - c10)
     return c0 + fz * (c1 - c0)
 
 
+@njit(cache=True, inline="always")
+def _trilinear(vol, x, y, z):
+    nz, ny, nx = vol.shape
+    i0, i1, fx = _cell(nx, x)
+    j0, j1, fy = _cell(ny, y)
+    k0, k1, fz = _cell(nz, z)
+    return _lerp3(fx, fy, fz, vol[k0, j0, i0], vol[k0, j0, i1], vol[k0, j1, i0], vol[k0, j1, i1],
+                  vol[k1, j0, i0], vol[k1, j0, i1], vol[k1, j1, i0], vol[k1, j1, i1])
+
+
 @njit(cache=True)
 def _gradient(vol, x, y, z, gmat):
-    """Physical-space gradient by central differences of one voxel along each index axis."""
-    gx = _trilinear(vol, x + 1.0, y, z) - _trilinear(vol, x - 1.0, y, z)
-    gy = _trilinear(vol, x, y + 1.0, z) - _trilinear(vol, x, y - 1.0, z)
-    gz = _trilinear(vol, x, y, z + 1.0) - _trilinear(vol, x, y, z - 1.0)
+    """Physical-space gradient: central differences of the trilinear interpolant one voxel
+    along each index axis, ``T(q + e_k) - T(q - e_k)``, mapped through ``gmat``.
+
+    The six shifted samples share the fractions of the centre cell, so they read the cell's 8
+    voxels and the 24 beyond its faces once (instead of 6 x 8 reads).
+    """
+    nz, ny, nx = vol.shape
+    i0, i1, fx = _cell(nx, x)
+    j0, j1, fy = _cell(ny, y)
+    k0, k1, fz = _cell(nz, z)
+    im, ip = max(i0 - 1, 0), min(i0 + 2, nx - 1)
+    jm, jp = max(j0 - 1, 0), min(j0 + 2, ny - 1)
+    km, kp = max(k0 - 1, 0), min(k0 + 2, nz - 1)
+    c000, c001 = vol[k0, j0, i0], vol[k0, j0, i1]
+    c010, c011 = vol[k0, j1, i0], vol[k0, j1, i1]
+    c100, c101 = vol[k1, j0, i0], vol[k1, j0, i1]
+    c110, c111 = vol[k1, j1, i0], vol[k1, j1, i1]
+    gx = _lerp3(fx, fy, fz, c001, vol[k0, j0, ip], c011, vol[k0, j1, ip],
+                c101, vol[k1, j0, ip], c111, vol[k1, j1, ip]) - _lerp3(
+        fx, fy, fz, vol[k0, j0, im], c000, vol[k0, j1, im], c010,
+        vol[k1, j0, im], c100, vol[k1, j1, im], c110)
+    gy = _lerp3(fx, fy, fz, c010, c011, vol[k0, jp, i0], vol[k0, jp, i1],
+                c110, c111, vol[k1, jp, i0], vol[k1, jp, i1]) - _lerp3(
+        fx, fy, fz, vol[k0, jm, i0], vol[k0, jm, i1], c000, c001,
+        vol[k1, jm, i0], vol[k1, jm, i1], c100, c101)
+    gz = _lerp3(fx, fy, fz, c100, c101, c110, c111,
+                vol[kp, j0, i0], vol[kp, j0, i1], vol[kp, j1, i0], vol[kp, j1, i1]) - _lerp3(
+        fx, fy, fz, vol[km, j0, i0], vol[km, j0, i1], vol[km, j1, i0], vol[km, j1, i1],
+        c000, c001, c010, c011)
     return (
         gmat[0, 0] * gx + gmat[0, 1] * gy + gmat[0, 2] * gz,
         gmat[1, 0] * gx + gmat[1, 1] * gy + gmat[1, 2] * gz,
