@@ -734,8 +734,10 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
     search_sigma_mm : float
         Gaussian smoothing of both scans for the grid search.
     search_top : int
-        Number of distinct best grid rotations (more than two steps apart) registered in full;
-        the lowest final metric wins.
+        Number of distinct best grid rotations (more than two steps apart) tried as starts: each
+        is registered over the coarse levels, the three best distinct results go on to the finest
+        level and the polish, and the lowest final metric wins (ties within the metric's noise:
+        the least twist relative to the parent).
     min_ncc, max_self_ratio : float
         Quality-check limits.
 
