@@ -159,8 +159,12 @@ def lbs(rest_vertices: np.ndarray, weights: np.ndarray, bone_transforms: np.ndar
             f"lbs: shapes do not fit: vertices {v.shape}, weights {w.shape}, "
             f"transforms {np.shape(bone_transforms)}"
         )
-    blended = np.einsum("vj,kjab->kvab", w, t[:, :, :3, :])  # (K, V, 3, 4)
-    out = np.einsum("kvab,vb->kva", blended[..., :3], v) + blended[..., 3]
+    n_k, n_j = t.shape[:2]
+    # blended matrices (K, V, 3, 4) by one BLAS product, then applied per vertex
+    blended = (w @ t[:, :, :3, :].transpose(1, 0, 2, 3).reshape(n_j, -1)).reshape(
+        len(v), n_k, 3, 4
+    ).transpose(1, 0, 2, 3)
+    out = (blended[..., :3] * v[None, :, None, :]).sum(axis=-1) + blended[..., 3]
     return out[0] if single else out
 
 
@@ -279,13 +283,17 @@ def fit_weights(
     for start in range(0, n_v, chunk):
         sl = slice(start, min(n_v, start + chunk))
         # columns: (K, J, n, 3) -> (n, 3K, J)
-        cols = np.einsum("kjab,nb->nkaj", ts[:, :, :3, :3], vs[sl]) + ts[:, :, :3, 3].transpose(
-            0, 2, 1
-        )[None]
-        a_all = cols.reshape(cols.shape[0], -1, n_j)
-        b_all = ps[:, sl].transpose(1, 0, 2).reshape(cols.shape[0], -1)
-        for i in range(a_all.shape[0]):
-            weights[start + i] = _fit_one(a_all[i], b_all[i], lam, limit, candidates, min_weight)
+        n_k = ts.shape[0]
+        rot = ts[:, :, :3, :3].reshape(-1, 3)  # (K J 3, 3), BLAS product below
+        cols = (rot @ vs[sl].T).reshape(n_k, n_j, 3, -1) + ts[:, :, :3, 3][..., None]
+        cols = cols.transpose(3, 0, 2, 1)  # (n, K, 3, J)
+        n = cols.shape[0]
+        # the systems with their sum-to-one row appended: (n, 3K + 1, J) and (n, 3K + 1)
+        a_all = np.concatenate([cols.reshape(n, -1, n_j), np.full((n, 1, n_j), lam)], axis=1)
+        b_all = np.concatenate([ps[:, sl].transpose(1, 0, 2).reshape(n, -1),
+                                np.full((n, 1), lam)], axis=1)
+        for i in range(n):
+            weights[start + i] = _fit_one(a_all[i], b_all[i], limit, candidates, min_weight)
     out = np.zeros((n_v, n_all))
     out[:, keep] = weights
     return out
@@ -322,12 +330,11 @@ def identical_bone_groups(bone_transforms: np.ndarray, *, tolerance: float = 1e-
 
 
 def _fit_one(
-    a: np.ndarray, b: np.ndarray, lam: float, limit: int, candidates: int, min_weight: float
+    a_aug: np.ndarray, b_aug: np.ndarray, limit: int, candidates: int, min_weight: float
 ) -> np.ndarray:
-    """Constrained NNLS for one vertex; ``a`` (3K, J), ``b`` (3K,) -> weights (J,)."""
-    n_j = a.shape[1]
-    a_aug = np.vstack([a, np.full((1, n_j), lam)])
-    b_aug = np.append(b, lam)
+    """Constrained NNLS for one vertex: ``a_aug`` (3K + 1, J), ``b_aug`` (3K + 1,) (the last
+    row is the weighted sum-to-one row) -> weights (J,)."""
+    n_j = a_aug.shape[1]
     w, _ = _nnls(a_aug, b_aug)
     w[w < min_weight] = 0.0
     nz = np.flatnonzero(w)
@@ -345,7 +352,7 @@ def _fit_one(
     total = w.sum()
     if total <= 0:  # cannot happen with a positive constraint row; keep a valid row anyway
         w = np.zeros(n_j)
-        w[int(np.argmax(a.T @ b))] = 1.0
+        w[int(np.argmax(a_aug[:-1].T @ b_aug[:-1]))] = 1.0
         return w
     return w / total
 
