@@ -406,9 +406,13 @@ def segment_bones(
         t_bg = _geodesic(bg_speed, bg_seed_mask | surface, image)
         p_geo = np.clip(t_bg / np.maximum(t_bone + t_bg, 1e-12), 1e-3, 1 - 1e-3)
         logit = np.clip(llr, -3.0, 3.0) + np.log(p_geo / (1.0 - p_geo))
-        interior = _graph_cut(
-            intensity, logit, spacing_zyx, inside,
-            bone=bone_seed_mask, background=bg_seed_mask, smoothness=smoothness,
+        # the cut runs on the box of the voxels that could be bone (elsewhere the data term
+        # alone makes them background by a margin of e^2.5)
+        roi = _bbox((logit > -2.5) & inside | bone_seed_mask, pad=2)
+        interior = np.zeros_like(inside)
+        interior[roi] = _graph_cut(
+            intensity[roi], logit[roi], spacing_zyx, inside[roi],
+            bone=bone_seed_mask[roi], background=bg_seed_mask[roi], smoothness=smoothness,
         )
     else:
         interior = _threshold_interior(
@@ -610,6 +614,17 @@ def _cut(axis: int, shift: int) -> tuple[slice, ...]:
     return tuple(sl)
 
 
+def _bbox(mask: np.ndarray, *, pad: int | Sequence[int] = 0) -> tuple[slice, ...]:
+    """Slices of the bounding box of ``mask`` grown by ``pad`` voxels (clipped to the grid)."""
+    if not mask.any():
+        return tuple(slice(0, 0) for _ in mask.shape)
+    nz = np.argwhere(mask)
+    p = np.broadcast_to(np.asarray(pad, dtype=int), (mask.ndim,))
+    lo = np.maximum(nz.min(axis=0) - p, 0)
+    hi = np.minimum(nz.max(axis=0) + 1 + p, mask.shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+
+
 def _components_with(mask: np.ndarray, markers: np.ndarray) -> np.ndarray:
     """The face-connected components of ``mask`` that contain a marker voxel."""
     lab, _ = ndi.label(mask)
@@ -638,13 +653,31 @@ def _cortex(
     """
     if not interior.any():
         return interior
+    body_low = float(np.percentile(intensity[inside], 25.0))
+    reach = max_mm + (_EDGE_LAYERS + 4) * float(spacing.max())
+    box = _bbox(interior, pad=np.ceil(reach / spacing).astype(int))
+    out = np.zeros_like(interior)
+    out[box] = _cortex_in_box(intensity[box], interior[box], inside[box], spacing, max_mm,
+                              body_low)
+    return out
+
+
+def _cortex_in_box(
+    intensity: np.ndarray,
+    interior: np.ndarray,
+    inside: np.ndarray,
+    spacing: np.ndarray,
+    max_mm: float,
+    body_low: float,
+) -> np.ndarray:
+    """:func:`_cortex` on a box around the interior; ``body_low``: the body's lower quartile."""
     dist = ndi.distance_transform_edt(~interior, sampling=spacing)
     near = inside & (dist > 0) & (dist <= max_mm)
     if near.sum() < 10:
         return np.zeros_like(interior)
     values = intensity[near]
     dark = float(np.percentile(values, 5.0))
-    low = 0.5 * (dark + float(np.percentile(intensity[inside], 25.0)))
+    low = 0.5 * (dark + body_low)
     candidate = near & (intensity < low)
     core = _components_with(candidate, ndi.binary_dilation(interior) & candidate)
     solid = interior | core
@@ -697,11 +730,14 @@ def _split(
     for name in skeleton.names:
         ball = _balls(bones.shape, bone_vox[name], spacing, 0.75 * hmax) & bones
         markers[ball & (markers == 0)] = skeleton.labels[name]
-    depth = ndi.distance_transform_edt(interior, sampling=spacing)
-    inner = watershed(-depth, markers=np.where(interior, markers, 0), mask=interior)
-    start = np.where(inner > 0, inner, markers)
+    box = _bbox(bones, pad=1)
+    inner_mask, inner_markers = interior[box], markers[box]
+    depth = ndi.distance_transform_edt(inner_mask, sampling=spacing)
+    inner = watershed(-depth, markers=np.where(inner_mask, inner_markers, 0), mask=inner_mask)
+    start = np.where(inner > 0, inner, inner_markers)
     reach = ndi.distance_transform_edt(start == 0, sampling=spacing)
-    labels = watershed(reach, markers=start, mask=bones)
+    labels = np.zeros(bones.shape, np.int32)
+    labels[box] = watershed(reach, markers=start, mask=bones[box])
     out = labels.copy()
     for name in skeleton.names:
         value = skeleton.labels[name]
