@@ -166,6 +166,21 @@ def align(presets: tuple[str, ...] = ("small",)) -> None:
                   f"true skin -> aligned mesh: mean {back.mean():.3f} mm, p95 "
                   f"{np.percentile(back, 95):.2f} mm, max {back.max():.2f} mm; flipped triangles "
                   f"{r.flipped_fraction:.4f}")
+        # imprecise landmarks: the phantom's, each moved by N(0, sigma^2 I)
+        for sigma in (1.0, 2.0):
+            rows = []
+            for draw in range(4):
+                rng = np.random.default_rng(draw)
+                noisy = {k: p + rng.normal(scale=sigma, size=3) for k, p in ph.landmarks.items()}
+                r = align_model(m.rest_vertices, m.faces, m.landmarks, noisy, body)
+                mm, vox = surface_distances(r.vertices, ph.body[base], surface=true_surface)
+                back, _ = surface_distances(true_surface[0], ph.body[base],
+                                            surface=(r.vertices, r.faces))
+                rows.append((vox.mean(), np.percentile(back, 95), r.flipped_fraction))
+            worst = np.max(np.array(rows), axis=0)
+            print(f"align {preset} (phantom landmarks + {sigma} mm noise, 4 draws): worst mean "
+                  f"{worst[0]:.3f} voxels, worst coverage p95 {worst[1]:.2f} mm, worst flipped "
+                  f"{worst[2]:.4f}")
 
 
 def main() -> None:

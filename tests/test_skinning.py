@@ -17,6 +17,7 @@ from volpipe.skinning import (
     model_from_gltf,
     model_from_libigl,
     read_dmat,
+    read_obj,
     reconstruction_rmse,
     reorder_weights,
 )
@@ -167,6 +168,19 @@ def test_read_dmat_text_and_binary(tmp_path):
     short.write_bytes(b"0 0\n3 4\n" + m.T.astype("<f8").tobytes()[:40])
     with pytest.raises(InputError, match="short.dmat"):
         read_dmat(short)
+
+
+def test_read_obj_polygons_and_relative_indices(tmp_path):
+    obj = tmp_path / "quad.obj"
+    obj.write_text("# a quad and a triangle\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+                   "vn 0 0 1\nf 1//1 2//1 3//1 4//1\nf -4 -2 -1\n")
+    v, f = read_obj(obj)
+    assert v.shape == (4, 3)
+    assert f.tolist() == [[0, 1, 2], [0, 2, 3], [0, 2, 3]]
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nf 1 2 x\n")
+    with pytest.raises(InputError, match="bad.obj"):
+        read_obj(bad)
 
 
 def _write_tiny_gltf(path: Path, interpolation: str = "LINEAR") -> dict:
