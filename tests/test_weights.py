@@ -244,6 +244,18 @@ def test_detached_tissue_missing_bone_and_bone_outside_body(oblique_rod, method)
     assert d[2, 2, 2, three.names.index(nearer)] > 0.5
 
 
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_degenerate_inputs(oblique_rod, method):
+    """One bone: weight 1 everywhere; an empty body mask: still valid weights everywhere."""
+    labels, body, _, _ = oblique_rod
+    lab = sitk.GetArrayFromImage(labels)
+    one = Skeleton((Bone("upper", 3),))
+    vw = compute_weights(_on(labels, np.where(lab == 3, 3, 0)), body, one, method=method)
+    assert np.all(vw.indices == 0) and np.all(vw.weights[..., 0] == 1.0)
+    empty = compute_weights(labels, _on(labels, np.zeros_like(lab)), TWO, method=method)
+    _check_invariants(empty, labels, TWO)
+
+
 def test_dense_weights_of_chosen_bones(rod_weights):
     full = dense_weights(rod_weights)
     assert full.shape == (*rod_weights.shape, 2)
