@@ -768,8 +768,7 @@ def model_from_gltf(
         glob = _global_matrices(doc, trs, parent_node)
         poses.append(np.stack([glob[jn] @ ibm[j] for j, jn in enumerate(joints)]))
     pose_t = np.stack(poses)
-    glob_rest = _global_matrices(doc, local_rest, parent_node)
-    rest_t = np.stack([glob_rest[jn] for jn in joints])
+    rest_t = np.linalg.inv(ibm)  # joint frame -> bind (mesh) space
     names = tuple(doc.nodes[jn].name or f"joint_{j}" for j, jn in enumerate(joints))
     return SkinnedModel(
         rest_vertices=verts,
