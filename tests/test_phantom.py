@@ -134,6 +134,16 @@ def _standardised(values: np.ndarray) -> np.ndarray:
     return (values - values.mean()) / values.std()
 
 
+def _pulled_back(image: sitk.Image, reference: sitk.Image, mask: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Values of ``image`` at ``matrix`` applied to the voxels of ``mask`` (on ``reference``'s
+    grid), linearly interpolated; only the mask's bounding box is resampled."""
+    zyx = np.argwhere(mask)
+    lo, hi = zyx.min(axis=0), zyx.max(axis=0) + 1
+    crop = reference[int(lo[2]):int(hi[2]), int(lo[1]):int(hi[1]), int(lo[0]):int(hi[0])]
+    pulled = _array(sitk.Resample(image, crop, sitk_from_matrix(matrix), sitk.sitkLinear, 0.0))
+    return pulled[mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]]
+
+
 def test_marrow_texture_moves_with_the_bone(phantom: Phantom) -> None:
     """A pose pulled back by a bone's true transform matches the base marrow texture; 2 mm off
     along the bone it does not (the texture is fixed in the bone, not in the scanner)."""
@@ -141,16 +151,16 @@ def test_marrow_texture_moves_with_the_bone(phantom: Phantom) -> None:
     base_labels = _array(phantom.labels["pose0"])
     along = {j["child"]: np.asarray(j["frame"]["twist"]) for j in phantom.joints}
     along["palm"] = along["middle_proximal"]
+    interiors = {b: ndimage.binary_erosion(base_labels == phantom.skeleton.labels[b], iterations=2) for b in along}
     for pose in ("pose2", "pose3"):
         corr = {}
         for shift_mm in (0.0, 2.0):
             fingers_ref, fingers_pulled = [], []
             for bone, direction in along.items():
-                interior = ndimage.binary_erosion(base_labels == phantom.skeleton.labels[bone], iterations=2)
+                interior = interiors[bone]
                 offset = np.eye(4)
                 offset[:3, 3] = shift_mm * direction
-                tx = sitk_from_matrix(phantom.transforms[pose][bone] @ offset)
-                pulled = _array(sitk.Resample(phantom.images[pose], base, tx, sitk.sitkLinear, 0.0))[interior]
+                pulled = _pulled_back(phantom.images[pose], base, interior, phantom.transforms[pose][bone] @ offset)
                 ref = _array(base)[interior]
                 if bone == "palm":
                     corr["palm", shift_mm] = np.corrcoef(ref, pulled)[0, 1]
@@ -181,8 +191,7 @@ def test_soft_tissue_texture_follows_the_palm(clean: tuple[Phantom, Phantom]) ->
     for shift_mm in (0.0, 2.0):
         offset = np.eye(4)
         offset[:3, 3] = shift_mm * along
-        tx = sitk_from_matrix(flat.transforms["pose1"]["palm"] @ offset)
-        pulled = _array(sitk.Resample(flat.images["pose1"], base, tx, sitk.sitkLinear, 0.0))[region]
+        pulled = _pulled_back(flat.images["pose1"], base, region, flat.transforms["pose1"]["palm"] @ offset)
         corr.append(np.corrcoef(_array(base)[region], pulled)[0, 1])
     assert corr[0] > 0.85 and corr[1] < corr[0] - 0.3, corr
 
