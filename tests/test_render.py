@@ -325,3 +325,19 @@ def test_real_knee_mri_matches_vtk(transfer):
     assert ours.mean() > 5.0  # the knee is there
     grey = [im.astype(float).mean(axis=-1) for im in (ours, ref)]
     assert structural_similarity(grey[0], grey[1], data_range=255) >= 0.9
+
+
+def test_cut_face_is_lit_as_the_clipping_plane():
+    rng = np.random.default_rng(5)
+    grid = _grid((40, 40, 40), (1.0, 1.0, 1.0))
+    noise = sitk.GetImageFromArray(rng.normal(0, 3.0, size=(40, 40, 40)).astype(np.float32))
+    noise.CopyInformation(grid)
+    image = _sampled(grid, _sphere(15.0)) + noise
+    cam = Camera(azimuth=25.0, elevation=15.0, focal_point=tuple(CENTRE), parallel_scale=20.0)
+    forward = view_geometry(cam, image).forward
+    cut = render(image, camera=cam, transfer=SURFACE, size=(64, 64),
+                 clip_plane=(tuple(CENTRE), tuple(forward)))
+    face = cut[24:40, 24:40].astype(float).mean(axis=-1)
+    assert face.mean() > 100 and face.std() < 1.0  # a flat cut, facing the headlight
+    whole = render(image, camera=cam, transfer=SURFACE, size=(64, 64))
+    assert whole[24:40, 24:40].astype(float).mean(axis=-1).std() > face.std()

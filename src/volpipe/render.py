@@ -502,7 +502,8 @@ def _slab(t0, t1, q, d, hi):
 
 @njit(cache=True)
 def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
-    """Index-space origin and direction of a pixel's ray and its interval inside the volume."""
+    """Index-space origin and direction of a pixel's ray, its interval inside the volume, and
+    where it enters through the clipping plane (``tc``; -1e30 when it does not)."""
     ox, oy, oz, dx, dy, dz = _pixel_ray(i, j, h, w, cam, ortho, half)
     qx = mat[0, 0] * ox + mat[0, 1] * oy + mat[0, 2] * oz + mat[0, 3]
     qy = mat[1, 0] * ox + mat[1, 1] * oy + mat[1, 2] * oz + mat[1, 3]
@@ -510,7 +511,7 @@ def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
     ex = mat[0, 0] * dx + mat[0, 1] * dy + mat[0, 2] * dz
     ey = mat[1, 0] * dx + mat[1, 1] * dy + mat[1, 2] * dz
     ez = mat[2, 0] * dx + mat[2, 1] * dy + mat[2, 2] * dz
-    t0, t1 = 0.0, 1e30
+    t0, t1, tc = 0.0, 1e30, -1e30
     t0, t1 = _slab(t0, t1, qx, ex, shape[2] - 1.0)
     t0, t1 = _slab(t0, t1, qy, ey, shape[1] - 1.0)
     t0, t1 = _slab(t0, t1, qz, ez, shape[0] - 1.0)
@@ -525,10 +526,12 @@ def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
             if s0 < 0.0:
                 t1 = -1.0
         elif sd > 0.0:
-            t0 = max(t0, -s0 / sd)
+            if -s0 / sd >= t0:
+                t0 = -s0 / sd
+                tc = t0
         else:
             t1 = min(t1, -s0 / sd)
-    return qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1
+    return qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc
 
 
 @njit(cache=True, inline="always")
@@ -562,10 +565,11 @@ def _composite_kernel(
     nl = lut.shape[0] - 1
     ka, kd, ks, power = shading[0], shading[1], shading[2], shading[3]
     shade = shading[4] > 0.5
+    cap = 1.5 * step  # samples this close behind the clipping plane belong to the cut face
     for r in prange(h):
         i = rows[r]
         for j in range(w):
-            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1 = _ray_setup(
+            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc = _ray_setup(
                 i, j, h, w, cam, ortho, half, mat, clip, shape
             )
             cr = 0.0
@@ -600,7 +604,10 @@ def _composite_kernel(
                         sg = lut[li, 1]
                         sb = lut[li, 2]
                         if shade:
-                            px, py, pz = _gradient(vol, x, y, z, gmat)
+                            if t - tc < cap:  # on the cut face: lit as the clipping plane
+                                px, py, pz = clip[1, 0], clip[1, 1], clip[1, 2]
+                            else:
+                                px, py, pz = _gradient(vol, x, y, z, gmat)
                             mag = math.sqrt(px * px + py * py + pz * pz)
                             if mag > 1e-6:
                                 # headlight: light and half vector along the ray, two-sided
@@ -636,7 +643,7 @@ def _mip_kernel(vol, lo, scale, block_max, shift, mat, cam, ortho, half, clip, s
     for r in prange(h):
         i = rows[r]
         for j in range(w):
-            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1 = _ray_setup(
+            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc = _ray_setup(
                 i, j, h, w, cam, ortho, half, mat, clip, shape
             )
             best = -1e38
@@ -886,7 +893,8 @@ def render(
         Emission-absorption compositing or maximum-intensity projection.
     clip_plane : (point, normal) or None
         A plane in LPS mm; the half-space ``normal . (p - point) >= 0`` is kept (as VTK's
-        clipping planes), the other is removed, showing the interior on the cut.
+        clipping planes), the other is removed, showing the interior on the cut; the cut face
+        is shaded with the plane's normal.
     size : (height, width)
         Image size in pixels.
     step_mm : float or None
