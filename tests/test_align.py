@@ -177,6 +177,17 @@ def test_skin_surface_is_in_physical_space(scan, model):
     assert np.median(mm) < 0.5 * min(scan.GetSpacing())
 
 
+def test_stray_blob_is_not_skin(model, scan):
+    arr = sitk.GetArrayFromImage(scan).copy()
+    arr[:3, :3, :3] = 1  # a speck in a corner, away from the hand
+    assert not sitk.GetArrayViewFromImage(scan)[:3, :3, :3].any()
+    noisy = sitk.GetImageFromArray(arr)
+    noisy.CopyInformation(scan)
+    clean_v, _ = skin_surface(scan)
+    v, _ = skin_surface(noisy)
+    assert len(v) == len(clean_v) and np.allclose(v, clean_v)
+
+
 def test_propose_landmarks_from_bone_geometry(model, scan):
     geo = hand_geometry()
     summaries = {}

@@ -357,7 +357,7 @@ def match_landmarks(
 
 # ============================================================================ the skin
 def skin_surface(
-    body_mask: sitk.Image, *, smoothing_voxels: float = 0.7
+    body_mask: sitk.Image, *, smoothing_voxels: float = 0.7, largest_component: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """The skin iso-surface of a body mask, in physical LPS mm.
 
@@ -368,6 +368,8 @@ def skin_surface(
     smoothing_voxels : float
         Gaussian sigma (in voxels) applied to the mask before marching cubes at 0.5
         (sub-voxel smooth surface; 0: the raw staircase).
+    largest_component : bool
+        Keep only the largest 26-connected part of the mask (stray blobs are not skin).
 
     Returns
     -------
@@ -378,6 +380,10 @@ def skin_surface(
     mask = sitk.GetArrayFromImage(body_mask) > 0  # [z, y, x]
     if not mask.any():
         raise InputError("body mask is empty: there is no skin surface to align to")
+    if largest_component:
+        parts, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+        if n > 1:
+            mask = parts == 1 + int(np.argmax(np.bincount(parts.ravel())[1:]))
     field_ = np.pad(mask.astype(np.float32), 2)
     if smoothing_voxels > 0:
         field_ = ndimage.gaussian_filter(field_, smoothing_voxels)
