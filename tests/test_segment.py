@@ -191,6 +191,9 @@ def test_segment_bones_rejects_bad_seeds_and_methods():
         segment_bones(image, SKELETON, {**seeds, "distal": far})
     with pytest.raises(InputError, match="method"):
         segment_bones(image, SKELETON, seeds, method="magic")
+    corner = np.array([image.TransformIndexToPhysicalPoint((1, 1, 1))])  # in the air
+    with pytest.raises(InputError, match="outside the body"):
+        segment_bones(image, SKELETON, {**seeds, "distal": np.vstack([seeds["distal"], corner])})
 
 
 # ----------------------------------------------------------------------------- read_seeds

@@ -337,6 +337,9 @@ def segment_bones(
     cortex_mm : float, optional
         Largest thickness (mm) of the dark cortical shell added around the bright interior
         found by the cut; default ``max(2.5, 3 * largest spacing)``.
+    cortex_sigma_mm : float
+        Gaussian smoothing (mm) of the intensities used to find the cortical shell; 0 (the
+        default) keeps the thin shell from widening by blur.
 
     Returns
     -------
@@ -370,14 +373,18 @@ def segment_bones(
     bone_vox = {name: _seed_voxels(image, pts[name]) for name in skeleton.names}
     all_bone = np.concatenate(list(bone_vox.values()))
     bg_vox = _seed_voxels(image, pts[BACKGROUND]) if BACKGROUND in pts else np.zeros((0, 3), int)
+    # a bone seed just off an imperfect body mask joins the body; one far off it is a mistake
+    off_body = ndi.distance_transform_edt(~inside, sampling=spacing_zyx) if not inside.all() \
+        else np.zeros(inside.shape)
     for name, vox in bone_vox.items():
-        off = ~inside[tuple(vox.T)]
-        if off.any():
+        far = off_body[tuple(vox.T)] > 3.0 * hmax
+        if far.any():
             raise InputError(
-                f"segment_bones seeds: {int(off.sum())} seed(s) of bone {name!r} lie outside "
-                "the body mask"
+                f"segment_bones seeds: {int(far.sum())} seed(s) of bone {name!r} lie outside "
+                f"the body (more than {3.0 * hmax:.1f} mm from the body mask)"
             )
     bone_seed_mask = _balls(inside.shape, all_bone, spacing_zyx, hmax * 0.75)
+    inside = inside | bone_seed_mask
     bg_seed_mask = _balls(inside.shape, bg_vox, spacing_zyx, hmax * 0.75) & ~bone_seed_mask
     surface = inside & ~ndi.binary_erosion(inside)
 
