@@ -539,6 +539,7 @@ _GEODESIC_VOXELS = 250_000
 _EDGE_LAYERS = 3
 _EDGE_SMOOTHNESS = 0.25
 _CLOSING = True
+_BEYOND_LAYERS = 3.0
 
 
 def _geodesic(speed: np.ndarray, sources: np.ndarray, reference: sitk.Image) -> np.ndarray:
@@ -693,7 +694,7 @@ def _cortex_in_box(
     ring = ndi.binary_dilation(solid) & ~solid
     band = ndi.binary_dilation(solid, iterations=_EDGE_LAYERS) & ~solid & near
     out_dist = ndi.distance_transform_edt(~solid, sampling=spacing)
-    beyond = inside & (out_dist <= (_EDGE_LAYERS + 2.0) * hmax) & ~ring & ~solid
+    beyond = inside & (out_dist <= _BEYOND_LAYERS * hmax) & ~ring & ~solid
     weight = ndi.gaussian_filter(beyond.astype(np.float64), sigma, mode="constant")
     level = ndi.gaussian_filter(np.where(beyond, intensity, 0.0), sigma, mode="constant")
     soft = np.where(weight > 1e-3, level / np.maximum(weight, 1e-12), dark + 1.0)
