@@ -91,6 +91,22 @@ def test_registration_noise_does_not_turn_a_small_hinge_into_a_ball():
     assert fit_centre(ball, centre)["rank"] == 3
 
 
+def test_twist_noise_about_the_bone_axis_does_not_make_a_ball():
+    rng = np.random.default_rng(4)
+    centre, axis = np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    bone = np.array([0.0, 1.0, 0.0])  # the child lies along +y from the centre at rest
+    rels = []
+    for a in (20.0, 40.0, 60.0):
+        twist = _about(centre, bone, rng.normal(0.0, 6.0))  # poorly registered twist
+        rels.append(_about(centre, axis, a) @ twist)
+    assert fit_centre(rels, centre)["rank"] == 3
+    fit = fit_centre(rels, centre + np.array([2.0, 1.0, 0.0]), bone_axis=bone)
+    assert fit["rank"] == 2
+    assert np.degrees(np.arccos(min(1.0, abs(fit["axis"] @ axis)))) < 1.0
+    d = fit["center"] - centre  # near the axis point closest to the prior (the twists pull a little)
+    assert np.linalg.norm(d - (d @ axis) * axis) < 0.3 and abs(d @ axis - 2.0) < 0.3
+
+
 def test_no_motion_returns_the_prior():
     prior = np.array([1.0, 2.0, 3.0])
     fit = fit_centre([np.eye(4), _about(prior + 5, [0, 0, 1], 0.5)], prior)

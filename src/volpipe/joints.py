@@ -21,7 +21,10 @@ the off-axis part of each rotation (the rotation about directions other than the
   the ends of a 10 mm phalanx is 1-2 degrees), so registration noise alone cannot make a hinge
   look like a ball.
 
-Otherwise it is a hinge (rank 2).  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
+Otherwise it is a hinge (rank 2).  By default (``exclude_twist``) the decision and the hinge axis
+use the swings of the rotations (their twist about the child's long axis removed): that twist is
+the least well registered rotation of a nearly axisymmetric bone and is not what tells a hinge
+from a ball.  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
 not move (rank 0): the centre is the prior.
 
 * rank 3: a ball joint, ``c = p0 + V S^-1 U^T b``;
@@ -115,7 +118,7 @@ def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child:
 # ----------------------------------------------------------------------------- centre fit
 def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: float = 0.1,
                noise_deg: float = 3.0, min_motion_deg: float = 2.0,
-               force_hinge: bool = False) -> dict[str, Any]:
+               force_hinge: bool = False, bone_axis: np.ndarray | None = None) -> dict[str, Any]:
     """Least-squares centre of rotation of a list of relative rigid motions (eq. 2).
 
     Parameters
@@ -132,13 +135,20 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
         Below this much motion the joint is taken as not observed (rank 0).
     force_hinge : bool
         Use at most rank 2 (the joint is known to be a hinge).
+    bone_axis : ndarray of shape (3,), optional
+        The child's long axis.  When given, the rank and the hinge axis are decided on the
+        *swings* (each rotation with its twist about this axis removed): the twist of a long,
+        nearly axisymmetric bone about its own axis is the least well registered rotation, and
+        its noise would otherwise make a hinge look like a ball.  The centre is still fitted to
+        the full motions.
 
     Returns
     -------
     dict
-        ``center`` (3,), ``axis`` (3,) or None (rank 3), ``rank``, ``singular_values`` (3,),
-        ``condition`` (s1 / smallest used singular value; inf for rank 0), ``residual_mm`` (RMS
-        of ``|R_k c + t_k - c|`` over the poses).
+        ``center`` (3,), ``axis`` (3,) or None (rank 3), ``rank``, ``singular_values`` (3,) of
+        the system the rank was decided on, ``condition`` (largest over smallest singular value
+        of the system solved for the centre; inf for rank 0), ``residual_mm`` (RMS of
+        ``|R_k c + t_k - c|`` over the poses).
     """
     p0 = np.asarray(prior, dtype=float)
     mats = [np.asarray(m, dtype=float) for m in relatives]
@@ -148,28 +158,56 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
     a = np.concatenate([m[:3, :3] - np.eye(3) for m in mats])
     b = np.concatenate([-(m[:3, :3] @ p0 + m[:3, 3] - p0) for m in mats])
     u, s, vt = np.linalg.svd(a, full_matrices=False)
+    if bone_axis is not None:  # decide the rank (and the hinge axis) on the swings
+        swings = np.concatenate([_swing(m[:3, :3], bone_axis) - np.eye(3) for m in mats])
+        _, s_dec, vt_dec = np.linalg.svd(swings, full_matrices=False)
+    else:
+        s_dec, vt_dec = s, vt
     # s2 >= s1 / sqrt(2) for any stack of rotations, so a moving joint has rank 2 or 3
-    if s[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
+    if s_dec[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
         rank = 0
-    elif (not force_hinge and s[2] >= rank_tol * s[0]
-          and s[2] / np.sqrt(len(mats)) >= 2.0 * np.sin(np.deg2rad(noise_deg) / 2.0)):
+    elif (not force_hinge and s_dec[2] >= rank_tol * s_dec[0]
+          and s_dec[2] / np.sqrt(len(mats)) >= 2.0 * np.sin(np.deg2rad(noise_deg) / 2.0)):
         rank = 3
     else:
         rank = 2
-    delta = np.zeros(3)
-    for i in range(rank):
-        delta += (u[:, i] @ b) / s[i] * vt[i]
+    axis = None
+    if rank == 3:
+        delta = vt.T @ ((u.T @ b) / s)
+        condition = float(s[0] / s[2])
+    elif rank == 2:
+        axis = vt_dec[2].copy()
+        basis = vt_dec[:2].T  # (3, 2): the plane perpendicular to the hinge axis
+        y, *_ = np.linalg.lstsq(a @ basis, b, rcond=None)
+        delta = basis @ y  # no component along the axis: the axis point closest to the prior
+        sv = np.linalg.svd(a @ basis, compute_uv=False)
+        condition = float(sv[0] / sv[1]) if sv[1] > 0 else float("inf")
+    else:
+        delta = np.zeros(3)
+        condition = float("inf")
     centre = p0 + delta
-    axis = vt[2].copy() if rank == 2 else None
     res = np.array([np.linalg.norm(m[:3, :3] @ centre + m[:3, 3] - centre) for m in mats])
     return {
         "center": centre,
         "axis": axis,
         "rank": rank,
-        "singular_values": s,
-        "condition": float(s[0] / s[rank - 1]) if rank > 0 else float("inf"),
+        "singular_values": s_dec,
+        "condition": condition,
         "residual_mm": float(np.sqrt(np.mean(res**2))),
     }
+
+
+def _swing(r: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """The swing part of rotation ``r``: ``r = swing @ twist`` with ``twist`` about ``axis``."""
+    from scipy.spatial.transform import Rotation
+
+    t = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    along = float(np.dot([x, y, z], t))
+    if abs(along) < 1e-12 and abs(w) < 1e-12:  # a half turn about a perpendicular axis
+        return np.asarray(r, dtype=float)
+    twist = Rotation.from_quat([*(along * t), w])
+    return (Rotation.from_matrix(r) * twist.inv()).as_matrix()
 
 
 # ----------------------------------------------------------------------------- frames, angles
@@ -253,7 +291,8 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
                rank_tol: float = 0.1, noise_deg: float = 3.0, min_motion_deg: float = 2.0,
                kinds: Mapping[str, str] | None = None, margin_deg: float = 30.0,
                hinge_band_deg: float = 5.0,
-               priors: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+               priors: Mapping[str, np.ndarray] | None = None,
+               exclude_twist: bool = True) -> dict[str, Any]:
     """Fit every joint of ``skeleton`` from per-bone transforms over the poses.
 
     Parameters
@@ -278,6 +317,9 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
         Widening of the observed angle ranges into limits (kept within +-180).
     hinge_band_deg : float
         Half-width added to a hinge's observed abduction and twist ranges.
+    exclude_twist : bool
+        Decide ball or hinge on the swings, ignoring each child's twist about its own axis (the
+        least well registered rotation of a long bone); see :func:`fit_centre`.
     priors : mapping of joint name to ndarray of shape (3,), optional
         Prior centres overriding :func:`prior_centre` (``volpipe.register.joint_pivot`` gives
         the centre of the parent's articular head from the label map).
@@ -310,9 +352,11 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
         else:
             prior = prior_centre(summaries, jt.parent, jt.child)
         want = kinds.get(jt.name)
+        child_centroid = np.asarray(summaries[jt.child]["centroid"], dtype=float)
+        bone_axis = _unit(child_centroid - prior) if exclude_twist else None
         fit = fit_centre([m for p, m in rels.items() if p != base_pose], prior, rank_tol=rank_tol,
                          noise_deg=noise_deg, min_motion_deg=min_motion_deg,
-                         force_hinge=want == "hinge")
+                         force_hinge=want == "hinge", bone_axis=bone_axis)
         kind = want or ("ball" if fit["rank"] == 3 else "hinge")
         note = ""
         if fit["rank"] < 3:
@@ -320,7 +364,6 @@ def fit_joints(skeleton: Skeleton, transforms: Mapping[str, Mapping[str, np.ndar
                     "closest to the prior was taken") if fit["rank"] else \
                 "no motion observed: the centre is the prior"
         centre = fit["center"]
-        child_centroid = np.asarray(summaries[jt.child]["centroid"], dtype=float)
         twist_dir = child_centroid - centre
         hinge_axis = fit["axis"] if kind == "hinge" else None
         if hinge_axis is not None:
