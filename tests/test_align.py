@@ -177,6 +177,26 @@ def test_skin_surface_is_in_physical_space(scan, model):
     assert np.median(mm) < 0.5 * min(scan.GetSpacing())
 
 
+def test_forearm_beyond_the_model_does_not_pull_it(model):
+    # the scan goes on past the model's wrist (a forearm, radius 12 mm in the model frame)
+    img = sitk.Image(110, 64, 44, sitk.sitkUInt8)
+    img.SetSpacing((0.9, 1.0, 1.3))
+    img.SetDirection(tuple(rotation_matrix([0.3, -0.2, 1.0], 0.5).ravel()))
+    centre = _phi(model.rest_vertices).mean(axis=0)
+    m = index_to_physical_matrix(img)
+    img.SetOrigin(tuple(centre - m[:3, :3] @ (np.array(img.GetSize()) / 2.0)))
+    q = _phi_inv(grid_points(img).reshape(-1, 3))
+    along = np.clip(q[:, 0], -130.0, -45.0)
+    arm = np.linalg.norm(q - np.stack([along, 0 * along, 0 * along], axis=1), axis=1) - 12.0
+    inside = np.minimum(hand_signed_distance(hand_geometry(), q), arm) < 0
+    mask = sitk.GetImageFromArray(inside.reshape(44, 64, 110).astype(np.uint8))
+    mask.CopyInformation(img)
+    lm = {k: _phi(v)[0] for k, v in model.landmarks.items()}
+    result = align_model(model.rest_vertices, model.faces, model.landmarks, lm, mask)
+    err = np.linalg.norm(result.vertices - _phi(model.rest_vertices), axis=1)
+    assert err.mean() <= 1.0 * min(img.GetSpacing()) and result.flipped_fraction <= 0.02
+
+
 def test_stray_blob_is_not_skin(model, scan):
     arr = sitk.GetArrayFromImage(scan).copy()
     arr[:3, :3, :3] = 1  # a speck in a corner, away from the hand

@@ -497,6 +497,7 @@ def align_model(
     pose_rounds: int = 3,
     affine_rounds: int = 10,
     fit_rounds: int = 10,
+    coverage_reach_mm: float | None = None,
     projection: str = "nearest",
     normal_max_mm: float | None = None,
 ) -> AlignResult:
@@ -538,6 +539,11 @@ def align_model(
         toward its closest skin point and toward the skin points whose closest vertex it is
         (so that skin the warp left uncovered pulls the mesh), the displacements smoothed
         over the mesh (0: plain projection).
+    coverage_reach_mm : float, optional
+        Skin points farther than this from the TPS-warped mesh do not pull it (in the affine
+        and the symmetric fits): skin the model does not have, such as a forearm beyond its
+        wrist.  Default: 3 x the 90th percentile of the warped vertices' distances to the
+        skin, and at least 2 voxels.
     projection : {"nearest", "normal"}
         How vertices go onto the skin after that: to the nearest skin point, or along the
         mesh's vertex normal (the nearest crossing either way within ``normal_max_mm``;
@@ -605,8 +611,16 @@ def align_model(
 
     if project:
         smooth = umbrella_operator(f, len(v))
-        out = _affine_icp(out, surf_v, surface, rounds=affine_rounds)
-        out = _fit_to_surface(out, surf_v, surface, smooth, rounds=fit_rounds)
+        # skin the model can cover: near the TPS-warped mesh (a forearm beyond the model's
+        # wrist, say, must not pull it)
+        if coverage_reach_mm is None:
+            fwd = np.linalg.norm(surface.closest(warped) - warped, axis=1)
+            coverage_reach_mm = max(3.0 * float(np.percentile(fwd, 90)),
+                                    2.0 * max(body_mask.GetSpacing()))
+        near = cKDTree(warped).query(surf_v, distance_upper_bound=coverage_reach_mm)[0]
+        cover = surf_v[np.isfinite(near)]
+        out = _affine_icp(out, cover, surface, rounds=affine_rounds)
+        out = _fit_to_surface(out, cover, surface, smooth, rounds=fit_rounds)
         out = to_skin(out)
         for _ in range(iterations):
             out = out + relaxation * (smooth @ out - out)
