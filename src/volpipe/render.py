@@ -379,8 +379,8 @@ def project_points(
     Returns
     -------
     pixels : ndarray of shape (N, 2)
-        ``(column, row)`` continuous pixel coordinates (pixel centres at integers + 0.5 - 0.5,
-        i.e. pixel (r, c) covers [c, c + 1) x [r, r + 1) shifted by -0.5).
+        ``(column, row)`` continuous pixel coordinates; the centre of pixel ``[r, c]`` is at
+        ``(c, r)`` (matplotlib's ``imshow`` convention).
     depth : ndarray of shape (N,)
         Distance along the viewing direction from the camera, mm (negative: behind).
     """
@@ -468,7 +468,7 @@ def _gradient(vol, x, y, z, gmat):
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pixel_ray(i, j, h, w, cam, ortho, half):
     """Origin and unit direction (physical) of the ray through pixel (row i, column j)."""
     aspect = w / h
@@ -486,7 +486,7 @@ def _pixel_ray(i, j, h, w, cam, ortho, half):
     return cam[0, 0], cam[0, 1], cam[0, 2], dx / norm, dy / norm, dz / norm
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _slab(t0, t1, q, d, hi):
     """Clip the interval [t0, t1] of q + t d to 0 <= coordinate <= hi."""
     if abs(d) < 1e-12:
@@ -500,7 +500,7 @@ def _slab(t0, t1, q, d, hi):
     return max(t0, ta), min(t1, tb)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ray_setup(i, j, h, w, cam, ortho, half, mat, clip, shape):
     """Index-space origin and direction of a pixel's ray, its interval inside the volume, and
     where it enters through the clipping plane (``tc``; -1e30 when it does not)."""
@@ -866,7 +866,7 @@ def prepare_volume(image: sitk.Image) -> PreparedVolume:
 def render(
     image: sitk.Image | PreparedVolume,
     *,
-    camera: Camera = Camera(),
+    camera: Camera | None = Camera(),
     transfer: str | TransferFunction = "mri-skin",
     mode: str = "composite",
     clip_plane: tuple[Sequence[float], Sequence[float]] | None = None,
@@ -884,8 +884,8 @@ def render(
     image : SimpleITK.Image or PreparedVolume
         Scalar 3-D volume with any origin, spacing and direction, or one prepared by
         :func:`prepare_volume` for repeated rendering.
-    camera : Camera
-        Orbit camera (LPS mm).
+    camera : Camera or None
+        Orbit camera (LPS mm); ``None``: ``Camera()``.
     transfer : str or TransferFunction
         Preset name (:data:`TRANSFER_PRESETS`) or a transfer function; only its window is used
         in ``"mip"`` mode (grey levels of the windowed maximum).
@@ -936,7 +936,7 @@ def render(
 
     lo, hi = volume.window(tf)
     scale = 1.0 / (hi - lo)
-    view = view_geometry(camera, volume.image)
+    view = view_geometry(Camera() if camera is None else camera, volume.image)
     cam = np.array([view.eye, view.forward, view.right, view.up], dtype=np.float64)
     to_index = physical_to_index_matrix(volume.image)
     mat = np.ascontiguousarray(to_index[:3, :4])
