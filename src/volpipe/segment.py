@@ -322,11 +322,16 @@ def segment_bones(
         LPS mm seed points: at least one per bone (inside that bone's marrow), and optionally
         ``"background"`` points in soft tissue.
     method : {"graphcut", "threshold"}
-        ``"graphcut"``: a Boykov-Kolmogorov min cut (PyMaxflow) of bone versus not-bone with data
-        terms from intensity models learnt around the seeds and geodesic distances to bone and
-        background seeds, boundary terms ``exp(-dI^2 / 2 sigma^2) / spacing`` and hard
-        constraints at the seeds.  ``"threshold"``: the voxels whose intensity is more likely
-        under the bone model, connected to a bone seed.
+        How the bright bone interiors (marrow) are found.  ``"graphcut"``: a Boykov-Kolmogorov
+        min cut (PyMaxflow) of bone versus not-bone; the data term adds the log-likelihood
+        ratio of the intensity under histograms learnt around the bone seeds and around the
+        background seeds and skin, and the log-odds of two geodesic arrival times (fast
+        marching): from the bone seeds, slowed by edges and by dark (cortex) voxels, and from
+        the background seeds and body surface, slowed by edges; boundary capacities are
+        ``smoothness * exp(-dI^2 / 2 sigma^2) * h_min / h``; seeds are hard constraints and
+        outside the body is background.  ``"threshold"``: a marker-controlled watershed of the
+        gradient magnitude from the bone and background seeds, thresholded between the dark
+        level and the marrow level.
     body : SimpleITK.Image, optional
         Body mask (default :func:`body_mask`); outside it is background.
     smoothness : float
@@ -345,15 +350,24 @@ def segment_bones(
     -------
     SimpleITK.Image
         Label map (uint8, or uint16 for labels above 255) on the grid of ``image``: 0 for
-        background, the skeleton's label for each bone.  Touching bones are split by a
-        watershed from their seeds restricted to the bone mask, so that every connected
-        component carries exactly one bone, and bone voxels that no seed reaches are dropped.
+        background, the skeleton's label for each bone.
+
+    Notes
+    -----
+    After the interiors: only components holding a bone seed are kept and their holes filled
+    (a hole holding a background seed is not); the dark cortical shell is added (see
+    ``_cortex``: a signal-void core, then a partial-volume band decided by a second small
+    graph cut against the local level of the tissue outside); the bone mask is split among
+    the bones by seeded competition (a watershed of the interiors' negated distance map from
+    the seeds, then growth of each labelled interior through the rest of the mask), so that
+    every connected component carries exactly one bone and bone voxels no seed reaches are
+    dropped; each bone is closed by one voxel and hole-filled.
 
     Raises
     ------
     InputError
-        For an unknown method, unknown seed labels, a bone without a seed or seeds outside the
-        image.
+        For an unknown method, unknown seed labels, a bone without a seed, seeds outside the
+        image, bone seeds far outside the body, or a body mask on another grid.
     """
     if method not in _METHODS:
         raise InputError(f"segment_bones: unknown method {method!r}; use one of {_METHODS}")
