@@ -552,7 +552,6 @@ def _edge_speed(
 _GEODESIC_VOXELS = 250_000
 _EDGE_LAYERS = 3
 _EDGE_SMOOTHNESS = 0.25
-_CLOSING = True
 _BEYOND_LAYERS = 3.0
 
 
@@ -764,7 +763,7 @@ def _split(
     for name in skeleton.names:
         value = skeleton.labels[name]
         mask = labels == value
-        if _CLOSING and mask.any():
+        if mask.any():
             mask = _closed(mask)
         filled = _fill_capped(mask, ~inside) & inside
         out[filled & (out == 0)] = value
