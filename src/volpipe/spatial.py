@@ -72,7 +72,8 @@ def physical_to_continuous_index(image: sitk.Image, points: np.ndarray) -> np.nd
 def apply_matrix(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 affine matrix to points of shape (..., 3)."""
     pts = np.asarray(points, dtype=float)
-    return pts @ matrix[:3, :3].T + matrix[:3, 3]
+    m = np.asarray(matrix, dtype=float)
+    return np.einsum("...j,ij->...i", pts, m[:3, :3]) + m[:3, 3]
 
 
 def rotation_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
