@@ -140,7 +140,7 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
         *swings* (each rotation with its twist about this axis removed): the twist of a long,
         nearly axisymmetric bone about its own axis is the least well registered rotation, and
         its noise would otherwise make a hinge look like a ball.  The centre is still fitted to
-        the full motions.
+        the full motions.  A single motion is always a hinge about its own rotation axis.
 
     Returns
     -------
@@ -158,7 +158,7 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
     a = np.concatenate([m[:3, :3] - np.eye(3) for m in mats])
     b = np.concatenate([-(m[:3, :3] @ p0 + m[:3, 3] - p0) for m in mats])
     u, s, vt = np.linalg.svd(a, full_matrices=False)
-    if bone_axis is not None:  # decide the rank (and the hinge axis) on the swings
+    if bone_axis is not None and len(mats) > 1:  # decide the rank and hinge axis on the swings
         swings = np.concatenate([_swing(m[:3, :3], bone_axis) - np.eye(3) for m in mats])
         _, s_dec, vt_dec = np.linalg.svd(swings, full_matrices=False)
     else:
