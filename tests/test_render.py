@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -254,13 +255,24 @@ def test_write_png_and_movie(tmp_path):
 
 
 # ----------------------------------------------------------------------------- VTK agreement
-def _vtk_or_skip():
-    pytest.importorskip("vtk")
-    probe = _grid((4, 4, 4), (1.0, 1.0, 1.0))
+@functools.cache
+def _vtk_problem() -> str | None:
+    """Why VTK cannot render offscreen here (None: it can); probed once per session."""
     try:
-        render_vtk(probe, size=(8, 8))
+        import vtk  # noqa: F401
+    except ImportError as exc:
+        return f"VTK is not installed ({exc})"
+    try:
+        render_vtk(_grid((4, 4, 4), (1.0, 1.0, 1.0)), size=(8, 8))
     except Exception as exc:  # no offscreen OpenGL context here
-        pytest.skip(f"VTK cannot render offscreen: {exc}")
+        return f"VTK cannot render offscreen: {exc}"
+    return None
+
+
+def _vtk_or_skip():
+    problem = _vtk_problem()
+    if problem:
+        pytest.skip(problem)
 
 
 @pytest.mark.parametrize(
