@@ -466,22 +466,26 @@ def _threshold_interior(
 ) -> np.ndarray:
     """Bright interiors by threshold, seeds and watershed (the ``"threshold"`` method).
 
-    A marker-controlled watershed of the gradient magnitude, from the bone seeds (one basin)
-    and the background seeds and skin (another), puts its dams on the strongest edges, the
-    walls of the cortex even where partial volume makes it faint; the bone basin is then
-    thresholded halfway between the body's dark level (1st percentile: the cortex) and the
-    lower quartile of the bone seeds' neighbourhoods.
+    A marker-controlled watershed, from the bone seeds (one basin) and the background seeds and
+    skin (another), of the gradient magnitude plus a darkness term (below the threshold) puts
+    its dams on the walls of the cortex even where partial volume makes it faint; the bone
+    basin is then thresholded halfway between the body's dark level (1st percentile: the
+    cortex) and the lower quartile of the bone seeds' neighbourhoods.
     """
     img = sitk.GetImageFromArray(intensity.astype(np.float32))
     img.CopyInformation(image)
-    grad = sitk.GetArrayFromImage(sitk.GradientMagnitude(img))
+    grad = sitk.GetArrayFromImage(sitk.GradientMagnitude(img)).astype(np.float64)
+    dark = float(np.percentile(intensity[inside], 1.0))
+    marrow = float(np.percentile(intensity[train], 25.0)) if train.any() else 1.0
+    tau = 0.5 * (dark + marrow)
+    # dark voxels are walls too, so the middle of a cortex (flat, dark) still dams the flood
+    g90 = max(float(np.percentile(grad[inside], 90.0)), 1e-9)
+    elevation = grad / g90 + np.clip(tau - intensity, 0.0, None) / max(tau - dark, 1e-9)
     markers = np.zeros(intensity.shape, np.int32)
     markers[background & inside] = 2
     markers[bone] = 1
-    basins = watershed(grad, markers=markers, mask=inside)
-    dark = float(np.percentile(intensity[inside], 1.0))
-    marrow = float(np.percentile(intensity[train], 25.0)) if train.any() else 1.0
-    return ((basins == 1) & (intensity > 0.5 * (dark + marrow))) | bone
+    basins = watershed(elevation, markers=markers, mask=inside)
+    return ((basins == 1) & (intensity > tau)) | bone
 
 
 def _normalised(image: sitk.Image, inside: np.ndarray, *, sigma_mm: float) -> np.ndarray:
