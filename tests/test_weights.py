@@ -163,6 +163,17 @@ def test_anisotropic_oblique_grid_matches_isotropic_reference(method):
     assert diff.mean() < 0.04 and diff.max() < 0.15, (diff.mean(), diff.max())
 
 
+def test_refinement_brings_a_coarse_solve_close_to_the_full_one(oblique_rod):
+    labels, body, _, _ = oblique_rod
+    inside = (sitk.GetArrayFromImage(body) > 0) & (sitk.GetArrayFromImage(labels) == 0)
+    full = dense_weights(compute_weights(labels, body, TWO, factor=1))[inside]
+    errors = {}
+    for refine in (0, 16):
+        coarse = dense_weights(compute_weights(labels, body, TWO, factor=2, refine=refine))[inside]
+        errors[refine] = np.abs(coarse - full).max()
+    assert errors[16] < 0.6 * errors[0] and errors[16] < 0.1, errors
+
+
 def test_harmonic_has_lower_dirichlet_energy_than_rbf(oblique_rod):
     labels, body, _, _ = oblique_rod
     lab = sitk.GetArrayFromImage(labels)

@@ -117,6 +117,7 @@ def compute_weights(
     factor: int | None = None,
     max_unknowns: int | None = None,
     tolerance: float = 1e-6,
+    refine: int = 16,
     surface_stiffness: float = 1.0,
     outside_sigma_mm: float | None = None,
     rbf_centers: int = 2000,
@@ -152,6 +153,10 @@ def compute_weights(
         unknowns), 40 000 for ``rbf`` (RBF evaluations).
     tolerance : float
         Relative residual of the CG solves (``harmonic``).
+    refine : int
+        ``harmonic`` with ``factor`` > 1: weighted-Jacobi sweeps of the full-resolution
+        system started from the interpolated coarse solution (removes most of the coarse grid's
+        error next to the bones and joints); 0 keeps the interpolated coarse solution.
     surface_stiffness : float
         Weight of a surface feature's penalty relative to the stencil's diagonal (``harmonic``).
     outside_sigma_mm : float, optional
@@ -208,6 +213,12 @@ def compute_weights(
     grid = _coarse_grid(bone_index, body_mask, n_bones, factor, spacing_zyx)
     if method == "harmonic":
         values = _harmonic(grid, labels, features, tolerance=tolerance, stiffness=surface_stiffness)
+        if factor > 1 and refine > 0:
+            fine = _coarse_grid(bone_index, body_mask, n_bones, 1, spacing_zyx)
+            values = _harmonic(fine, labels, features, tolerance=tolerance,
+                               stiffness=surface_stiffness,
+                               initial=_upsample_rows(values, grid, fine), sweeps=refine)
+            grid = fine
     else:
         values = _rbf(grid, labels, features, bone_index, centers=rbf_centers,
                       neighbors=rbf_neighbors, kernel=rbf_kernel, smoothing=rbf_smoothing)
@@ -379,8 +390,14 @@ def _harmonic(
     *,
     tolerance: float,
     stiffness: float,
+    initial: np.ndarray | None = None,
+    sweeps: int = 0,
 ) -> np.ndarray:
-    """Harmonic weights at the domain cells, shape (D, J) float32, rows summing to 1."""
+    """Harmonic weights at the domain cells, shape (D, J) float32, rows summing to 1.
+
+    With ``initial`` (D, J) and ``sweeps`` > 0 the system is not solved but relaxed: that many
+    weighted-Jacobi sweeps from ``initial`` (the refinement of a coarse solution).
+    """
     n_dom = len(grid.cells)
     is_fixed = np.zeros(n_dom, dtype=bool)
     is_fixed[grid.fixed] = True
@@ -443,19 +460,51 @@ def _harmonic(
     lonely = diag == 0
     if np.any(lonely):
         matrix = matrix + sp.diags(lonely.astype(float))
-    precondition = _amg_preconditioner(matrix)
-    guess = _nearest_fixed(grid, free)
-    solution = np.zeros((n_free, grid.n_bones))
-    for j in range(grid.n_bones):
-        if np.any(rhs[:, j]):
-            solution[:, j] = _pcg(matrix, rhs[:, j], guess[:, j], precondition,
-                                  tolerance=tolerance, maxiter=500)
+    if initial is not None and sweeps > 0:
+        # weighted Jacobi (omega 6/7, the smoothing optimum of the 3-D 7-point stencil): unlike
+        # Gauss-Seidel it does not depend on the voxel order, so mirror symmetry is kept
+        guess = np.asarray(initial, dtype=float)[free]
+        solution = guess.copy()
+        step = (6.0 / 7.0) / matrix.diagonal()
+        for _ in range(sweeps):
+            solution += step[:, None] * (rhs - matrix @ solution)
+    else:
+        precondition = _amg_preconditioner(matrix)
+        guess = _nearest_fixed(grid, free)
+        solution = np.zeros((n_free, grid.n_bones))
+        for j in range(grid.n_bones):
+            if np.any(rhs[:, j]):
+                solution[:, j] = _pcg(matrix, rhs[:, j], guess[:, j], precondition,
+                                      tolerance=tolerance, maxiter=500)
     solution = np.clip(solution, 0.0, 1.0)
     total = solution.sum(axis=1, keepdims=True)
     bad = total[:, 0] <= 1e-12
     solution[bad] = guess[bad]
     total[bad] = 1.0
     out[free] = solution / total
+    return out
+
+
+def _upsample_rows(values: np.ndarray, coarse: _Grid, fine: _Grid) -> np.ndarray:
+    """Trilinear interpolation of coarse domain values at the fine grid's domain cells, (D_f, J).
+
+    Corners off the coarse domain take their nearest domain cell's values.
+    """
+    zyx = np.unravel_index(fine.cells, fine.shape)
+    out = np.zeros((len(fine.cells), coarse.n_bones), dtype=np.float32)
+    taps = [_linear_axis(n, c, coarse.factor)
+            for n, c in zip(fine.shape, coarse.shape, strict=True)]
+    lo = [t[0][i] for t, i in zip(taps, zyx, strict=True)]
+    hi = [t[1][i] for t, i in zip(taps, zyx, strict=True)]
+    frac = [t[2][i] for t, i in zip(taps, zyx, strict=True)]
+    for corner in range(8):
+        bits = [(corner >> a) & 1 for a in range(3)]
+        w = np.ones(len(fine.cells), dtype=np.float32)
+        idx = []
+        for a in range(3):
+            w *= frac[a] if bits[a] else 1.0 - frac[a]
+            idx.append(hi[a] if bits[a] else lo[a])
+        out += w[:, None] * values[coarse.nearest[tuple(idx)]]
     return out
 
 
