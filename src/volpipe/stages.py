@@ -302,7 +302,7 @@ def align_model(
     weights then come from the bones alone.
     """
     from volpipe import align, segment, skinning
-    from volpipe.handmodel import HandPoser, builtin_hand_model
+    from volpipe.handmodel import builtin_hand_model
     from volpipe.io import atomic_path, read_markups, write_ply
     from volpipe.skeleton import read_skeleton
     from volpipe.spatial import physical_to_continuous_index
@@ -342,8 +342,7 @@ def align_model(
                                            joints=read_json(joints, what="skeleton.json"))
         if landmarks:
             align.match_landmarks(model.landmarks, read_markups(landmarks, what="landmark file"))
-        result = align.align_model(model.rest_vertices, model.faces, model.landmarks, scan_points,
-                                   body, poser=HandPoser(model))
+        result = align.align_model(model.rest_vertices, model.faces, model.landmarks, scan_points, body)
         vertices, faces = result.vertices, result.faces
         surface_weights = skinning.reorder_weights(fitted, model.bone_names, skel.names)
         record.update({
@@ -353,6 +352,7 @@ def align_model(
             "landmarks_from": "file and proposals" if landmarks else "proposals",
             "landmark_residual_mm": result.landmark_residual_mm,
             "tps_mean_distance_mm": result.tps_mean_distance_mm,
+            "flipped_fraction": result.flipped_fraction,
             "mean_distance_mm": result.mean_distance_mm, "max_distance_mm": result.max_distance_mm,
             "mean_distance_voxels": result.mean_distance_voxels,
             "max_distance_voxels": result.max_distance_voxels,
