@@ -353,3 +353,17 @@ def test_cut_face_is_lit_as_the_clipping_plane():
     assert face.mean() > 100 and face.std() < 1.0  # a flat cut, facing the headlight
     whole = render(image, camera=cam, transfer=SURFACE, size=(64, 64))
     assert whole[24:40, 24:40].astype(float).mean(axis=-1).std() > face.std()
+
+
+def test_block_ranges_bound_every_trilinear_sample():
+    # empty-space skipping is exact only if each block's range covers the voxels its samples read
+    rng = np.random.default_rng(9)
+    values = rng.normal(size=(13, 18, 23)).astype(np.float32)
+    volume = prepare_volume(sitk.GetImageFromArray(values))
+    block = volume.block_size
+    for bz, by, bx in np.ndindex(volume.block_min.shape):
+        patch = values[bz * block:(bz + 1) * block + 1, by * block:(by + 1) * block + 1,
+                       bx * block:(bx + 1) * block + 1]
+        assert volume.block_min[bz, by, bx] == patch.min()
+        assert volume.block_max[bz, by, bx] == patch.max()
+    assert volume.block_min.shape == tuple(-(-(n - 1) // block) for n in values.shape)

@@ -682,47 +682,36 @@ def _block_min_max(vol, block, out_min, out_max):
     """Min and max of each block of ``block``^3 voxels, extended by one voxel on the high side
     (the voxels a trilinear sample inside the block reads).
 
-    Separable, reducing z first, then y (both over contiguous rows, vectorised), then x over
-    the small remaining array.
+    Separable, per slab of ``block + 1`` planes: reduce over z into one plane (contiguous rows),
+    then over y, then over x; each slab's buffers stay in cache.
     """
     nz, ny, nx = vol.shape
     nbz, nby, nbx = out_min.shape
-    zmin = np.empty((nbz, ny, nx), dtype=np.float32)
-    zmax = np.empty((nbz, ny, nx), dtype=np.float32)
     for bz in prange(nbz):
         k0 = bz * block
         k1 = min(k0 + block + 1, nz)
-        for j in range(ny):
-            for i in range(nx):
-                zmin[bz, j, i] = vol[k0, j, i]
-                zmax[bz, j, i] = vol[k0, j, i]
-            for k in range(k0 + 1, k1):
+        pmin = vol[k0].copy()  # one (Y, X) plane per slab, not per voxel
+        pmax = vol[k0].copy()
+        for k in range(k0 + 1, k1):
+            for j in range(ny):
                 for i in range(nx):
                     v = vol[k, j, i]
-                    zmin[bz, j, i] = min(zmin[bz, j, i], v)
-                    zmax[bz, j, i] = max(zmax[bz, j, i], v)
-    ymin = np.empty((nbz, nby, nx), dtype=np.float32)
-    ymax = np.empty((nbz, nby, nx), dtype=np.float32)
-    for bz in prange(nbz):
+                    pmin[j, i] = min(pmin[j, i], v)
+                    pmax[j, i] = max(pmax[j, i], v)
         for by in range(nby):
             j0 = by * block
             j1 = min(j0 + block + 1, ny)
-            for i in range(nx):
-                ymin[bz, by, i] = zmin[bz, j0, i]
-                ymax[bz, by, i] = zmax[bz, j0, i]
             for j in range(j0 + 1, j1):
                 for i in range(nx):
-                    ymin[bz, by, i] = min(ymin[bz, by, i], zmin[bz, j, i])
-                    ymax[bz, by, i] = max(ymax[bz, by, i], zmax[bz, j, i])
-    for bz in prange(nbz):
-        for by in range(nby):
+                    pmin[j0, i] = min(pmin[j0, i], pmin[j, i])
+                    pmax[j0, i] = max(pmax[j0, i], pmax[j, i])
             for bx in range(nbx):
                 i0 = bx * block
-                lo = ymin[bz, by, i0]
-                hi = ymax[bz, by, i0]
+                lo = pmin[j0, i0]
+                hi = pmax[j0, i0]
                 for i in range(i0 + 1, min(i0 + block + 1, nx)):
-                    lo = min(lo, ymin[bz, by, i])
-                    hi = max(hi, ymax[bz, by, i])
+                    lo = min(lo, pmin[j0, i])
+                    hi = max(hi, pmax[j0, i])
                 out_min[bz, by, bx] = lo
                 out_max[bz, by, bx] = hi
 
@@ -822,8 +811,8 @@ class PreparedVolume:
     voxels : ndarray of shape (Z, Y, X), float32
         Its intensities, C-contiguous (a view of the image's buffer when it is float32).
     block_min, block_max : ndarray of shape (ceil((Z-1)/B), ceil((Y-1)/B), ceil((X-1)/B))
-        Intensity range of each block of ``B = 8`` voxels, extended by the voxels a trilinear
-        sample in the block reads.
+        Intensity range of each block of ``B`` = :attr:`block_size` voxels per axis, extended
+        by the voxels a trilinear sample in the block reads (``B + 1`` per axis).
     sample : ndarray of shape (N,)
         A regular subsample of the voxels for percentile windows.
     """
@@ -833,6 +822,11 @@ class PreparedVolume:
     block_min: np.ndarray
     block_max: np.ndarray
     sample: np.ndarray
+
+    @property
+    def block_size(self) -> int:
+        """Voxels per axis of an empty-space block."""
+        return 1 << _SHIFT
 
     def window(self, transfer: TransferFunction) -> tuple[float, float]:
         """Intensities mapped to 0 and 1 by ``transfer``'s window."""
