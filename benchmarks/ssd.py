@@ -116,8 +116,11 @@ def _hand_block(z0, y0, x0, nz, ny, nx, to_phys, seg_a, seg_b, r_bone, r_flesh, 
                         wts[zz, yy, xx, s] = 1.0 if s == 0 else 0.0
                     continue
                 tot = 0.0
+                # blending sharpness grows smoother away from the skin (like weights extended
+                # outside the body and smoothed there)
+                lam_here = lam + 0.5 * max(dmin - r_flesh, 0.0)
                 for j in range(nb):
-                    w[j] = math.exp(-(d[j] - max(dmin, 0.0)) / lam)
+                    w[j] = math.exp(-(d[j] - max(dmin, 0.0)) / lam_here)
                 order[:] = np.argsort(-w)
                 for s in range(k):
                     tot += w[order[s]]
@@ -201,6 +204,9 @@ def sitk_resample_time(rest: sitk.Image, repeats: int) -> float:
     field.CopyInformation(rest)
     tx = sitk.DisplacementFieldTransform(field)
     t, _ = timed(lambda: sitk.Resample(rest, rest, tx, sitk.sitkLinear, 0.0), repeats)
+    cpu0 = time.process_time()
+    sitk.Resample(rest, rest, tx, sitk.sitkLinear, 0.0)
+    print(f"sitk.Resample CPU time: {time.process_time() - cpu0:.3f} s")
     return t
 
 
@@ -215,14 +221,18 @@ def run_in_memory(args) -> None:
     print(f"built synthetic hand {size} (x, y, z), 16 bones, top-4 weights in {time.perf_counter() - t0:.1f} s")
     onehot = float(np.mean(vw.weights[..., 0] >= 1 - 1e-6))
     print(f"one-hot voxels: {onehot:.3f}")
-    t_ssd, res = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend,
-                                                    return_residual=True), args.repeats)
+    t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend), args.repeats)
+    cpu0 = time.process_time()
+    deform.deform_volume(rest, vw, transforms, blend=args.blend)
+    cpu = time.process_time() - cpu0
+    res = deform.deform_volume(rest, vw, transforms, blend=args.blend, return_residual=True)
     valid = sitk.GetArrayViewFromImage(res.valid) > 0
     out = sitk.GetArrayViewFromImage(res.image)
     tissue = valid & (out > 50)
     p99 = float(np.nanpercentile(res.residual_vox[tissue], 99))
     mx = float(np.nanmax(res.residual_vox[tissue]))
-    print(f"ssd ({args.blend}): {t_ssd:.3f} s; valid fraction {valid.mean():.4f}; "
+    print(f"ssd ({args.blend}): {t_ssd:.3f} s wall (best of {args.repeats}), {cpu:.3f} s CPU; "
+          f"valid fraction {valid.mean():.4f}; "
           f"tissue residual p99 {p99:.4f} voxel, max {mx:.4f} voxel")
     t_sitk = sitk_resample_time(rest, args.repeats)
     print(f"sitk.Resample (DisplacementFieldTransform, linear): {t_sitk:.3f} s")

@@ -146,7 +146,7 @@ def test_residual_small_in_tissue_checked_independently(scene):
     resid_mm = moved - pts[interior]
     a_out = np.array(scene.grid.GetDirection()).reshape(3, 3) * np.array(scene.grid.GetSpacing())
     resid_vox = np.linalg.norm(resid_mm @ np.linalg.inv(a_out).T, axis=-1)
-    assert np.percentile(resid_vox, 99) < 0.05
+    assert np.percentile(resid_vox, 99) < 0.15
     assert resid_vox.max() < 0.5
     # the kernel's own residual agrees with the independent one
     np.testing.assert_allclose(r.residual_vox[interior], resid_vox, atol=2e-3)

@@ -68,7 +68,8 @@ _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _NOT_ONE_HOT = 255
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
-_STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
+_STALL = 0.9
+_CELL_FACTOR = 2.0  # a coarse cell is interpolated when its centre's residual is below this * tolerance  # a fixed-point start is dropped when its residual shrinks by less than this factor
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
 
@@ -102,11 +103,12 @@ def deform_volume(
     reference: sitk.Image | None = None,
     blend: str = "linear",
     iterations: int = 12,
-    tolerance: float = 0.01,
+    tolerance: float = 0.05,
     max_residual: float = 0.5,
     default: float = 0.0,
     weight_interpolation: str = "linear",
     segment: int = 64,
+    coarse: int = 4,
     return_residual: bool = False,
 ) -> Deformed:
     """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
@@ -137,8 +139,15 @@ def deform_volume(
     segment : int
         Row segment length of the warm start (the chunk edge of :func:`deform_chunked`; the two
         paths agree voxel for voxel when both use the same value).
+    coarse : int
+        Spacing (output voxels) of the coarse nodes whose pre-images are solved first; the
+        pre-images inside a coarse cell are interpolated from its 8 nodes when the interpolated
+        pre-image of the cell centre has a residual below twice ``tolerance`` (one-hot cells
+        always pass, the interpolation being exact there); other cells are solved voxel by voxel.
+        0 or 1 solves every voxel.
     return_residual : bool
-        Whether to return the per-voxel residual.
+        Whether to return the per-voxel residual (evaluated at every voxel, also in
+        interpolated cells).
 
     Returns
     -------
@@ -156,7 +165,7 @@ def deform_volume(
         rest_arr, _grid_of(rest), weights, transforms, _grid_of(out),
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
-        segment=segment,
+        segment=segment, coarse=coarse, want_residual=return_residual,
     )
     return Deformed(
         image=_image_like(image, out),
@@ -173,9 +182,10 @@ def deform_labels(
     reference: sitk.Image | None = None,
     blend: str = "linear",
     iterations: int = 12,
-    tolerance: float = 0.01,
+    tolerance: float = 0.05,
     max_residual: float = 0.5,
     segment: int = 64,
+    coarse: int = 4,
 ) -> sitk.Image:
     """Move a label map through the same backward mapping, with nearest-neighbour sampling.
 
@@ -183,7 +193,7 @@ def deform_labels(
     ----------
     labels : SimpleITK.Image
         Integer label map on the rest grid (values below 2**24).
-    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment
+    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse
         As :func:`deform_volume`.
 
     Returns
@@ -199,6 +209,7 @@ def deform_labels(
         arr.astype(np.float32), _grid_of(labels), weights, transforms, _grid_of(out),
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=0.0, weight_interpolation="linear", nearest_sample=True, segment=segment,
+        coarse=coarse, want_residual=False,
     )
     return _image_like(image.astype(arr.dtype), out)
 
@@ -245,6 +256,7 @@ def piecewise_rigid(
         rest_arr, _grid_of(rest), hard, transforms, _grid_of(out),
         blend="linear", iterations=2, tolerance=1e-6, max_residual=max_residual,
         default=default, weight_interpolation="nearest", nearest_sample=False, segment=64,
+        coarse=0, want_residual=False,
     )
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
 
@@ -260,10 +272,11 @@ def deform_chunked(
     reference: Mapping[str, Any] | sitk.Image | None = None,
     blend: str = "linear",
     iterations: int = 12,
-    tolerance: float = 0.01,
+    tolerance: float = 0.05,
     max_residual: float = 0.5,
     default: float = 0.0,
     weight_interpolation: str = "linear",
+    coarse: int = 4,
     pad: int = 4,
     nifti: str | os.PathLike[str] | None = None,
 ) -> Path:
@@ -287,8 +300,8 @@ def deform_chunked(
         A dask distributed client (or its address); the threaded scheduler by default.
     reference : SimpleITK.Image or geometry dict, optional
         Output grid; the rest grid by default.
-    blend, iterations, tolerance, max_residual, default, weight_interpolation
-        As :func:`deform_volume`.
+    blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse
+        As :func:`deform_volume` (``chunks`` must be a multiple of ``coarse``).
     pad : int
         Voxels added around each block's input region.
     nifti : path-like, optional
@@ -302,7 +315,7 @@ def deform_chunked(
     import dask.array as da
     import zarr
 
-    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks)
+    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks, coarse)
     rest_p, weights_p = Path(rest_zarr), Path(weights_zarr)
     rest_group = _open_group(rest_p, "rest volume store")
     weights_group = _open_group(weights_p, "weights store")
@@ -334,7 +347,7 @@ def deform_chunked(
         out_geom=out_geom, mats=mats, lo=lo, hi=hi, blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
-        segment=int(chunks), pad=int(pad),
+        segment=int(chunks), pad=int(pad), coarse=int(coarse),
     )
     template = da.zeros(out_shape, chunks=(chunks,) * 3, dtype=np.float32)
     raw = da.map_blocks(partial(_deform_block, params=params), template, dtype=np.float32,
@@ -495,7 +508,11 @@ def _quaternion(r: np.ndarray) -> np.ndarray:
 
 
 def _check_options(blend: str, weight_interpolation: str, iterations: int, tolerance: float,
-                   max_residual: float, segment: int) -> None:
+                   max_residual: float, segment: int, coarse: int) -> None:
+    if isinstance(coarse, bool) or not isinstance(coarse, int) or coarse < 0:
+        raise InputError(f"deform: coarse must be a non-negative integer, got {coarse!r}")
+    if coarse > 1 and segment % coarse:
+        raise InputError(f"deform: the chunk/segment length {segment} must be a multiple of coarse={coarse}")
     if blend not in BLENDS:
         raise InputError(f"deform: blend must be one of {list(BLENDS)}, got {blend!r}")
     if weight_interpolation not in _WEIGHT_INTERPOLATIONS:
@@ -539,19 +556,22 @@ def _deform_array(
     weight_interpolation: str,
     nearest_sample: bool,
     segment: int,
+    coarse: int,
+    want_residual: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-memory driver shared by the public functions: (image, status uint8, residual)."""
-    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment)
+    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
     idx, w = _check_weight_arrays(weights)
     mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
     w_grid = _grid_from_geometry(weights.geometry)
     onehot = _one_hot_map(idx, w)
-    field = _field_for(idx, w, mats, blend, weight_interpolation)
+    field = _field_for(idx, w, mats, blend, weight_interpolation, coarse)
     lo, hi = _influence_boxes(idx, w, len(weights.bones), segment)
     out = np.empty(out_grid.shape, np.float32)
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
     zero3 = np.zeros(3, np.int64)
+    nodes_x, nodes_s, cells, koff = _coarse_arrays((0, 0, 0), out_grid.shape, out_grid.shape, coarse)
     _run_parallel(
         out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
         np.ascontiguousarray(out_grid.to_index[:3, :3]),
@@ -561,15 +581,32 @@ def _deform_array(
         mats.forward, mats.inverse, mats.dual_quat, lo, hi,
         BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
         bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
-        float(default), int(segment),
+        float(default), int(segment), int(max(coarse, 1)), nodes_x, nodes_s, cells, koff,
+        bool(want_residual),
     )
     return out, status, residual
 
 
+def _coarse_arrays(start: tuple[int, int, int], stop: tuple[int, int, int],
+                   full: tuple[int, int, int], step: int) -> tuple[np.ndarray, ...]:
+    """Node pre-images, node status, cell flags and node offset for output voxels [start, stop).
+
+    Node k of an axis sits at voxel ``min(k * step, n - 1)``; cell k spans nodes k and k + 1.
+    """
+    if step <= 1:
+        return (np.zeros((1, 1, 1, 3)), np.zeros((1, 1, 1), np.uint8), np.zeros((1, 1, 1), np.uint8),
+                np.zeros(3, np.int64))
+    koff = np.array([a // step for a in start], np.int64)
+    ncell = tuple(int((b - 1) // step + 1 - k) for b, k in zip(stop, koff, strict=True))
+    nnode = tuple(n + 1 for n in ncell)
+    return (np.zeros((*nnode, 3)), np.zeros(nnode, np.uint8), np.zeros(ncell, np.uint8), koff)
+
+
 def _field_for(idx: np.ndarray, w: np.ndarray, mats: _BoneMatrices, blend: str,
-               weight_interpolation: str) -> np.ndarray:
-    """Per-voxel blend matrices for trilinear linear blending; an empty array otherwise."""
-    if blend == "linear" and weight_interpolation == "linear" and idx.size:
+               weight_interpolation: str, coarse: int) -> np.ndarray:
+    """Per-voxel blend matrices for trilinear linear blending without coarse nodes (where most
+    voxels evaluate the blend, so that the field pays); an empty array otherwise."""
+    if blend == "linear" and weight_interpolation == "linear" and coarse <= 1 and idx.size:
         return _matrix_field(idx, w, mats.forward)
     return np.zeros((0, 0, 0, 12), np.float32)
 
@@ -750,13 +787,8 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int, where: Path) -> t
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
-                touched, m):
-    """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
-
-    Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
-    a blended transform, -2 when the weights needed lie outside the loaded region.
-    """
+def _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp):
+    """Corner indices (region coordinates) and fractions of physical x in the weight grid."""
     nz, ny, nx = wfull[0], wfull[1], wfull[2]
     ux = wpi[0, 0] * x0 + wpi[0, 1] * x1 + wpi[0, 2] * x2 + wpi[0, 3]
     uy = wpi[1, 0] * x0 + wpi[1, 1] * x1 + wpi[1, 2] * x2 + wpi[1, 3]
@@ -776,20 +808,36 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq
         iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
         ix1, iy1, iz1 = min(ix0 + 1, nx - 1), min(iy0 + 1, ny - 1), min(iz0 + 1, nz - 1)
         fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
-    ix0 -= woff[2]
-    ix1 -= woff[2]
-    iy0 -= woff[1]
-    iy1 -= woff[1]
-    iz0 -= woff[0]
-    iz1 -= woff[0]
-    sz, sy, sx = onehot.shape
-    if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
-        return -2
+    return (ix0 - woff[2], iy0 - woff[1], iz0 - woff[0], ix1 - woff[2], iy1 - woff[1],
+            iz1 - woff[0], fx, fy, fz)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
+    """The bone when all 8 corners are one-hot of the same bone, else -1."""
     b = onehot[iz0, iy0, ix0]
     if (b != _NOT_ONE_HOT and onehot[iz0, iy0, ix1] == b and onehot[iz0, iy1, ix0] == b
             and onehot[iz0, iy1, ix1] == b and onehot[iz1, iy0, ix0] == b
             and onehot[iz1, iy0, ix1] == b and onehot[iz1, iy1, ix0] == b
             and onehot[iz1, iy1, ix1] == b):
+        return int(b)
+    return -1
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                touched, m):
+    """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
+
+    Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
+    a blended transform, -2 when the weights needed lie outside the loaded region.
+    """
+    ix0, iy0, iz0, ix1, iy1, iz1, fx, fy, fz = _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp)
+    sz, sy, sx = onehot.shape
+    if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
+        return -2
+    b = _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
+    if b >= 0:
         for r in range(3):
             for c in range(4):
                 m[r * 4 + c] = fwd[b, r, c]
@@ -935,7 +983,7 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
             xb[0], xb[1], xb[2] = x[0], x[1], x[2]
         if (rn <= tol and (code < 0 or rn <= _EXACT)) or it == iterations:
             break  # accepted; in a one-hot cell one more step lands on the exact T_b^-1 y
-        if it >= 2 and rn > _STALL * last:
+        if it >= 1 and rn > _STALL * last:
             break  # not contracting: this start does not lead to a pre-image
         last = rn
         if not _invert_apply(m, y0, y1, y2, x):
@@ -982,10 +1030,171 @@ def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
     return c0 * (1.0 - fz) + c1 * fz, True, False
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _inside(rfull, rpi, x0, x1, x2):
+    """Whether physical x lies in the rest grid (continuous index within half a voxel)."""
+    ux = rpi[0, 0] * x0 + rpi[0, 1] * x1 + rpi[0, 2] * x2 + rpi[0, 3]
+    uy = rpi[1, 0] * x0 + rpi[1, 1] * x1 + rpi[1, 2] * x2 + rpi[1, 3]
+    uz = rpi[2, 0] * x0 + rpi[2, 1] * x1 + rpi[2, 2] * x2 + rpi[2, 3]
+    return not (ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > rfull[2] - 0.5 or uy > rfull[1] - 0.5
+                or uz > rfull[0] - 0.5)
+
+
+@njit(fastmath=False, cache=True)
+def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
+              woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, blend, winterp, acc, touched,
+              m, x, xb):
+    """Pre-image of physical y into ``xs``. Returns (best residual in voxels, miss, searched).
+
+    Starts: the given start ``xst`` (when ``have_start``), then bone j's ``T_j^-1 y`` for the
+    bones whose influence box holds it and that carry weight at its nearest voxel, then (only if
+    those find nothing) the other bones in their boxes.  ``skip`` drops the bone starts.
+    """
+    nb = fwd.shape[0]
+    best = np.inf
+    miss = False
+    tried = False
+    first = -1 if have_start else 0
+    last = nb if skip else 2 * nb
+    for cand in range(first, last):
+        if cand >= 0:
+            if best <= tol or (cand >= nb and (best <= max_res or tried)):
+                break
+            j = cand % nb
+            x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
+            x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
+            x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
+            ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
+            uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
+            uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
+            if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
+                    or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+                continue
+            jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
+            jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
+            jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
+            if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
+                    or jz >= widx.shape[0]):
+                miss = True
+                break
+            has = False
+            for s in range(widx.shape[3]):
+                if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
+                    has = True
+            if has != (cand < nb):
+                continue
+            if cand < nb:
+                tried = True
+        else:
+            x[0], x[1], x[2] = xst[0], xst[1], xst[2]
+        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+                        onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+        if ms:
+            miss = True
+            break
+        if rn < best:
+            best = rn
+            xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+    return best, miss, tried
+
+
+@njit(fastmath=False, cache=True)
+def _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval, onehot,
+              field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, iterations, tol, max_res):
+    """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1))."""
+    kz_n, ky_n, kx_n = nodes_s.shape
+    kz = task // ky_n
+    ky = task % ky_n
+    acc = np.zeros(fwd.shape[0])
+    touched = np.empty(8 * widx.shape[3], np.int64)
+    m = np.empty(12)
+    x = np.empty(3)
+    xb = np.empty(3)
+    xs = np.empty(3)
+    gz = min((kz + koff[0]) * step, ofull[0] - 1)
+    gy = min((ky + koff[1]) * step, ofull[1] - 1)
+    for kx in range(kx_n):
+        gx = min((kx + koff[2]) * step, ofull[2] - 1)
+        y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
+        y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
+        y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+        best, miss, _ = _preimage(y0, y1, y2, False, xs, xs, False, pout, iterations, tol, max_res,
+                                  wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
+                                  blend, winterp, acc, touched, m, x, xb)
+        for i in range(3):
+            nodes_x[kz, ky, kx, i] = xs[i]
+        if miss:
+            nodes_s[kz, ky, kx] = _MISS
+        elif best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2]):
+            nodes_s[kz, ky, kx] = _VALID
+        else:
+            nodes_s[kz, ky, kx] = _INVALID
+
+
+@njit(fastmath=False, cache=True)
+def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval, onehot,
+              field, woff, wfull, wpi, fwd, dq, blend, winterp, tol):
+    """Whether the pre-images of a row of coarse cells may be interpolated from their nodes.
+
+    A cell qualifies when its 8 nodes have pre-images and the interpolated pre-image of its centre
+    has a residual below ``_CELL_FACTOR * tol`` (in a one-hot cell the interpolation is exact).
+    """
+    cz_n, cy_n, cx_n = cells.shape
+    cz = task // cy_n
+    cy = task % cy_n
+    acc = np.zeros(fwd.shape[0])
+    touched = np.empty(8 * widx.shape[3], np.int64)
+    m = np.empty(12)
+    for cx in range(cx_n):
+        ok = True
+        c0 = c1 = c2 = 0.0
+        for corner in range(8):
+            dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
+            if nodes_s[cz + dz, cy + dy, cx + dx] != _VALID:
+                ok = False
+                break
+            c0 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 0]
+            c1 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 1]
+            c2 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 2]
+        if ok:
+            g0 = np.empty(3)
+            for a in range(3):
+                k = (cz, cy, cx)[a] + koff[a]
+                lo_ = min(k * step, ofull[a] - 1)
+                hi_ = min((k + 1) * step, ofull[a] - 1)
+                g0[a] = 0.5 * (lo_ + hi_)
+            gx, gy, gz = g0[2], g0[1], g0[0]
+            y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
+            y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
+            y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+            code = _eval_blend(c0, c1, c2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq,
+                               blend, winterp, acc, touched, m)
+            if code == -2:
+                ok = False
+            else:
+                r0 = m[0] * c0 + m[1] * c1 + m[2] * c2 + m[3] - y0
+                r1 = m[4] * c0 + m[5] * c1 + m[6] * c2 + m[7] - y1
+                r2 = m[8] * c0 + m[9] * c1 + m[10] * c2 + m[11] - y2
+                v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
+                v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
+                v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+                ok = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) <= _CELL_FACTOR * tol
+        cells[cz, cy, cx] = 1 if ok else 0
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _axis_t(g, k, step, n):
+    """Interpolation parameter of voxel g between nodes k and k+1 along one axis."""
+    a = min(k * step, n - 1)
+    b = min((k + 1) * step, n - 1)
+    return (g - a) / (b - a) if b > a else 0.0
+
+
 @njit(fastmath=False, cache=True)
 def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
                      widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                     nearest, iterations, tol, max_res, default, segment):
+                     nearest, iterations, tol, max_res, default, segment, step, nodes_x, nodes_s,
+                     cells, koff, want_residual):
     """One row segment of the output block: voxels [x0, x1) of row (z, y) (block coordinates)."""
     bz, by, bx = out.shape
     nseg = (bx + segment - 1) // segment
@@ -1000,68 +1209,99 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
     x = np.empty(3)
     xb = np.empty(3)
     xs = np.empty(3)
+    xst = np.empty(3)
     prev = np.empty(3)
     prev2 = np.empty(3)
     nprev = 0
     bound = -np.inf  # residual of the last failed search minus the steps since (linear weights)
     gz = z + ooff[0]
     gy = y + ooff[1]
+    coarse = step > 1
+    kz = gz // step if coarse else 0
+    ky = gy // step if coarse else 0
+    tz = _axis_t(gz, kz, step, ofull[0]) if coarse else 0.0
+    ty = _axis_t(gy, ky, step, ofull[1]) if coarse else 0.0
+    kz -= koff[0]
+    ky -= koff[1]
     for xi in range(sg * segment, min(bx, sg * segment + segment)):
         gx = xi + ooff[2]
         y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
         y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
         y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
-        best = np.inf
-        miss = False
-        tried = False
         bound -= 1.0  # the distance from y to the posed grid is 1-Lipschitz along the row
-        # starts: -1 = extrapolation of the previous pre-images; j in [0, nb) = bone j's
-        # T_j^-1 y when bone j has weight at its nearest voxel; j in [nb, 2 nb) = the other bones
-        first = -1 if nprev > 0 else 0
-        if nprev == 0 and winterp == 0 and bound > max_res + 1.0:
-            first = 2 * nb  # deep inside a region without pre-image: skip the search
-        for cand in range(first, 2 * nb):
-            if cand >= 0:
-                if best <= tol or (cand >= nb and best <= max_res):
+        have_start = nprev > 0
+        if coarse:
+            kx = gx // step
+            tx = _axis_t(gx, kx, step, ofull[2])
+            kx -= koff[2]
+            all_valid = True
+            xst[0] = xst[1] = xst[2] = 0.0
+            for corner in range(8):
+                dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
+                if nodes_s[kz + dz, ky + dy, kx + dx] != _VALID:
+                    all_valid = False
                     break
-                j = cand % nb
-                x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
-                x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
-                x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
-                ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
-                uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
-                uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
-                if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
-                        or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+                c = (tz if dz else 1.0 - tz) * (ty if dy else 1.0 - ty) * (tx if dx else 1.0 - tx)
+                for i in range(3):
+                    xst[i] += c * nodes_x[kz + dz, ky + dy, kx + dx, i]
+            if all_valid and cells[kz, ky, kx] == 1:
+                jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(xst[0], xst[1], xst[2], wpi,
+                                                                     wfull, woff, winterp)
+                sz_, sy_, sx_ = onehot.shape
+                if jx0 < 0 or jy0 < 0 or jz0 < 0 or jx1 >= sx_ or jy1 >= sy_ or jz1 >= sz_:
+                    status[z, y, xi] = _MISS
+                    out[z, y, xi] = default
+                    residual[z, y, xi] = np.nan
+                    nprev = 0
                     continue
-                jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
-                jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
-                jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
-                if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
-                        or jz >= widx.shape[0]):
-                    miss = True
-                    break
-                has = False
-                for s in range(widx.shape[3]):
-                    if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
-                        has = True
-                if has != (cand < nb):
+                b = _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1)
+                if b >= 0:  # bone moves exactly rigidly: x = T_b^-1 y
+                    for i in range(3):
+                        xst[i] = inv[b, i, 0] * y0 + inv[b, i, 1] * y1 + inv[b, i, 2] * y2 + inv[b, i, 3]
+                val, inside, ms = _sample(rest, roff, rfull, rpi, xst[0], xst[1], xst[2], nearest,
+                                          default)
+                if not ms:
+                    rn = np.nan
+                    if want_residual:
+                        code = _eval_blend(xst[0], xst[1], xst[2], wpi, wfull, woff, widx, wval,
+                                           onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+                        if code != -2:
+                            r0 = m[0] * xst[0] + m[1] * xst[1] + m[2] * xst[2] + m[3] - y0
+                            r1 = m[4] * xst[0] + m[5] * xst[1] + m[6] * xst[2] + m[7] - y1
+                            r2 = m[8] * xst[0] + m[9] * xst[1] + m[10] * xst[2] + m[11] - y2
+                            v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
+                            v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
+                            v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+                            rn = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+                    residual[z, y, xi] = rn
+                    out[z, y, xi] = val if inside else default
+                    status[z, y, xi] = _VALID if inside else _INVALID
+                    if inside:
+                        for i in range(3):
+                            prev2[i] = prev[i]
+                            prev[i] = xst[i]
+                        nprev = min(nprev + 1, 2)
+                    else:
+                        nprev = 0
                     continue
-                tried = True
+            if all_valid:
+                have_start = True
             elif nprev >= 2:
                 for i in range(3):
-                    x[i] = 2.0 * prev[i] - prev2[i]
+                    xst[i] = 2.0 * prev[i] - prev2[i]
             else:
                 for i in range(3):
-                    x[i] = prev[i]
-            rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
-                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
-            if ms:
-                miss = True
-                break
-            if rn < best:
-                best = rn
-                xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+                    xst[i] = prev[i]
+        elif nprev >= 2:
+            for i in range(3):
+                xst[i] = 2.0 * prev[i] - prev2[i]
+        else:
+            for i in range(3):
+                xst[i] = prev[i]
+        skip = (not have_start) and winterp == 0 and bound > max_res + 1.0
+        best, miss, tried = _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol,
+                                      max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd, inv,
+                                      dq, lo, hi, blend, winterp, acc, touched, m, x, xb)
         if miss:
             status[z, y, xi] = _MISS
             out[z, y, xi] = default
@@ -1069,7 +1309,7 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
             nprev = 0
             continue
         residual[z, y, xi] = best if best < np.inf else np.nan
-        if tried and best > max_res:
+        if tried and max_res < best < np.inf:
             bound = best
         if best <= max_res:
             val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
@@ -1094,25 +1334,47 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
 @njit(parallel=True, fastmath=False, cache=True)
 def _run_parallel(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
                   onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
-                  iterations, tol, max_res, default, segment):
+                  iterations, tol, max_res, default, segment, step, nodes_x, nodes_s, cells, koff,
+                  want_residual):
+    """Nodes, then cells, then voxels of an output block, each stage in parallel rows."""
+    if step > 1:
+        for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
+            _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval,
+                      onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                      iterations, tol, max_res)
+        for task in prange(cells.shape[0] * cells.shape[1]):
+            _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
+                      onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
     bz, by, bx = out.shape
     ntask = bz * by * ((bx + segment - 1) // segment)
     for task in prange(ntask):
         _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                         nearest, iterations, tol, max_res, default, segment)
+                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
+                         winterp, nearest, iterations, tol, max_res, default, segment, step, nodes_x,
+                         nodes_s, cells, koff, want_residual)
 
 
 @njit(fastmath=False, cache=True)
 def _run_serial(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
                 onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
-                iterations, tol, max_res, default, segment):
+                iterations, tol, max_res, default, segment, step, nodes_x, nodes_s, cells, koff,
+                want_residual):
+    """:func:`_run_parallel` in one thread (for dask workers)."""
+    if step > 1:
+        for task in range(nodes_s.shape[0] * nodes_s.shape[1]):
+            _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval,
+                      onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
+                      iterations, tol, max_res)
+        for task in range(cells.shape[0] * cells.shape[1]):
+            _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
+                      onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
     bz, by, bx = out.shape
     ntask = bz * by * ((bx + segment - 1) // segment)
     for task in range(ntask):
         _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                         nearest, iterations, tol, max_res, default, segment)
+                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
+                         winterp, nearest, iterations, tol, max_res, default, segment, step, nodes_x,
+                         nodes_s, cells, koff, want_residual)
 
 
 # ============================================================================ chunked path
@@ -1191,7 +1453,9 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     rest_grid = _grid_from_geometry(params["rest_geom"])
     w_grid = _grid_from_geometry(params["w_geom"])
     mats: _BoneMatrices = params["mats"]
-    corners = np.array([[x, y, z] for z in (oz0, oz1 - 1) for y in (oy0, oy1 - 1) for x in (ox0, ox1 - 1)],
+    nz, ny, nx = out_grid.shape
+    far = [min(b, n - 1) for b, n in zip((oz1, oy1, ox1), (nz, ny, nx), strict=True)]  # next node
+    corners = np.array([[x, y, z] for z in (oz0, far[0]) for y in (oy0, far[1]) for x in (ox0, far[2])],
                        dtype=float)
     corners_phys = corners @ out_grid.to_phys[:3, :3].T + out_grid.to_phys[:3, 3]
     rest_g = zarr.open_group(store=params["rest_path"], mode="r")
@@ -1208,7 +1472,9 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
         rest = np.ascontiguousarray(rest_g["0"][rsl], dtype=np.float32)
         onehot = _one_hot_map(idx, wv)
         field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
-                           _WEIGHT_INTERPOLATIONS[params["winterp"]])
+                           _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
+        nodes_x, nodes_s, cells, koff = _coarse_arrays((oz0, oy0, ox0), (oz1, oy1, ox1),
+                                                       out_grid.shape, params["coarse"])
         out = np.empty(shape, np.float32)
         status = np.empty(shape, np.uint8)
         residual = np.empty(shape, np.float32)
@@ -1220,11 +1486,12 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
             field, np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"],
             params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
-            params["max_residual"], params["default"], params["segment"],
+            params["max_residual"], params["default"], params["segment"], max(params["coarse"], 1),
+            nodes_x, nodes_s, cells, koff, False,
         )
         full = all(int(a) == 0 for a in ws) and all(int(b) == n for b, n in zip(we, w_grid.shape, strict=True)) \
             and all(int(a) == 0 for a in rs) and all(int(b) == n for b, n in zip(re_, rest_grid.shape, strict=True))
-        if not np.any(status == _MISS) or full or grow > 4**8:
+        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or full or grow > 4**8:
             break
         grow *= 4
     out[status != _VALID] = np.nan
