@@ -463,11 +463,8 @@ def _harmonic(
     if initial is not None and sweeps > 0:
         # weighted Jacobi (omega 6/7, the smoothing optimum of the 3-D 7-point stencil): unlike
         # Gauss-Seidel it does not depend on the voxel order, so mirror symmetry is kept
-        guess = np.asarray(initial, dtype=float)[free]
-        solution = guess.copy()
-        step = (6.0 / 7.0) / matrix.diagonal()
-        for _ in range(sweeps):
-            solution += step[:, None] * (rhs - matrix @ solution)
+        guess = np.asarray(initial, dtype=np.float32)[free]
+        solution = _jacobi(matrix, rhs.astype(np.float32), guess, sweeps)
     else:
         precondition = _amg_preconditioner(matrix)
         guess = _nearest_fixed(grid, free)
@@ -483,6 +480,39 @@ def _harmonic(
     total[bad] = 1.0
     out[free] = solution / total
     return out
+
+
+def _jacobi(matrix: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray, sweeps: int) -> np.ndarray:
+    """``sweeps`` weighted-Jacobi (omega 6/7) sweeps of ``matrix x = rhs`` for all columns at once.
+
+    Shapes: ``rhs`` and ``x0`` (n, J) float32; returns (n, J) float32.
+    """
+    a = sp.csr_matrix(matrix)
+    x = np.ascontiguousarray(x0, dtype=np.float32)
+    y = np.empty_like(x)
+    for _ in range(sweeps):
+        _jacobi_sweep(a.indptr, a.indices, a.data.astype(np.float32), np.ascontiguousarray(rhs), x, y)
+        x, y = y, x
+    return x
+
+
+@numba.njit(parallel=True, cache=True)
+def _jacobi_sweep(indptr, indices, data, rhs, x, out):  # pragma: no cover - numba
+    n, nj = x.shape
+    for i in numba.prange(n):
+        diag = np.float32(0.0)
+        for j in range(nj):
+            out[i, j] = rhs[i, j]
+        for p in range(indptr[i], indptr[i + 1]):
+            c = indices[p]
+            if c == i:
+                diag += data[p]
+            else:
+                for j in range(nj):
+                    out[i, j] -= data[p] * x[c, j]
+        step = np.float32(6.0 / 7.0)
+        for j in range(nj):
+            out[i, j] = x[i, j] + step * (out[i, j] / diag - x[i, j])
 
 
 def _upsample_rows(values: np.ndarray, coarse: _Grid, fine: _Grid) -> np.ndarray:
