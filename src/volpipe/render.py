@@ -5,13 +5,17 @@ through the image's direction, spacing and origin (:func:`volpipe.spatial.physic
 so that an oblique, anisotropic grid renders the same anatomy as an identity grid.  Samples are
 trilinear; colour and opacity come from a piecewise-linear transfer function over the intensity
 normalised by a window (percentiles by default); opacity is corrected for the step length.
-Compositing is front to back with early ray termination, and empty blocks of the volume (where the
-transfer function gives no opacity over the block's intensity range) are skipped.  Shading is
-Blinn-Phong with a headlight on the central-difference gradient, converted to physical space.
-Maximum-intensity projection is the second mode.  A clipping plane keeps one half-space.
+Compositing is front to back with early ray termination.  Empty space is skipped with a min-max
+grid of 4-voxel blocks: a block is empty when the transfer function gives no opacity over its
+intensity range, and a ray in an empty block leaps over the whole cube of empty blocks around it
+(the chessboard distance to the nearest occupied block).  Shading is Blinn-Phong with a headlight
+on the central-difference gradient, converted to physical space.  Maximum-intensity projection is
+the second mode.  A clipping plane keeps one half-space; its cut face is lit with its normal.
 
 The kernels are numba ``@njit(parallel=True)`` loops over image rows without any per-pixel
-allocation.
+allocation.  :func:`prepare_volume` does the per-volume work (block ranges, percentile sample)
+once, for several views of one volume; VTK's ``vtkFixedPointVolumeRayCastMapper`` is available
+as a reference (:func:`render_vtk`, optional dependency) for tests and benchmarks.
 
 Camera convention
 -----------------
