@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "tests" / "slurm"
 PROFILE = ROOT / "profiles" / "slurm"
 START_TIMEOUT_S = 900  # apt-get install on a fresh machine included
+RUN_TIMEOUT_S = 3600  # one run of the phantom workflow on 2 busy cores
 # The plugin waits 40 s before its first status query by default; a test cluster answers at once.
 FAST_POLL = ["--slurm-init-seconds-before-status-checks", "2"]
 
@@ -149,7 +150,7 @@ def test_stop_script_is_harmless_on_a_folder_it_did_not_start(tmp_path):
 
 # ----------------------------------------------------------------------------------- tiny check
 def test_tiny_workflow_runs_through_slurm_one_job_per_group(slurm, tmp_path):
-    samples = ["a", "b", "c"]
+    samples = ["a", "b"]  # the Snakefile's default
     t0 = time.monotonic()
     out = _snakemake(SCRIPTS / "Snakefile", tmp_path, "--profile", str(PROFILE), *FAST_POLL,
                      "--group-components", "sample=1",
@@ -192,12 +193,20 @@ def _phantom_config(directory: Path) -> Path:
     return path
 
 
+# Keys whose values measure the run (wall time), not its results.
+_TIMING_KEYS = frozenset({"seconds"})
+# Files whose content depends on where and when the run happened, not on the results
+# (the QC figure of a reposed scan prints the deform step's wall time, "seconds", in its title).
+_RUN_SPECIFIC = ("logs/", "benchmarks/", "provenance.json", "qc/reposed-")
+
+
 def _assert_json_equal(a, b, where: str, *, rtol: float, atol: float) -> None:
-    """Same structure and strings; numbers equal within rtol/atol."""
+    """Same structure and strings; numbers equal within rtol/atol (timing keys skipped)."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and set(a) == set(b), (where, sorted(a), sorted(b))
         for key in a:
-            _assert_json_equal(a[key], b[key], f"{where}/{key}", rtol=rtol, atol=atol)
+            if key not in _TIMING_KEYS:
+                _assert_json_equal(a[key], b[key], f"{where}/{key}", rtol=rtol, atol=atol)
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), (where, a, b)
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
@@ -211,10 +220,6 @@ def _assert_json_equal(a, b, where: str, *, rtol: float, atol: float) -> None:
         raise AssertionError(f"{where}: unexpected {type(a)}")
 
 
-# Files whose content depends on where and when the run happened, not on the results.
-_RUN_SPECIFIC = ("logs/", "benchmarks/", "provenance.json")
-
-
 def _compared_files(results: Path) -> list[str]:
     files = []
     for path in sorted(results.rglob("*")):
@@ -222,6 +227,40 @@ def _compared_files(results: Path) -> list[str]:
         if path.is_file() and ".zarr" not in rel and not any(s in rel for s in _RUN_SPECIFIC):
             files.append(rel)
     return files
+
+
+def _assert_same_results(a: Path, b: Path) -> list[str]:
+    """Two results folders of the same config hold the same results; returns the files compared.
+
+    JSON: same keys and strings, numbers within 1e-9 (timings skipped); label maps exactly, other
+    images within float32 rounding; every ``weights.zarr``: the same weight of every bone at
+    every voxel; all other files (PLY, PNG, GIF, ...) byte for byte.
+    """
+    files = _compared_files(a)
+    assert files == _compared_files(b)
+    for rel in files:
+        if rel.endswith(".json"):
+            _assert_json_equal(json.loads((a / rel).read_text()), json.loads((b / rel).read_text()),
+                               rel, rtol=1e-9, atol=1e-9)
+        elif rel.endswith(".nii.gz"):
+            ia, ib = sitk.ReadImage(str(a / rel)), sitk.ReadImage(str(b / rel))
+            assert ia.GetSize() == ib.GetSize() and ia.GetSpacing() == ib.GetSpacing(), rel
+            assert ia.GetOrigin() == ib.GetOrigin() and ia.GetDirection() == ib.GetDirection(), rel
+            xa, xb = sitk.GetArrayFromImage(ia), sitk.GetArrayFromImage(ib)
+            if "labels" in rel or np.issubdtype(xa.dtype, np.integer):
+                assert np.array_equal(xa, xb), rel
+            else:
+                np.testing.assert_allclose(xa, xb, rtol=1e-6, atol=1e-6, err_msg=rel)
+        else:
+            assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    stores = sorted(str(p.relative_to(a)) for p in a.rglob("weights.zarr"))
+    assert stores == sorted(str(p.relative_to(b)) for p in b.rglob("weights.zarr"))
+    for rel in stores:
+        wa, wb = read_weights(a / rel), read_weights(b / rel)
+        assert wa.bones == wb.bones and wa.geometry == wb.geometry, rel
+        np.testing.assert_allclose(dense_weights(wa), dense_weights(wb), rtol=0, atol=1e-6,
+                                   err_msg=rel)
+    return files + stores
 
 
 @pytest.mark.e2e
@@ -232,13 +271,13 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, tmp_path):
 
     t0 = time.monotonic()
     local = _snakemake(snakefile, tmp_path / "local", "--configfile", str(local_cfg),
-                       "--cores", "2")
+                       "--cores", "2", timeout=RUN_TIMEOUT_S)
     t_local = time.monotonic() - t0
     assert local.returncode == 0, (local.stdout + local.stderr)[-5000:]
 
     t0 = time.monotonic()
     remote = _snakemake(snakefile, tmp_path / "slurm", "--configfile", str(slurm_cfg),
-                        "--profile", str(PROFILE), *FAST_POLL, env=slurm)
+                        "--profile", str(PROFILE), *FAST_POLL, env=slurm, timeout=RUN_TIMEOUT_S)
     t_slurm = time.monotonic() - t0
     log = remote.stdout + remote.stderr
     (tmp_path / "slurm" / "snakemake-slurm.log").write_text(log)
@@ -249,43 +288,10 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, tmp_path):
     assert any("group_subject" in line for line in submitted), submitted
     assert len(submitted) == 2, submitted
 
-    a = tmp_path / "local" / "results"
-    b = tmp_path / "slurm" / "results"
-    files = _compared_files(a)
-    assert files == _compared_files(b)
-    res = "phantom"
-    for required in ("skeleton.json", "segmentation/labels.nii.gz", "bones/bones.json",
-                     "registration/pose1.json", "reposed/pose1.json"):
-        assert f"{res}/{required}" in files, required
-
-    # JSON results: same keys, same numbers (the pipeline runs with fixed seeds and pinned
-    # threads; a tiny tolerance leaves room for summation order only)
-    for rel in files:
-        if rel.endswith(".json"):
-            _assert_json_equal(json.loads((a / rel).read_text()), json.loads((b / rel).read_text()),
-                               rel, rtol=1e-9, atol=1e-9)
-
-    # images: the label map exactly, the other volumes within float32 rounding
-    for rel in files:
-        if rel.endswith(".nii.gz"):
-            ia, ib = sitk.ReadImage(str(a / rel)), sitk.ReadImage(str(b / rel))
-            assert ia.GetSize() == ib.GetSize() and ia.GetSpacing() == ib.GetSpacing(), rel
-            assert ia.GetOrigin() == ib.GetOrigin() and ia.GetDirection() == ib.GetDirection(), rel
-            xa, xb = sitk.GetArrayViewFromImage(ia), sitk.GetArrayViewFromImage(ib)
-            if "labels" in rel or np.issubdtype(xa.dtype, np.integer):
-                assert np.array_equal(xa, xb), rel
-            else:
-                np.testing.assert_allclose(xa, xb, rtol=1e-6, atol=1e-6, err_msg=rel)
-
-    # skinning weights: the same weight of every bone at every voxel
-    wa, wb = read_weights(a / res / "weights.zarr"), read_weights(b / res / "weights.zarr")
-    assert wa.bones == wb.bones and wa.geometry == wb.geometry
-    np.testing.assert_allclose(dense_weights(wa), dense_weights(wb), rtol=0, atol=1e-6)
-
-    # surfaces and the rest (PLY, PNG, GIF, ...): byte for byte
-    for rel in files:
-        if not rel.endswith((".json", ".nii.gz")):
-            assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    compared = _assert_same_results(tmp_path / "local" / "results", tmp_path / "slurm" / "results")
+    for required in ("skeleton.json", "segmentation/labels.nii.gz", "weights.zarr",
+                     "bones/bones.json", "registration/pose1.json", "reposed/pose1.json"):
+        assert f"phantom/{required}" in compared, required
 
     # the accounting database saw every submitted job complete
     states = _sacct_states(slurm)

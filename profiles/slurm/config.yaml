@@ -1,7 +1,9 @@
 # Snakemake profile for a Slurm cluster (snakemake-executor-plugin-slurm >= 2.0).
 #   snakemake --profile profiles/slurm [--configfile ...]
 # Runtime settings only (the config holds the science).  Site settings such as the account or
-# partition go in default-resources (slurm_account: ..., slurm_partition: ...) or a site profile.
+# partition go in default-resources (slurm_account: ..., slurm_partition: ...) or a site profile;
+# without slurm_account, sbatch uses the user's default account (plugin 2.8.0's own guess via
+# sacct fails with "sacct: invalid option -- '1'" and it goes on without -A).
 executor: slurm
 jobs: 100                  # Slurm jobs in flight at a time
 latency-wait: 60           # shared file systems can show outputs late
