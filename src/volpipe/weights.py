@@ -16,8 +16,9 @@ Two methods fill in the soft tissue between the features:
     spacing in the 7-point stencil), bones as Dirichlet constraints, surface features as soft
     (penalty) constraints at their nearest grid cells.  All bones share one algebraic-multigrid
     hierarchy (pyamg smoothed aggregation as a CG preconditioner).  Large volumes are solved on a
-    grid coarsened by an integer factor and interpolated trilinearly.  By the discrete maximum
-    principle the weights lie in [0, 1] and sum to 1.
+    grid coarsened by an integer factor, interpolated trilinearly to the full grid and relaxed
+    there by a few weighted-Jacobi sweeps (which remove most of the coarse error at the joints).
+    By the discrete maximum principle the weights lie in [0, 1] and sum to 1.
 ``rbf``
     The paper's radial-basis-function interpolation of the features (scipy
     ``RBFInterpolator``, thin-plate spline with a linear polynomial by default) on a subsample of
@@ -299,9 +300,9 @@ def _auto_factor(n_body: int, max_unknowns: int) -> int:
 class _Grid:
     """The solve grid: the full grid coarsened by ``factor`` (cells of factor**3 voxels).
 
-    Weights are solved at the ``domain`` cells (body cells connected to a bone); ``row`` numbers
-    them.  Every cell knows its nearest domain cell (``nearest``, a row) and its distance to the
-    domain (``distance``, mm).
+    Weights are solved at the ``domain`` cells (body cells connected to a bone); a "row" is a
+    domain cell's position in ``cells``.  Every cell knows its nearest domain cell (``nearest``,
+    a row) and its distance to the domain (``distance``, mm).
     """
 
     factor: int
@@ -335,6 +336,7 @@ def _block_sum(mask: np.ndarray, f: int) -> np.ndarray:
 def _coarse_grid(
     bone_index: np.ndarray, body_mask: np.ndarray, n_bones: int, f: int, spacing_zyx: np.ndarray
 ) -> _Grid:
+    """The solve grid of factor ``f``: a cell is body when half its voxels are (or any is bone)."""
     shape = tuple(-(-n // f) for n in bone_index.shape)
     spacing = spacing_zyx * f
     zyx = np.nonzero(bone_index >= 0)
