@@ -31,8 +31,9 @@ the skin grows; then the field is interpolated trilinearly to the full grid, bon
 one-hot, the ``K`` largest weights are kept and renormalised (one numba pass).
 
 Memory: the solve grid holds one (bones) row per domain cell plus one int32 and two float32
-values per cell; no (voxels x bones) array is ever built.  On the 255 x 255 x 100 phantom
-(factor 1, 6.5 M cells) the peak is about 0.4 GB above the 124 MB of the result.
+values per cell; no (voxels x bones) array is ever built.  On 255 x 255 x 100 grids the peak
+is about 0.45 GB (phantom, 10 bones, factor 1) to 0.55 GB (16-bone hand, factor 2 + full-grid
+refinement) above the 124 MB of the result.
 The solver avoids multi-threaded BLAS/LAPACK calls, whose threads stall on shared cores.
 """
 
