@@ -473,6 +473,21 @@ def _gradient(vol, x, y, z, gmat):
 
 
 @njit(cache=True, inline="always")
+def _power(x, p):
+    """``x ** p`` for ``x`` in [0, 1]; by repeated squaring when ``p`` is a small integer."""
+    n = int(p)
+    if n != p or n < 0 or n > 64:
+        return x**p
+    result = 1.0
+    while n > 0:
+        if n & 1:
+            result *= x
+        x *= x
+        n >>= 1
+    return result
+
+
+@njit(cache=True, inline="always")
 def _pixel_ray(i, j, h, w, cam, ortho, half):
     """Origin and unit direction (physical) of the ray through pixel (row i, column j)."""
     aspect = w / h
@@ -617,7 +632,7 @@ def _composite_kernel(
                                 # headlight: light and half vector along the ray, two-sided
                                 ndl = abs(px * dx + py * dy + pz * dz) / mag
                                 diffuse = ka + kd * ndl
-                                spec = ks * ndl**power
+                                spec = ks * _power(ndl, power)
                                 sr = min(sr * diffuse + spec, 1.0)
                                 sg = min(sg * diffuse + spec, 1.0)
                                 sb = min(sb * diffuse + spec, 1.0)
