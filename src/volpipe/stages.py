@@ -254,9 +254,14 @@ def fit_joints(
     skeleton: PathLike,
     out_skeleton: PathLike,
     base_pose: str,
+    labels: PathLike | None = None,
     options: Mapping[str, Any] | None = None,
 ) -> None:
-    """Fit every joint's centre (and axis) over the poses; writes ``skeleton.json``."""
+    """Fit every joint's centre (and axis) over the poses; writes ``skeleton.json``.
+
+    With the label map, each joint's prior (the point a hinge's centre is taken closest to) is
+    the centre of the parent's articular head on the child's axis (``register.joint_pivot``).
+    """
     from volpipe import joints
     from volpipe.skeleton import read_skeleton
 
@@ -271,8 +276,17 @@ def fit_joints(
                 log.warning("not using %s in pose %s for joint fitting: %s", bone, pose, entry.get("reason"))
                 continue
             transforms[pose][bone] = np.asarray(entry["matrix"], dtype=float)
+    priors = None
+    if labels:
+        import SimpleITK as sitk
+
+        from volpipe.register import joint_pivot
+
+        label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+        priors = {j.name: joint_pivot(label_image, skel.bone(j.parent).label, skel.bone(j.child).label)
+                  for j in skel.joints}
     result = joints.fit_joints(skel, transforms, _read_summaries(bones), base_pose=base_pose,
-                               **dict(options or {}))
+                               priors=priors, **dict(options or {}))
     for joint in result["joints"]:
         log.info("%s: %s, centre %s, residual %.3f mm", joint["name"], joint["kind"],
                  np.round(joint["center"], 2).tolist(), joint["residual_mm"])

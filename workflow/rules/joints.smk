@@ -5,6 +5,7 @@ rule fit_joints:
     input:
         registrations=registration_files,
         bones=rules.describe_bones.output.bones,
+        labels=rules.segment_bones.output.labels,
         skeleton=skeleton_file,
     output:
         skeleton=f"{RESULTS}/{{subject}}/skeleton.json",
