@@ -149,7 +149,7 @@ def make_grid(size_xyz: tuple[int, int, int]) -> sitk.Image:
     return img
 
 
-def hand_setup(size_xyz):
+def hand_setup(size_xyz, flex_scale=1.0):
     grid = make_grid(size_xyz)
     d = np.array(grid.GetDirection()).reshape(3, 3)
     extent = np.array(grid.GetSpacing()) * (np.array(size_xyz) - 1)
@@ -161,18 +161,18 @@ def hand_setup(size_xyz):
     for f, finger in enumerate(FINGERS):
         flex = (35.0, 55.0, 30.0) if finger != "thumb" else (20.0, 25.0, 15.0)
         for p, phal in enumerate(PHALANGES):
-            a = {"flexion": flex[p] * (0.6 + 0.1 * f)}
+            a = {"flexion": flex_scale * flex[p] * (0.6 + 0.1 * f)}
             if p == 0:
-                a["abduction"] = (-1) ** f * 5.0
+                a["abduction"] = flex_scale * (-1) ** f * 5.0
             angles[f"{finger}_{phal}_joint"] = a
     transforms = kinematics.pose_from_angles(skel, angles)
     return grid, skel, seg_a, seg_b, r_bone, 6.0 * scale, 2.0 * scale, transforms
 
 
-def build_in_memory(size_xyz, seed=0):
+def build_in_memory(size_xyz, seed=0, flex_scale=1.0):
     from volpipe.weights import VoxelWeights
 
-    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size_xyz)
+    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size_xyz, flex_scale)
     m = np.eye(4)
     m[:3, :3] = np.array(grid.GetDirection()).reshape(3, 3) * np.array(grid.GetSpacing())
     m[:3, 3] = grid.GetOrigin()
@@ -217,8 +217,9 @@ def run_in_memory(args) -> None:
     small, vws, tws = build_in_memory((24, 24, 12))
     deform.deform_volume(small, vws, tws)
     t0 = time.perf_counter()
-    rest, vw, transforms = build_in_memory(size, seed=args.seed)
-    print(f"built synthetic hand {size} (x, y, z), 16 bones, top-4 weights in {time.perf_counter() - t0:.1f} s")
+    rest, vw, transforms = build_in_memory(size, seed=args.seed, flex_scale=args.flex_scale)
+    print(f"built synthetic hand {size} (x, y, z), 16 bones, top-4 weights in {time.perf_counter() - t0:.1f} s; "
+          f"joint angles x{args.flex_scale:g}")
     onehot = float(np.mean(vw.weights[..., 0] >= 1 - 1e-6))
     print(f"one-hot voxels: {onehot:.3f}")
     t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend), args.repeats)
@@ -247,7 +248,7 @@ def run_chunked(args) -> None:
     nx, ny, nz = size
     nvox = int(np.prod(size))
     c = args.chunks
-    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size)
+    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size, args.flex_scale)
     m = np.eye(4)
     m[:3, :3] = np.array(grid.GetDirection()).reshape(3, 3) * np.array(grid.GetSpacing())
     m[:3, 3] = grid.GetOrigin()
@@ -295,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunks", type=int, default=64)
     ap.add_argument("--workdir", default=None, help="folder for the chunked stores (kept)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flex-scale", type=float, default=1.0,
+                    help="scale of the pose's joint angles (1: MCP/PIP/DIP up to 35/55/30 deg)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
     sitk.ProcessObject_SetGlobalDefaultNumberOfThreads(args.threads)
