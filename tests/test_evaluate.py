@@ -93,8 +93,9 @@ def test_bone_dice_per_bone_against_known_overlap():
     assert f["bone_dice"]["palm"] == pytest.approx(0.9)
     assert f["bone_dice"]["finger"] == pytest.approx(1.0)
     assert f["bone_dice_mean"] == pytest.approx(0.95)
-    with pytest.raises(InputError, match="both"):
-        compare_to_scan(body, body, reposed_labels=lab(moved))
+    assert "bone_dice" not in compare_to_scan(body, body, reposed_labels=lab(moved))
+    with pytest.raises(InputError, match="skeleton"):
+        compare_to_scan(body, body, reposed_labels=lab(moved), true_labels=lab(true), skeleton=3)
 
 
 def test_valid_mask_limits_the_correlation_and_grids_are_matched():

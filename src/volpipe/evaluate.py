@@ -43,7 +43,8 @@ def compare_to_scan(
     valid : SimpleITK.Image, optional
         uint8 mask of reposed voxels that have a pre-image; correlations are computed only there.
     reposed_labels, true_labels : SimpleITK.Image, optional
-        Bone label maps (deformed base labels, and the true labels of the pose) for bone Dice.
+        Bone label maps (deformed base labels, and the true labels of the pose); bone Dice is
+        reported when both are given.
     skeleton : Skeleton, skeleton.json record or mapping of str to int, optional
         Names the bones of the label values (else bones are called ``label_<n>``); a
         ``skeleton.json`` record also gives joint centres when ``joint_centers`` is not given.
@@ -90,8 +91,6 @@ def compare_to_scan(
     if centers is not None and len(centers):
         near = _near_points(scan, centers, near_joint_mm)
         figures["ncc_near_joints"] = ncc(a, b, ok & near)
-    if (reposed_labels is None) != (true_labels is None):
-        raise InputError("compare_to_scan: bone Dice needs both 'reposed_labels' and 'true_labels'")
     if reposed_labels is not None and true_labels is not None:
         la = sitk.GetArrayFromImage(_on_grid(reposed_labels, scan, sitk.sitkNearestNeighbor,
                                              "reposed label map")).astype(np.int64)
