@@ -130,7 +130,7 @@ def _zero_spacing(b):
 
 def _labels_missing_bone(b):
     arr = sitk.GetArrayFromImage(sitk.ReadImage(str(b["inputs"] / "truth/labels-pose0.nii.gz")))
-    arr[arr == 7] = 0
+    arr[arr == _label_of(b, "ring_proximal")] = 0
     p = _write_array_like(b, arr.astype(np.uint8), "labels-missing.nii.gz", like="truth/labels-pose0.nii.gz")
     return {"bone_labels": str(p)}, "segmentation/labels.nii.gz"
 
@@ -140,6 +140,11 @@ def _labels_unclaimed(b):
     arr[0:3, 0:3, 0:3] = 42
     p = _write_array_like(b, arr.astype(np.uint8), "labels-extra.nii.gz", like="truth/labels-pose0.nii.gz")
     return {"bone_labels": str(p)}, "segmentation/labels.nii.gz"
+
+
+def _label_of(b, bone: str) -> int:
+    bones = yaml.safe_load((b["inputs"] / "skeleton.yaml").read_text())["bones"]
+    return next(int(x["label"]) for x in bones if x["name"] == bone)
 
 
 def _skeleton_variant(b, name: str, edit):
@@ -177,9 +182,10 @@ def _bone_without_voxels(b):
                          sitk.Transform(), sitk.sitkNearestNeighbor, ref.GetOrigin(),
                          tuple(s / 3 for s in ref.GetSpacing()), ref.GetDirection(), 0, ref.GetPixelID())
     arr = sitk.GetArrayFromImage(fine)
-    zyx = np.argwhere(arr == 10)[0]
-    arr[arr == 10] = 0
-    arr[tuple(zyx + 1)] = 10
+    label = _label_of(b, "ring_distal")
+    zyx = np.argwhere(arr == label)[0]
+    arr[arr == label] = 0
+    arr[tuple(3 * (zyx // 3) + 1)] = label  # between the base grid's voxel centres
     img = sitk.GetImageFromArray(arr)
     img.CopyInformation(fine)
     p = _broken_file(b, "labels-fine.nii.gz")
