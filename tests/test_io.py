@@ -163,3 +163,15 @@ def test_zero_or_negative_nifti_spacing_rejected(tmp_path, value):
     p.write_bytes(gzip.compress(bytes(raw)))
     with pytest.raises(InputError, match="sp.nii.gz has a zero or negative voxel spacing"):
         read_image(p)
+
+
+def test_atomic_files_get_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    umask = os.umask(0o022)
+    try:
+        path = write_json({"a": 1}, tmp_path / "p.json")
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

@@ -92,6 +92,11 @@ properties:
       mode: {type: string, enum: [composite, mip], default: composite}
       fps: {type: number, exclusiveMinimum: 0, default: 12}
       mp4: {type: boolean, default: false}
+      out_of_limits:
+        type: string
+        enum: [clamp, error]
+        default: clamp
+        description: an animation angle outside the fitted joint limits is clamped (with a warning in the log) or is an error
   animations:
     type: object
     default: {}

@@ -71,6 +71,11 @@ def atomic_path(path: str | os.PathLike[str], *, directory: bool = False) -> Ite
         tmp.unlink()
     try:
         yield tmp
+        if tmp.is_file():
+            # mkstemp makes owner-only files: give the result the permissions of a normal file
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
         if directory and final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)

@@ -516,7 +516,8 @@ def render_animation(
     render_opts = dict(render or {})
     _pin_threads(threads)
     skel_json = read_json(skeleton, what="skeleton.json")
-    anim = animation_mod.read_animation(animation, skel_json)
+    anim = animation_mod.read_animation(animation, skel_json,
+                                        out_of_limits=render_opts.get("out_of_limits", "clamp"))
     base_image = read_image(base, what="base pose scan")
     voxel_weights = weights_mod.read_weights(weights)
     frames = []
