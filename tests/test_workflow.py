@@ -243,6 +243,7 @@ def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     # what is at the final name is either absent or the old complete store, never a partial one
+    _snakemake_copy(run, "--configfile", str(run["config"]), "--unlock")  # = volpipe run --resume
     again = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2", "--until",
                             "compute_weights")
     assert again.returncode == 0, (again.stdout + again.stderr)[-3000:]

@@ -7,6 +7,7 @@ Examples
     volpipe run                      # the whole workflow on config/config.yaml
     volpipe run --dry-run            # what would run
     volpipe run --configfile my.yaml -- --keep-going
+    volpipe run --resume             # after a killed run: unlock, rerun incomplete jobs
     volpipe report                   # snakemake --report <results>/report.html
     volpipe phantom out/ --preset small --seed 0 --poses 5
     volpipe pose results/phantom my-pose.yaml posed.nii.gz
@@ -65,7 +66,16 @@ def snakemake_command(
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    cmd = snakemake_command(snakefile=find_snakefile(), configfile=args.configfile,
+    snakefile = find_snakefile()
+    if args.resume:
+        # a killed run leaves its lock behind; --resume says no other run uses this folder
+        unlock = snakemake_command(snakefile=snakefile, configfile=args.configfile,
+                                   profile=args.profile, extra=["--unlock"])
+        print("+ " + " ".join(unlock), file=sys.stderr, flush=True)
+        code = subprocess.call(unlock)
+        if code:
+            return code
+    cmd = snakemake_command(snakefile=snakefile, configfile=args.configfile,
                             dry_run=args.dry_run, cores=args.cores, profile=args.profile,
                             extra=args.snakemake_args)
     print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
@@ -170,6 +180,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("-n", "--dry-run", action="store_true", help="only show what would run")
     run.add_argument("--cores", help="cores to use (default: the profile's)")
     run.add_argument("--profile", help="Snakemake profile folder (default: profiles/default)")
+    run.add_argument("--resume", action="store_true",
+                     help="after a killed run: remove its stale lock, then rerun (incomplete jobs rerun)")
     run.add_argument("snakemake_args", nargs=argparse.REMAINDER, help="more Snakemake arguments")
     run.set_defaults(func=_cmd_run)
 
