@@ -66,7 +66,7 @@ def compare_to_scan(
         between the two skin surfaces), ``valid_fraction``, and with labels ``bone_dice``
         ({bone: Dice}) and ``bone_dice_mean``.
     """
-    from volpipe.segment import body_mask
+    from volpipe.segment import body_mask, tissue_threshold
 
     moved = _on_grid(reposed, scan, sitk.sitkLinear, "reposed image")
     scan_f = sitk.Cast(scan, sitk.sitkFloat32)
@@ -78,8 +78,11 @@ def compare_to_scan(
     a_s = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.Cast(moved, sitk.sitkFloat32),
                                                                  smoothing_mm))
     b_s = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(scan_f, smoothing_mm))
-    body_scan = sitk.GetArrayFromImage(body_mask(scan, threshold=body_threshold)) > 0
-    body_moved = sitk.GetArrayFromImage(body_mask(moved, threshold=body_threshold)) > 0
+    # both masks at the scan's level: voxels without a pre-image (0) would skew the reposed
+    # volume's own threshold
+    level = tissue_threshold(scan) if body_threshold is None else float(body_threshold)
+    body_scan = sitk.GetArrayFromImage(body_mask(scan, threshold=level)) > 0
+    body_moved = sitk.GetArrayFromImage(body_mask(moved, threshold=level)) > 0
     figures: dict[str, Any] = {
         "ncc_smoothed": ncc(a_s, b_s, ok),
         "ncc_body": ncc(a, b, ok & body_scan),

@@ -86,11 +86,7 @@ def body_mask(
             f"body_mask: needs a 3-D scalar image, got {image.GetDimension()}-D with "
             f"{image.GetNumberOfComponentsPerPixel()} components"
         )
-    sigma = 0.5 * float(min(image.GetSpacing())) if smoothing_mm is None else float(smoothing_mm)
-    img = sitk.Cast(image, sitk.sitkFloat32)
-    if sigma > 0:
-        img = sitk.SmoothingRecursiveGaussian(img, sigma)
-    arr = sitk.GetArrayFromImage(img)
+    arr = _smoothed_array(image, smoothing_mm)
     threshold_given = threshold
     if threshold is None:
         threshold = _log_otsu(arr)
@@ -151,6 +147,24 @@ def _refine_skin(mask: np.ndarray, arr: np.ndarray, spacing: np.ndarray) -> np.n
         return mask
     level = 0.5 * (float(np.median(arr[~mask])) + float(np.median(arr[under])))
     return mask & ~((depth <= 2 * h) & (arr < level))
+
+
+def _smoothed_array(image: sitk.Image, smoothing_mm: float | None) -> np.ndarray:
+    sigma = 0.5 * float(min(image.GetSpacing())) if smoothing_mm is None else float(smoothing_mm)
+    img = sitk.Cast(image, sitk.sitkFloat32)
+    if sigma > 0:
+        img = sitk.SmoothingRecursiveGaussian(img, sigma)
+    return sitk.GetArrayFromImage(img)
+
+
+def tissue_threshold(image: sitk.Image, *, smoothing_mm: float | None = None) -> float:
+    """The intensity above which :func:`body_mask` counts a voxel as tissue (its default).
+
+    Otsu's threshold of the logarithm of the lightly smoothed image.  Use the threshold of one
+    scan for the body masks of two images that must be compared (a scan and a volume reposed to
+    it), so that both are cut at the same level.
+    """
+    return float(_log_otsu(_smoothed_array(image, smoothing_mm)))
 
 
 def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.ndarray:
