@@ -8,7 +8,7 @@ the true axis, and the axis angle), all in voxels.  Targets: mean <= 0.3 and max
 every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Times are wall clock and process
 (CPU) time per bone, the latter being the honest figure on a machine shared with other jobs.  Usage::
 
-    python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1]
+    python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1] [--dilate-mm 1.5]
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--poses", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--dilate-mm", type=float, default=1.5, help="dilation of each bone's region")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
@@ -70,6 +71,7 @@ def main() -> None:
             continue
         t = time.perf_counter()
         res = register_pose(base, ph.images[pose], labels, ph.skeleton, summaries=summaries,
+                            dilate_mm=args.dilate_mm,
                             threads=args.threads)
         total = time.perf_counter() - t
         estimates[pose] = {b: r.matrix for b, r in res.items() if r.ok}
