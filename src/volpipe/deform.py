@@ -42,6 +42,7 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 import SimpleITK as sitk
 from numba import njit, prange
@@ -66,6 +67,7 @@ __all__ = [
 BLENDS = ("linear", "dq")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _NOT_ONE_HOT = 255
+_PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _STALL = 0.9
@@ -572,18 +574,23 @@ def _deform_array(
     residual = np.empty(out_grid.shape, np.float32)
     zero3 = np.zeros(3, np.int64)
     nodes_x, nodes_s, cells, koff = _coarse_arrays((0, 0, 0), out_grid.shape, out_grid.shape, coarse)
-    _run_parallel(
-        out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
-        np.ascontiguousarray(out_grid.to_index[:3, :3]),
-        np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
-        np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
-        idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
-        mats.forward, mats.inverse, mats.dual_quat, lo, hi,
-        BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
-        bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
-        float(default), int(segment), int(max(coarse, 1)), nodes_x, nodes_s, cells, koff,
-        bool(want_residual),
-    )
+    # dynamic scheduling: the cost of a row differs a lot (bone, blended tissue, no pre-image)
+    previous_chunksize = numba.set_parallel_chunksize(_PARALLEL_CHUNK)
+    try:
+        _run_parallel(
+            out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
+            np.ascontiguousarray(out_grid.to_index[:3, :3]),
+            np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
+            np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
+            idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+            mats.forward, mats.inverse, mats.dual_quat, lo, hi,
+            BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
+            bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
+            float(default), int(segment), int(max(coarse, 1)), nodes_x, nodes_s, cells, koff,
+            bool(want_residual),
+        )
+    finally:
+        numba.set_parallel_chunksize(previous_chunksize)
     return out, status, residual
 
 
