@@ -21,8 +21,9 @@ default-resources:
 # (one queue wait per subject instead of ~15, intermediate files stay on one node's view), and
 # Snakemake runs them inside it in parallel on the allocation.  subject=1: one subject per Slurm
 # job, subjects in parallel; raise it (subject=4) to pack several small subjects into one job.
-# The group job asks for the widest layer of the subject's DAG (at most 8 cores for the default
-# config, the memory of the jobs that run side by side, the runtimes along the DAG), capped by
-# --cores (default: this submit host's cores): pass --cores N to cap one subject's job at N cores.
+# Snakemake sizes the group job from the subject's DAG: the cores and memory of the jobs that
+# run side by side and the runtimes summed layer by layer, with the cores capped by --cores
+# (default: this submit host's cores; pass --cores N to cap one subject's job at N cores).  On
+# the 2-core test node this gave: --cpus-per-task=2 --mem 6000 -t 275.
 # write_provenance (not per subject) is its own small Slurm job.
 group-components: [subject=1]
