@@ -258,7 +258,8 @@ def test_volume_zarr_round_trip_and_ome_metadata(scene, stores):
 @pytest.mark.parametrize("blend", deform.BLENDS)
 def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16,
+                               bone_priority=False)  # the chunked path has no bone-priority pass
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, blend=blend,
                                 nifti=tmp_path / "out.nii.gz")
     img = deform.read_volume_zarr(out)
@@ -311,3 +312,18 @@ def test_chunked_bad_stores(scene, stores, tmp_path):
         deform.deform_chunked(stores[1] / "indices", stores[1], scene.flex(1.0), tmp_path / "o.zarr")
     with pytest.raises(InputError, match="rest volume store.*no image array '0'"):
         deform.deform_chunked(stores[1], stores[1], scene.flex(1.0), tmp_path / "o.zarr")
+
+
+def test_bone_priority_gives_posed_bone_voxels_their_bone(scene):
+    """Where a bone is posed, its output voxels come from that bone, rigidly (exact labels)."""
+    tr = scene.flex(60.0)
+    labels = scene.labels
+    moved = sitk.GetArrayFromImage(deform.deform_labels(labels, scene.weights, tr))
+    lab = sitk.GetArrayFromImage(labels)
+    for value, bone in ((1, "a"), (2, "b")):
+        pts = grid_points(scene.grid)[lab == value]
+        posed = pts @ tr[bone][:3, :3].T + tr[bone][:3, 3]
+        idx = np.rint(physical_to_continuous_index(scene.grid, posed)).astype(int)
+        ok = np.all((idx >= 0) & (idx < np.array(SIZE)), axis=1)
+        got = moved[idx[ok, 2], idx[ok, 1], idx[ok, 0]]
+        assert np.mean(got == value) > 0.9, (bone, np.mean(got == value))

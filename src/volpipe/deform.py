@@ -112,6 +112,7 @@ def deform_volume(
     segment: int = 64,
     coarse: int = 4,
     return_residual: bool = False,
+    bone_priority: bool = True,
 ) -> Deformed:
     """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
 
@@ -150,6 +151,10 @@ def deform_volume(
     return_residual : bool
         Whether to return the per-voxel residual (evaluated at every voxel, also in
         interpolated cells).
+    bone_priority : bool
+        Where the blended mapping folds and an output voxel has several pre-images, the one in a
+        posed bone wins (bone is solid; see :func:`_bone_priority`).  Not available in
+        :func:`deform_chunked` yet, which matches this function with ``bone_priority=False``.
 
     Returns
     -------
@@ -168,6 +173,7 @@ def deform_volume(
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
         segment=segment, coarse=coarse, want_residual=return_residual,
+        bone_priority=bone_priority,
     )
     return Deformed(
         image=_image_like(image, out),
@@ -188,6 +194,7 @@ def deform_labels(
     max_residual: float = 0.5,
     segment: int = 64,
     coarse: int = 4,
+    bone_priority: bool = True,
 ) -> sitk.Image:
     """Move a label map through the same backward mapping, with nearest-neighbour sampling.
 
@@ -195,7 +202,7 @@ def deform_labels(
     ----------
     labels : SimpleITK.Image
         Integer label map on the rest grid (values below 2**24).
-    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse
+    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority
         As :func:`deform_volume`.
 
     Returns
@@ -211,7 +218,7 @@ def deform_labels(
         arr.astype(np.float32), _grid_of(labels), weights, transforms, _grid_of(out),
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=0.0, weight_interpolation="linear", nearest_sample=True, segment=segment,
-        coarse=coarse, want_residual=False,
+        coarse=coarse, want_residual=False, bone_priority=bone_priority,
     )
     return _image_like(image.astype(arr.dtype), out)
 
@@ -560,6 +567,7 @@ def _deform_array(
     segment: int,
     coarse: int,
     want_residual: bool,
+    bone_priority: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-memory driver shared by the public functions: (image, status uint8, residual)."""
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
@@ -591,7 +599,59 @@ def _deform_array(
         )
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
+    if bone_priority:
+        _bone_priority(out, status, residual, np.asarray(rest_arr, dtype=np.float32), rest_grid,
+                       onehot, w_grid, mats, out_grid, nearest_sample=bool(nearest_sample))
     return out, status, residual
+
+
+def _bone_priority(out: np.ndarray, status: np.ndarray, residual: np.ndarray, rest_arr: np.ndarray,
+                   rest_grid: _Grid, onehot: np.ndarray, w_grid: _Grid, mats: _BoneMatrices,
+                   out_grid: _Grid, *, nearest_sample: bool) -> None:
+    """Give every output voxel covered by a posed bone that bone's exact rigid pre-image (in place).
+
+    Where the blended mapping folds (a finger flexed against the palm), an output voxel can have
+    several pre-images; the row-wise search may settle on soft tissue although the posed bone
+    covers the voxel.  Bone is solid, so the bone's pre-image wins: for each bone, the output
+    voxels inside its posed bounding box whose rigid pre-image ``T_b^-1 y`` falls in a cell of
+    that bone's one-hot voxels (where the blend is exactly ``T_b``) take it.
+    """
+    from scipy import ndimage as ndi
+
+    for b in np.unique(onehot[onehot != _NOT_ONE_HOT]):
+        zyx = np.argwhere(onehot == b)
+        lo, hi = zyx.min(axis=0) - 1, zyx.max(axis=0) + 1
+        corners = np.array([[x, y, z, 1.0] for z in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for x in (lo[2], hi[2])])
+        fwd = np.vstack([mats.forward[b], [0, 0, 0, 1]])
+        inv = np.vstack([mats.inverse[b], [0, 0, 0, 1]])
+        posed = (out_grid.to_index @ fwd @ w_grid.to_phys @ corners.T)[:3].T  # output (x, y, z)
+        start = np.maximum(np.floor(posed.min(axis=0)).astype(int), 0)[::-1]
+        stop = np.minimum(np.ceil(posed.max(axis=0)).astype(int) + 1, np.array(out_grid.shape[::-1]))[::-1]
+        if np.any(stop <= start):
+            continue
+        grids = np.meshgrid(*[np.arange(a, c) for a, c in zip(start, stop, strict=True)], indexing="ij")
+        oz, oy, ox = (g.ravel() for g in grids)
+        homog = np.stack([ox, oy, oz, np.ones_like(ox)]).astype(float)
+        phys = inv @ out_grid.to_phys @ homog  # rest physical points
+        # the whole trilinear cell of the pre-image must be one-hot b: there M(x) = T_b exactly
+        wi = np.floor((w_grid.to_index @ phys)[:3]).astype(int)
+        inside = np.all((wi >= 0) & (wi < np.array(onehot.shape[::-1])[:, None] - 1), axis=0)
+        hit = np.zeros(ox.shape, bool)
+        wx, wy, wz = wi[:, inside]
+        cell = np.ones(wx.shape, bool)
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    cell &= onehot[wz + dz, wy + dy, wx + dx] == b
+        hit[inside] = cell
+        if not hit.any():
+            continue
+        ri = (rest_grid.to_index @ phys[:, hit])[:3][::-1]  # rest (z, y, x) continuous index
+        values = ndi.map_coordinates(rest_arr, ri, order=0 if nearest_sample else 1, mode="nearest")
+        out[oz[hit], oy[hit], ox[hit]] = values
+        status[oz[hit], oy[hit], ox[hit]] = _VALID
+        residual[oz[hit], oy[hit], ox[hit]] = 0.0
 
 
 def _coarse_arrays(start: tuple[int, int, int], stop: tuple[int, int, int],
