@@ -103,6 +103,8 @@ def _title(figures: Mapping[str, Any] | None) -> str:
     for key, value in figures.items():
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
             continue
+        if key == "seconds":  # a timing, not a figure of the result: keeps the PNG reproducible
+            continue
         parts.append(f"{key} {float(value):.4g}")
     return ", ".join(parts)
 

@@ -360,7 +360,7 @@ def align_model(
         vertices, faces = result.vertices, result.faces
         surface_weights = skinning.reorder_weights(fitted, model.bone_names, skel.names)
         record.update({
-            "used": True, "seconds": time.perf_counter() - start,
+            "used": True,
             "example_poses": model.n_poses, "fit_rmse_mm": rmse,
             "landmarks": list(result.landmark_names),
             "landmarks_from": "file and proposals" if landmarks else "proposals",
@@ -371,8 +371,9 @@ def align_model(
             "mean_distance_voxels": result.mean_distance_voxels,
             "max_distance_voxels": result.max_distance_voxels,
         })
-        log.info("model aligned: mean %.2f voxels to the skin (max %.2f), %d landmarks",
-                 result.mean_distance_voxels, result.max_distance_voxels, len(result.landmark_names))
+        log.info("model aligned in %.1f s: mean %.2f voxels to the skin (max %.2f), %d landmarks",
+                 time.perf_counter() - start, result.mean_distance_voxels,
+                 result.max_distance_voxels, len(result.landmark_names))
     write_ply(vertices, faces, out_mesh)
     with atomic_path(out_surface) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, points=vertices, weights=surface_weights, bones=np.array(skel.names))
@@ -482,9 +483,8 @@ def repose_scan(
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=moved_labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
-        figs["seconds"] = seconds
-        figures[name] = figs
-        log.info("%s: %s", name, {k: v for k, v in figs.items() if not isinstance(v, dict)})
+        figures[name] = figs  # timings go to the log only: data files must be reproducible
+        log.info("%s (%.1f s): %s", name, seconds, {k: v for k, v in figs.items() if not isinstance(v, dict)})
         if name == "ssd":
             write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
