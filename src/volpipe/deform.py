@@ -232,6 +232,7 @@ def piecewise_rigid(
     bone_labels: Mapping[str, int] | None = None,
     max_residual: float = 0.5,
     default: float = 0.0,
+    nearest_sample: bool = False,
 ) -> Deformed:
     """Baseline without blending: every rest voxel follows its nearest bone rigidly.
 
@@ -251,6 +252,8 @@ def piecewise_rigid(
         Label value per bone name; required with a label map.
     max_residual, default
         As :func:`deform_volume`.
+    nearest_sample : bool
+        Sample the rest volume at the nearest voxel (for label maps) instead of trilinearly.
 
     Returns
     -------
@@ -264,8 +267,8 @@ def piecewise_rigid(
     image, status, _ = _deform_array(
         rest_arr, _grid_of(rest), hard, transforms, _grid_of(out),
         blend="linear", iterations=2, tolerance=1e-6, max_residual=max_residual,
-        default=default, weight_interpolation="nearest", nearest_sample=False, segment=64,
-        coarse=0, want_residual=False,
+        default=default, weight_interpolation="nearest", nearest_sample=bool(nearest_sample),
+        segment=64, coarse=0, want_residual=False,
     )
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
 

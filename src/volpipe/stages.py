@@ -479,7 +479,12 @@ def repose_scan(
         start = time.perf_counter()
         result = run()
         seconds = time.perf_counter() - start
-        moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
+        if name == "ssd":
+            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
+        else:
+            moved_labels = sitk.Cast(deform.piecewise_rigid(
+                sitk.Cast(label_image, sitk.sitkFloat32), voxel_weights, transforms,
+                reference=scan_image, nearest_sample=True).image, sitk.sitkUInt16)
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=moved_labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
