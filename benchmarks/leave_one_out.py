@@ -1,0 +1,87 @@
+"""Leave-one-pose-out validation of the animatable volume on a finished workflow run.
+
+For every pose k but the base: fit the joints from the registrations of the other poses only,
+read pose k's joint angles off its registered bone transforms (in the left-out fit's joint frames;
+hinges keep their flexion only), pose the skeleton by forward kinematics from those angles (the
+root bone at its registered transform), deform the base scan with the volume SSD and compare with
+the scan of pose k.  The figures beside them are those of the direct reposing with pose k's own
+registered transforms.  Usage::
+
+    python benchmarks/leave_one_out.py results/phantom
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+from volpipe import deform, evaluate, joints, kinematics
+from volpipe.io import read_image, read_json
+from volpipe.register import joint_pivot
+from volpipe.skeleton import read_skeleton
+from volpipe.spatial import rotation_matrix
+from volpipe.weights import read_weights
+
+
+def _rotation(record: dict, angles: dict[str, float]) -> np.ndarray:
+    r = np.eye(3)
+    for name in ("flexion", "abduction", "twist"):
+        axis = record["frame"].get(name)
+        if axis is not None and angles.get(name):
+            r = r @ rotation_matrix(np.asarray(axis, dtype=float), np.radians(angles[name]))
+    return r
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("subject_dir", type=Path)
+    args = parser.parse_args()
+    res: Path = args.subject_dir
+    skel = read_skeleton(res / "phantom/skeleton.yaml")
+    summaries = read_json(res / "bones/bones.json")["bones"]
+    labels = read_image(res / "segmentation/labels.nii.gz", pixel_type=sitk.sitkUInt16)
+    priors = {j.name: joint_pivot(labels, skel.bone(j.parent).label, skel.bone(j.child).label)
+              for j in skel.joints}
+    registrations = {}
+    for path in sorted((res / "registration").glob("*.json")):
+        rec = read_json(path)
+        registrations[rec["pose"]] = {b: np.array(e["matrix"]) for b, e in rec["bones"].items() if e["ok"]}
+    base_pose = read_json(res / "skeleton.json")["base_pose"]
+    base = read_image(res / f"phantom/poses/{base_pose}.nii.gz")
+    weights = read_weights(res / "weights.zarr")
+    for pose in registrations:
+        if pose == base_pose:
+            continue
+        others = {p: t for p, t in registrations.items() if p != pose}
+        fitted = joints.fit_joints(skel, others, summaries, base_pose=base_pose, priors=priors)
+        target = registrations[pose]
+        rotations = {}
+        for rec in fitted["joints"]:
+            rel = np.linalg.inv(target[rec["parent"]]) @ target[rec["child"]]
+            angles = joints.joint_angles(rec, rel)
+            if rec["kind"] == "hinge":
+                angles = {"flexion": angles["flexion"]}
+            rotations[rec["name"]] = _rotation(rec, angles)
+        posed = kinematics.pose_bones(fitted, rotations, root=target[skel.root.name])
+        scan = read_image(res / f"phantom/poses/{pose}.nii.gz")
+        truth = read_image(res / f"phantom/truth/labels-{pose}.nii.gz", pixel_type=sitk.sitkUInt16)
+        for name, transforms in (("joint angles, pose left out", posed), ("registered transforms", target)):
+            moved = deform.deform_volume(base, weights, transforms, reference=scan)
+            moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan)
+            f = evaluate.compare_to_scan(moved.image, scan, valid=moved.valid, reposed_labels=moved_labels,
+                                         true_labels=truth, skeleton=skel)
+            print(f"{pose} {name:28s} ncc_smoothed {f['ncc_smoothed']:.3f}  body_dice {f['body_dice']:.3f}  "
+                  f"bone_dice_mean {f['bone_dice_mean']:.3f}  skin_distance {f['skin_distance_mm']:.2f} mm",
+                  flush=True)
+        err = {b: float(np.linalg.norm((posed[b] - target[b])[:3] @ np.append(summaries[b]["centroid"], 1.0)))
+               for b in target}
+        worst = max(err, key=err.get)
+        print(f"{pose} bone centroids, joint angles vs registration: mean {np.mean(list(err.values())):.2f} mm, "
+              f"max {err[worst]:.2f} mm ({worst})")
+
+
+if __name__ == "__main__":
+    main()
