@@ -82,6 +82,7 @@ def _planned(out) -> dict[str, int]:
     text = out.stdout + out.stderr
     if "Nothing to be done" in text:
         return {}
+    assert "Job stats:" in text, text[-3000:]
     lines = text.split("Job stats:")[1].splitlines()[3:]
     counts = {}
     for line in lines:
@@ -179,11 +180,21 @@ def test_rerun_policy(completed_run):
     """Render options rerun rendering only; registration options rerun registration and what
     depends on it; a comment edited in a script reruns nothing."""
     cfg = str(completed_run["config"])
-    render = _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1",
-                                      "--config", "render={size: [64, 64]}"))
-    assert set(render) == {"render_animation", "plot_animation", "all"}, render
-    reg = _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1",
-                                   "--config", "registration={dilate_mm: 2.0}"))
+
+    def changed(name: str, section: str, values: dict) -> str:
+        data = yaml.safe_load(completed_run["config"].read_text())
+        data.setdefault(section, {}).update(values)
+        path = completed_run["dir"] / name
+        path.write_text(yaml.safe_dump(data))
+        return str(path)
+
+    render = _planned(_snakemake_copy(completed_run, "--configfile", changed("render.yaml", "render", {"size": [64, 64]}),
+                                      "--dry-run", "--cores", "1"))
+    # provenance.json records the resolved config, so it is rewritten on any config change
+    assert set(render) == {"render_animation", "plot_animation", "write_provenance", "all"}, render
+    reg = _planned(_snakemake_copy(completed_run, "--configfile",
+                                   changed("registration.yaml", "registration", {"dilate_mm": 2.0}),
+                                   "--dry-run", "--cores", "1"))
     assert {"register_pose", "fit_joints", "compute_weights", "repose_scan", "render_animation"} <= set(reg)
     assert "segment_bones" not in reg and "make_phantom_phantom" not in reg
     script = completed_run["snakefile"].parent / "workflow/scripts/compute_weights.py"
