@@ -38,6 +38,7 @@ from scipy.sparse import coo_matrix, diags
 from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
+from volpipe.bones import bone_ends
 from volpipe.io import InputError, read_markups
 from volpipe.spatial import index_to_physical_matrix
 
@@ -949,25 +950,6 @@ def _point(value: Any) -> np.ndarray | None:
     return arr.reshape(3) if arr.size == 3 else None
 
 
-def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
-    """The two ends of a bone along its long axis (``"ends"``, else from the OBB), (2, 3)."""
-    ends = summary.get("ends")
-    if isinstance(ends, Mapping):
-        ends = list(ends.values())
-    if ends is not None:
-        arr = np.asarray(ends, dtype=float)
-        if arr.shape != (2, 3):
-            raise InputError(f"bone summaries: bone {name!r} 'ends' must be two 3-D points")
-        return arr
-    obb = summary.get("obb")
-    if not isinstance(obb, Mapping) or not {"center", "axes", "extents"} <= set(obb):
-        raise InputError(f"bone summaries: bone {name!r} has neither 'ends' nor a full 'obb'")
-    centre = np.asarray(obb["center"], dtype=float)
-    axis = np.asarray(obb["axes"], dtype=float)[0]
-    half = 0.5 * float(np.asarray(obb["extents"], dtype=float)[0])
-    return np.array([centre - half * axis, centre + half * axis])
-
-
 def _obb_centre(summary: Mapping[str, Any], name: str) -> np.ndarray:
     obb = summary.get("obb")
     centre = _point(obb) if obb is not None else None
@@ -1000,10 +982,10 @@ def _frame_from_summaries(summaries: Mapping[str, Mapping[str, Any]], joints: Ma
     for f in fingers:
         c = centre_of(f"{f}_mcp")
         if c is None:
-            ends = _bone_ends(summaries[f"{f}_proximal"], f"{f}_proximal")
+            ends = bone_ends(summaries[f"{f}_proximal"], f"{f}_proximal")
             c = ends[np.argmin(np.linalg.norm(ends - centre, axis=1))]
         mcp[f] = c
-        distal[f] = _bone_ends(summaries[f"{f}_distal"], f"{f}_distal")
+        distal[f] = bone_ends(summaries[f"{f}_distal"], f"{f}_distal")
         p, d = centre_of(f"{f}_pip"), centre_of(f"{f}_dip")
         if p is not None and d is not None:
             pip[f], dip[f] = p, d

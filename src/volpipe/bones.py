@@ -8,6 +8,7 @@ voxel centres, largest variance first.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from volpipe.io import InputError
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import apply_matrix, index_to_physical_matrix, voxel_points
 
-__all__ = ["bone_surface", "bone_summaries", "representative_volume", "oriented_box"]
+__all__ = ["bone_surface", "bone_summaries", "bone_ends", "representative_volume", "oriented_box"]
 
 
 def _label_array(labels: sitk.Image) -> np.ndarray:
@@ -241,3 +242,31 @@ def representative_volume(
     out = np.zeros_like(mask)
     out[box] = dist <= dilate_mm
     return out
+
+
+def bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
+    """The two ends of a bone along its long axis, shape (2, 3), LPS mm.
+
+    Parameters
+    ----------
+    summary : mapping
+        One bone's entry of :func:`bone_summaries` (or of ``bones.json``): its ``"ends"``, or
+        else the ends of its OBB's principal axis.
+    name : str
+        The bone, for messages.
+    """
+    ends = summary.get("ends")
+    if isinstance(ends, Mapping):
+        ends = list(ends.values())
+    if ends is not None:
+        arr = np.asarray(ends, dtype=float)
+        if arr.shape != (2, 3):
+            raise InputError(f"bone summaries: bone {name!r} 'ends' must be two 3-D points")
+        return arr
+    obb = summary.get("obb")
+    if not isinstance(obb, Mapping) or not {"center", "axes", "extents"} <= set(obb):
+        raise InputError(f"bone summaries: bone {name!r} has neither 'ends' nor a full 'obb'")
+    centre = np.asarray(obb["center"], dtype=float)
+    axis = np.asarray(obb["axes"], dtype=float)[0]
+    half = 0.5 * float(np.asarray(obb["extents"], dtype=float)[0])
+    return np.array([centre - half * axis, centre + half * axis])

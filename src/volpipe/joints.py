@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from volpipe.bones import bone_ends
 from volpipe.io import SPACE, InputError
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import invert_rigid
@@ -64,24 +65,6 @@ ANGLES = ("flexion", "abduction", "twist")
 
 
 # ----------------------------------------------------------------------------- prior
-def _bone_ends(summary: Mapping[str, Any], name: str) -> np.ndarray:
-    """The two ends of a bone's OBB along its principal axis, shape (2, 3)."""
-    ends = summary.get("ends")
-    if isinstance(ends, Mapping):
-        ends = list(ends.values())
-    if ends is not None:
-        arr = np.asarray(ends, dtype=float)
-        if arr.shape == (2, 3):
-            return arr
-    obb = summary.get("obb")
-    if not isinstance(obb, Mapping):
-        raise InputError(f"bone summaries: bone {name!r} has neither 'ends' nor 'obb'")
-    center = np.asarray(obb["center"], dtype=float)
-    axis = np.asarray(obb["axes"], dtype=float)[0]
-    half = 0.5 * float(np.asarray(obb["extents"], dtype=float)[0])
-    return np.array([center - half * axis, center + half * axis])
-
-
 def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child: str) -> np.ndarray:
     """Prior joint centre from the bones' oriented boxes.
 
@@ -108,8 +91,8 @@ def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child:
     for name in (parent, child):
         if name not in summaries:
             raise InputError(f"bone summaries: no entry for bone {name!r}")
-    parent_ends = _bone_ends(summaries[parent], parent)
-    child_ends = _bone_ends(summaries[child], child)
+    parent_ends = bone_ends(summaries[parent], parent)
+    child_ends = bone_ends(summaries[child], child)
     child_centroid = np.asarray(summaries[child]["centroid"], dtype=float)
     parent_end = parent_ends[int(np.argmin(np.linalg.norm(parent_ends - child_centroid, axis=1)))]
     return child_ends[int(np.argmin(np.linalg.norm(child_ends - parent_end, axis=1)))]
