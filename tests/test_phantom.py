@@ -380,3 +380,44 @@ def test_command_line(tmp_path) -> None:
     assert (tmp_path / "out" / "poses" / "pose1.nii.gz").exists()
     assert (tmp_path / "out" / "truth" / "joints.json").exists()
     assert read_markups(tmp_path / "out" / "seeds.mrk.json")["background"].shape[1] == 3
+
+
+# ----------------------------------------------------------------------------- voxel scale
+def _dice(a: np.ndarray, b: np.ndarray) -> float:
+    return 2.0 * float(np.sum(a & b)) / float(a.sum() + b.sum())
+
+
+def test_voxel_scale_gives_a_coarser_grid_of_the_same_hand(phantom: Phantom) -> None:
+    """voxel_scale=1.25: 1.25 times larger voxels over the preset's field of view, the same
+    anatomy and joint angles; the true labels move rigidly with the true transforms and agree
+    with the preset's labels resampled onto the coarse grid."""
+    coarse = make_phantom("small", seed=0, n_poses=5, voxel_scale=1.25)
+    ref, img = phantom.images["pose0"], coarse.images["pose0"]
+    assert img.GetSize() == (77, 77, 51)
+    assert np.allclose(img.GetSpacing(), np.array(ref.GetSpacing()) * 1.25)
+    assert img.GetDirection() == ref.GetDirection() and img.GetOrigin() == ref.GetOrigin()
+    fov = np.array(img.GetSize()) * img.GetSpacing()
+    assert np.all(np.abs(fov - np.array(ref.GetSize()) * ref.GetSpacing()) <= np.array(img.GetSpacing()))
+    assert coarse.angles == phantom.angles
+    assert coarse.skeleton.labels == phantom.skeleton.labels
+    base = _array(coarse.labels["pose0"])
+    for pose, image in coarse.labels.items():
+        labels = _array(image)
+        assert same_geometry(coarse.images[pose], img) and same_geometry(image, img)
+        fine = _array(sitk.Resample(phantom.labels[pose], image, sitk.Transform(), sitk.sitkNearestNeighbor, 0))
+        fine_volume = np.bincount(_array(phantom.labels[pose]).ravel(), minlength=11) * np.prod(ref.GetSpacing())
+        coarse_volume = np.bincount(labels.ravel(), minlength=11) * np.prod(img.GetSpacing())
+        for bone in coarse.skeleton.bones:
+            assert _dice(labels == bone.label, fine == bone.label) > 0.8, (pose, bone.name)
+            assert coarse_volume[bone.label] == pytest.approx(fine_volume[bone.label], rel=0.15)
+            t = coarse.transforms[pose][bone.name]
+            # the hand is placed at the grid's centre, which moves by less than a voxel
+            assert np.abs(t - phantom.transforms[pose][bone.name]).max() < 1.0
+            pts = voxel_points(coarse.labels["pose0"], ndimage.binary_erosion(base == bone.label))
+            hit = _lookup(image, labels, pts @ t[:3, :3].T + t[:3, 3]) == bone.label
+            assert hit.mean() >= 0.97, (pose, bone.name, hit.mean())
+        body = _array(coarse.body[pose]) > 0
+        assert np.all(body[labels > 0]) and ndimage.label(body)[1] == 1
+    assert make_phantom("small", seed=0, n_poses=2, voxel_scale=1.0).images["pose0"].GetSize() == PRESETS["small"]
+    with pytest.raises(InputError, match="voxel_scale"):
+        make_phantom("small", voxel_scale=3.0)

@@ -28,6 +28,12 @@ properties:
                 preset: {type: string, enum: [small, paper], default: small}
                 seed: {type: integer, minimum: 0, default: 0}
                 poses: {type: integer, minimum: 2, maximum: 20, default: 5}
+                voxel_scale:
+                  type: number
+                  minimum: 0.5
+                  maximum: 2
+                  default: 1
+                  description: voxel edges this many times the preset's (0.78, 0.78, 1.0) mm over the same field of view and hand (1.25 gives about half the voxels)
       else:
           description: a scanned subject
           additionalProperties: false

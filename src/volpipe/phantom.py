@@ -25,8 +25,9 @@ hand) is tilted by a few degrees against the grid axes.  The noise standard devi
 noise-free soft-tissue signal of the base pose divided by ``snr``.  Every random draw comes from
 ``numpy.random.default_rng([seed, stream])``; nothing uses global state.
 
-Conventions: physical space is LPS mm; the grid has anisotropic voxels (0.78, 0.78, 1.0) mm, an
-oblique direction matrix and a non-zero origin.  A 4x4 transform maps a base-pose physical point
+Conventions: physical space is LPS mm; the grid has anisotropic voxels (0.78, 0.78, 1.0) mm
+(times ``voxel_scale``, which changes the voxel count, not the hand), an oblique direction matrix
+and a non-zero origin.  A 4x4 transform maps a base-pose physical point
 to the same material point in another pose.  Joint angles are relative to the base pose, in the
 joint frame of :mod:`volpipe.joints` / :mod:`volpipe.kinematics`: axes ``f`` (flexion, positive
 towards the palm), ``a`` (abduction, MCP ball joints only) and ``t`` (twist, along the child
@@ -306,7 +307,8 @@ class _Anatomy:
 
 
 def _scales(size: tuple[int, int, int]) -> tuple[float, float, float]:
-    """Length, radius and soft-tissue scale factors for a grid of ``size`` voxels."""
+    """Length, radius and soft-tissue scale factors for a preset grid of ``size`` voxels of
+    :data:`SPACING` (the hand is sized by the preset's field of view, whatever the voxel size)."""
     fov = np.asarray(size) * np.asarray(SPACING)
     s_len = float(np.clip(min(fov[0] / 74.88, fov[1] / 74.88, fov[2] / 45.0), 1.0, 2.2))
     return s_len, min(1.0 + 0.3 * (s_len - 1.0), 1.35), 1.0 + 0.4 * (s_len - 1.0)
@@ -448,14 +450,15 @@ def _min_clearance(anatomy: _Anatomy, frames: dict[str, np.ndarray]) -> float:
 
 
 # ============================================================================ grid and placement
-def _grid(size: tuple[int, int, int], rng: np.random.Generator) -> sitk.Image:
+def _grid(size: tuple[int, int, int], rng: np.random.Generator, *,
+          spacing: tuple[float, float, float] = SPACING) -> sitk.Image:
     """An empty float32 grid with anisotropic spacing, oblique direction and non-zero origin."""
     ax = math.radians(rng.uniform(10, 20)) * rng.choice([-1, 1])
     az = math.radians(rng.uniform(10, 20)) * rng.choice([-1, 1])
     direction = rotation_matrix(np.array([0.0, 0.0, 1.0]), az) @ rotation_matrix(np.array([1.0, 0.0, 0.0]), ax)
     origin = rng.uniform(20, 60, size=3) * rng.choice([-1, 1], size=3)
     image = sitk.Image([int(v) for v in size], sitk.sitkFloat32)
-    image.SetSpacing(SPACING)
+    image.SetSpacing(tuple(float(v) for v in spacing))
     image.SetDirection(tuple(float(v) for v in direction.ravel()))
     image.SetOrigin(tuple(float(v) for v in origin))
     return image
@@ -487,7 +490,7 @@ def _place(
     to_phys = index_to_physical_matrix(grid)
     direction = np.array(grid.GetDirection()).reshape(3, 3)
     size = np.array(grid.GetSize(), dtype=float)
-    half_fov = (size - 1) * np.asarray(SPACING) / 2
+    half_fov = (size - 1) * np.asarray(grid.GetSpacing()) / 2
     center_phys = apply_matrix(to_phys, (size - 1) / 2)
     limit = half_fov - _FOV_MARGIN_MM
     hulls = [_envelope_points(anatomy, f) for f in hand_frames]
@@ -721,7 +724,7 @@ def _bias_field(grid: sitk.Image, rng: np.random.Generator, amplitude: float) ->
     physical points (each wave's phase is linear in the voxel index, so it is summed per axis).
     """
     nx, ny, nz = grid.GetSize()
-    fov = np.linalg.norm(np.array([nx, ny, nz]) * np.asarray(SPACING))
+    fov = np.linalg.norm(np.array([nx, ny, nz]) * np.asarray(grid.GetSpacing()))
     tex = _Texture.random(rng, wavelengths=(1.0 * fov, 2.0 * fov), n=6)
     to_phys = index_to_physical_matrix(grid)
     field = np.zeros((nz, ny, nx), np.float32)
@@ -836,6 +839,7 @@ def make_phantom(
     n_poses: int = 5,
     snr: float | None = 20.0,
     bias: float = 0.15,
+    voxel_scale: float = 1.0,
 ) -> Phantom:
     """Build the synthetic MRI hand in ``n_poses`` poses with its ground truth.
 
@@ -854,6 +858,13 @@ def make_phantom(
         ``None`` gives noise-free images.
     bias : float
         Half range of the multiplicative bias field (0.15: +-15 %); 0 for none.
+    voxel_scale : float
+        Voxel edges ``voxel_scale`` times the preset's (0.78, 0.78, 1.0) mm, in [0.5, 2]: the grid
+        keeps the preset's field of view, grid orientation and hand (the same anatomy and joint
+        angles for the same seed, placed at the grid's centre, so the true transforms differ from
+        the preset's only by the small shift of that centre) with ``round(size / voxel_scale)``
+        voxels per axis: 1.25 gives about half the voxels of the preset.  Scans, true labels and
+        body masks are rendered on that grid.  1 is the preset itself.
 
     Returns
     -------
@@ -869,13 +880,17 @@ def make_phantom(
         raise InputError(f"phantom snr must be positive or None, got {snr!r}")
     if not 0 <= bias < 1:
         raise InputError(f"phantom bias must be in [0, 1), got {bias!r}")
+    if isinstance(voxel_scale, bool) or not isinstance(voxel_scale, (int, float)) or not 0.5 <= voxel_scale <= 2.0:
+        raise InputError(f"phantom voxel_scale must be a number in [0.5, 2], got {voxel_scale!r}")
     size = PRESETS[preset]
+    spacing = tuple(float(s) * float(voxel_scale) for s in SPACING)
+    grid_size = tuple(max(1, round(n / float(voxel_scale))) for n in size)
 
     def stream(tag: int) -> np.random.Generator:
         return np.random.default_rng([int(seed), tag])
 
     anatomy = _make_anatomy(size, stream(1))
-    grid = _grid(size, stream(2))
+    grid = _grid(grid_size, stream(2), spacing=spacing)
     pose_rng = stream(3)
     flexions = _sample_flexions(pose_rng, anatomy, n_poses)
     abductions = _sample_abductions(pose_rng, anatomy, n_poses)
@@ -1023,15 +1038,17 @@ def write_phantom(phantom: Phantom, out_dir: str | Path) -> dict[str, Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m volpipe.phantom --preset small --seed 0 --poses 5 OUT_DIR``."""
+    """``python -m volpipe.phantom --preset small --seed 0 --poses 5 [--voxel-scale 1.25] OUT_DIR``."""
     parser = argparse.ArgumentParser(prog="python -m volpipe.phantom", description=__doc__.splitlines()[0])
     parser.add_argument("out_dir", type=Path, help="output folder")
     parser.add_argument("--preset", default="small", choices=sorted(PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--poses", type=int, default=5, help="number of poses (>= 2)")
+    parser.add_argument("--voxel-scale", type=float, default=1.0,
+                        help="voxel edges this many times the preset's, same field of view (0.5-2)")
     args = parser.parse_args(argv)
     try:
-        phantom = make_phantom(args.preset, seed=args.seed, n_poses=args.poses)
+        phantom = make_phantom(args.preset, seed=args.seed, n_poses=args.poses, voxel_scale=args.voxel_scale)
     except InputError as exc:
         parser.error(str(exc))
     paths = write_phantom(phantom, args.out_dir)

@@ -133,12 +133,16 @@ def _accepted(stage: Callable[..., Any], kwargs: Mapping[str, Any]) -> dict[str,
 
 
 # ----------------------------------------------------------------------------- stage 0: phantom
-def make_phantom(*, out_dir: PathLike, preset: str = "small", seed: int = 0, n_poses: int = 5) -> None:
-    """Write a synthetic phantom subject (scans, skeleton, landmarks, seeds, truth) to ``out_dir``."""
+def make_phantom(*, out_dir: PathLike, preset: str = "small", seed: int = 0, n_poses: int = 5,
+                 voxel_scale: float = 1.0) -> None:
+    """Write a synthetic phantom subject (scans, skeleton, landmarks, seeds, truth) to ``out_dir``.
+
+    ``voxel_scale`` is :func:`volpipe.phantom.make_phantom`'s (voxels that many times the preset's).
+    """
     from volpipe import phantom
 
-    log.info("building the %r phantom, seed %d, %d poses", preset, seed, n_poses)
-    ph = phantom.make_phantom(preset, seed=seed, n_poses=n_poses)
+    log.info("building the %r phantom, seed %d, %d poses, voxel scale %g", preset, seed, n_poses, voxel_scale)
+    ph = phantom.make_phantom(preset, seed=seed, n_poses=n_poses, voxel_scale=voxel_scale)
     phantom.write_phantom(ph, out_dir)
     log.info("wrote %s", out_dir)
 

@@ -21,6 +21,7 @@ for _sid, _subject in SUBJECTS.items():
             preset=_subject.phantom["preset"],
             seed=_subject.phantom["seed"],
             n_poses=_subject.phantom["poses"],
+            voxel_scale=_subject.phantom.get("voxel_scale", 1),
             out_dir=lambda wildcards, output: str(Path(output.skeleton).parent),
         log:
             log_path(_sid, "make_phantom"),
