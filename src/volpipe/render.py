@@ -61,6 +61,7 @@ __all__ = [
 
 _LUT_SIZE = 1024
 _SHIFT = 2  # empty-space blocks of 2**2 = 4 voxels
+_ROW_CHUNK = 2  # image rows per dynamically scheduled parallel chunk
 _SHADING = (0.2, 0.7, 0.25, 16.0)  # ambient, diffuse, specular, specular power
 
 
@@ -425,51 +426,47 @@ def _lerp3(fx, fy, fz, c000, c001, c010, c011, c100, c101, c110, c111):
 
 
 @njit(cache=True, inline="always")
-def _trilinear(vol, x, y, z):
-    nz, ny, nx = vol.shape
-    i0, i1, fx = _cell(nx, x)
-    j0, j1, fy = _cell(ny, y)
-    k0, k1, fz = _cell(nz, z)
-    return _lerp3(fx, fy, fz, vol[k0, j0, i0], vol[k0, j0, i1], vol[k0, j1, i0], vol[k0, j1, i1],
-                  vol[k1, j0, i0], vol[k1, j0, i1], vol[k1, j1, i0], vol[k1, j1, i1])
+def _corners(vol, k0, k1, j0, j1, i0, i1):
+    """The 8 voxels of a cell, in the ``c[z][y][x]`` order of :func:`_lerp3c`."""
+    return (vol[k0, j0, i0], vol[k0, j0, i1], vol[k0, j1, i0], vol[k0, j1, i1],
+            vol[k1, j0, i0], vol[k1, j0, i1], vol[k1, j1, i0], vol[k1, j1, i1])
 
 
-@njit(cache=True)
-def _gradient(vol, x, y, z, gmat):
-    """Physical-space gradient: central differences of the trilinear interpolant one voxel
-    along each index axis, ``T(q + e_k) - T(q - e_k)``, mapped through ``gmat``.
+@njit(cache=True, inline="always")
+def _lerp3c(fx, fy, fz, c):
+    """Trilinear interpolation of a cell's 8 values ``c`` (from :func:`_corners`)."""
+    return _lerp3(fx, fy, fz, c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7])
 
-    The six shifted samples share the fractions of the centre cell, so they read the cell's 8
-    voxels and the 24 beyond its faces once (instead of 6 x 8 reads).
+
+@njit(cache=True, inline="always")
+def _corner_gradients(vol, c, k0, k1, j0, j1, i0, i1):
+    """Central differences (not halved; clamped at the border) at a cell's 8 voxels ``c``.
+
+    Interpolated trilinearly they give ``T(q + e_k) - T(q - e_k)`` of the trilinear interpolant
+    ``T`` (the difference is linear in the voxels), from the cell's 8 voxels and the 24 beyond
+    its faces, read once per cell instead of once per sample.
+
+    Returns
+    -------
+    gx, gy, gz : tuples of 8 values, in the order of :func:`_corners`
     """
     nz, ny, nx = vol.shape
-    i0, i1, fx = _cell(nx, x)
-    j0, j1, fy = _cell(ny, y)
-    k0, k1, fz = _cell(nz, z)
     im, ip = max(i0 - 1, 0), min(i0 + 2, nx - 1)
     jm, jp = max(j0 - 1, 0), min(j0 + 2, ny - 1)
     km, kp = max(k0 - 1, 0), min(k0 + 2, nz - 1)
-    c000, c001 = vol[k0, j0, i0], vol[k0, j0, i1]
-    c010, c011 = vol[k0, j1, i0], vol[k0, j1, i1]
-    c100, c101 = vol[k1, j0, i0], vol[k1, j0, i1]
-    c110, c111 = vol[k1, j1, i0], vol[k1, j1, i1]
-    gx = _lerp3(fx, fy, fz, c001, vol[k0, j0, ip], c011, vol[k0, j1, ip],
-                c101, vol[k1, j0, ip], c111, vol[k1, j1, ip]) - _lerp3(
-        fx, fy, fz, vol[k0, j0, im], c000, vol[k0, j1, im], c010,
-        vol[k1, j0, im], c100, vol[k1, j1, im], c110)
-    gy = _lerp3(fx, fy, fz, c010, c011, vol[k0, jp, i0], vol[k0, jp, i1],
-                c110, c111, vol[k1, jp, i0], vol[k1, jp, i1]) - _lerp3(
-        fx, fy, fz, vol[k0, jm, i0], vol[k0, jm, i1], c000, c001,
-        vol[k1, jm, i0], vol[k1, jm, i1], c100, c101)
-    gz = _lerp3(fx, fy, fz, c100, c101, c110, c111,
-                vol[kp, j0, i0], vol[kp, j0, i1], vol[kp, j1, i0], vol[kp, j1, i1]) - _lerp3(
-        fx, fy, fz, vol[km, j0, i0], vol[km, j0, i1], vol[km, j1, i0], vol[km, j1, i1],
-        c000, c001, c010, c011)
-    return (
-        gmat[0, 0] * gx + gmat[0, 1] * gy + gmat[0, 2] * gz,
-        gmat[1, 0] * gx + gmat[1, 1] * gy + gmat[1, 2] * gz,
-        gmat[2, 0] * gx + gmat[2, 1] * gy + gmat[2, 2] * gz,
-    )
+    gx = (c[1] - vol[k0, j0, im], vol[k0, j0, ip] - c[0],
+          c[3] - vol[k0, j1, im], vol[k0, j1, ip] - c[2],
+          c[5] - vol[k1, j0, im], vol[k1, j0, ip] - c[4],
+          c[7] - vol[k1, j1, im], vol[k1, j1, ip] - c[6])
+    gy = (c[2] - vol[k0, jm, i0], c[3] - vol[k0, jm, i1],
+          vol[k0, jp, i0] - c[0], vol[k0, jp, i1] - c[1],
+          c[6] - vol[k1, jm, i0], c[7] - vol[k1, jm, i1],
+          vol[k1, jp, i0] - c[4], vol[k1, jp, i1] - c[5])
+    gz = (c[4] - vol[km, j0, i0], c[5] - vol[km, j0, i1],
+          c[6] - vol[km, j1, i0], c[7] - vol[km, j1, i1],
+          vol[kp, j0, i0] - c[0], vol[kp, j0, i1] - c[1],
+          vol[kp, j1, i0] - c[2], vol[kp, j1, i1] - c[3])
+    return gx, gy, gz
 
 
 @njit(cache=True, inline="always")
@@ -573,127 +570,171 @@ def _block_exit(q, e, b, shift):
     return 1e30
 
 
-@njit(parallel=True, cache=True, fastmath=True)
-def _composite_kernel(
-    vol, lo, scale, skip, shift, lut, mat, gmat, cam, ortho, half, clip, step, shading,
-    termination, rows, out,
-):
-    h, w = out.shape[0], out.shape[1]
-    shape = vol.shape
+@njit(cache=True, fastmath=True)
+def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, termination,
+                   qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc):
+    """Front-to-back emission-absorption along one ray: premultiplied (r, g, b, alpha).
+
+    The ray's cell (its 8 voxels, and their gradients once a sample in it is visible) is kept
+    while consecutive samples stay in it, as the step is shorter than a voxel.
+    """
+    nz, ny, nx = vol.shape
     nbz, nby, nbx = skip.shape
     nl = lut.shape[0] - 1
     ka, kd, ks, power = shading[0], shading[1], shading[2], shading[3]
     shade = shading[4] > 0.5
     cap = 1.5 * step  # samples this close behind the clipping plane belong to the cut face
-    for r in prange(h):
-        i = rows[r]
-        for j in range(w):
-            qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc = _ray_setup(
-                i, j, h, w, cam, ortho, half, mat, clip, shape
+    cr = 0.0
+    cg = 0.0
+    cb = 0.0
+    acc = 0.0
+    ci, cj, ck = -1, -1, -1
+    c = _corners(vol, 0, 0, 0, 0, 0, 0)
+    gx, gy, gz = c, c, c  # the current cell's gradients, valid while ``fresh``
+    fresh = False
+    t = math.ceil(t0 / step) * step
+    while t <= t1:
+        x = qx + t * ex
+        y = qy + t * ey
+        z = qz + t * ez
+        bx = min(max(int(x) >> shift, 0), nbx - 1)
+        by = min(max(int(y) >> shift, 0), nby - 1)
+        bz = min(max(int(z) >> shift, 0), nbz - 1)
+        reach = skip[bz, by, bx]
+        if reach > 0:
+            # every block within ``reach - 1`` blocks (chessboard) is empty too
+            dt = min(
+                _empty_exit(x, ex, bx, reach, shift),
+                min(_empty_exit(y, ey, by, reach, shift), _empty_exit(z, ez, bz, reach, shift)),
             )
-            cr = 0.0
-            cg = 0.0
-            cb = 0.0
-            acc = 0.0
-            if t0 <= t1:
-                t = math.ceil(t0 / step) * step
-                while t <= t1:
-                    x = qx + t * ex
-                    y = qy + t * ey
-                    z = qz + t * ez
-                    bx = min(max(int(x) >> shift, 0), nbx - 1)
-                    by = min(max(int(y) >> shift, 0), nby - 1)
-                    bz = min(max(int(z) >> shift, 0), nbz - 1)
-                    reach = skip[bz, by, bx]
-                    if reach > 0:
-                        # every block within ``reach - 1`` blocks (chessboard) is empty too
-                        dt = min(
-                            _empty_exit(x, ex, bx, reach, shift),
-                            min(_empty_exit(y, ey, by, reach, shift),
-                                _empty_exit(z, ez, bz, reach, shift)),
-                        )
-                        t_next = math.ceil((t + dt) / step) * step
-                        t = t_next if t_next > t else t + step
-                        continue
-                    v = min(max((_trilinear(vol, x, y, z) - lo) * scale, 0.0), 1.0)
-                    li = int(v * nl + 0.5)
-                    a = lut[li, 3]
-                    if a > 0.0:
-                        sr = lut[li, 0]
-                        sg = lut[li, 1]
-                        sb = lut[li, 2]
-                        if shade:
-                            if t - tc < cap:  # on the cut face: lit as the clipping plane
-                                px, py, pz = clip[1, 0], clip[1, 1], clip[1, 2]
-                            else:
-                                px, py, pz = _gradient(vol, x, y, z, gmat)
-                            mag = math.sqrt(px * px + py * py + pz * pz)
-                            if mag > 1e-6:
-                                # headlight: light and half vector along the ray, two-sided
-                                ndl = abs(px * dx + py * dy + pz * dz) / mag
-                                diffuse = ka + kd * ndl
-                                spec = ks * _power(ndl, power)
-                                sr = min(sr * diffuse + spec, 1.0)
-                                sg = min(sg * diffuse + spec, 1.0)
-                                sb = min(sb * diffuse + spec, 1.0)
-                            else:
-                                sr *= ka + kd
-                                sg *= ka + kd
-                                sb *= ka + kd
-                        wgt = (1.0 - acc) * a
-                        cr += wgt * sr
-                        cg += wgt * sg
-                        cb += wgt * sb
-                        acc += wgt
-                        if acc >= termination:
-                            break
-                    t += step
-            out[i, j, 0] = cr
-            out[i, j, 1] = cg
-            out[i, j, 2] = cb
-            out[i, j, 3] = acc
+            t_next = math.ceil((t + dt) / step) * step
+            t = t_next if t_next > t else t + step
+            continue
+        i0, i1, fx = _cell(nx, x)
+        j0, j1, fy = _cell(ny, y)
+        k0, k1, fz = _cell(nz, z)
+        if i0 != ci or j0 != cj or k0 != ck:
+            c = _corners(vol, k0, k1, j0, j1, i0, i1)
+            ci, cj, ck = i0, j0, k0
+            fresh = False
+        v = min(max((_lerp3c(fx, fy, fz, c) - lo) * scale, 0.0), 1.0)
+        li = int(v * nl + 0.5)
+        a = lut[li, 3]
+        if a > 0.0:
+            sr = lut[li, 0]
+            sg = lut[li, 1]
+            sb = lut[li, 2]
+            if shade:
+                if t - tc < cap:  # on the cut face: lit as the clipping plane
+                    px, py, pz = clip[1, 0], clip[1, 1], clip[1, 2]
+                else:
+                    if not fresh:
+                        gx, gy, gz = _corner_gradients(vol, c, k0, k1, j0, j1, i0, i1)
+                        fresh = True
+                    ux = _lerp3c(fx, fy, fz, gx)
+                    uy = _lerp3c(fx, fy, fz, gy)
+                    uz = _lerp3c(fx, fy, fz, gz)
+                    px = gmat[0, 0] * ux + gmat[0, 1] * uy + gmat[0, 2] * uz
+                    py = gmat[1, 0] * ux + gmat[1, 1] * uy + gmat[1, 2] * uz
+                    pz = gmat[2, 0] * ux + gmat[2, 1] * uy + gmat[2, 2] * uz
+                mag = math.sqrt(px * px + py * py + pz * pz)
+                if mag > 1e-6:
+                    # headlight: light and half vector along the ray, two-sided
+                    ndl = abs(px * dx + py * dy + pz * dz) / mag
+                    diffuse = ka + kd * ndl
+                    spec = ks * _power(ndl, power)
+                    sr = min(sr * diffuse + spec, 1.0)
+                    sg = min(sg * diffuse + spec, 1.0)
+                    sb = min(sb * diffuse + spec, 1.0)
+                else:
+                    sr *= ka + kd
+                    sg *= ka + kd
+                    sb *= ka + kd
+            wgt = (1.0 - acc) * a
+            cr += wgt * sr
+            cg += wgt * sg
+            cb += wgt * sb
+            acc += wgt
+            if acc >= termination:
+                break
+        t += step
+    return cr, cg, cb, acc
+
+
+@njit(cache=True, fastmath=True)
+def _mip_ray(vol, lo, scale, block_max, shift, step, qx, qy, qz, ex, ey, ez, t0, t1):
+    """Windowed maximum intensity along one ray: (grey, grey, grey, 1), or zeros for a miss.
+
+    Blocks whose maximum does not exceed the maximum so far are leapt over.
+    """
+    nz, ny, nx = vol.shape
+    nbz, nby, nbx = block_max.shape
+    best = -1e38
+    hit = False
+    ci, cj, ck = -1, -1, -1
+    c = _corners(vol, 0, 0, 0, 0, 0, 0)
+    t = math.ceil(t0 / step) * step
+    while t <= t1:
+        x = qx + t * ex
+        y = qy + t * ey
+        z = qz + t * ez
+        bx = min(max(int(x) >> shift, 0), nbx - 1)
+        by = min(max(int(y) >> shift, 0), nby - 1)
+        bz = min(max(int(z) >> shift, 0), nbz - 1)
+        hit = True
+        if block_max[bz, by, bx] <= best:
+            dt = min(
+                _block_exit(x, ex, bx, shift),
+                min(_block_exit(y, ey, by, shift), _block_exit(z, ez, bz, shift)),
+            )
+            t_next = math.ceil((t + dt) / step) * step
+            t = t_next if t_next > t else t + step
+            continue
+        i0, i1, fx = _cell(nx, x)
+        j0, j1, fy = _cell(ny, y)
+        k0, k1, fz = _cell(nz, z)
+        if i0 != ci or j0 != cj or k0 != ck:
+            c = _corners(vol, k0, k1, j0, j1, i0, i1)
+            ci, cj, ck = i0, j0, k0
+        v = _lerp3c(fx, fy, fz, c)
+        if v > best:
+            best = v
+        t += step
+    if not hit:
+        return 0.0, 0.0, 0.0, 0.0
+    g = min(max((best - lo) * scale, 0.0), 1.0)
+    return g, g, g, 1.0
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def _mip_kernel(vol, lo, scale, block_max, shift, mat, cam, ortho, half, clip, step, rows, out):
+def _render_kernel(
+    vol, lo, scale, skip, block_max, shift, lut, mat, gmat, cam, ortho, half, clip, step,
+    shading, termination, mip, out,
+):
+    """Cast one ray per pixel of ``out`` (H, W, 4): composite, or MIP when ``mip``.
+
+    Rows are parallel; the caller picks the scheduling (``numba.set_parallel_chunksize``).
+    """
     h, w = out.shape[0], out.shape[1]
     shape = vol.shape
-    nbz, nby, nbx = block_max.shape
-    for r in prange(h):
-        i = rows[r]
+    for i in prange(h):
         for j in range(w):
             qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc = _ray_setup(
                 i, j, h, w, cam, ortho, half, mat, clip, shape
             )
-            best = -1e38
-            hit = 0.0
+            r = g = b = a = 0.0
             if t0 <= t1:
-                t = math.ceil(t0 / step) * step
-                while t <= t1:
-                    x = qx + t * ex
-                    y = qy + t * ey
-                    z = qz + t * ez
-                    bx = min(max(int(x) >> shift, 0), nbx - 1)
-                    by = min(max(int(y) >> shift, 0), nby - 1)
-                    bz = min(max(int(z) >> shift, 0), nbz - 1)
-                    hit = 1.0
-                    if block_max[bz, by, bx] <= best:
-                        dt = min(
-                            _block_exit(x, ex, bx, shift),
-                            min(_block_exit(y, ey, by, shift), _block_exit(z, ez, bz, shift)),
-                        )
-                        t_next = math.ceil((t + dt) / step) * step
-                        t = t_next if t_next > t else t + step
-                        continue
-                    v = _trilinear(vol, x, y, z)
-                    if v > best:
-                        best = v
-                    t += step
-            g = min(max((best - lo) * scale, 0.0), 1.0) if hit > 0.0 else 0.0
-            out[i, j, 0] = g
+                if mip:
+                    r, g, b, a = _mip_ray(vol, lo, scale, block_max, shift, step,
+                                          qx, qy, qz, ex, ey, ez, t0, t1)
+                else:
+                    r, g, b, a = _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip,
+                                                step, shading, termination,
+                                                qx, qy, qz, ex, ey, ez, dx, dy, dz, t0, t1, tc)
+            out[i, j, 0] = r
             out[i, j, 1] = g
-            out[i, j, 2] = g
-            out[i, j, 3] = hit
+            out[i, j, 2] = b
+            out[i, j, 3] = a
 
 
 @njit(parallel=True, cache=True, fastmath=True)
@@ -789,12 +830,6 @@ def _to_uint8(out, bg, alpha, result):
 
 
 # ----------------------------------------------------------------------------- render
-def _row_order(h: int) -> np.ndarray:
-    """Rows interleaved across threads so that static scheduling balances the work."""
-    n = max(1, numba.get_num_threads())
-    return np.concatenate([np.arange(k, h, n) for k in range(n)]).astype(np.int64)
-
-
 def _clip_array(clip_plane, what: str = "clip_plane") -> np.ndarray:
     clip = np.zeros((3, 3), dtype=np.float64)
     if clip_plane is None:
@@ -953,23 +988,28 @@ def render(
     cam = np.array([view.eye, view.forward, view.right, view.up], dtype=np.float64)
     to_index = physical_to_index_matrix(volume.image)
     mat = np.ascontiguousarray(to_index[:3, :4])
-    rows = _row_order(h)
     out = np.empty((h, w, 4), dtype=np.float32)
-    if mode == "composite":
-        table = tf.table(_LUT_SIZE)
-        # opacity per unit_mm -> opacity per step
-        table[:, 3] = 1.0 - np.power(1.0 - np.minimum(table[:, 3], 1.0 - 1e-7), step / tf.unit_mm)
+    mip = mode == "mip"
+    table = tf.table(_LUT_SIZE)
+    # opacity per unit_mm -> opacity per step
+    table[:, 3] = 1.0 - np.power(1.0 - np.minimum(table[:, 3], 1.0 - 1e-7), step / tf.unit_mm)
+    if mip:
+        skip = np.zeros((1, 1, 1), dtype=np.int32)  # MIP leaps by block maxima instead
+    else:
         occupied = _occupancy((volume.block_min - lo) * scale, (volume.block_max - lo) * scale,
                               table[:, 3])
         skip = _empty_reach(occupied)
-        gmat = np.ascontiguousarray(to_index[:3, :3].T * (0.5 * scale))  # central differences
-        shade = np.array([*_SHADING, 1.0 if shading else 0.0], dtype=np.float64)
-        _composite_kernel(volume.voxels, lo, scale, skip, _SHIFT, table, mat, gmat, cam,
-                          view.orthographic, view.half_height, clip, step, shade,
-                          float(termination), rows, out)
-    else:
-        _mip_kernel(volume.voxels, lo, scale, volume.block_max, _SHIFT, mat, cam,
-                    view.orthographic, view.half_height, clip, step, rows, out)
+    gmat = np.ascontiguousarray(to_index[:3, :3].T * (0.5 * scale))  # central differences
+    shade = np.array([*_SHADING, 1.0 if shading else 0.0], dtype=np.float64)
+    # dynamic scheduling of small row chunks: rows differ a lot in cost, and a thread whose
+    # core is shared with another process must not hold up the frame
+    previous = numba.set_parallel_chunksize(_ROW_CHUNK)
+    try:
+        _render_kernel(volume.voxels, lo, scale, skip, volume.block_max, _SHIFT, table, mat,
+                       gmat, cam, view.orthographic, view.half_height, clip, step, shade,
+                       float(termination), mip, out)
+    finally:
+        numba.set_parallel_chunksize(previous)
     result = np.empty((h, w, 4 if alpha else 3), dtype=np.uint8)
     _to_uint8(out, bg, bool(alpha), result)
     return result
