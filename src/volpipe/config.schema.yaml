@@ -88,6 +88,21 @@ properties:
     default: {}
     properties:
       blend: {type: string, enum: [linear, dq], default: linear}
+      engine:
+        type: string
+        enum: [memory, chunked]
+        default: memory
+        description: "repose_scan's volume SSD: memory (deform_volume, numba in memory) or chunked (deform_chunked: zarr in, dask blocks of chunks^3 output voxels; no bone-priority pass yet)"
+      chunks:
+        type: integer
+        minimum: 8
+        multipleOf: 4
+        default: 64
+        description: edge (voxels) of the chunked engine's blocks; ignored by the memory engine
+      scheduler:
+        type: string
+        minLength: 1
+        description: "address of a dask distributed scheduler (e.g. tcp://host:8786) whose workers run the chunked engine's blocks; only meaningful with engine: chunked (ignored, with a warning, by the memory engine); never changes results, so changing it reruns nothing"
   render:
     type: object
     additionalProperties: false

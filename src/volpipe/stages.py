@@ -31,6 +31,7 @@ __all__ = [
     "fit_joints",
     "compute_weights",
     "repose_scan",
+    "DEFORM_ENGINES",
     "render_animation",
     "write_provenance",
 ]
@@ -85,7 +86,8 @@ def _plain(value: Any, *, keep_list: bool) -> Any:
     return value
 
 
-def run_from_snakemake(smk: Any, stage: Callable[..., Any], *, lists: Sequence[str] = ()) -> Any:
+def run_from_snakemake(smk: Any, stage: Callable[..., Any], *, lists: Sequence[str] = (),
+                       extra: Mapping[str, Any] | None = None) -> Any:
     """Call ``stage`` with a Snakemake job's named inputs, outputs (``out_<name>``) and params.
 
     Parameters
@@ -96,6 +98,10 @@ def run_from_snakemake(smk: Any, stage: Callable[..., Any], *, lists: Sequence[s
         One of this module's stage functions.
     lists : sequence of str
         Named inputs that stay lists even with one element (e.g. ``registrations``).
+    extra : mapping, optional
+        More keyword arguments of ``stage`` that are not rule params, because they say where or
+        how a job runs, not what it computes (params rerun a job when they change), e.g. the
+        address of a dask scheduler.
     """
     kwargs: dict[str, Any] = {}
     for name, value in smk.input.items():
@@ -105,6 +111,7 @@ def run_from_snakemake(smk: Any, stage: Callable[..., Any], *, lists: Sequence[s
     for name, value in smk.params.items():
         kwargs[name] = dict(value) if isinstance(value, Mapping) else value
     kwargs["threads"] = smk.threads
+    kwargs.update(extra or {})
     with logging_to(smk.log[0] if smk.log else None):
         start = time.perf_counter()
         result = stage(**_accepted(stage, kwargs))
@@ -430,6 +437,54 @@ def _registration_transforms(path: PathLike) -> tuple[dict[str, np.ndarray], dic
     return {b: np.asarray(e["matrix"], dtype=float) for b, e in record["bones"].items()}, record
 
 
+DEFORM_ENGINES = ("memory", "chunked")
+"""Engines of :func:`repose_scan`: :func:`volpipe.deform.deform_volume` in memory, or
+:func:`volpipe.deform.deform_chunked` block by block through dask."""
+
+
+def _ssd_chunked(base_image: Any, weights: PathLike, transforms: Mapping[str, np.ndarray], reference: Any, *,
+                 blend: str, chunks: int, scheduler: str | None, work_dir: Path, threads: int) -> tuple[Any, Any]:
+    """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder in ``work_dir``.
+
+    The base scan goes to an OME-Zarr store there; ``weights`` is the rule's ``weights.zarr``.
+    Without ``scheduler`` dask's threaded scheduler runs the blocks on ``threads`` threads; with
+    it, the workers of the dask distributed scheduler at that address do (they must see
+    ``work_dir`` and ``weights`` at the same paths).  Returns the reposed image and valid mask.
+    """
+    import tempfile
+
+    import dask
+
+    from volpipe import deform
+
+    work_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".repose-chunked-", dir=work_dir) as tmp_name:
+        tmp = Path(tmp_name).resolve()
+        rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks)
+        args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
+        options = {"chunks": chunks, "reference": reference, "blend": blend}
+        if scheduler:
+            from distributed import Client
+
+            try:
+                client = Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise InputError(f"config deform/scheduler: no dask scheduler answers at {scheduler!r} "
+                                 f"({type(exc).__name__}: {exc})") from exc
+            with client:
+                log.info("chunked volume SSD (%d-voxel blocks) on the dask scheduler at %s (%d workers)",
+                         chunks, scheduler, len(client.scheduler_info().get("workers", {})))
+                out = deform.deform_chunked(*args, scheduler=client, **options)
+        else:
+            log.info("chunked volume SSD (%d-voxel blocks) on dask's threaded scheduler, %d threads",
+                     chunks, threads)
+            with dask.config.set(num_workers=max(1, int(threads))):
+                out = deform.deform_chunked(*args, **options)
+        image = deform.read_volume_zarr(out)
+        valid = deform.read_volume_zarr(out, array="labels/valid/0")
+    return image, valid
+
+
 def repose_scan(
     *,
     base: PathLike,
@@ -442,12 +497,38 @@ def repose_scan(
     out_figures: PathLike,
     true_labels: PathLike | None = None,
     options: Mapping[str, Any] | None = None,
+    scheduler: str | None = None,
     threads: int = 1,
 ) -> None:
     """Deform the base scan with a pose's registered bone transforms and compare with that scan.
 
     Writes the reposed volume and ``reposed/<pose>.json``: agreement figures of the volume SSD and,
     beside them, of a piecewise-rigid baseline computed in the same run.
+
+    Parameters
+    ----------
+    base, scan, labels, weights, registration, skeleton : path-like
+        Base scan, the pose's scan, base label map, ``weights.zarr``, the pose's registration
+        JSON and ``skeleton.json``.
+    out_image, out_figures : path-like
+        Reposed NIfTI and figures JSON.
+    true_labels : path-like, optional
+        True label map of the pose (phantoms), for bone Dice.
+    options : mapping, optional
+        The config's ``deform`` section: ``blend`` (linear | dq), ``engine`` (memory | chunked;
+        see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of the chunked engine).  The chunked
+        engine has no bone-priority pass yet, so it equals the memory engine run with
+        ``bone_priority=False``; its reposed labels use the same mapping.
+    scheduler : str, optional
+        Address of a dask distributed scheduler for the chunked engine (the config's
+        ``deform/scheduler``); it changes where the blocks run, never the result.
+    threads : int
+        Threads (numba, ITK, dask's threaded scheduler).
+
+    Raises
+    ------
+    InputError
+        For an unknown engine or a scheduler that does not answer.
     """
     import SimpleITK as sitk
 
@@ -455,6 +536,13 @@ def repose_scan(
     from volpipe import weights as weights_mod
 
     opts = dict(options or {})
+    engine = str(opts.get("engine", "memory"))
+    if engine not in DEFORM_ENGINES:
+        raise InputError(f"config deform/engine: {engine!r} is not one of {list(DEFORM_ENGINES)}")
+    if scheduler and engine != "chunked":
+        log.warning("config deform/scheduler %r is ignored: only the chunked engine uses it (engine: %s)",
+                    scheduler, engine)
+    blend = opts.get("blend", "linear")
     _pin_threads(threads)
     skel_json = read_json(skeleton, what="skeleton.json")
     transforms, record = _registration_transforms(registration)
@@ -473,10 +561,17 @@ def repose_scan(
         t = transforms[j["parent"]]
         centers_pose.append(t[:3, :3] @ c + t[:3, 3])
 
+    def ssd() -> Any:
+        if engine == "memory":
+            return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend)
+        image, valid = _ssd_chunked(base_image, weights, transforms, scan_image, blend=blend,
+                                    chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
+                                    work_dir=Path(out_image).parent, threads=threads)
+        return deform.Deformed(image=image, valid=valid)
+
     figures: dict[str, Any] = {}
     for name, run in (
-        ("ssd", lambda: deform.deform_volume(base_image, voxel_weights, transforms,
-                                              reference=scan_image, blend=opts.get("blend", "linear"))),
+        ("ssd", ssd),
         ("piecewise_rigid", lambda: deform.piecewise_rigid(base_image, voxel_weights, transforms,
                                                             reference=scan_image)),
     ):
@@ -484,7 +579,9 @@ def repose_scan(
         result = run()
         seconds = time.perf_counter() - start
         if name == "ssd":
-            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
+            # the labels follow the same mapping as the image (no bone-priority pass when chunked)
+            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
+                                                bone_priority=engine == "memory")
         else:
             moved_labels = sitk.Cast(deform.piecewise_rigid(
                 sitk.Cast(label_image, sitk.sitkFloat32), voxel_weights, transforms,
@@ -497,7 +594,7 @@ def repose_scan(
         if name == "ssd":
             write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
-                "blend": opts.get("blend", "linear"), **figures}, out_figures)
+                "blend": blend, "engine": engine, **figures}, out_figures)
 
 
 # ----------------------------------------------------------------------------- stage 6: rendering

@@ -2,6 +2,15 @@
 # the scan of that pose (the direct check of the whole method against a real scan).
 
 
+# The rule's params are the deform options that can change the reposed scan: blend always, engine
+# and chunks only for the chunked engine (a memory run's params stay {blend}).  The dask scheduler
+# address is left out: it says where the blocks run, not what they compute, so the script reads it
+# from the config and changing it reruns nothing.
+DEFORM_OPTIONS = {"blend": config["deform"]["blend"]}
+if config["deform"]["engine"] == "chunked":
+    DEFORM_OPTIONS.update(engine="chunked", chunks=config["deform"]["chunks"])
+
+
 rule repose_scan:
     input:
         base=base_scan,
@@ -15,7 +24,7 @@ rule repose_scan:
         image=f"{RESULTS}/{{subject}}/reposed/{{pose}}.nii.gz",
         figures=f"{RESULTS}/{{subject}}/reposed/{{pose}}.json",
     params:
-        options=config["deform"],
+        options=DEFORM_OPTIONS,
     log:
         f"{RESULTS}/{{subject}}/logs/repose_scan-{{pose}}.log",
     benchmark:

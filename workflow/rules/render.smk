@@ -11,7 +11,7 @@ rule render_animation:
         frames=directory(f"{RESULTS}/{{subject}}/animation/{{animation}}"),
         movie=f"{RESULTS}/{{subject}}/animation/{{animation}}.gif",
     params:
-        deform=config["deform"],
+        deform={"blend": config["deform"]["blend"]},  # render_animation uses only the blend
         render=config["render"],
     log:
         f"{RESULTS}/{{subject}}/logs/render_animation-{{animation}}.log",

@@ -1,5 +1,9 @@
-"""Snakemake script of rule repose_scan: hands the job to volpipe.stages.repose_scan."""
+"""Snakemake script of rule repose_scan: hands the job to volpipe.stages.repose_scan.
+
+The dask scheduler address is not a rule param: it says where the job runs, not what it computes.
+"""
 
 from volpipe.stages import repose_scan, run_from_snakemake
 
-run_from_snakemake(snakemake, repose_scan)  # noqa: F821 - injected by Snakemake
+smk = snakemake  # noqa: F821 - injected by Snakemake
+run_from_snakemake(smk, repose_scan, extra={"scheduler": smk.config["deform"].get("scheduler")})
