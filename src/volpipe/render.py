@@ -1040,6 +1040,7 @@ def render_vtk(
     *,
     camera: Camera = Camera(),
     transfer: str | TransferFunction = "mri-skin",
+    mode: str = "composite",
     size: tuple[int, int] = (512, 512),
     step_mm: float | None = None,
     shading: bool = True,
@@ -1056,6 +1057,8 @@ def render_vtk(
 
     Parameters
     ----------
+    mode : {"composite", "mip"}
+        As :func:`render`; MIP maps the windowed maximum to grey with opacity 1.
     repeats : int
         Renders to time; the first includes VTK's gradient and min-max preprocessing, later
         ones orbit the camera by a tiny azimuth so that they are not cached images.
@@ -1084,6 +1087,8 @@ def render_vtk(
     clock = time.perf_counter if clock is None else clock
     from vtk.util import numpy_support
 
+    if mode not in ("composite", "mip"):
+        raise InputError(f"render_vtk: mode must be 'composite' or 'mip', not {mode!r}")
     tf = transfer if isinstance(transfer, TransferFunction) else transfer_function(transfer)
     h, w = (int(v) for v in size)
     spacing = np.array(image.GetSpacing(), dtype=float)
@@ -1107,10 +1112,16 @@ def render_vtk(
 
     colour = vtk.vtkColorTransferFunction()
     opacity = vtk.vtkPiecewiseFunction()
-    for p, c, a in zip(tf.points, tf.colors, tf.opacities, strict=True):
-        x = lo + p * (hi - lo)
-        colour.AddRGBPoint(x, *c)
-        opacity.AddPoint(x, a)
+    if mode == "mip":  # grey levels of the windowed maximum, as render(mode="mip")
+        colour.AddRGBPoint(lo, 0.0, 0.0, 0.0)
+        colour.AddRGBPoint(hi, 1.0, 1.0, 1.0)
+        opacity.AddPoint(lo, 1.0)
+        opacity.AddPoint(hi, 1.0)
+    else:
+        for p, c, a in zip(tf.points, tf.colors, tf.opacities, strict=True):
+            x = lo + p * (hi - lo)
+            colour.AddRGBPoint(x, *c)
+            opacity.AddPoint(x, a)
     prop = vtk.vtkVolumeProperty()
     prop.SetColor(colour)
     prop.SetScalarOpacity(opacity)
@@ -1132,6 +1143,8 @@ def render_vtk(
     mapper.AutoAdjustSampleDistancesOff()
     mapper.LockSampleDistanceToInputSpacingOff()
     mapper.SetImageSampleDistance(1.0)
+    if mode == "mip":
+        mapper.SetBlendModeToMaximumIntensity()
     if threads is not None:
         mapper.SetNumberOfThreads(int(threads))
     volume = vtk.vtkVolume()
