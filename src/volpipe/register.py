@@ -149,20 +149,26 @@ class _Region:
         if max_points is not None and len(zyx) > max_points:
             rng = np.random.default_rng(seed)
             zyx = zyx[np.sort(rng.choice(len(zyx), max_points, replace=False))]
+        self.zyx = zyx
         self.points = apply_matrix(index_to_physical_matrix(base), zyx[:, ::-1].astype(float))
         self.values = base_array[tuple(zyx.T)].astype(float)
 
 
-def _sample(array: np.ndarray, index_from_physical: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation of ``array`` ([z, y, x]) at physical ``points`` (..., 3).
+def _sample(array: np.ndarray, index_from_physical: np.ndarray, points: np.ndarray, *,
+            order: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation of ``array`` ([z, y, x]) at physical ``points`` (..., 3).
 
-    Returns the values (nearest edge value outside) and a boolean "inside the grid" array.
+    ``order`` 1: linear interpolation of the voxel values (nearest edge value outside); 3:
+    cubic B-spline interpolation, ``array`` holding the B-spline coefficients
+    (``ndimage.spline_filter(..., order=3, mode="mirror")``).  Returns the values and a boolean
+    "inside the grid" array.
     """
     idx = apply_matrix(index_from_physical, points)[..., ::-1]  # (..., 3) as z, y, x
     shape = np.asarray(array.shape, dtype=float)
     inside = np.all((idx >= -0.5) & (idx <= shape - 0.5), axis=-1)
     flat = idx.reshape(-1, 3).T
-    vals = ndimage.map_coordinates(array, flat, order=1, mode="nearest", prefilter=False)
+    vals = ndimage.map_coordinates(array, flat, order=order, mode="nearest" if order == 1 else "mirror",
+                                   prefilter=False)
     return vals.reshape(idx.shape[:-1]), inside
 
 
@@ -314,25 +320,33 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
 
 
 def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarray, *,
-            max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
-    """Minimise the exact full-resolution metric of ``region`` from ``matrix`` (Levenberg-Marquardt).
+            sigma_vox: float = 0.75, max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
+    """Minimise the full-resolution metric of ``region`` from ``matrix`` on anti-aliased scans.
 
-    The ITK optimisers stop early on the kinks that linear interpolation puts into the metric
-    (line-search failures), typically a few tenths of a voxel from the minimum.  This finishes the
-    job on the deterministic metric over every voxel of the region: Gauss-Newton steps on the
-    residuals ``I_pose(T x) - I_base(x)`` (pose-scan gradient by central differences, linearly
-    interpolated), damped, each accepted only if the exact metric decreases.  The step is a small
-    rotation about the moved bone centre plus a translation; rotation is scaled by the region's
-    radius of gyration so that both parts are in mm.
+    Two things bias the minimum of the plain metric (linear interpolation of the raw pose scan)
+    by a few tenths of a voxel on small bones: the ITK optimisers stop early on the kinks that
+    linear interpolation puts into the metric (line-search failures), and, worse, thin
+    high-contrast structures (a cortex thinner than a voxel, sharp edges) are under-sampled, so
+    linear interpolation of the pose scan between its voxels does not reproduce what the base
+    scan shows at its voxel centres; the mismatch depends on the sub-voxel phase of the motion
+    and pulls the minimum towards grid-aligned positions.  So the polish works on both scans
+    smoothed by a Gaussian of ``sigma_vox`` voxels per axis (which band-limits them to the
+    sampling grid) and samples the pose scan with cubic B-splines: Gauss-Newton steps on the
+    residuals ``I_pose(T x) - I_base(x)`` over every voxel of the region (pose-scan gradient from
+    Gaussian derivative filters), damped (Levenberg-Marquardt), each accepted only if that exact
+    metric decreases.  The step is a small rotation about the moved bone centre plus a
+    translation; rotation is scaled by the region's radius of gyration so that both parts are in
+    mm.  ``sigma_vox = 0`` polishes the raw scans (linear interpolation).
     """
     gyration = float(np.sqrt(np.mean(np.sum((region.points - center) ** 2, axis=1)))) or 1.0
-    grad = ctx.pose_gradient()
+    base_s, coeffs, grad, order = ctx.polish_arrays(sigma_vox)
+    values = base_s[tuple(region.zyx.T)].astype(float)
     a = ctx.pose_index[:3, :3]
 
     def evaluate(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         y = apply_matrix(m, region.points)
-        vals, inside = _sample(ctx.pose_array, ctx.pose_index, y)
-        r = np.where(inside, vals - region.values, 0.0)
+        vals, inside = _sample(coeffs, ctx.pose_index, y, order=order)
+        r = np.where(inside, vals - values, 0.0)
         cost = float(np.mean(r[inside] ** 2)) if inside.mean() >= 0.9 else float("inf")
         return cost, r, y, inside
 
@@ -383,6 +397,7 @@ class _Context:
     smooth_base: np.ndarray | None = None
     smooth_pose: np.ndarray | None = None
     gradient: np.ndarray | None = None
+    polish_cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray, int]] = field(default_factory=dict)
 
     @classmethod
     def make(cls, base: sitk.Image, pose: sitk.Image) -> _Context:
@@ -396,6 +411,27 @@ class _Context:
             self.smooth_base = ndimage.gaussian_filter(self.base_array, sb)
             self.smooth_pose = ndimage.gaussian_filter(self.pose_array, sp)
         return self.smooth_base, self.smooth_pose  # type: ignore[return-value]
+
+    def polish_arrays(self, sigma_vox: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Scans for :func:`_polish`, made once per ``sigma_vox``.
+
+        Returns the base scan smoothed by a Gaussian of ``sigma_vox`` voxels per axis, the pose
+        scan smoothed alike as cubic B-spline coefficients, its gradient per voxel index (shape
+        (3, Z, Y, X), x/y/z, Gaussian derivative filters) and the interpolation order (3); with
+        ``sigma_vox <= 0``: the raw scans, the central-difference gradient and order 1.
+        """
+        key = float(sigma_vox)
+        if key not in self.polish_cache:
+            if key <= 0:
+                self.polish_cache[key] = (self.base_array, self.pose_array, self.pose_gradient(), 1)
+            else:
+                base_s = ndimage.gaussian_filter(self.base_array, key).astype(np.float32)
+                pose_s = ndimage.gaussian_filter(self.pose_array, key)
+                coeffs = ndimage.spline_filter(pose_s, order=3, mode="mirror", output=np.float32)
+                grad = np.stack([ndimage.gaussian_filter(self.pose_array, key, order=o)
+                                 for o in ((0, 0, 1), (0, 1, 0), (1, 0, 0))]).astype(np.float32)
+                self.polish_cache[key] = (base_s, coeffs, grad, 3)
+        return self.polish_cache[key]
 
     def pose_gradient(self) -> np.ndarray:
         """Central-difference gradient of the pose scan per voxel index, shape (3, Z, Y, X), x/y/z."""
