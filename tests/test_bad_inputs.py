@@ -78,7 +78,8 @@ def _write_array_like(batch, array: np.ndarray, name: str, *, like: str = "poses
     return path
 
 
-# Each case: (id, function(batch) -> (config overrides, target path under results/bad), expected words)
+# Each case: (id, function(batch) -> (config overrides of the bad subject, target path under
+# results/bad[, top-level config keys]), expected words)
 def _missing_pose(b):
     return {"poses": {"pose0": str(b["inputs"] / "poses/pose0.nii.gz"),
                       "pose1": str(b["work"] / "nowhere/pose1.nii.gz")}}, "registration/pose1.json"
@@ -212,6 +213,18 @@ def _landmark_outside(b):
     return {"landmarks": str(p)}, "weights.zarr"
 
 
+def _animation_unknown_joint(b):
+    """A config-level input: the animation (rendered for every subject) names a joint the
+    skeleton lacks; the bad subject (a 2-pose copy of the good one) runs up to its rendering."""
+    data = yaml.safe_load((ROOT / "tests/configs/fist-short.yaml").read_text())
+    data["keyframes"][1]["angles"]["thumb_mcp"] = {"flexion": 20}
+    p = _broken_file(b, "thumb-wave.yaml")
+    p.write_text(yaml.safe_dump(data))
+    poses = {q: str(b["inputs"] / f"poses/{q}.nii.gz") for q in ("pose0", "pose1")}
+    return {"poses": poses}, "animation/thumb-wave.gif", {"animations": {"thumb-wave": str(p)},
+                                                          "render": {"size": [32, 32]}}
+
+
 def _landmark_no_names(b):
     from volpipe.io import read_markups, write_markups
 
@@ -238,14 +251,17 @@ CASES = [
     ("seed label no bone claims", _seeds_unknown_label, ["seeds-unknown.mrk.json", "wrist_bone"]),
     ("landmark outside the image", _landmark_outside, ["landmarks-outside.mrk.json", "outside"]),
     ("landmarks with no matching names", _landmark_no_names, ["landmarks-names.mrk.json", "match"]),
+    ("animation naming an unknown joint", _animation_unknown_joint,
+     ["thumb-wave.yaml", "unknown joint 'thumb_mcp'"]),
 ]
 
 
 @pytest.mark.parametrize(("case", "make", "words"), CASES, ids=[c[0] for c in CASES])
 def test_bad_input_reports_and_keeps_other_results(batch, case, make, words):
-    overrides, target = make(batch)
+    overrides, target, *top = make(batch)
     cfg = {"results": "results",
-           "subjects": {"good": {"phantom": {"poses": 3}}, "bad": _bad_subject(batch, **overrides)}}
+           "subjects": {"good": {"phantom": {"poses": 3}}, "bad": _bad_subject(batch, **overrides)},
+           **(top[0] if top else {})}
     cfg_path = batch["work"] / "batch.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     out = _snakemake(batch["work"], cfg_path, "results/good/segmentation/labels.nii.gz",

@@ -4,13 +4,11 @@ documented command finishes the work, and one broken subject does not stop the o
 from __future__ import annotations
 
 import hashlib
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -35,7 +33,7 @@ def _digests(root: Path, pattern: str) -> dict[str, str]:
 
 
 @pytest.mark.e2e
-def test_killed_while_writing_nifti_then_rerun(tmp_path):
+def test_killed_while_writing_nifti_then_rerun(tmp_path, kill_run):
     """SIGKILL the phantom rule while it writes its NIfTI files, rerun: same bytes as a clean run."""
     cfg = {"results": "results", "subjects": {"big": {"phantom": {"preset": "paper", "poses": 2}}}}
     clean, killed = tmp_path / "clean", tmp_path / "killed"
@@ -48,16 +46,9 @@ def test_killed_while_writing_nifti_then_rerun(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     reference = _digests(clean / "results/big/phantom", "*.nii.gz")
 
-    proc = subprocess.Popen(_cmd(killed, killed / "config.yaml", target), cwd=killed,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
     folder = killed / "results/big/phantom"
-    deadline = time.time() + 600
-    while time.time() < deadline and not list(folder.rglob(".*.partial-*.nii.gz")):
-        time.sleep(0.02)
-    assert list(folder.rglob(".*.partial-*.nii.gz")), "no NIfTI file was ever being written"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert kill_run(_cmd(killed, killed / "config.yaml", target), cwd=killed, folder=folder,
+                    pattern=".*.partial-*.nii.gz"), "no NIfTI file was ever being written"
     # every file at a final name is complete: identical to the clean run's
     partial = _digests(folder, "*.nii.gz")
     assert partial and all(reference[k] == v for k, v in partial.items() if not Path(k).name.startswith("."))
@@ -69,7 +60,10 @@ def test_killed_while_writing_nifti_then_rerun(tmp_path):
 
 @pytest.mark.e2e
 def test_batch_keeps_going_past_a_broken_subject(tmp_path):
-    """Three phantoms of different seeds and one broken subject: the good ones finish."""
+    """Three phantoms of different seeds and sizes and one broken subject, as one batch with
+    --keep-going: the good ones reach their skeletons, the broken one is reported by name."""
+    import SimpleITK as sitk
+
     broken = tmp_path / "broken.nii.gz"
     broken.write_bytes(b"not an image at all")
     skeleton = tmp_path / "skeleton.yaml"
@@ -77,9 +71,9 @@ def test_batch_keeps_going_past_a_broken_subject(tmp_path):
     cfg = {
         "results": "results",
         "subjects": {
-            "hand1": {"phantom": {"seed": 1, "poses": 2}},
-            "hand2": {"phantom": {"seed": 2, "poses": 3}},
-            "hand3": {"phantom": {"seed": 3, "poses": 2}},
+            "hand1": {"phantom": {"seed": 1, "poses": 2}},  # 96 x 96 x 64 voxels
+            "hand2": {"phantom": {"seed": 2, "poses": 3, "voxel_scale": 1.25}},  # 77 x 77 x 51
+            "hand3": {"phantom": {"seed": 3, "poses": 2, "voxel_scale": 1.5}},  # 64 x 64 x 43
             "broken": {"poses": {"rest": str(broken), "bent": str(broken)}, "base_pose": "rest",
                        "skeleton": str(skeleton), "bone_labels": str(broken)},
         },
@@ -91,6 +85,16 @@ def test_batch_keeps_going_past_a_broken_subject(tmp_path):
     text = out.stdout + out.stderr
     assert out.returncode != 0
     assert "broken.nii.gz" in text and "not a readable image" in text
+    # the failed jobs are the broken subject's, and Snakemake names it
+    failed = [block.split("\n\n")[0] for block in text.split("Error in rule ")[1:]]
+    assert failed and all("subject=broken" in block for block in failed), failed
+    assert "results/broken/logs/" in text
+    sizes = {}
     for s in ("hand1", "hand2", "hand3"):
         assert (tmp_path / f"results/{s}/skeleton.json").exists(), (s, text[-3000:])
+        labels = sitk.ReadImage(str(tmp_path / f"results/{s}/segmentation/labels.nii.gz"))
+        scan = sitk.ReadImage(str(tmp_path / f"results/{s}/phantom/poses/pose0.nii.gz"))
+        assert labels.GetSize() == scan.GetSize() and np.allclose(labels.GetSpacing(), scan.GetSpacing())
+        sizes[s] = labels.GetSize()
+    assert sizes == {"hand1": (96, 96, 64), "hand2": (77, 77, 51), "hand3": (64, 64, 43)}
     assert not (tmp_path / "results/broken/skeleton.json").exists()

@@ -229,13 +229,10 @@ def test_two_runs_from_scratch_give_identical_bytes(completed_run, tmp_path):
 
 
 @pytest.mark.e2e
-def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path):
+def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path, kill_run):
     """SIGKILL the run while it writes weights.zarr: nothing half-written is taken as complete,
     and rerunning the documented command gives the uninterrupted result."""
-    import os
     import shutil
-    import signal
-    import time
 
     run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": completed_run["snakefile"]}
     shutil.copytree(completed_run["dir"] / "results", tmp_path / "results")
@@ -245,14 +242,8 @@ def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path):
     cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(run["snakefile"]), "--directory",
            str(tmp_path), "--configfile", str(run["config"]), "--cores", "2", "--forcerun",
            "compute_weights", "--until", "compute_weights"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    deadline = time.time() + 600
-    while time.time() < deadline and not list(res.glob(".weights.partial-*")):
-        time.sleep(0.05)
-    assert list(res.glob(".weights.partial-*")), "the weights store was never being written"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert kill_run(cmd, cwd=tmp_path, folder=res, pattern=".weights.partial-*"), \
+        "the weights store was never being written"
     # what is at the final name is either absent or the old complete store, never a partial one
     _snakemake_copy(run, "--configfile", str(run["config"]), "--unlock")  # = volpipe run --resume
     again = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2", "--until",
