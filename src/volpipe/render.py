@@ -12,8 +12,12 @@ intensity range, and a ray in an empty block leaps over the whole cube of empty 
 on the central-difference gradient, converted to physical space.  Maximum-intensity projection is
 the second mode.  A clipping plane keeps one half-space; its cut face is lit with its normal.
 
-The kernels are numba ``@njit(parallel=True)`` loops over image rows without any per-pixel
-allocation.  :func:`prepare_volume` does the per-volume work (block ranges, percentile sample)
+One numba ``@njit(parallel=True)`` kernel casts the rays of both modes (shared ray setup and
+output; one march per mode), over image rows in small dynamically scheduled chunks, without any
+per-pixel allocation.  A ray keeps its current cell: while consecutive samples (shorter than a
+voxel apart) stay in it, its 8 voxels, and the central-difference gradients at them once a
+sample there is visible, are reused, and the empty-space grid is looked up only on entering a new
+cell.  :func:`prepare_volume` does the per-volume work (block ranges, percentile sample)
 once, for several views of one volume; VTK's ``vtkFixedPointVolumeRayCastMapper`` is available
 as a reference (:func:`render_vtk`, optional dependency) for tests and benchmarks.
 
@@ -439,7 +443,7 @@ def _lerp3c(fx, fy, fz, c):
 
 
 @njit(cache=True, inline="always")
-def _corner_gradients(vol, c, k0, k1, j0, j1, i0, i1):
+def _corner_gradients(vol, c, i0, j0, k0):
     """Central differences (not halved; clamped at the border) at a cell's 8 voxels ``c``.
 
     Interpolated trilinearly they give ``T(q + e_k) - T(q - e_k)`` of the trilinear interpolant
@@ -451,6 +455,7 @@ def _corner_gradients(vol, c, k0, k1, j0, j1, i0, i1):
     gx, gy, gz : tuples of 8 values, in the order of :func:`_corners`
     """
     nz, ny, nx = vol.shape
+    i1, j1, k1 = min(i0 + 1, nx - 1), min(j0 + 1, ny - 1), min(k0 + 1, nz - 1)
     im, ip = max(i0 - 1, 0), min(i0 + 2, nx - 1)
     jm, jp = max(j0 - 1, 0), min(j0 + 2, ny - 1)
     km, kp = max(k0 - 1, 0), min(k0 + 2, nz - 1)
@@ -576,7 +581,8 @@ def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, 
     """Front-to-back emission-absorption along one ray: premultiplied (r, g, b, alpha).
 
     The ray's cell (its 8 voxels, and their gradients once a sample in it is visible) is kept
-    while consecutive samples stay in it, as the step is shorter than a voxel.
+    while consecutive samples stay in it, as the step is shorter than a voxel; the empty-space
+    grid is read on entering a cell (a cell lies in one block's range).
     """
     nz, ny, nx = vol.shape
     nbz, nby, nbx = skip.shape
@@ -588,7 +594,7 @@ def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, 
     cg = 0.0
     cb = 0.0
     acc = 0.0
-    ci, cj, ck = -1, -1, -1
+    ci, cj, ck = -2, -2, -2  # no cell yet: fractions out of [0, 1]
     c = _corners(vol, 0, 0, 0, 0, 0, 0)
     gx, gy, gz = c, c, c  # the current cell's gradients, valid while ``fresh``
     fresh = False
@@ -597,23 +603,28 @@ def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, 
         x = qx + t * ex
         y = qy + t * ey
         z = qz + t * ez
-        bx = min(max(int(x) >> shift, 0), nbx - 1)
-        by = min(max(int(y) >> shift, 0), nby - 1)
-        bz = min(max(int(z) >> shift, 0), nbz - 1)
-        reach = skip[bz, by, bx]
-        if reach > 0:
-            # every block within ``reach - 1`` blocks (chessboard) is empty too
-            dt = min(
-                _empty_exit(x, ex, bx, reach, shift),
-                min(_empty_exit(y, ey, by, reach, shift), _empty_exit(z, ez, bz, reach, shift)),
-            )
-            t_next = math.ceil((t + dt) / step) * step
-            t = t_next if t_next > t else t + step
-            continue
-        i0, i1, fx = _cell(nx, x)
-        j0, j1, fy = _cell(ny, y)
-        k0, k1, fz = _cell(nz, z)
-        if i0 != ci or j0 != cj or k0 != ck:
+        fx = x - ci
+        fy = y - cj
+        fz = z - ck
+        if not (0.0 <= fx <= 1.0 and 0.0 <= fy <= 1.0 and 0.0 <= fz <= 1.0):
+            # a new cell: is its block empty? (a cell never spans two blocks' ranges)
+            bx = min(max(int(x) >> shift, 0), nbx - 1)
+            by = min(max(int(y) >> shift, 0), nby - 1)
+            bz = min(max(int(z) >> shift, 0), nbz - 1)
+            reach = skip[bz, by, bx]
+            if reach > 0:
+                # every block within ``reach - 1`` blocks (chessboard) is empty too
+                dt = min(
+                    _empty_exit(x, ex, bx, reach, shift),
+                    min(_empty_exit(y, ey, by, reach, shift),
+                        _empty_exit(z, ez, bz, reach, shift)),
+                )
+                t_next = math.ceil((t + dt) / step) * step
+                t = t_next if t_next > t else t + step
+                continue
+            i0, i1, fx = _cell(nx, x)
+            j0, j1, fy = _cell(ny, y)
+            k0, k1, fz = _cell(nz, z)
             c = _corners(vol, k0, k1, j0, j1, i0, i1)
             ci, cj, ck = i0, j0, k0
             fresh = False
@@ -629,7 +640,7 @@ def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, 
                     px, py, pz = clip[1, 0], clip[1, 1], clip[1, 2]
                 else:
                     if not fresh:
-                        gx, gy, gz = _corner_gradients(vol, c, k0, k1, j0, j1, i0, i1)
+                        gx, gy, gz = _corner_gradients(vol, c, ci, cj, ck)
                         fresh = True
                     ux = _lerp3c(fx, fy, fz, gx)
                     uy = _lerp3c(fx, fy, fz, gy)
@@ -665,23 +676,23 @@ def _composite_ray(vol, lo, scale, skip, shift, lut, gmat, clip, step, shading, 
 def _mip_ray(vol, lo, scale, block_max, shift, step, qx, qy, qz, ex, ey, ez, t0, t1):
     """Windowed maximum intensity along one ray: (grey, grey, grey, 1), or zeros for a miss.
 
-    Blocks whose maximum does not exceed the maximum so far are leapt over.
+    Blocks whose maximum does not exceed the maximum so far are leapt over.  (Stopping once the
+    maximum reaches the window's top was measured: about 5 % slower on the benchmark volume,
+    where few rays get there.)
     """
     nz, ny, nx = vol.shape
     nbz, nby, nbx = block_max.shape
     best = -1e38
     hit = False
-    ci, cj, ck = -1, -1, -1
-    c = _corners(vol, 0, 0, 0, 0, 0, 0)
     t = math.ceil(t0 / step) * step
     while t <= t1:
         x = qx + t * ex
         y = qy + t * ey
         z = qz + t * ez
+        hit = True
         bx = min(max(int(x) >> shift, 0), nbx - 1)
         by = min(max(int(y) >> shift, 0), nby - 1)
         bz = min(max(int(z) >> shift, 0), nbz - 1)
-        hit = True
         if block_max[bz, by, bx] <= best:
             dt = min(
                 _block_exit(x, ex, bx, shift),
@@ -693,10 +704,7 @@ def _mip_ray(vol, lo, scale, block_max, shift, step, qx, qy, qz, ex, ey, ez, t0,
         i0, i1, fx = _cell(nx, x)
         j0, j1, fy = _cell(ny, y)
         k0, k1, fz = _cell(nz, z)
-        if i0 != ci or j0 != cj or k0 != ck:
-            c = _corners(vol, k0, k1, j0, j1, i0, i1)
-            ci, cj, ck = i0, j0, k0
-        v = _lerp3c(fx, fy, fz, c)
+        v = _lerp3c(fx, fy, fz, _corners(vol, k0, k1, j0, j1, i0, i1))
         if v > best:
             best = v
         t += step
