@@ -4,6 +4,7 @@ documented command finishes the work, and one broken subject does not stop the o
 from __future__ import annotations
 
 import hashlib
+import itertools
 import subprocess
 import sys
 from pathlib import Path
@@ -85,10 +86,12 @@ def test_batch_keeps_going_past_a_broken_subject(tmp_path):
     text = out.stdout + out.stderr
     assert out.returncode != 0
     assert "broken.nii.gz" in text and "not a readable image" in text
-    # the failed jobs are the broken subject's, and Snakemake names it
-    failed = [block.split("\n\n")[0] for block in text.split("Error in rule ")[1:]]
-    assert failed and all("subject=broken" in block for block in failed), failed
-    assert "results/broken/logs/" in text
+    # every failed job is the broken subject's: Snakemake names its outputs and log
+    failed = []
+    for block in text.split("Error in rule ")[1:]:
+        fields = itertools.takewhile(lambda line: line.startswith("    "), block.splitlines()[1:])
+        failed.append([f.strip() for f in fields if f.strip().startswith(("output:", "log:"))])
+    assert failed and all(lines and all("results/broken/" in line for line in lines) for lines in failed), failed
     sizes = {}
     for s in ("hand1", "hand2", "hand3"):
         assert (tmp_path / f"results/{s}/skeleton.json").exists(), (s, text[-3000:])

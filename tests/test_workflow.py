@@ -250,3 +250,52 @@ def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path, kill_r
                             "compute_weights")
     assert again.returncode == 0, (again.stdout + again.stderr)[-3000:]
     assert _tree_digest(res / "weights.zarr") == reference
+
+
+@pytest.mark.e2e
+def test_chunked_engine_on_a_dask_cluster_through_the_workflow(completed_run, tmp_path):
+    """deform: {engine: chunked, scheduler: <address>} runs repose_scan's blocks on that dask
+    cluster (a LocalCluster listening on TCP, reached from the Snakemake job's process);
+    changing only the scheduler address reruns nothing, changing the engine reruns reposing
+    and what shows it, not rendering."""
+    import shutil
+
+    from distributed import LocalCluster
+
+    base = yaml.safe_load(completed_run["config"].read_text())
+
+    def config(name: str, results: Path, **deform) -> str:
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump({**base, "results": str(results), "deform": deform}))
+        return str(path)
+
+    # dry-runs against the completed run (its metadata records the params)
+    done = Path(base["results"])
+    moved = _planned(_snakemake_copy(completed_run, "--configfile",
+                                     config("sched.yaml", done, scheduler="tcp://127.0.0.1:1"),
+                                     "--dry-run", "--cores", "1"))
+    assert set(moved) <= {"write_provenance", "all"}, moved
+    chunked = _planned(_snakemake_copy(completed_run, "--configfile", config("chunked.yaml", done, engine="chunked"),
+                                       "--dry-run", "--cores", "1"))
+    assert {"repose_scan", "plot_reposed"} <= set(chunked), chunked
+    assert not {"render_animation", "compute_weights", "register_pose"} & set(chunked), chunked
+
+    # a real run, in a copy of the results
+    shutil.copytree(done, tmp_path / "results")
+    run = {"dir": tmp_path, "snakefile": completed_run["snakefile"]}
+    target = f"{tmp_path}/results/phantom/reposed/pose1.json"
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp://",
+                      dashboard_address=None) as cluster:
+        cfg = config("cluster.yaml", tmp_path / "results", engine="chunked", chunks=32,
+                     scheduler=cluster.scheduler_address)
+        out = _snakemake_copy(run, "--configfile", cfg, "--cores", "2", "--forcerun", "repose_scan",
+                              "--allowed-rules", "repose_scan", target)
+        ran = cluster.scheduler.transition_counter
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    assert ran >= 8, ran  # the cluster computed the blocks
+    figures = json.loads(Path(target).read_text())
+    assert figures["engine"] == "chunked"
+    assert figures["ssd"]["bone_dice_mean"] > 0.8, figures["ssd"]
+    log = (tmp_path / "results/phantom/logs/repose_scan-pose1.log").read_text()
+    assert cluster.scheduler_address in log
+    assert not list((tmp_path / "results/phantom/reposed").glob(".repose-chunked-*"))
