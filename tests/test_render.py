@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import functools
 import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -255,37 +258,71 @@ def test_write_png_and_movie(tmp_path):
 
 
 # ----------------------------------------------------------------------------- VTK agreement
+# A render probe in a subprocess: where no OpenGL context can be made (no X server, no EGL, no
+# OSMesa) VTK may crash its process instead of raising, which must not take the test run along.
+_VTK_PROBE = """
+import numpy as np, SimpleITK as sitk
+from volpipe.render import render_vtk
+image = sitk.GetImageFromArray(np.linspace(0, 100, 512, dtype=np.float32).reshape(8, 8, 8))
+rgb, _ = render_vtk(image, size=(8, 8))
+assert rgb.shape == (8, 8, 3) and rgb.max() > 0, "blank image"
+print("ok")
+"""
+
+
 @functools.cache
-def _vtk_problem() -> str | None:
-    """Why VTK cannot render offscreen here (None: it can); probed once per session."""
+def _vtk_setup() -> tuple[dict[str, str], str | None]:
+    """Environment under which VTK renders offscreen here, and why it cannot (None: it can).
+
+    Without ``DISPLAY``, VTK's X window would fail first: try EGL, then OSMesa, directly
+    (``VTK_DEFAULT_OPENGL_WINDOW``); with one, also VTK's own choice.  Probed once per session.
+    """
     try:
         import vtk  # noqa: F401
     except ImportError as exc:
-        return f"VTK is not installed ({exc})"
-    try:
-        render_vtk(_grid((4, 4, 4), (1.0, 1.0, 1.0)), size=(8, 8))
-    except Exception as exc:  # no offscreen OpenGL context here
-        return f"VTK cannot render offscreen: {exc}"
-    return None
+        return {}, f"VTK is not installed ({exc})"
+    if os.environ.get("VTK_DEFAULT_OPENGL_WINDOW"):
+        candidates = [{}]
+    else:
+        candidates = [{"VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"},
+                      {"VTK_DEFAULT_OPENGL_WINDOW": "vtkOSOpenGLRenderWindow"}]
+        if os.environ.get("DISPLAY"):
+            candidates.insert(0, {})
+    problems = []
+    for extra in candidates:
+        try:
+            proc = subprocess.run([sys.executable, "-c", _VTK_PROBE], env={**os.environ, **extra},
+                                  capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            problems.append(f"{extra or 'default'}: probe timed out")
+            continue
+        if proc.returncode == 0 and proc.stdout.strip().endswith("ok"):
+            return extra, None
+        tail = re.sub(r"\x1b\[[0-9;]*m", "", (proc.stderr.strip().splitlines() or ["-"])[-1])
+        problems.append(f"{extra or 'default'}: exit {proc.returncode}, {tail}")
+    return {}, "VTK cannot render offscreen here: " + "; ".join(problems)
 
 
-def _vtk_or_skip():
-    problem = _vtk_problem()
+def _vtk_or_skip(monkeypatch):
+    env, problem = _vtk_setup()
     if problem:
         pytest.skip(problem)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
 
 
 @pytest.mark.parametrize(
-    ("camera", "transfer", "direction"),
+    ("camera", "transfer", "direction", "mode"),
     [
-        (Camera(azimuth=30.0, elevation=20.0), "mri-skin", np.eye(3)),
+        (Camera(azimuth=30.0, elevation=20.0), "mri-skin", np.eye(3), "composite"),
         (Camera(azimuth=-50.0, elevation=-10.0, projection="perspective"), "mri-soft-tissue",
-         np.eye(3)),
-        (Camera(azimuth=120.0, elevation=35.0), "mri-skin", OBLIQUE),
+         np.eye(3), "composite"),
+        (Camera(azimuth=120.0, elevation=35.0), "mri-skin", OBLIQUE, "composite"),
+        (Camera(azimuth=70.0, elevation=-25.0), "mri-bone", OBLIQUE, "mip"),
     ],
 )
-def test_matches_vtk_fixed_point_ray_cast(camera, transfer, direction):
-    _vtk_or_skip()
+def test_matches_vtk_fixed_point_ray_cast(camera, transfer, direction, mode, monkeypatch):
+    _vtk_or_skip(monkeypatch)
     rng = np.random.default_rng(11)
     grid = _grid((48, 40, 36), (0.9, 1.0, 1.2), direction=direction)
 
@@ -300,9 +337,10 @@ def test_matches_vtk_fixed_point_ray_cast(camera, transfer, direction):
     noise.CopyInformation(grid)
     image = image + noise
     size = (96, 112)
-    ours = render(image, camera=camera, transfer=transfer, size=size)
-    ref, _ = render_vtk(image, camera=camera, transfer=transfer, size=size)
+    ours = render(image, camera=camera, transfer=transfer, mode=mode, size=size)
+    ref, _ = render_vtk(image, camera=camera, transfer=transfer, mode=mode, size=size)
     grey = [im.astype(float).mean(axis=-1) for im in (ours, ref)]
+    assert grey[0].std() > 5.0  # a picture, not a blank frame
     assert structural_similarity(grey[0], grey[1], data_range=255) >= 0.9
 
 
@@ -326,8 +364,8 @@ KNEE = SHARED / "knee-mri-2poses" / "dataT.nii.gz"
 
 @pytest.mark.skipif(not KNEE.exists(), reason="shared knee MRI not present")
 @pytest.mark.parametrize("transfer", ["mri-skin", "mri-soft-tissue"])
-def test_real_knee_mri_matches_vtk(transfer):
-    _vtk_or_skip()
+def test_real_knee_mri_matches_vtk(transfer, monkeypatch):
+    _vtk_or_skip(monkeypatch)
     from volpipe.io import read_image
 
     image = read_image(KNEE, what="knee MRI")
