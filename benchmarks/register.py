@@ -3,7 +3,10 @@
 For every pose but the base pose and every bone, prints the error of the registered transform
 against the phantom's truth over the bone's base-pose voxels (distance between ``T_est x`` and
 ``T_true x``, in voxel units: mm divided by the mean spacing; mean and max), the quality check and
-the wall time; then the joint-fit errors (ball: centre distance; hinge: distance perpendicular to
+the wall time, the anatomical check's figures (joint dislocation in mm, overlap with other bones in
+%) and whether the quality check got it right: a bone-pose with a max error over 1 voxel is a
+failure that the check must flag (``MISSED`` if it did not), one within the targets must pass
+(``FALSE ALARM`` if flagged); then the joint-fit errors (ball: centre distance; hinge: distance perpendicular to
 the true axis, and the axis angle), all in voxels.  Targets: mean <= 0.3 and max <= 0.6 voxel at
 every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Times are wall clock and process
 (CPU) time per bone, the latter being the honest figure on a machine shared with other jobs.  Usage::
@@ -64,8 +67,9 @@ def main() -> None:
     summaries = _summaries(labels, ph.skeleton)
     estimates: dict[str, dict[str, np.ndarray]] = {}
     worst_mean = worst_max = worst_time = worst_cpu = 0.0
-    failed = 0
-    print(f"{'pose':6s} {'bone':16s} {'mean':>6s} {'max':>6s} {'wall s':>7s} {'cpu s':>6s} {'ncc':>6s} ok")
+    failed = missed = false_alarms = 0
+    print(f"{'pose':6s} {'bone':16s} {'mean':>6s} {'max':>6s} {'wall s':>7s} {'cpu s':>6s} {'ncc':>6s} "
+          f"{'disl mm':>7s} {'ovl %':>5s} ok")
     for pose in ph.images:
         if pose == ph.base_pose:
             continue
@@ -83,13 +87,19 @@ def main() -> None:
             cpu = r.details.get("cpu_seconds", float("nan"))
             worst_time, worst_cpu = max(worst_time, r.seconds), max(worst_cpu, cpu)
             failed += not r.ok
+            bad, good = err.max() > 1.0, err.mean() <= 0.3 and err.max() <= 0.6
+            missed += bad and r.ok
+            false_alarms += good and not r.ok
+            verdict = " MISSED" if bad and r.ok else " FALSE ALARM" if good and not r.ok else ""
             print(f"{pose:6s} {bone:16s} {err.mean():6.3f} {err.max():6.3f} {r.seconds:7.2f} "
-                  f"{cpu:6.2f} {r.ncc:6.3f} {'yes' if r.ok else 'NO: ' + r.reason}")
+                  f"{cpu:6.2f} {r.ncc:6.3f} {r.details.get('dislocation_mm', float('nan')):7.2f} "
+                  f"{100 * r.details.get('overlap', float('nan')):5.1f} "
+                  f"{'yes' if r.ok else 'NO: ' + r.reason}{verdict}")
         print(f"{pose:6s} {'(all bones)':16s} {'':6s} {'':6s} {total:7.2f}")
     print(f"worst bone-pose error: mean {worst_mean:.3f} voxel, max {worst_max:.3f} voxel "
           f"(targets 0.3 / 0.6); slowest bone-pose {worst_time:.2f} s wall, {worst_cpu:.2f} s CPU "
           f"(target 5); "
-          f"failed checks {failed}")
+          f"failed checks {failed} (missed failures {missed}, false alarms {false_alarms})")
 
     record = fit_joints(ph.skeleton, estimates, summaries, base_pose=ph.base_pose)
     truth = {j["name"]: j for j in ph.joints}

@@ -18,6 +18,7 @@ from volpipe.register import (
     BoneRegistration,
     dilate_mask,
     joint_pivot,
+    nearest_bone,
     region_similarity,
     register_bone,
     register_pose,
@@ -136,7 +137,9 @@ def test_register_pose_recovers_both_bones_at_75_degrees(flexed):
 
 def test_registration_raises_ncc_over_the_unregistered_state(flexed):
     base, pose, labels, _, _, results = flexed
-    mask = dilate_mask(sitk.GetArrayFromImage(labels) == 2, base.GetSpacing(), 1.5)
+    lab = sitk.GetArrayFromImage(labels)
+    # the bone's region: its label dilated by 1.5 mm, less the voxels nearer to the other bone
+    mask = dilate_mask(lab == 2, base.GetSpacing(), 1.5) & (nearest_bone(lab, base.GetSpacing(), margin_mm=2.0) == 2)
     before = region_similarity(base, pose, mask)
     after = region_similarity(base, pose, mask, results["child"].matrix)
     assert after["ncc"] > before["ncc"] + 0.5

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -61,6 +61,7 @@ __all__ = [
     "registration_record",
     "region_similarity",
     "dilate_mask",
+    "nearest_bone",
     "joint_pivot",
 ]
 
@@ -137,6 +138,40 @@ def dilate_mask(mask: np.ndarray, spacing_xyz: tuple[float, ...] | np.ndarray, r
     dist = ndimage.distance_transform_edt(~m[box], sampling=spacing_zyx)
     out = np.zeros_like(m)
     out[box] = dist <= radius_mm
+    return out
+
+
+def nearest_bone(labels: np.ndarray, spacing_xyz: tuple[float, ...] | np.ndarray, *,
+                 margin_mm: float) -> np.ndarray:
+    """The label of the nearest bone voxel for every voxel within ``margin_mm`` of a bone.
+
+    Parameters
+    ----------
+    labels : ndarray of int, shape (Z, Y, X)
+        Bone label map (0 = no bone).
+    spacing_xyz : sequence of 3 floats
+        Voxel spacing in SimpleITK order (x, y, z), mm.
+    margin_mm : float
+        Voxels farther than this from every bone get 0 (only the bones' bounding box, grown by
+        the margin, is computed).
+
+    Returns
+    -------
+    ndarray of the labels' dtype, shape (Z, Y, X)
+        The label of the bone whose voxels are nearest (physical distance); a bone's own voxels
+        keep their label.  This partitions the bones' dilated regions: a voxel of the gap between
+        two bones goes to the nearer one.
+    """
+    lab = np.asarray(labels)
+    out = np.zeros_like(lab)
+    if not lab.any():
+        return out
+    spacing_zyx = np.asarray(spacing_xyz, dtype=float)[::-1]
+    box = _crop_box(lab > 0, int(np.max(np.ceil(margin_mm / spacing_zyx))) + 1)
+    sub = lab[box]
+    dist, idx = ndimage.distance_transform_edt(sub == 0, sampling=spacing_zyx, return_indices=True)
+    near = sub[tuple(idx)]
+    out[box] = np.where(dist <= margin_mm, near, 0)
     return out
 
 
@@ -484,14 +519,18 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
               threads: int | None, min_ncc: float, max_self_ratio: float,
               initial: np.ndarray | None = None, polish: bool = True,
               keep: int = 3,
-              twist: tuple[np.ndarray, np.ndarray] | None = None) -> BoneRegistration:
+              twist: tuple[np.ndarray, np.ndarray] | None = None,
+              extra_check: Callable[[np.ndarray], tuple[str, dict[str, float]]] | None = None,
+              ) -> BoneRegistration:
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
     distinct results (more than 0.2 mm apart somewhere in the region) by the exact metric go on to
     the finest level and the polish.  ``twist = (parent matrix, bone axis)`` breaks ties between
     final results whose metrics do not differ significantly by the least twist about the bone's
-    axis relative to the parent.
+    axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)`` adds to the
+    quality check of each final result (:func:`_anatomical_check`); its figures go to
+    ``details``.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -535,8 +574,12 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
                                                        matrix[None]))
         reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
                         max_self_ratio=max_self_ratio)
+        figures: dict[str, float] = {}
+        if extra_check is not None:
+            extra, figures = extra_check(matrix)
+            reason = reason or extra
         log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
-        done.append((msd, matrix, ncc, frac, reason))
+        done.append((msd, matrix, ncc, frac, reason, figures))
     passing = [d for d in done if not d[4]] or done
     best = min(passing, key=lambda d: d[0])
     if twist is not None and len(passing) > 1:
@@ -544,12 +587,12 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         # leaves its twist loosely determined), so take the least twist relative to the parent
         ties = [d for d in passing if d is best or not _differs(region, ctx, d[1], best[1])]
         best = min(ties, key=lambda d: (abs(_twist_deg(twist[0], d[1], twist[1])), d[0]))
-    msd, matrix, ncc, frac, reason = best
+    msd, matrix, ncc, frac, reason, figures = best
     return BoneRegistration(matrix=matrix, metric=msd, initial_metric=float(m0[0]), ok=not reason,
                             reason=reason, iterations=total_it, ncc=ncc, initial_ncc=float(n0[0]),
                             seconds=time.perf_counter() - t0,
                             details={"self_similarity": self_msd, "inside": frac,
-                                     "starts_tried": len(starts)})
+                                     "starts_tried": len(starts), **figures})
 
 
 def register_bone(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, initial: np.ndarray,
@@ -739,13 +782,84 @@ def _moments_start(base: sitk.Image, pose: sitk.Image) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- a pose
+class _Anatomy:
+    """Base-pose bone geometry for the anatomical checks of :func:`register_pose`.
+
+    ``depth`` holds, for every bone voxel, its distance (mm) to the nearest voxel outside its
+    bone; ``points`` up to 4000 voxel centres per bone (fixed seed).
+    """
+
+    def __init__(self, base: sitk.Image, lab: np.ndarray, skeleton: Skeleton, *, seed: int) -> None:
+        self.lab = lab
+        self.to_index = physical_to_index_matrix(base)
+        self.tolerance_mm = float(max(base.GetSpacing()))
+        spacing_zyx = np.asarray(base.GetSpacing(), dtype=float)[::-1]
+        self.depth = np.zeros(lab.shape, np.float32)
+        self.points: dict[str, np.ndarray] = {}
+        self.labels = {b.name: b.label for b in skeleton.bones}
+        for b in skeleton.bones:
+            core = lab == b.label
+            box = _crop_box(core, 1)
+            d = ndimage.distance_transform_edt(np.pad(core[box], 1), sampling=spacing_zyx)[1:-1, 1:-1, 1:-1]
+            self.depth[box] = np.where(core[box], d, self.depth[box])
+            self.points[b.name] = _Region(lab, base, core, max_points=4000, seed=seed).points
+
+    def overlap(self, name: str, matrix: np.ndarray,
+                others: Mapping[str, np.ndarray]) -> tuple[float, str]:
+        """Largest fraction of bone ``name``'s voxels, moved by ``matrix``, that lie more than a
+        voxel deep inside another bone moved by its transform in ``others``; and that bone."""
+        worst, which = 0.0, ""
+        pts = self.points[name]
+        shape = np.array(self.lab.shape)
+        for other, m in others.items():
+            if other == name:
+                continue
+            idx = np.rint(apply_matrix(self.to_index @ invert_rigid(m) @ matrix, pts)[:, ::-1]).astype(int)
+            inside = np.all((idx >= 0) & (idx < shape), axis=1)
+            hit = np.zeros(len(pts), dtype=bool)
+            zyx = tuple(idx[inside].T)
+            hit[inside] = (self.lab[zyx] == self.labels[other]) & (self.depth[zyx] > self.tolerance_mm)
+            if hit.mean() > worst:
+                worst, which = float(hit.mean()), other
+        return worst, which
+
+
+def _anatomical_check(anatomy: _Anatomy, name: str, matrix: np.ndarray,
+                      others: Mapping[str, np.ndarray], joint: tuple[str, np.ndarray, float] | None,
+                      *, max_overlap: float, max_dislocation: float) -> tuple[str, dict[str, float]]:
+    """Reason (or ``""``) why bone ``name`` at ``matrix`` is anatomically impossible, and figures.
+
+    ``joint = (parent, pivot, reach)``: the prior joint centre (base pose, LPS mm) and its
+    distance to the bone.  A registration fails when the pivot moved with the bone and with its
+    parent ends up more than ``max_dislocation * reach`` apart (the joint dislocates: the bone
+    left its parent's articular head), or when more than ``max_overlap`` of the bone's voxels
+    lie more than a voxel deep inside another registered bone (bones do not interpenetrate: the
+    bone was registered onto a neighbour that looks alike).
+    """
+    figures: dict[str, float] = {}
+    if joint is not None:
+        parent, pivot, reach = joint
+        gap = float(np.linalg.norm(apply_matrix(matrix, pivot) - apply_matrix(others[parent], pivot)))
+        figures["dislocation_mm"], figures["dislocation_limit_mm"] = gap, max_dislocation * reach
+        if gap > max_dislocation * reach:
+            return (f"the joint with {parent!r} dislocates by {gap:.1f} mm (limit "
+                    f"{max_dislocation * reach:.1f} mm)"), figures
+    frac, other = anatomy.overlap(name, matrix, others)
+    figures["overlap"] = frac
+    if frac > max_overlap:
+        return (f"{100 * frac:.0f}% of the bone lies inside {other!r} (limit "
+                f"{100 * max_overlap:.0f}%)"), figures
+    return "", figures
+
+
 def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skeleton: Skeleton, *,
                   dilate_mm: float = 1.5, levels: tuple[int, ...] = (4, 2, 1),
                   sampling: float = 0.5, seed: int = 20070101, optimizer: str = "lbfgs2",
                   iterations: int = 200, threads: int | None = None, summaries: Mapping[str, dict] | None = None,
                   search_deg: float = 110.0, search_step_deg: float = 10.0,
                   search_sigma_mm: float = 1.5, search_top: int = 4, min_ncc: float = 0.5,
-                  max_self_ratio: float = 4.0) -> dict[str, BoneRegistration]:
+                  max_self_ratio: float = 4.0, exclusive: bool = True, max_overlap: float = 0.1,
+                  max_dislocation: float = 1.0) -> dict[str, BoneRegistration]:
     """Register every bone of the base pose to one pose, initialised automatically.
 
     Parameters
@@ -758,6 +872,10 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
         Bone tree; bones are registered in topological order.
     dilate_mm : float
         Dilation of each bone's label giving its region (representative volume), mm.
+    exclusive : bool
+        Leave out of each bone's region the voxels nearer to another bone (:func:`nearest_bone`):
+        the regions of neighbouring bones, which move differently, do not overlap, and a wide
+        dilation does not pull a bone towards its neighbours.
     levels, sampling, seed, optimizer, iterations, threads
         See :func:`register_bone`.
     summaries : mapping, optional
@@ -775,12 +893,20 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
         level and the polish, and the lowest final metric wins (ties within the metric's noise:
         the least twist relative to the parent).
     min_ncc, max_self_ratio : float
-        Quality-check limits.
+        Quality-check limits on intensities (see the module docstring).
+    max_overlap, max_dislocation : float
+        Anatomical quality-check limits (:func:`_anatomical_check`): the largest fraction of a
+        bone's voxels allowed more than a voxel deep inside another bone that passed its check,
+        and the largest separation of the joint prior moved with the bone and with its parent,
+        in units of the prior's distance to the bone.  Both also choose among the final
+        candidates of a bone.  Intensities alone cannot catch a bone registered onto a
+        neighbour that looks alike (a finger's phalanx onto the next finger's).
 
     Returns
     -------
     dict of str to BoneRegistration
-        One entry per bone of the skeleton, in topological order.
+        One entry per bone of the skeleton, in topological order.  ``details`` holds
+        ``dislocation_mm``, ``dislocation_limit_mm`` (non-root bones) and ``overlap``.
 
     Raises
     ------
@@ -792,18 +918,31 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
     lab = sitk.GetArrayFromImage(labels)
     spacing = base.GetSpacing()
     masks: dict[str, np.ndarray] = {}
+    owner = nearest_bone(lab, spacing, margin_mm=dilate_mm + 1e-6) if exclusive else None
     for b in skeleton.topological():
         core = lab == b.label
         if not core.any():
             raise InputError(f"label map: bone {b.name!r} (label {b.label}) has no voxel")
         masks[b.name] = dilate_mask(core, spacing, dilate_mm)
+        if owner is not None:
+            masks[b.name] &= owner == b.label
     centroids = {n: voxel_points(base, lab == skeleton.bone(n).label).mean(axis=0) for n in masks}
 
     ctx = _Context.make(sitk.Cast(base, sitk.sitkFloat32), sitk.Cast(pose, sitk.sitkFloat32))
+    anatomy = _Anatomy(base, lab, skeleton, seed=seed)
     opts = dict(levels=tuple(levels), sampling=sampling, seed=seed, optimizer=optimizer,
                 iterations=iterations, threads=threads, min_ncc=min_ncc,
                 max_self_ratio=max_self_ratio)
     out: dict[str, BoneRegistration] = {}
+
+    def checker(name: str, joint: tuple[str, np.ndarray, float] | None
+                ) -> Callable[[np.ndarray], tuple[str, dict[str, float]]]:
+        others = {n: r.matrix for n, r in out.items() if r.ok}
+        if joint is not None:
+            others[joint[0]] = out[joint[0]].matrix
+        return lambda m: _anatomical_check(anatomy, name, m, others, joint, max_overlap=max_overlap,
+                                           max_dislocation=max_dislocation)
+
     for b in skeleton.topological():
         t0, c0 = time.perf_counter(), time.process_time()
         name = b.name
@@ -817,10 +956,13 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                                          optimizer=optimizer, iterations=iterations,
                                          threads=threads)
             res = _register(ctx, masks[name], [whole, np.eye(4), moments],
-                            center=centroids[name], initial=np.eye(4), **opts)
+                            center=centroids[name], initial=np.eye(4),
+                            extra_check=checker(name, None), **opts)
         else:
             parent = out[b.parent].matrix
             pivot = joint_pivot(labels, skeleton.bone(b.parent).label, b.label)
+            reach = float(np.min(np.linalg.norm(anatomy.points[name] - pivot, axis=1)))
+            check = checker(name, (b.parent, pivot, reach))
             t = centroids[name] - pivot
             t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else np.array([0.0, 0.0, 1.0])
             u, v = _perpendicular_axes(t)
@@ -830,14 +972,14 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
             starts = _search_rotations(ctx, masks[name], parent, pivot, [u, v], top=search_top, **search)
             twist = (parent, _principal_axis(voxel_points(base, lab == b.label)))
             res = _register(ctx, masks[name], starts, center=centroids[name], initial=parent,
-                            twist=twist, **opts)
+                            twist=twist, extra_check=check, **opts)
             if not res.ok:  # large or twisted motion: search over all three axes, coarser
                 log.info("bone %s: %s; widening the search to twist", name, res.reason)
                 search["step_deg"] = 2 * search_step_deg
                 wide = _search_rotations(ctx, masks[name], parent, pivot, [u, v, t], top=3,
                                          **search)
                 res2 = _register(ctx, masks[name], wide, center=centroids[name], initial=parent,
-                                 twist=twist, **opts)
+                                 twist=twist, extra_check=check, **opts)
                 if res2.ok or res2.metric < res.metric:
                     res = replace(res2, iterations=res.iterations + res2.iterations)
         res = replace(res, seconds=time.perf_counter() - t0,
