@@ -16,6 +16,7 @@ import SimpleITK as sitk
 from volpipe.io import InputError, read_json, write_json
 from volpipe.register import (
     BoneRegistration,
+    check_anatomy,
     dilate_mask,
     joint_pivot,
     nearest_bone,
@@ -58,7 +59,7 @@ def _texture(p, k):
     return out / 6
 
 
-def _scene(flex_deg, *, seed=0, noise=0.03):
+def _scene(flex_deg, *, seed=0, noise=0.03, dislocate_mm=0.0):
     ref = sitk.Image([60, 56, 44], sitk.sitkFloat32)
     ref.SetSpacing((0.8, 0.9, 1.2))
     ref.SetOrigin((-21.0, 12.0, 5.0))
@@ -71,7 +72,8 @@ def _scene(flex_deg, *, seed=0, noise=0.03):
     flex_axis = _unit(np.cross(d, [1.0, 0.0, 0.0]))
     root = rigid_matrix(rotation_matrix(_unit([0.1, 0.3, 1.0]), np.deg2rad(6.0)),
                         np.array([1.5, -2.0, 1.0]), center=joint - 9.0 * d)
-    rel = rigid_matrix(rotation_matrix(flex_axis, np.deg2rad(flex_deg)), np.zeros(3), center=joint)
+    rel = rigid_matrix(rotation_matrix(flex_axis, np.deg2rad(flex_deg)), dislocate_mm * flex_axis,
+                       center=joint)
     truth = {"root": root, "child": root @ rel}
     rng = np.random.default_rng(seed)
 
@@ -161,6 +163,51 @@ def test_registration_record_is_json_ready(flexed, tmp_path):
 def test_joint_pivot_finds_the_articular_head_centre(flexed):
     _, _, labels, _, joint, _ = flexed
     assert np.linalg.norm(joint_pivot(labels, 1, 2) - joint) < 1.0
+
+
+# ----------------------------------------------------------------------------- anatomical check
+def test_anatomical_check_passes_the_true_and_registered_transforms(flexed):
+    base, _, labels, truth, _, results = flexed
+    assert check_anatomy(labels, SKELETON, truth) == {"root": "", "child": ""}
+    assert check_anatomy(labels, SKELETON, {n: r.matrix for n, r in results.items()}) == {
+        "root": "", "child": ""}
+    for res in results.values():
+        assert res.details["overlap"] <= 0.1
+    assert results["child"].details["dislocation_mm"] < 0.5 * results["child"].details["dislocation_limit_mm"]
+
+
+def test_anatomical_check_flags_a_bone_moved_into_its_parent_or_off_its_joint(flexed):
+    base, _, labels, truth, joint, _ = flexed
+    lab = sitk.GetArrayFromImage(labels)
+    into_parent = truth["root"] @ rigid_matrix(np.eye(3), voxel_points(base, lab == 1).mean(axis=0)
+                                               - voxel_points(base, lab == 2).mean(axis=0))
+    reasons = check_anatomy(labels, SKELETON, {"root": truth["root"], "child": into_parent})
+    assert reasons["root"] == "" and "dislocates" in reasons["child"]
+    # a small slip along the bone (the joint gap opens by 2 voxels) is still anatomical ...
+    axis = joint - voxel_points(base, lab == 2).mean(axis=0)
+    axis /= np.linalg.norm(axis)
+    slip = truth["child"] @ rigid_matrix(np.eye(3), -1.5 * axis)
+    assert check_anatomy(labels, SKELETON, {"root": truth["root"], "child": slip})["child"] == ""
+    # ... pushed into the parent it is not; far off the joint neither
+    for shift, word in ((8.0, "inside 'root'"), (-12.0, "dislocates")):
+        moved = truth["child"] @ rigid_matrix(np.eye(3), shift * axis)
+        reason = check_anatomy(labels, SKELETON, {"root": truth["root"], "child": moved},
+                               max_dislocation=10.0 if shift > 0 else 1.0)["child"]
+        assert word in reason, (shift, reason)
+    with pytest.raises(InputError, match="child"):
+        check_anatomy(labels, SKELETON, {"root": truth["root"]})
+
+
+def test_register_pose_flags_a_dislocated_joint_and_passes_the_parent():
+    """A pose whose child left its joint by 10 mm: whatever the registration finds for the child
+    (the displaced bone, or something near the joint), it must not pass the check."""
+    base, pose, labels, truth, _ = _scene(30.0, seed=4, dislocate_mm=10.0)
+    results = register_pose(base, pose, labels, SKELETON, threads=1)
+    assert results["root"].ok, results["root"].reason
+    assert not results["child"].ok
+    assert results["child"].reason
+    rec = registration_record(results, base_pose="a", pose="b")
+    assert rec["bones"]["child"]["ok"] is False and rec["bones"]["child"]["reason"]
 
 
 # ----------------------------------------------------------------------------- one bone

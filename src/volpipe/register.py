@@ -59,6 +59,7 @@ __all__ = [
     "register_pose",
     "register_bone",
     "registration_record",
+    "check_anatomy",
     "region_similarity",
     "dilate_mask",
     "nearest_bone",
@@ -355,68 +356,92 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
 
 
 def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarray, *,
-            sigma_vox: float = 0.75, max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
+            sigma_vox: float = 0.75, robust: bool = True, rounds: int = 4,
+            max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
     """Minimise the full-resolution metric of ``region`` from ``matrix`` on anti-aliased scans.
 
-    Two things bias the minimum of the plain metric (linear interpolation of the raw pose scan)
-    by a few tenths of a voxel on small bones: the ITK optimisers stop early on the kinks that
-    linear interpolation puts into the metric (line-search failures), and, worse, thin
-    high-contrast structures (a cortex thinner than a voxel, sharp edges) are under-sampled, so
-    linear interpolation of the pose scan between its voxels does not reproduce what the base
-    scan shows at its voxel centres; the mismatch depends on the sub-voxel phase of the motion
-    and pulls the minimum towards grid-aligned positions.  So the polish works on both scans
-    smoothed by a Gaussian of ``sigma_vox`` voxels per axis (which band-limits them to the
-    sampling grid) and samples the pose scan with cubic B-splines: Gauss-Newton steps on the
-    residuals ``I_pose(T x) - I_base(x)`` over every voxel of the region (pose-scan gradient from
-    Gaussian derivative filters), damped (Levenberg-Marquardt), each accepted only if that exact
-    metric decreases.  The step is a small rotation about the moved bone centre plus a
-    translation; rotation is scaled by the region's radius of gyration so that both parts are in
-    mm.  ``sigma_vox = 0`` polishes the raw scans (linear interpolation).
+    Three things bias the minimum of the plain metric (linear interpolation of the raw pose
+    scan, every voxel weighted alike) by tenths of a voxel, or more than half a voxel with a
+    wide region:
+
+    - the ITK optimisers stop early on the kinks that linear interpolation puts into the
+      metric (line-search failures);
+    - thin high-contrast structures (a cortex thinner than a voxel, sharp edges) are
+      under-sampled, so linear interpolation of the pose scan between its voxels does not
+      reproduce what the base scan shows at its voxel centres; the mismatch depends on the
+      sub-voxel phase of the motion and pulls the minimum towards grid-aligned positions;
+    - the region around the bone holds soft tissue (and, when wide, skin and air) that does
+      not move rigidly with the bone: it slides, creases and is pulled by the neighbours.
+
+    So the polish works on both scans smoothed by a Gaussian of ``sigma_vox`` voxels per axis
+    (which band-limits them to the sampling grid), samples the pose scan with cubic B-splines,
+    and, with ``robust``, weights the voxels by Tukey's biweight of their residual (cut-off
+    4.685 robust standard deviations, from the median absolute deviation), re-weighted over
+    ``rounds`` rounds (iteratively re-weighted least squares): voxels that do not follow the
+    bone drop out.  Each round runs damped Gauss-Newton (Levenberg-Marquardt) steps on the
+    residuals ``I_pose(T x) - I_base(x)`` over every voxel of the region (pose-scan gradient
+    from Gaussian derivative filters), each accepted only if the weighted metric decreases.  The
+    step is a small rotation about the moved bone centre plus a translation; rotation is scaled
+    by the region's radius of gyration so that both parts are in mm.  ``sigma_vox = 0`` polishes
+    the raw scans (linear interpolation).
     """
     gyration = float(np.sqrt(np.mean(np.sum((region.points - center) ** 2, axis=1)))) or 1.0
     base_s, coeffs, grad, order = ctx.polish_arrays(sigma_vox)
     values = base_s[tuple(region.zyx.T)].astype(float)
     a = ctx.pose_index[:3, :3]
+    weights = np.ones(len(values))
 
     def evaluate(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         y = apply_matrix(m, region.points)
         vals, inside = _sample(coeffs, ctx.pose_index, y, order=order)
         r = np.where(inside, vals - values, 0.0)
-        cost = float(np.mean(r[inside] ** 2)) if inside.mean() >= 0.9 else float("inf")
+        w = weights * inside
+        ok = inside.mean() >= 0.9 and w.sum() > 0
+        cost = float(np.sum(w * r**2) / np.sum(w)) if ok else float("inf")
         return cost, r, y, inside
 
     m = np.asarray(matrix, dtype=float)
-    cost, r, y, inside = evaluate(m)
-    lam = 1e-3
-    for _ in range(max_iterations):
-        if not np.isfinite(cost):
-            break
-        g_idx = np.stack([_sample(grad[k], ctx.pose_index, y)[0] for k in range(3)], axis=-1)
-        g = (g_idx @ a) * inside[:, None]  # physical gradient, zero outside the grid
-        c = apply_matrix(m, center)
-        jac = np.concatenate([np.cross(y - c, g) / gyration, g], axis=1)
-        hess = jac.T @ jac
-        rhs = jac.T @ r
-        improved = False
-        for _ in range(8):
-            try:
-                step = -np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-12), rhs)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            w = step[:3] / gyration
-            angle = float(np.linalg.norm(w))
-            rot = rotation_matrix(w / angle, angle) if angle > 1e-12 else np.eye(3)
-            trial = rigid_matrix(rot, step[3:], center=c) @ m
-            t_cost, t_r, t_y, t_in = evaluate(trial)
-            if t_cost < cost:
-                m, cost, r, y, inside = trial, t_cost, t_r, t_y, t_in
-                lam = max(lam / 3.0, 1e-7)
-                improved = True
+    for _ in range(max(1, rounds) if robust else 1):
+        if robust:
+            _, r, _, inside = evaluate(m)
+            if not inside.any():
                 break
-            lam *= 4.0
-        if not improved or float(np.linalg.norm(step)) < tol_mm:
-            break
+            res_in = r[inside]
+            scale = 1.4826 * float(np.median(np.abs(res_in - np.median(res_in))))
+            cut = 4.685 * max(scale, 1e-12)
+            weights = np.where(np.abs(r) < cut, (1.0 - (r / cut) ** 2) ** 2, 0.0)
+        cost, r, y, inside = evaluate(m)
+        lam = 1e-3
+        for _ in range(max_iterations):
+            if not np.isfinite(cost):
+                break
+            sw = np.sqrt(weights * inside)
+            g_idx = np.stack([_sample(grad[k], ctx.pose_index, y)[0] for k in range(3)], axis=-1)
+            g = (g_idx @ a) * sw[:, None]  # weighted physical gradient, zero outside the grid
+            c = apply_matrix(m, center)
+            jac = np.concatenate([np.cross(y - c, g) / gyration, g], axis=1)
+            hess = jac.T @ jac
+            rhs = jac.T @ (r * sw)
+            improved = False
+            for _ in range(8):
+                try:
+                    step = -np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-12), rhs)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                w = step[:3] / gyration
+                angle = float(np.linalg.norm(w))
+                rot = rotation_matrix(w / angle, angle) if angle > 1e-12 else np.eye(3)
+                trial = rigid_matrix(rot, step[3:], center=c) @ m
+                t_cost, t_r, t_y, t_in = evaluate(trial)
+                if t_cost < cost:
+                    m, cost, r, y, inside = trial, t_cost, t_r, t_y, t_in
+                    lam = max(lam / 3.0, 1e-7)
+                    improved = True
+                    break
+                lam *= 4.0
+            if not improved or float(np.linalg.norm(step)) < tol_mm:
+                break
     return m
 
 
@@ -525,7 +550,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
-    distinct results (more than 0.2 mm apart somewhere in the region) by the exact metric go on to
+    distinct results (with ``extra_check``: among the starts and the results that pass it) (more than 0.2 mm apart somewhere in the region) by the exact metric go on to
     the finest level and the polish.  ``twist = (parent matrix, bone axis)`` breaks ties between
     final results whose metrics do not differ significantly by the least twist about the bone's
     axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)`` adds to the
@@ -544,17 +569,26 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     opts = dict(center=center, sampling=sampling, seed=seed, optimizer=optimizer,
                 iterations=iterations, threads=threads)
     total_it = 0
-    # screening: the coarse levels from every start, ranked by the exact metric
+    # screening: the coarse levels from every start, ranked by the exact metric; with an
+    # anatomical check, the starts themselves compete too (the smoothed coarse levels can pull a
+    # good start onto a neighbour that looks alike), and anatomically impossible candidates
+    # drop out unless none is left
     coarse = tuple(levels[:-1])
-    screened = []
+    candidates = []
     for start in starts:
         matrix = np.asarray(start, dtype=float)
         if len(starts) > 1 and coarse:
+            if extra_check is not None:
+                candidates.append(matrix)
             matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=matrix,
                                            levels=coarse, **opts)
             total_it += it
-        screened.append((float(_scores(region, ctx.pose_array, ctx.pose_index, matrix[None])[0][0]),
-                         len(screened), matrix))
+        candidates.append(matrix)
+    if extra_check is not None and len(candidates) > 1:
+        plausible = [m for m in candidates if not extra_check(m)[0]]
+        candidates = plausible or candidates
+    screened = [(float(_scores(region, ctx.pose_array, ctx.pose_index, m[None])[0][0]), k, m)
+                for k, m in enumerate(candidates)]
     screened.sort(key=lambda e: (e[0], e[1]))
     finalists: list[tuple[float, int, np.ndarray]] = []
     for entry in screened:  # distinct solutions only: starts that met count once
@@ -781,6 +815,57 @@ def _moments_start(base: sitk.Image, pose: sitk.Image) -> np.ndarray:
     return m
 
 
+def check_anatomy(labels: sitk.Image, skeleton: Skeleton, transforms: Mapping[str, np.ndarray], *,
+                  max_overlap: float = 0.1, max_dislocation: float = 1.0,
+                  seed: int = 20070101) -> dict[str, str]:
+    """The anatomical quality check of :func:`register_pose` on a given set of bone transforms.
+
+    Bones are taken in topological order; a bone fails when its joint with its parent
+    dislocates, or when it lies inside a bone taken before it that passed (see
+    :func:`_anatomical_check`).
+
+    Parameters
+    ----------
+    labels : SimpleITK.Image
+        Bone label map of the base pose.
+    skeleton : Skeleton
+    transforms : mapping of str to ndarray of shape (4, 4)
+        Bone -> base -> pose transform (every bone of the skeleton).
+    max_overlap, max_dislocation : float
+        Limits, as in :func:`register_pose`.
+    seed : int
+        Seed of the subsampling of each bone's voxels.
+
+    Returns
+    -------
+    dict of str to str
+        Bone -> ``""`` (passes) or the reason it fails.
+
+    Raises
+    ------
+    InputError
+        If a bone has no transform or no voxel in the label map.
+    """
+    lab = sitk.GetArrayFromImage(labels)
+    for b in skeleton.bones:
+        if b.name not in transforms:
+            raise InputError(f"transforms: bone {b.name!r} has no transform")
+        if not (lab == b.label).any():
+            raise InputError(f"label map: bone {b.name!r} (label {b.label}) has no voxel")
+    anatomy = _Anatomy(labels, lab, skeleton, seed=seed)
+    out: dict[str, str] = {}
+    for b in skeleton.topological():
+        others = {n: np.asarray(transforms[n], dtype=float) for n, r in out.items() if not r}
+        joint = None
+        if b.parent is not None:
+            others[b.parent] = np.asarray(transforms[b.parent], dtype=float)
+            joint = anatomy.joint(labels, skeleton, b.name)
+        out[b.name], _ = _anatomical_check(anatomy, b.name, np.asarray(transforms[b.name], dtype=float),
+                                           others, joint, max_overlap=max_overlap,
+                                           max_dislocation=max_dislocation)
+    return out
+
+
 # ----------------------------------------------------------------------------- a pose
 class _Anatomy:
     """Base-pose bone geometry for the anatomical checks of :func:`register_pose`.
@@ -803,6 +888,14 @@ class _Anatomy:
             d = ndimage.distance_transform_edt(np.pad(core[box], 1), sampling=spacing_zyx)[1:-1, 1:-1, 1:-1]
             self.depth[box] = np.where(core[box], d, self.depth[box])
             self.points[b.name] = _Region(lab, base, core, max_points=4000, seed=seed).points
+
+    def joint(self, labels: sitk.Image, skeleton: Skeleton, name: str) -> tuple[str, np.ndarray, float]:
+        """``(parent, pivot, reach)`` of non-root bone ``name``: its parent, the prior joint centre
+        (:func:`joint_pivot`) and the distance from the pivot to the bone's nearest voxel."""
+        bone = skeleton.bone(name)
+        pivot = joint_pivot(labels, skeleton.bone(bone.parent).label, bone.label)
+        reach = float(np.min(np.linalg.norm(self.points[name] - pivot, axis=1)))
+        return bone.parent, pivot, reach
 
     def overlap(self, name: str, matrix: np.ndarray,
                 others: Mapping[str, np.ndarray]) -> tuple[float, str]:
@@ -960,9 +1053,9 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
                             extra_check=checker(name, None), **opts)
         else:
             parent = out[b.parent].matrix
-            pivot = joint_pivot(labels, skeleton.bone(b.parent).label, b.label)
-            reach = float(np.min(np.linalg.norm(anatomy.points[name] - pivot, axis=1)))
-            check = checker(name, (b.parent, pivot, reach))
+            joint = anatomy.joint(labels, skeleton, name)
+            pivot = joint[1]
+            check = checker(name, joint)
             t = centroids[name] - pivot
             t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else np.array([0.0, 0.0, 1.0])
             u, v = _perpendicular_axes(t)
