@@ -90,7 +90,7 @@ def case(tmp_path_factory) -> dict[str, Path]:
 def _repose(case: dict[str, Path], out: Path, **kwargs) -> tuple[np.ndarray, dict]:
     stages.repose_scan(**{k: str(v) for k, v in case.items()}, out_image=out / "bent.nii.gz",
                        out_figures=out / "bent.json", threads=2, **kwargs)
-    assert not list(out.glob(".repose-chunked-*")), "the chunked engine left its temporary stores"
+    assert not list(out.glob(".*.chunked-*")), "the chunked engine left its temporary stores"
     image = sitk.ReadImage(str(out / "bent.nii.gz"))
     assert image.GetSize() == SIZE and np.allclose(image.GetDirection(), _grid().GetDirection())
     return sitk.GetArrayFromImage(image), json.loads((out / "bent.json").read_text())
@@ -135,3 +135,15 @@ def test_memory_engine_is_the_default_and_ignores_a_scheduler(case, tmp_path, ca
 def test_unknown_engine_is_an_input_error(case, tmp_path):
     with pytest.raises(InputError, match="deform/engine"):
         _repose(case, tmp_path / "bad", options={"engine": "gpu"})
+
+
+def test_chunked_engine_removes_what_a_killed_run_of_the_same_output_left(case, tmp_path):
+    out = tmp_path / "out"
+    stale = out / ".bent.nii.gz.chunked-killed"
+    other = out / ".other.nii.gz.chunked-running"  # another pose's job, maybe still running
+    for d in (stale, other):
+        (d / "rest.zarr").mkdir(parents=True)
+    stages.repose_scan(**{k: str(v) for k, v in case.items()}, out_image=out / "bent.nii.gz",
+                       out_figures=out / "bent.json", options={"engine": "chunked", "chunks": 16})
+    assert not stale.exists() and other.is_dir()
+    assert (out / "bent.nii.gz").exists()

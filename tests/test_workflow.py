@@ -298,4 +298,4 @@ def test_chunked_engine_on_a_dask_cluster_through_the_workflow(completed_run, tm
     assert figures["ssd"]["bone_dice_mean"] > 0.8, figures["ssd"]
     log = (tmp_path / "results/phantom/logs/repose_scan-pose1.log").read_text()
     assert cluster.scheduler_address in log
-    assert not list((tmp_path / "results/phantom/reposed").glob(".repose-chunked-*"))
+    assert not list((tmp_path / "results/phantom/reposed").glob(".*.chunked-*"))

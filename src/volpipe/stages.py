@@ -443,22 +443,30 @@ DEFORM_ENGINES = ("memory", "chunked")
 
 
 def _ssd_chunked(base_image: Any, weights: PathLike, transforms: Mapping[str, np.ndarray], reference: Any, *,
-                 blend: str, chunks: int, scheduler: str | None, work_dir: Path, threads: int) -> tuple[Any, Any]:
-    """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder in ``work_dir``.
+                 blend: str, chunks: int, scheduler: str | None, out_image: Path, threads: int) -> tuple[Any, Any]:
+    """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder beside ``out_image``.
 
+    The folder is ``.<out_image name>.chunked-<random>``, removed at the end; one left by a killed
+    run of the same output (Snakemake runs one job per output at a time) is removed first.
     The base scan goes to an OME-Zarr store there; ``weights`` is the rule's ``weights.zarr``.
     Without ``scheduler`` dask's threaded scheduler runs the blocks on ``threads`` threads; with
     it, the workers of the dask distributed scheduler at that address do (they must see
     ``work_dir`` and ``weights`` at the same paths).  Returns the reposed image and valid mask.
     """
+    import shutil
     import tempfile
 
     import dask
 
     from volpipe import deform
 
+    work_dir = out_image.parent
+    prefix = f".{out_image.name}.chunked-"
     work_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=".repose-chunked-", dir=work_dir) as tmp_name:
+    for stale in sorted(work_dir.glob(prefix + "*")):
+        log.info("removing %s, left by an interrupted run", stale)
+        shutil.rmtree(stale, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix=prefix, dir=work_dir) as tmp_name:
         tmp = Path(tmp_name).resolve()
         rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks)
         args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
@@ -566,7 +574,7 @@ def repose_scan(
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend)
         image, valid = _ssd_chunked(base_image, weights, transforms, scan_image, blend=blend,
                                     chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
-                                    work_dir=Path(out_image).parent, threads=threads)
+                                    out_image=Path(out_image), threads=threads)
         return deform.Deformed(image=image, valid=valid)
 
     figures: dict[str, Any] = {}
