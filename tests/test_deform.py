@@ -152,6 +152,22 @@ def test_residual_small_in_tissue_checked_independently(scene):
     np.testing.assert_allclose(r.residual_vox[interior], resid_vox, atol=2e-3)
 
 
+def test_coarse_nodes_agree_with_the_voxel_by_voxel_solve(scene):
+    """Interpolating pre-images inside coarse cells changes neither the mask nor the values
+    beyond the solver's tolerance (against solving every voxel, ``coarse=1``)."""
+    tr = scene.flex(45.0, shift=(0.4, -0.3, 0.2))
+    fine = deform.deform_volume(scene.rest, scene.weights, tr, coarse=1, return_residual=True)
+    fast = deform.deform_volume(scene.rest, scene.weights, tr, coarse=4, return_residual=True)
+    vf, vc = (sitk.GetArrayFromImage(r.valid) == 1 for r in (fine, fast))
+    assert vf.mean() > 0.5
+    assert np.mean(vf != vc) < 0.01
+    both = vf & vc
+    diff = np.abs(sitk.GetArrayFromImage(fast.image) - sitk.GetArrayFromImage(fine.image))[both]
+    scale = float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
+    assert np.percentile(diff, 99) < 0.02 * scale
+    assert np.nanpercentile(fast.residual_vox[vc], 99) < 0.2
+
+
 def test_voxels_without_pre_image_are_masked(scene):
     shift = 2.7 * scene.grid.GetSpacing()[0] * scene.axis  # 2.7 voxels along the grid's x axis
     t = rigid_matrix(np.eye(3), shift)
@@ -258,8 +274,7 @@ def test_volume_zarr_round_trip_and_ome_metadata(scene, stores):
 @pytest.mark.parametrize("blend", deform.BLENDS)
 def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16,
-                               bone_priority=False)  # the chunked path has no bone-priority pass
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16)
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, blend=blend,
                                 nifti=tmp_path / "out.nii.gz")
     img = deform.read_volume_zarr(out)

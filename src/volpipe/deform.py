@@ -11,22 +11,33 @@ weight store (``weight_interpolation="nearest"`` picks the nearest voxel's).  Bo
 one-hot weights, so bone moves exactly rigidly; soft tissue follows the blended transform.
 
 Backward mapping: for every output voxel ``y`` (a physical point of the output grid) the kernel
-solves ``M(x) x = y`` by the skinning-aware fixed point ``x <- M(x)^-1 y``, started
+solves ``M(x) x = y`` by the skinning-aware fixed point ``x <- M(x)^-1 y``.  Solving every voxel
+is the expensive part, so the output grid is covered by coarse cells of ``coarse`` voxels:
 
-1. from the extrapolation of the two previous pre-images along the output row (row segments of
-   ``segment`` voxels, aligned to the chunk grid so that the chunked path reproduces the in-memory
-   path exactly), accepted only when the residual is below ``tolerance``; otherwise
-2. from every candidate bone's ``T_j^-1 y``, where a candidate is a bone whose influence region
-   (the chunk-level bounding box of its non-zero weights) contains that start; bones that carry
+1. **Nodes.**  The cells' corners are solved first, each started from the previous node's
+   pre-image along its row (row segments of ``segment`` voxels, aligned to the chunk grid, so that
+   the chunked path reproduces the in-memory path exactly), then, if that start does not reach
+   ``tolerance``, from every candidate bone's ``T_j^-1 y``: a bone whose influence region (the
+   chunk-level bounding box of its non-zero weights) contains that start; bones that carry
    weight at the nearest voxel of their start are tried first, the others only if the first ones
    find no pre-image.  The candidate with the smallest residual ``|M(x) x - y|`` is kept.
+2. **Cells.**  A cell whose 8 nodes have pre-images and whose interpolated pre-images at its
+   centre and face centres have residuals below ``3 * tolerance`` is *interpolated*: its voxels'
+   pre-images are the trilinear interpolation of its nodes' (exact where the cell moves rigidly).
+   Its other voxels are solved one by one: from the interpolated start (then the bones' starts)
+   when all its nodes have pre-images, from the nearest valid node's pre-image in a cell where
+   only some have, and not at all in a cell where none has.
+3. **Bone priority.**  Where the blended mapping folds (a finger flexed against the palm) an
+   output voxel can have several pre-images; bone is solid, so an output voxel covered by a posed
+   bone ``b`` whose rigid pre-image ``T_b^-1 y`` lies in a trilinear cell of ``b``'s one-hot
+   voxels takes that pre-image.
 
 The rest volume is then sampled trilinearly at ``x`` (through the rest image's own origin, spacing
 and direction).  Output voxels whose best residual exceeds ``max_residual`` voxels, or whose
 pre-image lies outside the rest grid, get no pre-image: they are 0 in ``valid`` and hold
 ``default`` in the image.
 
-The kernels are numba (``parallel=True`` over row segments in memory; one block per dask task in
+The kernels are numba (``parallel=True`` over rows in memory; one block per dask task in
 the chunked path, where :func:`deform_chunked` maps :func:`_deform_block` over the output chunks,
 each block reading only the bounding box of its candidate pre-images from the zarr stores).
 """
@@ -70,10 +81,13 @@ _NOT_ONE_HOT = 255
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
-_STALL = 0.9
-_CELL_FACTOR = 2.0  # a coarse cell is interpolated when its centre's residual is below this * tolerance  # a fixed-point start is dropped when its residual shrinks by less than this factor
+_STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
+_CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
+_MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
+# coarse cell classes (see _cell_row)
+_CELL_EMPTY, _CELL_INTERPOLATE, _CELL_SOLVE, _CELL_MIXED = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -143,18 +157,18 @@ def deform_volume(
         Row segment length of the warm start (the chunk edge of :func:`deform_chunked`; the two
         paths agree voxel for voxel when both use the same value).
     coarse : int
-        Spacing (output voxels) of the coarse nodes whose pre-images are solved first; the
-        pre-images inside a coarse cell are interpolated from its 8 nodes when the interpolated
-        pre-image of the cell centre has a residual below twice ``tolerance`` (one-hot cells
-        always pass, the interpolation being exact there); other cells are solved voxel by voxel.
-        0 or 1 solves every voxel.
+        Edge (output voxels) of the coarse cells whose corner nodes are solved first (see the
+        module notes): the pre-images inside a cell are interpolated from its 8 nodes when
+        that is accurate to ``3 * tolerance``, solved voxel by voxel otherwise.  A cell none of
+        whose nodes has a pre-image is left without: a valid island smaller than a cell, wholly
+        inside a region without pre-images, is lost.  0 or 1 solves every voxel.
     return_residual : bool
         Whether to return the per-voxel residual (evaluated at every voxel, also in
         interpolated cells).
     bone_priority : bool
         Where the blended mapping folds and an output voxel has several pre-images, the one in a
-        posed bone wins (bone is solid; see :func:`_bone_priority`).  Not available in
-        :func:`deform_chunked` yet, which matches this function with ``bone_priority=False``.
+        posed bone wins (bone is solid; see :func:`_rigid_boxes`).  :func:`deform_chunked`
+        does the same.
 
     Returns
     -------
@@ -289,6 +303,7 @@ def deform_chunked(
     default: float = 0.0,
     weight_interpolation: str = "linear",
     coarse: int = 4,
+    bone_priority: bool = True,
     pad: int = 4,
     nifti: str | os.PathLike[str] | None = None,
 ) -> Path:
@@ -312,8 +327,9 @@ def deform_chunked(
         A dask distributed client (or its address); the threaded scheduler by default.
     reference : SimpleITK.Image or geometry dict, optional
         Output grid; the rest grid by default.
-    blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse
-        As :func:`deform_volume` (``chunks`` must be a multiple of ``coarse``).
+    blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse, bone_priority
+        As :func:`deform_volume` (``chunks`` must be a multiple of ``coarse``); with the same
+        options and ``segment=chunks`` the two agree voxel for voxel.
     pad : int
         Voxels added around each block's input region.
     nifti : path-like, optional
@@ -351,12 +367,18 @@ def deform_chunked(
     else:
         out_geom = dict(reference) if reference is not None else dict(rest_geom)
     mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
-    lo, hi = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+    lo, hi, olo, ohi = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+    out_grid = _grid_from_geometry(out_geom)
+    if bone_priority:
+        rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, _grid_from_geometry(w_geom), out_grid)
+    else:
+        rigid_lo, rigid_hi = _no_rigid_boxes(len(bones))
 
     out_shape = tuple(int(n) for n in out_geom["size"][::-1])
     params = dict(
         rest_path=str(rest_p), weights_path=str(weights_p), rest_geom=rest_geom, w_geom=w_geom,
-        out_geom=out_geom, mats=mats, lo=lo, hi=hi, blend=BLENDS.index(blend),
+        out_geom=out_geom, mats=mats, lo=lo, hi=hi, rigid_lo=rigid_lo, rigid_hi=rigid_hi,
+        blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
         segment=int(chunks), pad=int(pad), coarse=int(coarse),
@@ -580,6 +602,13 @@ def _deform_array(
     onehot = _one_hot_map(idx, w)
     field = _field_for(idx, w, mats, blend, weight_interpolation, coarse)
     lo, hi = _influence_boxes(idx, w, len(weights.bones), segment)
+    nbones = len(weights.bones)
+    if bone_priority:
+        olo, ohi = _no_rigid_boxes(nbones)
+        _grow_one_hot_boxes(onehot, np.zeros(3, np.int64), olo, ohi)
+        rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
+    else:
+        rigid_lo, rigid_hi = _no_rigid_boxes(nbones)
     out = np.empty(out_grid.shape, np.float32)
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
@@ -594,7 +623,7 @@ def _deform_array(
             np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
             idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
-            mats.forward, mats.inverse, mats.dual_quat, lo, hi,
+            mats.forward, mats.inverse, mats.dual_quat, lo, hi, rigid_lo, rigid_hi,
             BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
             bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
             float(default), int(segment), int(max(coarse, 1)), nodes_x, nodes_s, cells, koff,
@@ -602,59 +631,54 @@ def _deform_array(
         )
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
-    if bone_priority:
-        _bone_priority(out, status, residual, np.asarray(rest_arr, dtype=np.float32), rest_grid,
-                       onehot, w_grid, mats, out_grid, nearest_sample=bool(nearest_sample))
     return out, status, residual
 
 
-def _bone_priority(out: np.ndarray, status: np.ndarray, residual: np.ndarray, rest_arr: np.ndarray,
-                   rest_grid: _Grid, onehot: np.ndarray, w_grid: _Grid, mats: _BoneMatrices,
-                   out_grid: _Grid, *, nearest_sample: bool) -> None:
-    """Give every output voxel covered by a posed bone that bone's exact rigid pre-image (in place).
+@njit(cache=True)
+def _grow_one_hot_boxes(onehot: np.ndarray, offset: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Grow the (J, 3) zyx index boxes ``lo``/``hi`` with the one-hot voxels of ``onehot`` (whose
+    first voxel sits at ``offset`` of the full grid), in place."""
+    nz, ny, nx = onehot.shape
+    for z in range(nz):
+        for y in range(ny):
+            for x in range(nx):
+                b = onehot[z, y, x]
+                if b == _NOT_ONE_HOT:
+                    continue
+                g0, g1, g2 = z + offset[0], y + offset[1], x + offset[2]
+                lo[b, 0] = min(lo[b, 0], g0)
+                lo[b, 1] = min(lo[b, 1], g1)
+                lo[b, 2] = min(lo[b, 2], g2)
+                hi[b, 0] = max(hi[b, 0], g0)
+                hi[b, 1] = max(hi[b, 1], g1)
+                hi[b, 2] = max(hi[b, 2], g2)
 
-    Where the blended mapping folds (a finger flexed against the palm), an output voxel can have
-    several pre-images; the row-wise search may settle on soft tissue although the posed bone
-    covers the voxel.  Bone is solid, so the bone's pre-image wins: for each bone, the output
-    voxels inside its posed bounding box whose rigid pre-image ``T_b^-1 y`` falls in a cell of
-    that bone's one-hot voxels (where the blend is exactly ``T_b``) take it.
+
+def _no_rigid_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:
+    return (np.full((nbones, 3), np.iinfo(np.int64).max, np.int64), np.full((nbones, 3), -1, np.int64))
+
+
+def _rigid_boxes(one_hot_lo: np.ndarray, one_hot_hi: np.ndarray, mats: _BoneMatrices, w_grid: _Grid,
+                 out_grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Output-grid index boxes (zyx, inclusive) of each bone's posed one-hot voxels.
+
+    An output voxel in bone b's box is a candidate for bone priority: where the blended mapping
+    folds (a finger flexed against the palm) an output voxel can have several pre-images, and the
+    one in a posed bone wins (bone is solid), namely ``T_b^-1 y`` when it falls in a trilinear
+    cell of b's one-hot voxels, where the blend is exactly ``T_b``.
     """
-    from scipy import ndimage as ndi
-
-    for b in np.unique(onehot[onehot != _NOT_ONE_HOT]):
-        zyx = np.argwhere(onehot == b)
-        lo, hi = zyx.min(axis=0) - 1, zyx.max(axis=0) + 1
-        corners = np.array([[x, y, z, 1.0] for z in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                            for x in (lo[2], hi[2])])
+    rigid_lo, rigid_hi = _no_rigid_boxes(one_hot_lo.shape[0])
+    for b in range(one_hot_lo.shape[0]):
+        if one_hot_hi[b, 0] < 0:
+            continue
+        lo_, hi_ = one_hot_lo[b] - 1, one_hot_hi[b] + 1
+        corners = np.array([[x, y, z, 1.0] for z in (lo_[0], hi_[0]) for y in (lo_[1], hi_[1])
+                            for x in (lo_[2], hi_[2])])
         fwd = np.vstack([mats.forward[b], [0, 0, 0, 1]])
-        inv = np.vstack([mats.inverse[b], [0, 0, 0, 1]])
         posed = (out_grid.to_index @ fwd @ w_grid.to_phys @ corners.T)[:3].T  # output (x, y, z)
-        start = np.maximum(np.floor(posed.min(axis=0)).astype(int), 0)[::-1]
-        stop = np.minimum(np.ceil(posed.max(axis=0)).astype(int) + 1, np.array(out_grid.shape[::-1]))[::-1]
-        if np.any(stop <= start):
-            continue
-        grids = np.meshgrid(*[np.arange(a, c) for a, c in zip(start, stop, strict=True)], indexing="ij")
-        oz, oy, ox = (g.ravel() for g in grids)
-        homog = np.stack([ox, oy, oz, np.ones_like(ox)]).astype(float)
-        phys = inv @ out_grid.to_phys @ homog  # rest physical points
-        # the whole trilinear cell of the pre-image must be one-hot b: there M(x) = T_b exactly
-        wi = np.floor((w_grid.to_index @ phys)[:3]).astype(int)
-        inside = np.all((wi >= 0) & (wi < np.array(onehot.shape[::-1])[:, None] - 1), axis=0)
-        hit = np.zeros(ox.shape, bool)
-        wx, wy, wz = wi[:, inside]
-        cell = np.ones(wx.shape, bool)
-        for dz in (0, 1):
-            for dy in (0, 1):
-                for dx in (0, 1):
-                    cell &= onehot[wz + dz, wy + dy, wx + dx] == b
-        hit[inside] = cell
-        if not hit.any():
-            continue
-        ri = (rest_grid.to_index @ phys[:, hit])[:3][::-1]  # rest (z, y, x) continuous index
-        values = ndi.map_coordinates(rest_arr, ri, order=0 if nearest_sample else 1, mode="nearest")
-        out[oz[hit], oy[hit], ox[hit]] = values
-        status[oz[hit], oy[hit], ox[hit]] = _VALID
-        residual[oz[hit], oy[hit], ox[hit]] = 0.0
+        rigid_lo[b] = np.floor(posed.min(axis=0)).astype(np.int64)[::-1]
+        rigid_hi[b] = np.ceil(posed.max(axis=0)).astype(np.int64)[::-1]
+    return rigid_lo, rigid_hi
 
 
 def _coarse_arrays(start: tuple[int, int, int], stop: tuple[int, int, int],
@@ -838,12 +862,14 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int, block: int) ->
     return lo, hi
 
 
-def _influence_boxes_zarr(group: Any, nbones: int, block: int, where: Path) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory)."""
+def _influence_boxes_zarr(group: Any, nbones: int, block: int,
+                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory), and the
+    boxes of each bone's one-hot voxels (zyx, inclusive)."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
-    lo = np.full((nbones, 3), np.iinfo(np.int64).max, np.int64)
-    hi = np.full((nbones, 3), -1, np.int64)
+    lo, hi = _no_rigid_boxes(nbones)
+    olo, ohi = _no_rigid_boxes(nbones)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
             idx = np.asarray(zi[z0:z0 + block, y0:y0 + block])
@@ -853,7 +879,8 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int, where: Path) -> t
             w = np.asarray(zw[z0:z0 + block, y0:y0 + block], dtype=np.float32)
             pres = _presence(idx, w, nbones, block)
             _boxes_from_presence(pres, np.array([z0, y0, 0]), shape, block, lo, hi)
-    return lo, hi
+            _grow_one_hot_boxes(_one_hot_map(idx, w), np.array([z0, y0, 0], np.int64), olo, ohi)
+    return lo, hi, olo, ohi
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -1169,9 +1196,15 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 
 @njit(fastmath=False, cache=True)
-def _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval, onehot,
-              field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, iterations, tol, max_res):
-    """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1))."""
+def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi, widx, wval,
+              onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, iterations, tol,
+              max_res):
+    """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
+
+    Each node starts from the previous node's pre-image along the row (restarting every
+    ``seg_nodes`` nodes of the global lattice, so that any block aligned to the segments solves
+    the same nodes), then from the bones' inverse transforms if that start does not converge.
+    """
     kz_n, ky_n, kx_n = nodes_s.shape
     kz = task // ky_n
     ky = task % ky_n
@@ -1181,33 +1214,60 @@ def _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, 
     x = np.empty(3)
     xb = np.empty(3)
     xs = np.empty(3)
+    xst = np.empty(3)
+    have = False
     gz = min((kz + koff[0]) * step, ofull[0] - 1)
     gy = min((ky + koff[1]) * step, ofull[1] - 1)
     for kx in range(kx_n):
+        if (kx + koff[2]) % seg_nodes == 0:
+            have = False
         gx = min((kx + koff[2]) * step, ofull[2] - 1)
         y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
         y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
         y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
-        best, miss, _ = _preimage(y0, y1, y2, False, xs, xs, False, pout, iterations, tol, max_res,
+        best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
                                   wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
                                   blend, winterp, acc, touched, m, x, xb)
         for i in range(3):
             nodes_x[kz, ky, kx, i] = xs[i]
         if miss:
             nodes_s[kz, ky, kx] = _MISS
+            have = False
         elif best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2]):
             nodes_s[kz, ky, kx] = _VALID
+            have = True
+            xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
         else:
             nodes_s[kz, ky, kx] = _INVALID
+            have = False
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq,
+                 blend, winterp, acc, touched, m):
+    """|M(x) x - y| in output voxels; NaN when the weights at x are not loaded."""
+    code = _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                       acc, touched, m)
+    if code == -2:
+        return np.nan
+    r0 = m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3] - y0
+    r1 = m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7] - y1
+    r2 = m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11] - y2
+    v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
+    v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
+    v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+    return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
 
 
 @njit(fastmath=False, cache=True)
 def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval, onehot,
               field, woff, wfull, wpi, fwd, dq, blend, winterp, tol):
-    """Whether the pre-images of a row of coarse cells may be interpolated from their nodes.
+    """Class of each coarse cell of one row: how its voxels find their pre-images.
 
-    A cell qualifies when its 8 nodes have pre-images and the interpolated pre-image of its centre
-    has a residual below ``_CELL_FACTOR * tol`` (in a one-hot cell the interpolation is exact).
+    ``_CELL_INTERPOLATE``: its 8 nodes have pre-images and the interpolated pre-images of its
+    centre and of its 6 face centres have residuals below ``_CELL_FACTOR * tol`` (exact in a
+    rigid cell); ``_CELL_SOLVE``: 8 nodes with pre-images, but the interpolation is not accurate
+    enough; ``_CELL_MIXED``: some nodes have pre-images; ``_CELL_EMPTY``: none has.
     """
     cz_n, cy_n, cx_n = cells.shape
     cz = task // cy_n
@@ -1215,41 +1275,52 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
     acc = np.zeros(fwd.shape[0])
     touched = np.empty(8 * widx.shape[3], np.int64)
     m = np.empty(12)
+    t = np.empty(3)
+    g = np.empty(3)
+    glo = np.empty(3)
+    ghi = np.empty(3)
+    xi = np.empty(3)
     for cx in range(cx_n):
-        ok = True
-        c0 = c1 = c2 = 0.0
+        nvalid = 0
         for corner in range(8):
             dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
-            if nodes_s[cz + dz, cy + dy, cx + dx] != _VALID:
-                ok = False
-                break
-            c0 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 0]
-            c1 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 1]
-            c2 += 0.125 * nodes_x[cz + dz, cy + dy, cx + dx, 2]
-        if ok:
-            g0 = np.empty(3)
+            if nodes_s[cz + dz, cy + dy, cx + dx] == _VALID:
+                nvalid += 1
+        if nvalid == 0:
+            cells[cz, cy, cx] = _CELL_EMPTY
+            continue
+        if nvalid < 8:
+            cells[cz, cy, cx] = _CELL_MIXED
+            continue
+        for a in range(3):
+            k = (cz, cy, cx)[a] + koff[a]
+            glo[a] = min(k * step, ofull[a] - 1)
+            ghi[a] = min((k + 1) * step, ofull[a] - 1)
+        ok = True
+        for probe in range(7):  # the centre, then the 6 face centres
             for a in range(3):
-                k = (cz, cy, cx)[a] + koff[a]
-                lo_ = min(k * step, ofull[a] - 1)
-                hi_ = min((k + 1) * step, ofull[a] - 1)
-                g0[a] = 0.5 * (lo_ + hi_)
-            gx, gy, gz = g0[2], g0[1], g0[0]
+                t[a] = 0.5
+            if probe > 0:
+                t[(probe - 1) // 2] = float((probe - 1) % 2)
+            for a in range(3):
+                g[a] = glo[a] + t[a] * (ghi[a] - glo[a])
+            xi[0] = xi[1] = xi[2] = 0.0
+            for corner in range(8):
+                dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
+                c = ((t[0] if dz else 1.0 - t[0]) * (t[1] if dy else 1.0 - t[1])
+                     * (t[2] if dx else 1.0 - t[2]))
+                for i in range(3):
+                    xi[i] += c * nodes_x[cz + dz, cy + dy, cx + dx, i]
+            gx, gy, gz = g[2], g[1], g[0]
             y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
             y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
             y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
-            code = _eval_blend(c0, c1, c2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq,
-                               blend, winterp, acc, touched, m)
-            if code == -2:
+            rn = _residual_at(xi[0], xi[1], xi[2], y0, y1, y2, pout, wpi, wfull, woff, widx, wval,
+                              onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+            if not rn <= _CELL_FACTOR * tol:  # NaN (weights not loaded) fails too
                 ok = False
-            else:
-                r0 = m[0] * c0 + m[1] * c1 + m[2] * c2 + m[3] - y0
-                r1 = m[4] * c0 + m[5] * c1 + m[6] * c2 + m[7] - y1
-                r2 = m[8] * c0 + m[9] * c1 + m[10] * c2 + m[11] - y2
-                v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
-                v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
-                v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
-                ok = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) <= _CELL_FACTOR * tol
-        cells[cz, cy, cx] = 1 if ok else 0
+                break
+        cells[cz, cy, cx] = _CELL_INTERPOLATE if ok else _CELL_SOLVE
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -1260,18 +1331,30 @@ def _axis_t(g, k, step, n):
     return (g - a) / (b - a) if b > a else 0.0
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _set(out, status, residual, z, y, xi, value, code, res):
+    out[z, y, xi] = value
+    status[z, y, xi] = code
+    residual[z, y, xi] = res
+
+
 @njit(fastmath=False, cache=True)
-def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                     widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                     nearest, iterations, tol, max_res, default, segment, step, nodes_x, nodes_s,
-                     cells, koff, want_residual):
-    """One row segment of the output block: voxels [x0, x1) of row (z, y) (block coordinates)."""
+def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+               onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi, blend, winterp,
+               nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, cells, koff,
+               want_residual):
+    """Every voxel of one output row (z, y) of the block.
+
+    Per voxel: first the posed bones whose box holds it (bone priority: a rigid pre-image
+    ``T_b^-1 y`` in a cell of b's one-hot weights wins, bone being solid); then by the class of
+    its coarse cell: interpolated from the cell's nodes, solved from the interpolated start,
+    solved from the pre-images of its valid nodes (mixed cells), or no pre-image (empty cells).
+    Without coarse nodes (``step == 1``) every voxel is solved, warm-started from the previous
+    voxel of its row segment.
+    """
     bz, by, bx = out.shape
-    nseg = (bx + segment - 1) // segment
-    row = task // nseg
-    sg = task % nseg
-    z = row // by
-    y = row % by
+    z = task // by
+    y = task % by
     nb = fwd.shape[0]
     acc = np.zeros(nb)
     touched = np.empty(8 * widx.shape[3], np.int64)
@@ -1280,12 +1363,18 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
     xb = np.empty(3)
     xs = np.empty(3)
     xst = np.empty(3)
-    prev = np.empty(3)
-    prev2 = np.empty(3)
-    nprev = 0
-    bound = -np.inf  # residual of the last failed search minus the steps since (linear weights)
+    xa = np.empty(3)
+    xe = np.empty(3)
+    xc = np.empty(3)
+    active = np.empty(nb, np.int64)
+    corner_w = np.empty(8)
     gz = z + ooff[0]
     gy = y + ooff[1]
+    nact = 0
+    for b in range(nb):
+        if rigid_lo[b, 0] <= gz <= rigid_hi[b, 0] and rigid_lo[b, 1] <= gy <= rigid_hi[b, 1]:
+            active[nact] = b
+            nact += 1
     coarse = step > 1
     kz = gz // step if coarse else 0
     ky = gy // step if coarse else 0
@@ -1293,158 +1382,172 @@ def _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, 
     ty = _axis_t(gy, ky, step, ofull[1]) if coarse else 0.0
     kz -= koff[0]
     ky -= koff[1]
-    for xi in range(sg * segment, min(bx, sg * segment + segment)):
+    have = False
+    kx_cur = -1
+    cls = _CELL_EMPTY
+    for xi in range(bx):
         gx = xi + ooff[2]
         y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
         y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
         y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
-        bound -= 1.0  # the distance from y to the posed grid is 1-Lipschitz along the row
-        have_start = nprev > 0
-        if coarse:
-            kx = gx // step
-            tx = _axis_t(gx, kx, step, ofull[2])
-            kx -= koff[2]
-            all_valid = True
-            xst[0] = xst[1] = xst[2] = 0.0
-            for corner in range(8):
-                dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
-                if nodes_s[kz + dz, ky + dy, kx + dx] != _VALID:
-                    all_valid = False
-                    break
-                c = (tz if dz else 1.0 - tz) * (ty if dy else 1.0 - ty) * (tx if dx else 1.0 - tx)
+        # bone priority
+        done = False
+        for a in range(nact):
+            b = active[a]
+            if gx < rigid_lo[b, 2] or gx > rigid_hi[b, 2]:
+                continue
+            for i in range(3):
+                x[i] = inv[b, i, 0] * y0 + inv[b, i, 1] * y1 + inv[b, i, 2] * y2 + inv[b, i, 3]
+            jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(x[0], x[1], x[2], wpi, wfull, woff,
+                                                                 winterp)
+            sz_, sy_, sx_ = onehot.shape
+            if jx0 < 0 or jy0 < 0 or jz0 < 0 or jx1 >= sx_ or jy1 >= sy_ or jz1 >= sz_:
+                continue
+            if _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1) != b:
+                continue
+            val, inside, ms = _sample(rest, roff, rfull, rpi, x[0], x[1], x[2], nearest, default)
+            if ms:
+                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+                done = True
+                break
+            if inside:
+                _set(out, status, residual, z, y, xi, val, _VALID, 0.0)
+                done = True
+                break
+        if done:
+            have = False
+            continue
+        if not coarse:
+            if gx % seg == 0:
+                have = False
+            best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
+                                      wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo,
+                                      hi, blend, winterp, acc, touched, m, x, xb)
+            have = False
+        else:
+            kxg = gx // step
+            kx = kxg - koff[2]
+            tx = _axis_t(gx, kxg, step, ofull[2])
+            if kx != kx_cur:
+                kx_cur = kx
+                cls = cells[kz, ky, kx]
+                # the cell row's two ends, bilinear in (ty, tz)
                 for i in range(3):
-                    xst[i] += c * nodes_x[kz + dz, ky + dy, kx + dx, i]
-            if all_valid and cells[kz, ky, kx] == 1:
-                jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(xst[0], xst[1], xst[2], wpi,
-                                                                     wfull, woff, winterp)
-                sz_, sy_, sx_ = onehot.shape
-                if jx0 < 0 or jy0 < 0 or jz0 < 0 or jx1 >= sx_ or jy1 >= sy_ or jz1 >= sz_:
-                    status[z, y, xi] = _MISS
-                    out[z, y, xi] = default
-                    residual[z, y, xi] = np.nan
-                    nprev = 0
-                    continue
-                b = _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1)
-                if b >= 0:  # bone moves exactly rigidly: x = T_b^-1 y
+                    xa[i] = 0.0
+                    xe[i] = 0.0
+                for corner in range(4):
+                    dz, dy = (corner >> 1) & 1, corner & 1
+                    c = (tz if dz else 1.0 - tz) * (ty if dy else 1.0 - ty)
                     for i in range(3):
-                        xst[i] = inv[b, i, 0] * y0 + inv[b, i, 1] * y1 + inv[b, i, 2] * y2 + inv[b, i, 3]
+                        xa[i] += c * nodes_x[kz + dz, ky + dy, kx, i]
+                        xe[i] += c * nodes_x[kz + dz, ky + dy, kx + 1, i]
+            if cls == _CELL_EMPTY:
+                _set(out, status, residual, z, y, xi, default, _INVALID, np.nan)
+                continue
+            for i in range(3):
+                xst[i] = xa[i] + tx * (xe[i] - xa[i])
+            if cls == _CELL_INTERPOLATE:
                 val, inside, ms = _sample(rest, roff, rfull, rpi, xst[0], xst[1], xst[2], nearest,
                                           default)
-                if not ms:
-                    rn = np.nan
-                    if want_residual:
-                        code = _eval_blend(xst[0], xst[1], xst[2], wpi, wfull, woff, widx, wval,
-                                           onehot, field, fwd, dq, blend, winterp, acc, touched, m)
-                        if code != -2:
-                            r0 = m[0] * xst[0] + m[1] * xst[1] + m[2] * xst[2] + m[3] - y0
-                            r1 = m[4] * xst[0] + m[5] * xst[1] + m[6] * xst[2] + m[7] - y1
-                            r2 = m[8] * xst[0] + m[9] * xst[1] + m[10] * xst[2] + m[11] - y2
-                            v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
-                            v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
-                            v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
-                            rn = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-                    residual[z, y, xi] = rn
-                    out[z, y, xi] = val if inside else default
-                    status[z, y, xi] = _VALID if inside else _INVALID
-                    if inside:
-                        for i in range(3):
-                            prev2[i] = prev[i]
-                            prev[i] = xst[i]
-                        nprev = min(nprev + 1, 2)
-                    else:
-                        nprev = 0
+                if ms:
+                    _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                     continue
-            if all_valid:
-                have_start = True
-            elif nprev >= 2:
-                for i in range(3):
-                    xst[i] = 2.0 * prev[i] - prev2[i]
-            else:
-                for i in range(3):
-                    xst[i] = prev[i]
-        elif nprev >= 2:
-            for i in range(3):
-                xst[i] = 2.0 * prev[i] - prev2[i]
-        else:
-            for i in range(3):
-                xst[i] = prev[i]
-        skip = (not have_start) and winterp == 0 and bound > max_res + 1.0
-        best, miss, tried = _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol,
-                                      max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd, inv,
-                                      dq, lo, hi, blend, winterp, acc, touched, m, x, xb)
+                rn = np.nan
+                if want_residual:
+                    rn = _residual_at(xst[0], xst[1], xst[2], y0, y1, y2, pout, wpi, wfull, woff,
+                                      widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                                      touched, m)
+                if inside:
+                    _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                else:
+                    _set(out, status, residual, z, y, xi, default, _INVALID, rn)
+                continue
+            if cls == _CELL_SOLVE:  # from the interpolated start; the bones' starts if it fails
+                x[0], x[1], x[2] = xst[0], xst[1], xst[2]
+                best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
+                                    wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                    acc, touched, m)
+                if not miss and best > _CELL_FACTOR * tol:
+                    rn, miss, _ = _preimage(y0, y1, y2, False, xst, xb, False, pout, iterations, tol,
+                                            max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd,
+                                            inv, dq, lo, hi, blend, winterp, acc, touched, m, x, xc)
+                    if rn < best:
+                        best = rn
+                        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+            else:  # mixed: start from the valid nodes, the nearest first
+                for corner in range(8):
+                    dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
+                    if nodes_s[kz + dz, ky + dy, kx + dx] == _VALID:
+                        corner_w[corner] = ((tz if dz else 1.0 - tz) * (ty if dy else 1.0 - ty)
+                                            * (tx if dx else 1.0 - tx))
+                    else:
+                        corner_w[corner] = -1.0
+                best = np.inf
+                miss = False
+                for _ in range(_MIXED_STARTS):
+                    pick = 0
+                    for corner in range(1, 8):
+                        if corner_w[corner] > corner_w[pick]:
+                            pick = corner
+                    if corner_w[pick] < 0.0:
+                        break
+                    corner_w[pick] = -1.0
+                    dz, dy, dx = (pick >> 2) & 1, (pick >> 1) & 1, pick & 1
+                    for i in range(3):
+                        x[i] = nodes_x[kz + dz, ky + dy, kx + dx, i]
+                    rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
+                                    wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                    acc, touched, m)
+                    if ms:
+                        miss = True
+                        break
+                    if rn < best:
+                        best = rn
+                        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+                    if best <= _CELL_FACTOR * tol:
+                        break
         if miss:
-            status[z, y, xi] = _MISS
-            out[z, y, xi] = default
-            residual[z, y, xi] = np.nan
-            nprev = 0
+            _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
             continue
-        residual[z, y, xi] = best if best < np.inf else np.nan
-        if tried and max_res < best < np.inf:
-            bound = best
+        rn = best if best < np.inf else np.nan
         if best <= max_res:
             val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
             if ms:
-                status[z, y, xi] = _MISS
-                out[z, y, xi] = default
-                nprev = 0
+                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                 continue
             if inside:
-                out[z, y, xi] = val
-                status[z, y, xi] = _VALID
-                for i in range(3):
-                    prev2[i] = prev[i]
-                    prev[i] = xs[i]
-                nprev = min(nprev + 1, 2)
+                _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                if not coarse:
+                    have = True
+                    xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
                 continue
-        out[z, y, xi] = default
-        status[z, y, xi] = _INVALID
-        nprev = 0
+        _set(out, status, residual, z, y, xi, default, _INVALID, rn)
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _run_parallel(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-                  onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
-                  iterations, tol, max_res, default, segment, step, nodes_x, nodes_s, cells, koff,
-                  want_residual):
-    """Nodes, then cells, then voxels of an output block, each stage in parallel rows."""
+def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi, blend,
+                winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
+                cells, koff, want_residual):
+    """Nodes, then cells, then voxel rows of an output block, each stage over rows."""
     if step > 1:
+        seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
-            _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval,
-                      onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                      iterations, tol, max_res)
+            _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi,
+                      widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
+                      winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
                       onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
-    bz, by, bx = out.shape
-    ntask = bz * by * ((bx + segment - 1) // segment)
-    for task in prange(ntask):
-        _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
-                         winterp, nearest, iterations, tol, max_res, default, segment, step, nodes_x,
-                         nodes_s, cells, koff, want_residual)
+    for task in prange(out.shape[0] * out.shape[1]):
+        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx,
+                   wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi,
+                   blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
+                   nodes_s, cells, koff, want_residual)
 
 
-@njit(fastmath=False, cache=True)
-def _run_serial(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, nearest,
-                iterations, tol, max_res, default, segment, step, nodes_x, nodes_s, cells, koff,
-                want_residual):
-    """:func:`_run_parallel` in one thread (for dask workers)."""
-    if step > 1:
-        for task in range(nodes_s.shape[0] * nodes_s.shape[1]):
-            _node_row(task, nodes_x, nodes_s, koff, step, ofull, opm, pout, rfull, rpi, widx, wval,
-                      onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp,
-                      iterations, tol, max_res)
-        for task in range(cells.shape[0] * cells.shape[1]):
-            _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
-                      onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
-    bz, by, bx = out.shape
-    ntask = bz * by * ((bx + segment - 1) // segment)
-    for task in range(ntask):
-        _process_segment(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi,
-                         widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
-                         winterp, nearest, iterations, tol, max_res, default, segment, step, nodes_x,
-                         nodes_s, cells, koff, want_residual)
+# in memory: rows in parallel threads; in a dask task: one thread (dask runs the blocks in parallel)
+_run_parallel = njit(parallel=True, fastmath=False, cache=True)(_run_blocks)
+_run_serial = njit(fastmath=False, cache=True)(_run_blocks)
 
 
 # ============================================================================ chunked path
@@ -1555,7 +1658,7 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
             field, np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"],
-            params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
+            params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
             params["max_residual"], params["default"], params["segment"], max(params["coarse"], 1),
             nodes_x, nodes_s, cells, koff, False,
         )
