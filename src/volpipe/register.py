@@ -22,11 +22,27 @@ workflow pins with ``sitk.ProcessObject_SetGlobalDefaultNumberOfThreads``); with
 results are identical bit for bit.  The final metric and NCC are recomputed deterministically over
 all voxels of the bone's region at full resolution.
 
+Regions: a bone's region is its label dilated by ``dilate_mm``, less the voxels nearer to another
+bone (:func:`nearest_bone`), so that neighbouring bones, which move differently, never share
+voxels and a wide dilation does not pull a bone towards its neighbours.
+
+Accuracy: after the ITK levels, every final candidate is polished (:func:`_polish`) on both scans
+smoothed by a Gaussian of 0.75 voxel (anti-aliasing: linear interpolation of under-sampled thin
+structures such as a sub-voxel cortex biased the minimum by up to half a voxel on small bones),
+with cubic B-spline sampling of the pose scan and Tukey-biweight re-weighting of the voxels (soft
+tissue that does not follow the bone drops out).
+
 Quality check (``ok``/``reason``): a registration fails when less than 90 % of the bone's region
 maps inside the pose scan, when the NCC inside the region is under ``min_ncc``, when the final
 metric is above the initial one, or when the final metric exceeds ``max_self_ratio`` times the
 base *self-similarity* of the region (the mean squared difference of the base scan with itself
-shifted by one voxel, i.e. the residual of a one-voxel misregistration plus the noise).
+shifted by one voxel, i.e. the residual of a one-voxel misregistration plus the noise).  Intensity
+alone cannot catch a bone registered onto a neighbour that looks alike (a phalanx onto the next
+finger's), so :func:`register_pose` adds an anatomical check (:func:`check_anatomy`): the joint
+prior moved with the bone and with its parent must stay within ``max_dislocation`` times the
+prior's distance to the bone (at least the bone's radius), and at most ``max_overlap`` of the bone's voxels may lie more than a
+voxel deep inside a bone registered before it that passed.  The anatomical check also chooses
+among the candidates of a bone, so a failure it flags is one that no candidate could avoid.
 """
 
 from __future__ import annotations
@@ -550,12 +566,15 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     """Register from the best starts, keep the lowest final metric among those passing the check.
 
     With several starts, each is first registered over the coarse levels only; the ``keep`` best
-    distinct results (with ``extra_check``: among the starts and the results that pass it) (more than 0.2 mm apart somewhere in the region) by the exact metric go on to
-    the finest level and the polish.  ``twist = (parent matrix, bone axis)`` breaks ties between
-    final results whose metrics do not differ significantly by the least twist about the bone's
-    axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)`` adds to the
-    quality check of each final result (:func:`_anatomical_check`); its figures go to
-    ``details``.
+    distinct results (more than 0.2 mm apart somewhere in the region) by the exact metric go on
+    to the finest level and the polish; with ``extra_check``, only those that pass it (unless
+    none does), and if every final result then fails its check, the starts that pass
+    ``extra_check`` go to the finest level directly (the smoothed coarse levels can pull a good
+    start onto a neighbour that looks alike).  ``twist = (parent matrix, bone axis)`` breaks
+    ties between final results whose metrics do not differ significantly by the least twist
+    about the bone's axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)``
+    adds to the quality check of each final result (:func:`_anatomical_check`); its figures go
+    to ``details``.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -563,6 +582,7 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     if not mask.any():
         raise InputError("the bone's region (mask) is empty")
     region = _Region(ctx.base_array, ctx.base, mask, max_points=200_000, seed=seed)
+    polish_region = _Region(ctx.base_array, ctx.base, mask, max_points=50_000, seed=seed)
     self_msd = _self_similarity(ctx.base_array, mask)
     init = np.asarray(starts[0] if initial is None else initial, dtype=float)
     m0, n0, _ = _scores(region, ctx.pose_array, ctx.pose_index, init[None])
@@ -570,50 +590,59 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
                 iterations=iterations, threads=threads)
     total_it = 0
     # screening: the coarse levels from every start, ranked by the exact metric; with an
-    # anatomical check, the starts themselves compete too (the smoothed coarse levels can pull a
-    # good start onto a neighbour that looks alike), and anatomically impossible candidates
-    # drop out unless none is left
+    # anatomical check, anatomically impossible results drop out (unless none is left)
     coarse = tuple(levels[:-1])
     candidates = []
     for start in starts:
         matrix = np.asarray(start, dtype=float)
         if len(starts) > 1 and coarse:
-            if extra_check is not None:
-                candidates.append(matrix)
             matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=matrix,
                                            levels=coarse, **opts)
             total_it += it
         candidates.append(matrix)
     if extra_check is not None and len(candidates) > 1:
-        plausible = [m for m in candidates if not extra_check(m)[0]]
-        candidates = plausible or candidates
-    screened = [(float(_scores(region, ctx.pose_array, ctx.pose_index, m[None])[0][0]), k, m)
-                for k, m in enumerate(candidates)]
-    screened.sort(key=lambda e: (e[0], e[1]))
-    finalists: list[tuple[float, int, np.ndarray]] = []
-    for entry in screened:  # distinct solutions only: starts that met count once
-        if len(finalists) >= keep:
-            break
-        if all(_max_shift(region.points, entry[2], f[2]) > 0.2 for f in finalists):
-            finalists.append(entry)
-    done = []
-    for _, k, start in finalists:
-        levels_here = tuple(levels[-1:]) if len(starts) > 1 and coarse else tuple(levels)
-        matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start, levels=levels_here,
-                                       **opts)
-        total_it += it
-        if polish:
-            matrix = _polish(region, ctx, matrix, center)
-        msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index,
-                                                       matrix[None]))
-        reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
-                        max_self_ratio=max_self_ratio)
-        figures: dict[str, float] = {}
-        if extra_check is not None:
-            extra, figures = extra_check(matrix)
-            reason = reason or extra
-        log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
-        done.append((msd, matrix, ncc, frac, reason, figures))
+        candidates = [m for m in candidates if not extra_check(m)[0]] or candidates
+
+    def distinct_best(mats: list[np.ndarray]) -> list[tuple[float, int, np.ndarray]]:
+        ranked = sorted(((float(_scores(region, ctx.pose_array, ctx.pose_index, m[None])[0][0]), k, m)
+                         for k, m in enumerate(mats)), key=lambda e: (e[0], e[1]))
+        chosen: list[tuple[float, int, np.ndarray]] = []
+        for entry in ranked:  # distinct solutions only: starts that met count once
+            if len(chosen) >= keep:
+                break
+            if all(_max_shift(region.points, entry[2], f[2]) > 0.2 for f in chosen):
+                chosen.append(entry)
+        return chosen
+
+    def finish(entries: list[tuple[float, int, np.ndarray]], levels_here: tuple[int, ...]) -> list[tuple]:
+        nonlocal total_it
+        results = []
+        for _, k, start in entries:
+            matrix, it = _run_registration(ctx.base, ctx.pose, mask, initial=start,
+                                           levels=levels_here, **opts)
+            total_it += it
+            if polish:
+                matrix = _polish(polish_region, ctx, matrix, center)
+            msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index,
+                                                           matrix[None]))
+            reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
+                            max_self_ratio=max_self_ratio)
+            figures: dict[str, float] = {}
+            if extra_check is not None:
+                extra, figures = extra_check(matrix)
+                reason = reason or extra
+            log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
+            results.append((msd, matrix, ncc, frac, reason, figures))
+        return results
+
+    screened = len(starts) > 1 and bool(coarse)
+    done = finish(distinct_best(candidates), tuple(levels[-1:]) if screened else tuple(levels))
+    if screened and extra_check is not None and all(d[4] for d in done):
+        # every result fails: the smoothed coarse levels may have pulled a good start onto a
+        # neighbour that looks alike, so the plausible starts go to the finest level directly
+        plausible = [np.asarray(m, dtype=float) for m in starts if not extra_check(np.asarray(m, dtype=float))[0]]
+        if plausible:
+            done += finish(distinct_best(plausible), tuple(levels[-1:]))
     passing = [d for d in done if not d[4]] or done
     best = min(passing, key=lambda d: d[0])
     if twist is not None and len(passing) > 1:
@@ -891,11 +920,17 @@ class _Anatomy:
 
     def joint(self, labels: sitk.Image, skeleton: Skeleton, name: str) -> tuple[str, np.ndarray, float]:
         """``(parent, pivot, reach)`` of non-root bone ``name``: its parent, the prior joint centre
-        (:func:`joint_pivot`) and the distance from the pivot to the bone's nearest voxel."""
+        (:func:`joint_pivot`) and the joint's scale: the larger of the distance from the pivot to
+        the bone's nearest voxel and the bone's radius (twice the RMS spread of its voxels across
+        its principal axis: the radius of a cylinder).  Sliding joints (a patella on its groove)
+        move by a fraction of the bone's size; a bone registered onto a neighbour moves by more."""
         bone = skeleton.bone(name)
         pivot = joint_pivot(labels, skeleton.bone(bone.parent).label, bone.label)
-        reach = float(np.min(np.linalg.norm(self.points[name] - pivot, axis=1)))
-        return bone.parent, pivot, reach
+        pts = self.points[name]
+        sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+        radius = 2.0 * float(sv[1]) / np.sqrt(len(pts))
+        reach = float(np.min(np.linalg.norm(pts - pivot, axis=1)))
+        return bone.parent, pivot, max(reach, radius)
 
     def overlap(self, name: str, matrix: np.ndarray,
                 others: Mapping[str, np.ndarray]) -> tuple[float, str]:
@@ -922,8 +957,9 @@ def _anatomical_check(anatomy: _Anatomy, name: str, matrix: np.ndarray,
                       *, max_overlap: float, max_dislocation: float) -> tuple[str, dict[str, float]]:
     """Reason (or ``""``) why bone ``name`` at ``matrix`` is anatomically impossible, and figures.
 
-    ``joint = (parent, pivot, reach)``: the prior joint centre (base pose, LPS mm) and its
-    distance to the bone.  A registration fails when the pivot moved with the bone and with its
+    ``joint = (parent, pivot, reach)``: the prior joint centre (base pose, LPS mm) and the
+    joint's scale (``_Anatomy.joint``: the pivot's distance to the bone, at least the bone's
+    radius).  A registration fails when the pivot moved with the bone and with its
     parent ends up more than ``max_dislocation * reach`` apart (the joint dislocates: the bone
     left its parent's articular head), or when more than ``max_overlap`` of the bone's voxels
     lie more than a voxel deep inside another registered bone (bones do not interpenetrate: the
@@ -933,7 +969,8 @@ def _anatomical_check(anatomy: _Anatomy, name: str, matrix: np.ndarray,
     if joint is not None:
         parent, pivot, reach = joint
         gap = float(np.linalg.norm(apply_matrix(matrix, pivot) - apply_matrix(others[parent], pivot)))
-        figures["dislocation_mm"], figures["dislocation_limit_mm"] = gap, max_dislocation * reach
+        figures["dislocation_mm"] = gap
+        figures["dislocation_limit_mm"] = float(max_dislocation * reach)
         if gap > max_dislocation * reach:
             return (f"the joint with {parent!r} dislocates by {gap:.1f} mm (limit "
                     f"{max_dislocation * reach:.1f} mm)"), figures
@@ -991,7 +1028,7 @@ def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skelet
         Anatomical quality-check limits (:func:`_anatomical_check`): the largest fraction of a
         bone's voxels allowed more than a voxel deep inside another bone that passed its check,
         and the largest separation of the joint prior moved with the bone and with its parent,
-        in units of the prior's distance to the bone.  Both also choose among the final
+        in units of the prior's distance to the bone or the bone's radius, whichever is larger.  Both also choose among the final
         candidates of a bone.  Intensities alone cannot catch a bone registered onto a
         neighbour that looks alike (a finger's phalanx onto the next finger's).
 
