@@ -49,7 +49,9 @@ def compare_to_scan(
         Names the bones of the label values (else bones are called ``label_<n>``); a
         ``skeleton.json`` record also gives joint centres when ``joint_centers`` is not given.
     body_threshold : float, optional
-        Tissue threshold of the body masks (default: :func:`volpipe.segment.body_mask`'s Otsu).
+        Tissue threshold of the body masks, which are then not refined; by default both masks
+        take the scan's :func:`volpipe.segment.tissue_threshold` and
+        :func:`volpipe.segment.skin_level` (the skin half-way up the partial-volume ramp).
     joint_centers : ndarray of shape (N, 3), optional
         Joint centres in the scan's physical space (LPS mm) for the near-joint correlation.
     near_joint_mm : float
@@ -66,7 +68,7 @@ def compare_to_scan(
         between the two skin surfaces), ``valid_fraction``, and with labels ``bone_dice``
         ({bone: Dice}) and ``bone_dice_mean``.
     """
-    from volpipe.segment import body_mask, tissue_threshold
+    from volpipe.segment import body_mask, skin_level, tissue_threshold
 
     moved = _on_grid(reposed, scan, sitk.sitkLinear, "reposed image")
     scan_f = sitk.Cast(scan, sitk.sitkFloat32)
@@ -78,11 +80,12 @@ def compare_to_scan(
     a_s = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.Cast(moved, sitk.sitkFloat32),
                                                                  smoothing_mm))
     b_s = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(scan_f, smoothing_mm))
-    # both masks at the scan's level: voxels without a pre-image (0) would skew the reposed
-    # volume's own threshold
+    # both masks at the scan's levels (tissue threshold and skin): voxels without a pre-image (0)
+    # would skew the reposed volume's own levels
     level = tissue_threshold(scan) if body_threshold is None else float(body_threshold)
-    body_scan = sitk.GetArrayFromImage(body_mask(scan, threshold=level)) > 0
-    body_moved = sitk.GetArrayFromImage(body_mask(moved, threshold=level)) > 0
+    skin = skin_level(scan) if body_threshold is None else None
+    body_scan = sitk.GetArrayFromImage(body_mask(scan, threshold=level, skin_level=skin)) > 0
+    body_moved = sitk.GetArrayFromImage(body_mask(moved, threshold=level, skin_level=skin)) > 0
     figures: dict[str, Any] = {
         "ncc_smoothed": ncc(a_s, b_s, ok),
         "ncc_body": ncc(a, b, ok & body_scan),

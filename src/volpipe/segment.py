@@ -25,7 +25,8 @@ from volpipe.io import InputError, image_geometry, read_image, read_markups, sam
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import physical_to_continuous_index
 
-__all__ = ["BACKGROUND", "body_mask", "segment_bones", "import_label_map", "read_seeds"]
+__all__ = ["BACKGROUND", "body_mask", "skin_level", "tissue_threshold", "segment_bones", "import_label_map",
+           "read_seeds"]
 
 #: Seed label of points that are not bone.
 BACKGROUND = "background"
@@ -42,6 +43,7 @@ def body_mask(
     opening_mm: float = 2.0,
     slice_axes: Sequence[int] = (0, 1, 2),
     refine: bool = True,
+    skin_level: float | None = None,
 ) -> sitk.Image:
     """Mask of the body (everything inside the skin).
 
@@ -64,9 +66,12 @@ def body_mask(
         that dark tissue open to the edge of the field of view (a limb cut by the scan) is
         still inside the body.  ``()`` fills 3-D holes only.
     refine : bool
-        With the default threshold, move the skin to half-way between the air level and the
-        tissue under the skin (the low threshold alone puts it on the air side of the
-        partial-volume ramp).
+        With the default threshold, or with ``skin_level`` given, move the skin to half-way
+        between the air level and the tissue under the skin (the low threshold alone puts it
+        on the air side of the partial-volume ramp, where noise moves it most).
+    skin_level : float, optional
+        That half-way intensity (:func:`skin_level` of another image, so that two images that
+        must be compared are cut at the same skin level); by default this image's own.
 
     Returns
     -------
@@ -115,9 +120,12 @@ def body_mask(
         if axis not in (0, 1, 2):
             raise InputError(f"body_mask: slice_axes must be array axes 0, 1 or 2, got {axis!r}")
     mask = _fill_holes(core, slice_axes)
-    if refine and threshold_given is None:
-        mask = _refine_skin(mask, arr, np.asarray(image.GetSpacing(), dtype=float)[::-1])
-        mask = _fill_holes(_largest(mask), slice_axes)
+    if refine and (threshold_given is None or skin_level is not None):
+        spacing = np.asarray(image.GetSpacing(), dtype=float)[::-1]
+        level = _skin_level(mask, arr, spacing) if skin_level is None else float(skin_level)
+        if level is not None:
+            mask = _refine_skin(mask, arr, spacing, level)
+            mask = _fill_holes(_largest(mask), slice_axes)
     return _like(mask.astype(np.uint8), image)
 
 
@@ -131,22 +139,49 @@ def _largest(mask: np.ndarray) -> np.ndarray:
     return lab == int(np.argmax(sizes))
 
 
-def _refine_skin(mask: np.ndarray, arr: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """Move the skin to the half-way level between the air and the tissue under the skin.
-
-    The low (logarithmic) threshold that keeps dark tissue inside places the boundary in the
-    air side of the partial-volume ramp; within two voxels of the surface, voxels below the
-    mean of the air's median and the median of the tissue two to four voxels deep are dropped.
-    """
+def _skin_level(mask: np.ndarray, arr: np.ndarray, spacing: np.ndarray) -> float | None:
+    """Half-way level between the air's median and the median of the tissue two to four voxels
+    under the skin of ``mask``; None when the mask has no such tissue or no air."""
     if mask.all() or not mask.any():
-        return mask
+        return None
     h = float(spacing.max())
     depth = ndi.distance_transform_edt(mask, sampling=spacing)
     under = mask & (depth > 2 * h) & (depth <= 4 * h)
     if not under.any():
+        return None
+    return 0.5 * (float(np.median(arr[~mask])) + float(np.median(arr[under])))
+
+
+def _refine_skin(mask: np.ndarray, arr: np.ndarray, spacing: np.ndarray, level: float) -> np.ndarray:
+    """Move the skin to ``level``: within two voxels of the surface, voxels below it are dropped.
+
+    The low (logarithmic) threshold that keeps dark tissue inside places the boundary in the
+    air side of the partial-volume ramp.
+    """
+    if mask.all() or not mask.any():
         return mask
-    level = 0.5 * (float(np.median(arr[~mask])) + float(np.median(arr[under])))
-    return mask & ~((depth <= 2 * h) & (arr < level))
+    depth = ndi.distance_transform_edt(mask, sampling=spacing)
+    return mask & ~((depth <= 2 * float(spacing.max())) & (arr < level))
+
+
+def skin_level(image: sitk.Image, *, smoothing_mm: float | None = None) -> float:
+    """The skin intensity of :func:`body_mask`'s refinement for ``image`` (its default).
+
+    Half-way between the air's median and the median of the tissue two to four voxels under the
+    skin of the unrefined mask.  Give it, with :func:`tissue_threshold`, to the body masks of two
+    images that must be compared (a scan and a volume reposed to it).
+
+    Raises
+    ------
+    InputError
+        If the image has no air or no tissue under a skin.
+    """
+    arr = _smoothed_array(image, smoothing_mm)
+    mask = sitk.GetArrayFromImage(body_mask(image, smoothing_mm=smoothing_mm, refine=False)) > 0
+    level = _skin_level(mask, arr, np.asarray(image.GetSpacing(), dtype=float)[::-1])
+    if level is None:
+        raise InputError("skin_level: the image has no air around the body or no tissue under its skin")
+    return level
 
 
 def _smoothed_array(image: sitk.Image, smoothing_mm: float | None) -> np.ndarray:
