@@ -123,12 +123,16 @@ def _transforms(case: dict[str, Path]) -> dict[str, np.ndarray]:
     return {b: np.array(e["matrix"]) for b, e in record["bones"].items()}
 
 
-def test_memory_engine_is_the_default_and_ignores_a_scheduler(case, tmp_path, caplog):
+def test_memory_engine_is_the_default_ignores_a_scheduler_and_equals_chunked(case, tmp_path, caplog):
     default, figures = _repose(case, tmp_path / "default", options={"blend": "linear"})
     with caplog.at_level("WARNING", logger="volpipe"):
         same, _ = _repose(case, tmp_path / "memory", options={"engine": "memory"}, scheduler="tcp://127.0.0.1:9")
     np.testing.assert_array_equal(same, default)
     assert figures["engine"] == "memory"
+    # the chunked engine with the memory engine's warm-start segment (64) gives its result
+    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 64})
+    np.testing.assert_allclose(chunked, default, atol=1e-4)
+    assert chunked_figures["ssd"] == pytest.approx(figures["ssd"], abs=1e-6)
     assert "only the chunked engine uses it" in caplog.text
 
 

@@ -92,7 +92,7 @@ properties:
         type: string
         enum: [memory, chunked]
         default: memory
-        description: "repose_scan's volume SSD: memory (deform_volume, numba in memory) or chunked (deform_chunked: zarr in, dask blocks of chunks^3 output voxels; no bone-priority pass yet)"
+        description: "repose_scan's volume SSD: memory (deform_volume, numba in memory) or chunked (deform_chunked: zarr in, dask blocks of chunks^3 output voxels; the same result as memory with chunks 64)"
       chunks:
         type: integer
         minimum: 8

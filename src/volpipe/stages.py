@@ -524,9 +524,9 @@ def repose_scan(
         True label map of the pose (phantoms), for bone Dice.
     options : mapping, optional
         The config's ``deform`` section: ``blend`` (linear | dq), ``engine`` (memory | chunked;
-        see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of the chunked engine).  The chunked
-        engine has no bone-priority pass yet, so it equals the memory engine run with
-        ``bone_priority=False``; its reposed labels use the same mapping.
+        see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of the chunked engine, which is
+        also its warm-start segment, so the two engines agree voxel for voxel at ``chunks: 64``,
+        the memory engine's segment).
     scheduler : str, optional
         Address of a dask distributed scheduler for the chunked engine (the config's
         ``deform/scheduler``); it changes where the blocks run, never the result.
@@ -587,9 +587,7 @@ def repose_scan(
         result = run()
         seconds = time.perf_counter() - start
         if name == "ssd":
-            # the labels follow the same mapping as the image (no bone-priority pass when chunked)
-            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
-                                                bone_priority=engine == "memory")
+            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
         else:
             moved_labels = sitk.Cast(deform.piecewise_rigid(
                 sitk.Cast(label_image, sitk.sitkFloat32), voxel_weights, transforms,
