@@ -21,7 +21,8 @@ for _sid, _subject in SUBJECTS.items():
             preset=_subject.phantom["preset"],
             seed=_subject.phantom["seed"],
             n_poses=_subject.phantom["poses"],
-            voxel_scale=_subject.phantom.get("voxel_scale", 1),
+            # only when not 1, so that the params (a rerun trigger) of existing phantoms stay as they were
+            **({"voxel_scale": _subject.phantom["voxel_scale"]} if _subject.phantom.get("voxel_scale", 1) != 1 else {}),
             out_dir=lambda wildcards, output: str(Path(output.skeleton).parent),
         log:
             log_path(_sid, "make_phantom"),
