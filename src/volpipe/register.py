@@ -372,7 +372,7 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
 
 
 def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarray, *,
-            sigma_vox: float = 0.75, robust: bool = True, rounds: int = 4,
+            sigma_vox: float = 0.75, robust: bool = True, gain: bool = True, rounds: int = 4,
             max_iterations: int = 60, tol_mm: float = 1e-3) -> np.ndarray:
     """Minimise the full-resolution metric of ``region`` from ``matrix`` on anti-aliased scans.
 
@@ -387,14 +387,18 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
       reproduce what the base scan shows at its voxel centres; the mismatch depends on the
       sub-voxel phase of the motion and pulls the minimum towards grid-aligned positions;
     - the region around the bone holds soft tissue (and, when wide, skin and air) that does
-      not move rigidly with the bone: it slides, creases and is pulled by the neighbours.
+      not move rigidly with the bone: it slides, creases and is pulled by the neighbours;
+    - the receive-coil sensitivity (bias field) is fixed in the scanner, so a bone that moves
+      changes brightness, unevenly over its length.
 
     So the polish works on both scans smoothed by a Gaussian of ``sigma_vox`` voxels per axis
     (which band-limits them to the sampling grid), samples the pose scan with cubic B-splines,
     and, with ``robust``, weights the voxels by Tukey's biweight of their residual (cut-off
     4.685 robust standard deviations, from the median absolute deviation), re-weighted over
     ``rounds`` rounds (iteratively re-weighted least squares): voxels that do not follow the
-    bone drop out.  Each round runs damped Gauss-Newton (Levenberg-Marquardt) steps on the
+    bone drop out.  With ``gain``, the base values are multiplied by a gain linear in space over
+    the region (4 parameters, estimated with the motion), which absorbs a smooth bias field.
+    Each round runs damped Gauss-Newton (Levenberg-Marquardt) steps on the
     residuals ``I_pose(T x) - I_base(x)`` over every voxel of the region (pose-scan gradient
     from Gaussian derivative filters), each accepted only if the weighted metric decreases.  The
     step is a small rotation about the moved bone centre plus a translation; rotation is scaled
@@ -406,27 +410,38 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
     values = base_s[tuple(region.zyx.T)].astype(float)
     a = ctx.pose_index[:3, :3]
     weights = np.ones(len(values))
+    # intensity model: the base value times a gain that is linear in space over the region
+    basis = np.concatenate([np.ones((len(values), 1)),
+                            (region.points - region.points.mean(axis=0)) / gyration], axis=1)
+    n_gain = basis.shape[1] if gain else 0
+    gain_params = np.zeros(n_gain)
+    if gain:
+        gain_params[0] = 1.0
 
-    def evaluate(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def model(q: np.ndarray) -> np.ndarray:
+        return values * (basis @ q) if gain else values
+
+    def evaluate(m: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         y = apply_matrix(m, region.points)
         vals, inside = _sample(coeffs, ctx.pose_index, y, order=order)
-        r = np.where(inside, vals - values, 0.0)
+        r = np.where(inside, vals - model(q), 0.0)
         w = weights * inside
         ok = inside.mean() >= 0.9 and w.sum() > 0
         cost = float(np.sum(w * r**2) / np.sum(w)) if ok else float("inf")
         return cost, r, y, inside
 
     m = np.asarray(matrix, dtype=float)
+    q = gain_params
     for _ in range(max(1, rounds) if robust else 1):
         if robust:
-            _, r, _, inside = evaluate(m)
+            _, r, _, inside = evaluate(m, q)
             if not inside.any():
                 break
             res_in = r[inside]
             scale = 1.4826 * float(np.median(np.abs(res_in - np.median(res_in))))
             cut = 4.685 * max(scale, 1e-12)
             weights = np.where(np.abs(r) < cut, (1.0 - (r / cut) ** 2) ** 2, 0.0)
-        cost, r, y, inside = evaluate(m)
+        cost, r, y, inside = evaluate(m, q)
         lam = 1e-3
         for _ in range(max_iterations):
             if not np.isfinite(cost):
@@ -435,7 +450,10 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
             g_idx = np.stack([_sample(grad[k], ctx.pose_index, y)[0] for k in range(3)], axis=-1)
             g = (g_idx @ a) * sw[:, None]  # weighted physical gradient, zero outside the grid
             c = apply_matrix(m, center)
-            jac = np.concatenate([np.cross(y - c, g) / gyration, g], axis=1)
+            cols = [np.cross(y - c, g) / gyration, g]
+            if gain:
+                cols.append(-(values * sw)[:, None] * basis)
+            jac = np.concatenate(cols, axis=1)
             hess = jac.T @ jac
             rhs = jac.T @ (r * sw)
             improved = False
@@ -448,15 +466,16 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
                 w = step[:3] / gyration
                 angle = float(np.linalg.norm(w))
                 rot = rotation_matrix(w / angle, angle) if angle > 1e-12 else np.eye(3)
-                trial = rigid_matrix(rot, step[3:], center=c) @ m
-                t_cost, t_r, t_y, t_in = evaluate(trial)
+                trial = rigid_matrix(rot, step[3:6], center=c) @ m
+                trial_q = q + step[6:]
+                t_cost, t_r, t_y, t_in = evaluate(trial, trial_q)
                 if t_cost < cost:
-                    m, cost, r, y, inside = trial, t_cost, t_r, t_y, t_in
+                    m, q, cost, r, y, inside = trial, trial_q, t_cost, t_r, t_y, t_in
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
                 lam *= 4.0
-            if not improved or float(np.linalg.norm(step)) < tol_mm:
+            if not improved or float(np.linalg.norm(step[:6])) < tol_mm:
                 break
     return m
 
