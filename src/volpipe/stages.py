@@ -587,7 +587,8 @@ def repose_scan(
         result = run()
         seconds = time.perf_counter() - start
         if name == "ssd":
-            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image)
+            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
+                                                blend=blend)
         else:
             moved_labels = sitk.Cast(deform.piecewise_rigid(
                 sitk.Cast(label_image, sitk.sitkFloat32), voxel_weights, transforms,
