@@ -12,6 +12,7 @@ every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Times are wall c
 (CPU) time per bone, the latter being the honest figure on a machine shared with other jobs.  Usage::
 
     python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1] [--dilate-mm 1.5]
+        [--snr 20] [--bias 0.15] [--voxel-scale 1]
 """
 
 from __future__ import annotations
@@ -52,14 +53,19 @@ def main() -> None:
     parser.add_argument("--poses", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dilate-mm", type=float, default=1.5, help="dilation of each bone's region")
+    parser.add_argument("--snr", type=float, default=20.0, help="phantom signal-to-noise ratio (0: noise-free)")
+    parser.add_argument("--bias", type=float, default=0.15, help="phantom bias-field half range")
+    parser.add_argument("--voxel-scale", type=float, default=1.0, help="phantom voxel size factor")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
     sitk.ProcessObject_SetGlobalDefaultNumberOfThreads(args.threads)
 
     t0 = time.perf_counter()
-    ph = make_phantom(args.preset, seed=args.seed, n_poses=args.poses)
-    print(f"phantom {args.preset} seed {args.seed}: {time.perf_counter() - t0:.1f} s")
+    ph = make_phantom(args.preset, seed=args.seed, n_poses=args.poses, snr=args.snr or None,
+                      bias=args.bias, voxel_scale=args.voxel_scale)
+    print(f"phantom {args.preset} seed {args.seed} snr {args.snr:g} bias {args.bias:g} voxel scale "
+          f"{args.voxel_scale:g}, dilate {args.dilate_mm:g} mm: {time.perf_counter() - t0:.1f} s")
     base = ph.images[ph.base_pose]
     labels = ph.labels[ph.base_pose]
     lab = sitk.GetArrayFromImage(labels)
