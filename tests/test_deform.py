@@ -223,6 +223,36 @@ def test_labels_follow_the_same_mapping(scene):
     assert set(np.unique(got).tolist()) <= {0, 1, 2}
 
 
+@pytest.mark.parametrize(("interpolation", "reference"), [("linear", sitk.sitkLabelLinear),
+                                                         ("nearest", sitk.sitkNearestNeighbor)])
+def test_labels_moved_rigidly_match_simpleitk(scene, interpolation, reference):
+    """Under one rigid motion the label mapping is SimpleITK's resampling of the label map with the
+    same interpolator: label-linear (the label of largest trilinear weight) or nearest."""
+    t = rigid_matrix(rotation_matrix(scene.normal, np.radians(9.0)), np.array([0.37, -0.21, 0.29]),
+                     center=scene.center)
+    moved = deform.deform_labels(scene.labels, scene.weights, {"a": t, "b": t}, interpolation=interpolation)
+    got = sitk.GetArrayFromImage(moved)
+    expected = _rigid_reference(scene.labels, t, scene.grid, reference)
+    inside = got > 0
+    assert inside.mean() > 0.3
+    assert np.mean(got[inside] == expected[inside]) > 0.995
+    if interpolation == "linear":  # both boundaries are planes: exact under linear, not nearest
+        nearest = sitk.GetArrayFromImage(deform.deform_labels(scene.labels, scene.weights, {"a": t, "b": t},
+                                                              interpolation="nearest"))
+        assert np.mean(got[inside] == expected[inside]) >= np.mean(nearest[inside] == expected[inside])
+
+
+def test_piecewise_rigid_labels(scene):
+    tr = scene.flex(30.0)
+    moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(scene.labels, scene.labels, tr,
+                                                                 bone_labels={"a": 1, "b": 2}))
+    expected = _rigid_reference(scene.labels, tr["b"], scene.grid, sitk.sitkLabelLinear)
+    deep = _deep_in(scene, tr["b"], scene.grid, BLEND_HALF_MM + 1.5)
+    np.testing.assert_array_equal(moved[deep], expected[deep])
+    with pytest.raises(InputError, match="interpolation"):
+        deform.deform_labels(scene.labels, scene.weights, tr, interpolation="cubic")
+
+
 def test_piecewise_rigid_baseline(scene):
     tr = scene.flex(30.0)
     res = deform.piecewise_rigid(scene.rest, scene.labels, tr, bone_labels={"a": 1, "b": 2})

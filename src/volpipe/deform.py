@@ -71,6 +71,7 @@ __all__ = [
     "deform_chunked",
     "deform_labels",
     "piecewise_rigid",
+    "piecewise_rigid_labels",
     "write_volume_zarr",
     "read_volume_zarr",
 ]
@@ -209,8 +210,9 @@ def deform_labels(
     segment: int = 64,
     coarse: int = 4,
     bone_priority: bool = True,
+    interpolation: str = "linear",
 ) -> sitk.Image:
-    """Move a label map through the same backward mapping, with nearest-neighbour sampling.
+    """Move a label map through the same backward mapping.
 
     Parameters
     ----------
@@ -218,23 +220,102 @@ def deform_labels(
         Integer label map on the rest grid (values below 2**24).
     weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority
         As :func:`deform_volume`.
+    interpolation : {"linear", "nearest"}
+        ``"linear"``: every output voxel takes the label with the largest trilinear weight
+        among the 8 rest voxels around its pre-image (a label boundary moves by fractions of a
+        voxel, as a smooth surface would); ``"nearest"``: the nearest rest voxel's label.
 
     Returns
     -------
     SimpleITK.Image
         Label map of ``labels``' pixel type on the output grid; 0 where no pre-image was found.
     """
-    out = reference if reference is not None else labels
+    arr = _check_labels(labels)
+    options = dict(blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
+                   segment=segment, coarse=coarse, bone_priority=bone_priority)
+
+    def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+        image, status, _ = _deform_array(
+            values, _grid_of(labels), weights, transforms, _grid_of(reference if reference is not None else labels),
+            default=0.0, weight_interpolation="linear", nearest_sample=nearest, want_residual=False,
+            **options)
+        return image, status
+
+    return _move_labels(labels, arr, move, reference, interpolation)
+
+
+def piecewise_rigid_labels(
+    labels: sitk.Image,
+    labels_or_weights: sitk.Image | VoxelWeights,
+    transforms: Mapping[str, np.ndarray],
+    *,
+    reference: sitk.Image | None = None,
+    bone_labels: Mapping[str, int] | None = None,
+    interpolation: str = "linear",
+) -> sitk.Image:
+    """Move a label map with the piecewise-rigid baseline (:func:`piecewise_rigid`).
+
+    ``interpolation`` as :func:`deform_labels`, so that the baseline and the SSD are compared
+    with the same label resampling.
+    """
+    arr = _check_labels(labels)
+    hard = _hard_assignment(labels_or_weights, labels, bone_labels)
+
+    def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+        image, status, _ = _deform_array(
+            values, _grid_of(labels), hard, transforms, _grid_of(reference if reference is not None else labels),
+            blend="linear", iterations=2, tolerance=1e-6, max_residual=0.5, default=0.0,
+            weight_interpolation="nearest", nearest_sample=nearest, segment=64, coarse=0,
+            want_residual=False)
+        return image, status
+
+    return _move_labels(labels, arr, move, reference, interpolation)
+
+
+def _check_labels(labels: sitk.Image) -> np.ndarray:
     arr = sitk.GetArrayViewFromImage(labels)
     if arr.dtype.kind == "f" or (arr.size and int(np.max(arr)) >= 2**24):
         raise InputError("deform_labels: labels must be an integer image with values below 2**24")
-    image, _, _ = _deform_array(
-        arr.astype(np.float32), _grid_of(labels), weights, transforms, _grid_of(out),
-        blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
-        default=0.0, weight_interpolation="linear", nearest_sample=True, segment=segment,
-        coarse=coarse, want_residual=False, bone_priority=bone_priority,
-    )
-    return _image_like(image.astype(arr.dtype), out)
+    return arr
+
+
+def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk.Image | None,
+                 interpolation: str) -> sitk.Image:
+    """Labels on the output grid: nearest rest voxel, or the trilinear-weight vote of the 8 rest
+    voxels around each pre-image (read back by moving the rest index coordinates, which
+    trilinear sampling reproduces exactly)."""
+    out = reference if reference is not None else labels
+    if interpolation not in ("linear", "nearest"):
+        raise InputError(f"deform_labels: interpolation must be 'linear' or 'nearest', got {interpolation!r}")
+    if interpolation == "nearest":
+        image, _ = move(arr.astype(np.float32), True)
+        return _image_like(image.astype(arr.dtype), out)
+    index = np.meshgrid(*[np.arange(n, dtype=np.float32) for n in arr.shape], indexing="ij")  # z, y, x
+    pre = []
+    status = None
+    for coordinate in index:
+        moved, status = move(coordinate, False)
+        pre.append(moved)
+    valid = status == _VALID
+    u = np.stack([p[valid] for p in pre]).astype(np.float64)  # (3, N) z, y, x
+    shape = np.asarray(arr.shape)[:, None]
+    u = np.clip(u, 0.0, shape - 1.0)
+    i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(shape - 2, 0))
+    f = u - i0
+    corner_labels = np.empty((8, u.shape[1]), arr.dtype)
+    corner_weights = np.empty((8, u.shape[1]))
+    for c in range(8):
+        d = np.array([(c >> 2) & 1, (c >> 1) & 1, c & 1])[:, None]
+        j = np.minimum(i0 + d, shape - 1)
+        corner_labels[c] = arr[j[0], j[1], j[2]]
+        corner_weights[c] = np.prod(np.where(d == 1, f, 1.0 - f), axis=0)
+    score = np.zeros((8, u.shape[1]))
+    for c in range(8):
+        score[c] = np.sum(corner_weights * (corner_labels == corner_labels[c]), axis=0)
+    best = np.argmax(score, axis=0)
+    result = np.zeros(valid.shape, arr.dtype)
+    result[valid] = corner_labels[best, np.arange(u.shape[1])]
+    return _image_like(result, out)
 
 
 def piecewise_rigid(

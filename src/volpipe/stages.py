@@ -590,9 +590,8 @@ def repose_scan(
             moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
                                                 blend=blend)
         else:
-            moved_labels = sitk.Cast(deform.piecewise_rigid(
-                sitk.Cast(label_image, sitk.sitkFloat32), voxel_weights, transforms,
-                reference=scan_image, nearest_sample=True).image, sitk.sitkUInt16)
+            moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
+                                                         reference=scan_image)
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=moved_labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
