@@ -79,6 +79,7 @@ __all__ = [
 BLENDS = ("linear", "dq")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _NOT_ONE_HOT = 255
+_NOT_LOADED = 254  # one-hot map value of voxels in tiles of a block's region that were not read
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
@@ -448,7 +449,7 @@ def deform_chunked(
     else:
         out_geom = dict(reference) if reference is not None else dict(rest_geom)
     mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
-    lo, hi, olo, ohi = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+    lo, hi, olo, ohi, presence = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
     out_grid = _grid_from_geometry(out_geom)
     if bone_priority:
         rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, _grid_from_geometry(w_geom), out_grid)
@@ -458,7 +459,7 @@ def deform_chunked(
     out_shape = tuple(int(n) for n in out_geom["size"][::-1])
     params = dict(
         rest_path=str(rest_p), weights_path=str(weights_p), rest_geom=rest_geom, w_geom=w_geom,
-        out_geom=out_geom, mats=mats, lo=lo, hi=hi, rigid_lo=rigid_lo, rigid_hi=rigid_hi,
+        out_geom=out_geom, mats=mats, lo=lo, hi=hi, presence=presence, rigid_lo=rigid_lo, rigid_hi=rigid_hi,
         blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
@@ -567,8 +568,8 @@ class _BoneMatrices:
 
 
 def _bone_matrices(bones: list[str], transforms: Mapping[str, np.ndarray], what: str) -> _BoneMatrices:
-    if len(bones) > _NOT_ONE_HOT:
-        raise InputError(f"{what}: at most {_NOT_ONE_HOT} bones are supported, got {len(bones)}")
+    if len(bones) > _NOT_LOADED:
+        raise InputError(f"{what}: at most {_NOT_LOADED} bones are supported, got {len(bones)}")
     missing = [b for b in bones if b not in transforms]
     if missing:
         raise InputError(f"transforms lack bone(s) {missing} of {what}")
@@ -682,7 +683,7 @@ def _deform_array(
     w_grid = _grid_from_geometry(weights.geometry)
     onehot = _one_hot_map(idx, w)
     field = _field_for(idx, w, mats, blend, weight_interpolation, coarse)
-    lo, hi = _influence_boxes(idx, w, len(weights.bones), segment)
+    lo, hi, presence = _influence_boxes(idx, w, len(weights.bones), segment)
     nbones = len(weights.bones)
     if bone_priority:
         olo, ohi = _no_rigid_boxes(nbones)
@@ -704,7 +705,7 @@ def _deform_array(
             np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
             idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
-            mats.forward, mats.inverse, mats.dual_quat, lo, hi, rigid_lo, rigid_hi,
+            mats.forward, mats.inverse, mats.dual_quat, lo, hi, presence, int(segment), rigid_lo, rigid_hi,
             BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
             bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
             float(default), int(segment), int(max(coarse, 1)), nodes_x, nodes_s, cells, koff,
@@ -935,22 +936,25 @@ def _boxes_from_presence(pres: np.ndarray, offset: np.ndarray, shape: tuple[int,
         hi[j] = np.maximum(hi[j], stop[::-1])
 
 
-def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int, block: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-bone bounding boxes (xyz voxel indices, inclusive) of the blocks where it has weight."""
-    lo = np.full((nbones, 3), np.iinfo(np.int64).max, np.int64)
-    hi = np.full((nbones, 3), -1, np.int64)
-    _boxes_from_presence(_presence(idx, w, nbones, block), np.zeros(3, np.int64), idx.shape[:3], block, lo, hi)
-    return lo, hi
+def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
+                     block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-bone bounding boxes (xyz voxel indices, inclusive) of the blocks where it has weight,
+    and that presence map ((BZ, BY, BX, J) bool, blocks of ``block`` voxels)."""
+    lo, hi = _no_rigid_boxes(nbones)
+    presence = _presence(idx, w, nbones, block)
+    _boxes_from_presence(presence, np.zeros(3, np.int64), idx.shape[:3], block, lo, hi)
+    return lo, hi, presence
 
 
 def _influence_boxes_zarr(group: Any, nbones: int, block: int,
-                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory), and the
-    boxes of each bone's one-hot voxels (zyx, inclusive)."""
+                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory): boxes, the
+    boxes of each bone's one-hot voxels (zyx, inclusive), and the presence map."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
     lo, hi = _no_rigid_boxes(nbones)
     olo, ohi = _no_rigid_boxes(nbones)
+    presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
             idx = np.asarray(zi[z0:z0 + block, y0:y0 + block])
@@ -959,9 +963,10 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
                                  f"for {nbones} bones")
             w = np.asarray(zw[z0:z0 + block, y0:y0 + block], dtype=np.float32)
             pres = _presence(idx, w, nbones, block)
+            presence[z0 // block:z0 // block + pres.shape[0], y0 // block:y0 // block + pres.shape[1]] |= pres
             _boxes_from_presence(pres, np.array([z0, y0, 0]), shape, block, lo, hi)
             _grow_one_hot_boxes(_one_hot_map(idx, w), np.array([z0, y0, 0], np.int64), olo, ohi)
-    return lo, hi, olo, ohi
+    return lo, hi, olo, ohi, presence
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -991,6 +996,15 @@ def _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp):
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
+    """Whether a corner of the cell lies in a tile of the region that was not read."""
+    return (onehot[iz0, iy0, ix0] == _NOT_LOADED or onehot[iz0, iy0, ix1] == _NOT_LOADED
+            or onehot[iz0, iy1, ix0] == _NOT_LOADED or onehot[iz0, iy1, ix1] == _NOT_LOADED
+            or onehot[iz1, iy0, ix0] == _NOT_LOADED or onehot[iz1, iy0, ix1] == _NOT_LOADED
+            or onehot[iz1, iy1, ix0] == _NOT_LOADED or onehot[iz1, iy1, ix1] == _NOT_LOADED)
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
     """The bone when all 8 corners are one-hot of the same bone, else -1."""
     b = onehot[iz0, iy0, ix0]
@@ -1012,7 +1026,8 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq
     """
     ix0, iy0, iz0, ix1, iy1, iz1, fx, fy, fz = _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp)
     sz, sy, sx = onehot.shape
-    if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
+    if (ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz
+            or _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1)):
         return -2
     b = _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
     if b >= 0:
@@ -1220,7 +1235,7 @@ def _inside(rfull, rpi, x0, x1, x2):
 
 @njit(fastmath=False, cache=True)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
-              woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, blend, winterp, acc, touched,
+              woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
               m, x, xb):
     """Pre-image of physical y into ``xs``. Returns (best residual in voxels, miss, searched).
 
@@ -1252,9 +1267,11 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
             jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
             if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
-                    or jz >= widx.shape[0]):
+                    or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
                 miss = True
                 break
+            if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
+                continue  # no weight of bone j anywhere in that tile
             has = False
             for s in range(widx.shape[3]):
                 if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
@@ -1278,7 +1295,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 @njit(fastmath=False, cache=True)
 def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi, widx, wval,
-              onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend, winterp, iterations, tol,
+              onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, iterations, tol,
               max_res):
     """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
 
@@ -1307,7 +1324,7 @@ def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, r
         y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
         y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                  wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
+                                  wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
                                   blend, winterp, acc, touched, m, x, xb)
         for i in range(3):
             nodes_x[kz, ky, kx, i] = xs[i]
@@ -1421,7 +1438,7 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 
 @njit(fastmath=False, cache=True)
 def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-               onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi, blend, winterp,
+               onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
                nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, cells, koff,
                want_residual):
     """Every voxel of one output row (z, y) of the block.
@@ -1484,6 +1501,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
             sz_, sy_, sx_ = onehot.shape
             if jx0 < 0 or jy0 < 0 or jz0 < 0 or jx1 >= sx_ or jy1 >= sy_ or jz1 >= sz_:
                 continue
+            if _unloaded(onehot, jx0, jy0, jz0, jx1, jy1, jz1):
+                continue  # a tile without weight of b (else it would have been read): not b's bone
             if _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1) != b:
                 continue
             val, inside, ms = _sample(rest, roff, rfull, rpi, x[0], x[1], x[2], nearest, default)
@@ -1503,7 +1522,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                 have = False
             best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
                                       wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo,
-                                      hi, blend, winterp, acc, touched, m, x, xb)
+                                      hi, presence, ptile, blend, winterp, acc, touched, m, x, xb)
             have = False
         else:
             kxg = gx // step
@@ -1551,7 +1570,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                 if not miss and best > _CELL_FACTOR * tol:
                     rn, miss, _ = _preimage(y0, y1, y2, False, xst, xb, False, pout, iterations, tol,
                                             max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd,
-                                            inv, dq, lo, hi, blend, winterp, acc, touched, m, x, xc)
+                                            inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m, x, xc)
                     if rn < best:
                         best = rn
                         xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
@@ -1606,7 +1625,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
 
 
 def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
-                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi, blend,
+                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
                 winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
     """Nodes, then cells, then voxel rows of an output block, each stage over rows."""
@@ -1614,14 +1633,14 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull
         seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
             _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi,
-                      widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, blend,
+                      widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend,
                       winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
                       onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
         _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx,
-                   wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, rigid_lo, rigid_hi,
+                   wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
                    blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, cells, koff, want_residual)
 
@@ -1674,31 +1693,75 @@ def _write_ome_attrs(group: Any, geom: Mapping[str, Any], *, name: str, label: b
     })
 
 
-def _block_region(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, hi: np.ndarray,
-                  grid: _Grid, pad: int, grow: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index box (zyx start, stop) of ``grid`` holding the candidate pre-images of a block."""
-    pts = []
+def _block_tiles(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, hi: np.ndarray,
+                 presence: np.ndarray, grid: _Grid, tile: int, pad: int) -> np.ndarray:
+    """Tiles (zyx tile indices, (N, 3)) of the weight grid that may hold pre-images of a block.
+
+    For every bone, the tiles met by the bone's inverse motion of the block (``pad`` voxels
+    around it) where that bone has weight: the kernel starts bone j only in such tiles, and a
+    solve that walks out of them marks its voxel missing, which grows ``pad``.
+    """
+    shape = np.asarray(grid.shape[::-1])  # x, y, z
+    chosen = np.zeros(presence.shape[:3], bool)
     for j in range(mats.forward.shape[0]):
         if hi[j, 0] < 0:
             continue
         pre = corners_phys @ mats.inverse[j, :, :3].T + mats.inverse[j, :, 3]
-        u = pre @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]  # xyz continuous index, in grid
-        ulo, uhi = u.min(axis=0), u.max(axis=0)
-        if np.any(uhi < lo[j] - 1) or np.any(ulo > hi[j] + 1):
+        u = pre @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]  # xyz continuous index
+        ulo = np.maximum(u.min(axis=0) - pad - 1, lo[j] - 1)
+        uhi = np.minimum(u.max(axis=0) + pad + 1, hi[j] + 1)
+        if np.any(uhi < ulo) or np.any(uhi < 0) or np.any(ulo > shape - 1):
             continue
-        pts.append(np.maximum(ulo, lo[j] - 1))
-        pts.append(np.minimum(uhi, hi[j] + 1))
+        t0 = (np.clip(np.floor(ulo), 0, shape - 1).astype(np.int64) // tile)[::-1]
+        t1 = (np.clip(np.ceil(uhi), 0, shape - 1).astype(np.int64) // tile)[::-1] + 1
+        box = tuple(slice(int(a), int(b)) for a, b in zip(t0, t1, strict=True))
+        chosen[box] |= presence[box + (j,)]
+    return np.argwhere(chosen)
+
+
+def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: Any
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weights of ``tiles`` in one array spanning their bounding box (other tiles are left as
+    zero pages, never touched, and marked not loaded in the one-hot map): start, idx, w, onehot."""
+    full = np.asarray(shape)
+    start = tiles.min(axis=0) * tile
+    stop = np.minimum((tiles.max(axis=0) + 1) * tile, full)
+    size = tuple(int(n) for n in stop - start)
+    k = int(w_g["indices"].shape[3])
+    idx = np.zeros((*size, k), np.uint8)
+    wv = np.zeros((*size, k), np.float32)
+    onehot = np.full(size, _NOT_LOADED, np.uint8)
+    for t in tiles:
+        g0 = t * tile
+        g1 = np.minimum(g0 + tile, full)
+        src = tuple(slice(int(a), int(b)) for a, b in zip(g0, g1, strict=True))
+        dst = tuple(slice(int(a - s0), int(b - s0)) for a, b, s0 in zip(g0, g1, start, strict=True))
+        idx[dst] = w_g["indices"][src]
+        wv[dst] = w_g["weights"][src]
+        onehot[dst] = _one_hot_map(np.ascontiguousarray(idx[dst]), np.ascontiguousarray(wv[dst]))
+    return start.astype(np.int64), idx, wv, onehot
+
+
+def _rest_region(grid: _Grid, w_grid: _Grid, w_start: np.ndarray, w_stop: np.ndarray,
+                 pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index box (zyx start, stop) of the rest grid covering a box of the weight grid."""
+    zyx = np.array([[z, y, x] for z in (w_start[0], w_stop[0]) for y in (w_start[1], w_stop[1])
+                    for x in (w_start[2], w_stop[2])], float)
+    phys = zyx[:, ::-1] @ w_grid.to_phys[:3, :3].T + w_grid.to_phys[:3, 3]
+    u = phys @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]
     shape = np.asarray(grid.shape[::-1])
-    if not pts:
-        return np.zeros(3, np.int64), np.zeros(3, np.int64)
-    p = np.asarray(pts)
-    start = np.clip(np.floor(p.min(axis=0)) - pad * grow, 0, shape).astype(np.int64)
-    stop = np.clip(np.ceil(p.max(axis=0)) + 1 + pad * grow, 0, shape).astype(np.int64)
+    start = np.clip(np.floor(u.min(axis=0)) - pad, 0, shape).astype(np.int64)
+    stop = np.clip(np.ceil(u.max(axis=0)) + 1 + pad, 0, shape).astype(np.int64)
     return start[::-1], stop[::-1]
 
 
 def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: Any = None) -> np.ndarray:
-    """Deform one output block; NaN marks voxels without a pre-image."""
+    """Deform one output block; NaN marks voxels without a pre-image.
+
+    Reads the weight tiles of :func:`_block_tiles` (not their whole bounding box: bones that move
+    far apart would make it many times the block) and the rest box under them; a voxel whose
+    solve needs an unread tile grows the margin and the block is computed again.
+    """
     import zarr
 
     info = block_info[0]
@@ -1707,6 +1770,7 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     rest_grid = _grid_from_geometry(params["rest_geom"])
     w_grid = _grid_from_geometry(params["w_geom"])
     mats: _BoneMatrices = params["mats"]
+    tile = params["segment"]
     nz, ny, nx = out_grid.shape
     far = [min(b, n - 1) for b, n in zip((oz1, oy1, ox1), (nz, ny, nx), strict=True)]  # next node
     corners = np.array([[x, y, z] for z in (oz0, far[0]) for y in (oy0, far[1]) for x in (ox0, far[2])],
@@ -1717,37 +1781,37 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     shape = (oz1 - oz0, oy1 - oy0, ox1 - ox0)
     grow = 1
     while True:
-        ws, we = _block_region(corners_phys, mats, params["lo"], params["hi"], w_grid, params["pad"], grow)
-        rs, re_ = _block_region(corners_phys, mats, params["lo"], params["hi"], rest_grid, params["pad"], grow)
-        wsl = tuple(slice(int(a), int(b)) for a, b in zip(ws, we, strict=True))
-        rsl = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
-        idx = np.ascontiguousarray(w_g["indices"][wsl], dtype=np.uint8)
-        wv = np.ascontiguousarray(w_g["weights"][wsl], dtype=np.float32)
-        rest = np.ascontiguousarray(rest_g["0"][rsl], dtype=np.float32)
-        onehot = _one_hot_map(idx, wv)
+        pad = params["pad"] * grow
+        tiles = _block_tiles(corners_phys, mats, params["lo"], params["hi"], params["presence"], w_grid,
+                             tile, pad)
+        out = np.full(shape, np.float32(params["default"]))
+        status = np.zeros(shape, np.uint8)
+        if not len(tiles):  # no bone can reach the block: no pre-image
+            break
+        ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, w_g)
+        we = ws + np.asarray(onehot.shape)
+        rs, re_ = _rest_region(rest_grid, w_grid, ws, we, params["pad"])
+        rest = np.ascontiguousarray(rest_g["0"][tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))],
+                                    dtype=np.float32)
         field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
                            _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
         nodes_x, nodes_s, cells, koff = _coarse_arrays((oz0, oy0, ox0), (oz1, oy1, ox1),
                                                        out_grid.shape, params["coarse"])
-        out = np.empty(shape, np.float32)
-        status = np.empty(shape, np.uint8)
         residual = np.empty(shape, np.float32)
         _run_serial(
             out, status, residual, np.array([oz0, oy0, ox0], np.int64),
             np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
             np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, np.asarray(rs, np.int64),
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
-            field, np.asarray(ws, np.int64), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
-            mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"],
-            params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False, params["iterations"], params["tolerance"],
-            params["max_residual"], params["default"], params["segment"], max(params["coarse"], 1),
-            nodes_x, nodes_s, cells, koff, False,
+            field, ws, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+            mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"], tile,
+            params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False,
+            params["iterations"], params["tolerance"], params["max_residual"], params["default"],
+            params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
         )
-        full = all(int(a) == 0 for a in ws) and all(int(b) == n for b, n in zip(we, w_grid.shape, strict=True)) \
-            and all(int(a) == 0 for a in rs) and all(int(b) == n for b, n in zip(re_, rest_grid.shape, strict=True))
-        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or full or grow > 4**8:
+        everything = len(tiles) == int(np.prod(params["presence"].shape[:3]))
+        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow > 4**8:
             break
         grow *= 4
     out[status != _VALID] = np.nan
     return out
-
