@@ -83,6 +83,8 @@ _NOT_LOADED = 254  # one-hot map value of voxels in tiles of a block's region th
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
+_WANDER = 2.0  # residual (output voxels) under which a step out of the loaded weights is a miss
+_MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
@@ -1156,14 +1158,20 @@ def _invert_apply(m, y0, y1, y2, x):
 @njit(fastmath=False, cache=True, inline="always")
 def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
            field, fwd, dq, blend, winterp, acc, touched, m):
-    """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss)."""
+    """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
+
+    ``miss``: the weights needed were not loaded, at the start or within ``_WANDER`` output
+    voxels of a pre-image.
+    """
     best = np.inf
     last = np.inf
     for it in range(iterations + 1):
         code = _eval_blend(x[0], x[1], x[2], wpi, wfull, woff, widx, wval, onehot, field, fwd,
                            dq, blend, winterp, acc, touched, m)
-        if code == -2:
-            return best, True
+        if code == -2:  # the weights there were not read (a block of the chunked path)
+            # the start itself, or a step from near convergence: the block needs more of the
+            # stores; a step of a start that is far from converging just ends that start
+            return best, it == 0 or last <= _WANDER
         r0 = m[0] * x[0] + m[1] * x[1] + m[2] * x[2] + m[3] - y0
         r1 = m[4] * x[0] + m[5] * x[1] + m[6] * x[2] + m[7] - y1
         r2 = m[8] * x[0] + m[9] * x[1] + m[10] * x[2] + m[11] - y2
@@ -1760,7 +1768,8 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
 
     Reads the weight tiles of :func:`_block_tiles` (not their whole bounding box: bones that move
     far apart would make it many times the block) and the rest box under them; a voxel whose
-    solve needs an unread tile grows the margin and the block is computed again.
+    solve needs an unread tile grows the margin (``pad``, times 4 up to ``_MAX_GROW``) and the
+    block is computed again; a voxel that still needs one then gets no pre-image.
     """
     import zarr
 
@@ -1810,7 +1819,7 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
             params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
         )
         everything = len(tiles) == int(np.prod(params["presence"].shape[:3]))
-        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow > 4**8:
+        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow >= _MAX_GROW:
             break
         grow *= 4
     out[status != _VALID] = np.nan
