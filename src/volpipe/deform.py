@@ -1274,12 +1274,12 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
             jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
             jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
+            if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
+                continue  # no weight of bone j anywhere in that tile
             if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
                     or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
                 miss = True
                 break
-            if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
-                continue  # no weight of bone j anywhere in that tile
             has = False
             for s in range(widx.shape[3]):
                 if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
