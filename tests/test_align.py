@@ -47,15 +47,21 @@ def model():
     return builtin_hand_model(n_poses=2)
 
 
-@pytest.fixture(scope="module")
-def scan(model):
-    """Body mask of the warped hand on an oblique, anisotropic grid with a non-zero origin."""
-    img = sitk.Image(80, 56, 40, sitk.sitkUInt8)
+def _grid_around(model, size: tuple[int, int, int]) -> sitk.Image:
+    """An oblique, anisotropic uint8 grid of ``size`` (x, y, z) centred on the warped model."""
+    img = sitk.Image(*size, sitk.sitkUInt8)
     img.SetSpacing((0.9, 1.0, 1.3))
     img.SetDirection(tuple(rotation_matrix([0.3, -0.2, 1.0], 0.5).ravel()))
     centre = _phi(model.rest_vertices).mean(axis=0)
     m = index_to_physical_matrix(img)
     img.SetOrigin(tuple(centre - m[:3, :3] @ (np.array(img.GetSize()) / 2.0)))
+    return img
+
+
+@pytest.fixture(scope="module")
+def scan(model):
+    """Body mask of the warped hand on an oblique, anisotropic grid with a non-zero origin."""
+    img = _grid_around(model, (80, 56, 40))
     pts = grid_points(img).reshape(-1, 3)
     inside = hand_signed_distance(hand_geometry(), _phi_inv(pts)) < 0
     mask = sitk.GetImageFromArray(inside.reshape(40, 56, 80).astype(np.uint8))
@@ -179,12 +185,7 @@ def test_skin_surface_is_in_physical_space(scan, model):
 
 def test_forearm_beyond_the_model_does_not_pull_it(model):
     # the scan goes on past the model's wrist (a forearm, radius 12 mm in the model frame)
-    img = sitk.Image(110, 64, 44, sitk.sitkUInt8)
-    img.SetSpacing((0.9, 1.0, 1.3))
-    img.SetDirection(tuple(rotation_matrix([0.3, -0.2, 1.0], 0.5).ravel()))
-    centre = _phi(model.rest_vertices).mean(axis=0)
-    m = index_to_physical_matrix(img)
-    img.SetOrigin(tuple(centre - m[:3, :3] @ (np.array(img.GetSize()) / 2.0)))
+    img = _grid_around(model, (110, 64, 44))
     q = _phi_inv(grid_points(img).reshape(-1, 3))
     along = np.clip(q[:, 0], -130.0, -45.0)
     arm = np.linalg.norm(q - np.stack([along, 0 * along, 0 * along], axis=1), axis=1) - 12.0

@@ -35,13 +35,17 @@ _METHODS = ("graphcut", "threshold")
 
 
 # ----------------------------------------------------------------------------- body mask
+_OPENING_MM = 2.0  # body_mask's default opening radius
+_SLICE_AXES = (0, 1, 2)  # body_mask's default slice-hole axes
+
+
 def body_mask(
     image: sitk.Image,
     *,
     threshold: float | None = None,
     smoothing_mm: float | None = None,
-    opening_mm: float = 2.0,
-    slice_axes: Sequence[int] = (0, 1, 2),
+    opening_mm: float = _OPENING_MM,
+    slice_axes: Sequence[int] = _SLICE_AXES,
     refine: bool = True,
     skin_level: float | None = None,
 ) -> sitk.Image:
@@ -86,15 +90,32 @@ def body_mask(
     InputError
         If the image is not 3-D or scalar, or if no voxel is above the threshold.
     """
-    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
-        raise InputError(
-            f"body_mask: needs a 3-D scalar image, got {image.GetDimension()}-D with "
-            f"{image.GetNumberOfComponentsPerPixel()} components"
-        )
+    _check_scalar_3d(image, "body_mask")
     arr = _smoothed_array(image, smoothing_mm)
     threshold_given = threshold
     if threshold is None:
         threshold = _log_otsu(arr)
+    mask = _unrefined_mask(arr, float(threshold), float(min(image.GetSpacing())), opening_mm, slice_axes)
+    if refine and (threshold_given is None or skin_level is not None):
+        spacing = np.asarray(image.GetSpacing(), dtype=float)[::-1]
+        level = _skin_level(mask, arr, spacing) if skin_level is None else float(skin_level)
+        if level is not None:
+            mask = _refine_skin(mask, arr, spacing, level)
+            mask = _fill_holes(_largest(mask), slice_axes)
+    return _like(mask.astype(np.uint8), image)
+
+
+def _check_scalar_3d(image: sitk.Image, what: str) -> None:
+    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError(
+            f"{what}: needs a 3-D scalar image, got {image.GetDimension()}-D with "
+            f"{image.GetNumberOfComponentsPerPixel()} components"
+        )
+
+
+def _unrefined_mask(arr: np.ndarray, threshold: float, min_spacing: float, opening_mm: float,
+                    slice_axes: Sequence[int]) -> np.ndarray:
+    """:func:`body_mask` before the skin refinement, from the smoothed array."""
     tissue = arr > threshold
     if not tissue.any():
         raise InputError(f"body_mask: no voxel is above the threshold {threshold:g}")
@@ -104,7 +125,7 @@ def body_mask(
     # an opening cuts bridges of noise (ghosting) between the body and the air; the largest
     # component is then grown back inside the thresholded voxels by the opening's radius
     cross = ndi.generate_binary_structure(3, 1)
-    steps = max(1, int(round(opening_mm / float(min(image.GetSpacing()))))) if opening_mm > 0 else 0
+    steps = max(1, int(round(opening_mm / min_spacing))) if opening_mm > 0 else 0
     opened = (
         ndi.binary_dilation(
             ndi.binary_erosion(tissue, structure=cross, iterations=steps),
@@ -119,14 +140,7 @@ def body_mask(
     for axis in slice_axes:
         if axis not in (0, 1, 2):
             raise InputError(f"body_mask: slice_axes must be array axes 0, 1 or 2, got {axis!r}")
-    mask = _fill_holes(core, slice_axes)
-    if refine and (threshold_given is None or skin_level is not None):
-        spacing = np.asarray(image.GetSpacing(), dtype=float)[::-1]
-        level = _skin_level(mask, arr, spacing) if skin_level is None else float(skin_level)
-        if level is not None:
-            mask = _refine_skin(mask, arr, spacing, level)
-            mask = _fill_holes(_largest(mask), slice_axes)
-    return _like(mask.astype(np.uint8), image)
+    return _fill_holes(core, slice_axes)
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:
@@ -176,8 +190,9 @@ def skin_level(image: sitk.Image, *, smoothing_mm: float | None = None) -> float
     InputError
         If the image has no air or no tissue under a skin.
     """
+    _check_scalar_3d(image, "skin_level")
     arr = _smoothed_array(image, smoothing_mm)
-    mask = sitk.GetArrayFromImage(body_mask(image, smoothing_mm=smoothing_mm, refine=False)) > 0
+    mask = _unrefined_mask(arr, float(_log_otsu(arr)), float(min(image.GetSpacing())), _OPENING_MM, _SLICE_AXES)
     level = _skin_level(mask, arr, np.asarray(image.GetSpacing(), dtype=float)[::-1])
     if level is None:
         raise InputError("skin_level: the image has no air around the body or no tissue under its skin")
