@@ -456,7 +456,7 @@ def deform_chunked(
     if bone_priority:
         rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, _grid_from_geometry(w_geom), out_grid)
     else:
-        rigid_lo, rigid_hi = _no_rigid_boxes(len(bones))
+        rigid_lo, rigid_hi = _empty_boxes(len(bones))
 
     out_shape = tuple(int(n) for n in out_geom["size"][::-1])
     params = dict(
@@ -688,11 +688,11 @@ def _deform_array(
     lo, hi, presence = _influence_boxes(idx, w, len(weights.bones), segment)
     nbones = len(weights.bones)
     if bone_priority:
-        olo, ohi = _no_rigid_boxes(nbones)
+        olo, ohi = _empty_boxes(nbones)
         _grow_one_hot_boxes(onehot, np.zeros(3, np.int64), olo, ohi)
         rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
     else:
-        rigid_lo, rigid_hi = _no_rigid_boxes(nbones)
+        rigid_lo, rigid_hi = _empty_boxes(nbones)
     out = np.empty(out_grid.shape, np.float32)
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
@@ -738,7 +738,8 @@ def _grow_one_hot_boxes(onehot: np.ndarray, offset: np.ndarray, lo: np.ndarray, 
                 hi[b, 2] = max(hi[b, 2], g2)
 
 
-def _no_rigid_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:
+def _empty_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bone (lo, hi) index boxes that hold nothing yet (lo > hi), to be grown."""
     return (np.full((nbones, 3), np.iinfo(np.int64).max, np.int64), np.full((nbones, 3), -1, np.int64))
 
 
@@ -751,7 +752,7 @@ def _rigid_boxes(one_hot_lo: np.ndarray, one_hot_hi: np.ndarray, mats: _BoneMatr
     one in a posed bone wins (bone is solid), namely ``T_b^-1 y`` when it falls in a trilinear
     cell of b's one-hot voxels, where the blend is exactly ``T_b``.
     """
-    rigid_lo, rigid_hi = _no_rigid_boxes(one_hot_lo.shape[0])
+    rigid_lo, rigid_hi = _empty_boxes(one_hot_lo.shape[0])
     for b in range(one_hot_lo.shape[0]):
         if one_hot_hi[b, 0] < 0:
             continue
@@ -942,7 +943,7 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
                      block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-bone bounding boxes (xyz voxel indices, inclusive) of the blocks where it has weight,
     and that presence map ((BZ, BY, BX, J) bool, blocks of ``block`` voxels)."""
-    lo, hi = _no_rigid_boxes(nbones)
+    lo, hi = _empty_boxes(nbones)
     presence = _presence(idx, w, nbones, block)
     _boxes_from_presence(presence, np.zeros(3, np.int64), idx.shape[:3], block, lo, hi)
     return lo, hi, presence
@@ -954,8 +955,8 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
     boxes of each bone's one-hot voxels (zyx, inclusive), and the presence map."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
-    lo, hi = _no_rigid_boxes(nbones)
-    olo, ohi = _no_rigid_boxes(nbones)
+    lo, hi = _empty_boxes(nbones)
+    olo, ohi = _empty_boxes(nbones)
     presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
@@ -975,9 +976,7 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
 def _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp):
     """Corner indices (region coordinates) and fractions of physical x in the weight grid."""
     nz, ny, nx = wfull[0], wfull[1], wfull[2]
-    ux = wpi[0, 0] * x0 + wpi[0, 1] * x1 + wpi[0, 2] * x2 + wpi[0, 3]
-    uy = wpi[1, 0] * x0 + wpi[1, 1] * x1 + wpi[1, 2] * x2 + wpi[1, 3]
-    uz = wpi[2, 0] * x0 + wpi[2, 1] * x1 + wpi[2, 2] * x2 + wpi[2, 3]
+    ux, uy, uz = _affine(wpi, x0, x1, x2)
     ux = min(max(ux, 0.0), nx - 1.0)
     uy = min(max(uy, 0.0), ny - 1.0)
     uz = min(max(uz, 0.0), nz - 1.0)
@@ -1156,6 +1155,27 @@ def _invert_apply(m, y0, y1, y2, x):
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _residual_norm(m, x0, x1, x2, y0, y1, y2, pout):
+    """|m x - y| in output voxels, for m = [A | t] (3x4 flattened, 12) and ``pout`` the output
+    grid's physical-to-index 3x3."""
+    r0 = m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3] - y0
+    r1 = m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7] - y1
+    r2 = m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11] - y2
+    v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
+    v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
+    v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+    return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _affine(a, x0, x1, x2):
+    """The first 3 rows of affine matrix ``a`` applied to (x0, x1, x2)."""
+    return (a[0, 0] * x0 + a[0, 1] * x1 + a[0, 2] * x2 + a[0, 3],
+            a[1, 0] * x0 + a[1, 1] * x1 + a[1, 2] * x2 + a[1, 3],
+            a[2, 0] * x0 + a[2, 1] * x1 + a[2, 2] * x2 + a[2, 3])
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
            field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
@@ -1172,13 +1192,7 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
             # the start itself, or a step from near convergence: the block needs more of the
             # stores; a step of a start that is far from converging just ends that start
             return best, it == 0 or last <= _WANDER
-        r0 = m[0] * x[0] + m[1] * x[1] + m[2] * x[2] + m[3] - y0
-        r1 = m[4] * x[0] + m[5] * x[1] + m[6] * x[2] + m[7] - y1
-        r2 = m[8] * x[0] + m[9] * x[1] + m[10] * x[2] + m[11] - y2
-        v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
-        v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
-        v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
-        rn = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        rn = _residual_norm(m, x[0], x[1], x[2], y0, y1, y2, pout)
         if rn < best:
             best = rn
             xb[0], xb[1], xb[2] = x[0], x[1], x[2]
@@ -1196,9 +1210,7 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
 def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
     """Rest value at physical x: (value, inside, miss)."""
     nz, ny, nx = rfull[0], rfull[1], rfull[2]
-    ux = rpi[0, 0] * x0 + rpi[0, 1] * x1 + rpi[0, 2] * x2 + rpi[0, 3]
-    uy = rpi[1, 0] * x0 + rpi[1, 1] * x1 + rpi[1, 2] * x2 + rpi[1, 3]
-    uz = rpi[2, 0] * x0 + rpi[2, 1] * x1 + rpi[2, 2] * x2 + rpi[2, 3]
+    ux, uy, uz = _affine(rpi, x0, x1, x2)
     if ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > nx - 0.5 or uy > ny - 0.5 or uz > nz - 0.5:
         return default, False, False
     ux = min(max(ux, 0.0), nx - 1.0)
@@ -1234,9 +1246,7 @@ def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
 @njit(fastmath=False, cache=True, inline="always")
 def _inside(rfull, rpi, x0, x1, x2):
     """Whether physical x lies in the rest grid (continuous index within half a voxel)."""
-    ux = rpi[0, 0] * x0 + rpi[0, 1] * x1 + rpi[0, 2] * x2 + rpi[0, 3]
-    uy = rpi[1, 0] * x0 + rpi[1, 1] * x1 + rpi[1, 2] * x2 + rpi[1, 3]
-    uz = rpi[2, 0] * x0 + rpi[2, 1] * x1 + rpi[2, 2] * x2 + rpi[2, 3]
+    ux, uy, uz = _affine(rpi, x0, x1, x2)
     return not (ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > rfull[2] - 0.5 or uy > rfull[1] - 0.5
                 or uz > rfull[0] - 0.5)
 
@@ -1262,12 +1272,8 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             if best <= tol or (cand >= nb and (best <= max_res or tried)):
                 break
             j = cand % nb
-            x[0] = inv[j, 0, 0] * y0 + inv[j, 0, 1] * y1 + inv[j, 0, 2] * y2 + inv[j, 0, 3]
-            x[1] = inv[j, 1, 0] * y0 + inv[j, 1, 1] * y1 + inv[j, 1, 2] * y2 + inv[j, 1, 3]
-            x[2] = inv[j, 2, 0] * y0 + inv[j, 2, 1] * y1 + inv[j, 2, 2] * y2 + inv[j, 2, 3]
-            ux = wpi[0, 0] * x[0] + wpi[0, 1] * x[1] + wpi[0, 2] * x[2] + wpi[0, 3]
-            uy = wpi[1, 0] * x[0] + wpi[1, 1] * x[1] + wpi[1, 2] * x[2] + wpi[1, 3]
-            uz = wpi[2, 0] * x[0] + wpi[2, 1] * x[1] + wpi[2, 2] * x[2] + wpi[2, 3]
+            x[0], x[1], x[2] = _affine(inv[j], y0, y1, y2)
+            ux, uy, uz = _affine(wpi, x[0], x[1], x[2])
             if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
                     or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
                 continue
@@ -1328,9 +1334,7 @@ def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, r
         if (kx + koff[2]) % seg_nodes == 0:
             have = False
         gx = min((kx + koff[2]) * step, ofull[2] - 1)
-        y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
-        y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
-        y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+        y0, y1, y2 = _affine(opm, gx, gy, gz)
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
                                   wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
                                   blend, winterp, acc, touched, m, x, xb)
@@ -1356,13 +1360,7 @@ def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, woff, widx, wval, one
                        acc, touched, m)
     if code == -2:
         return np.nan
-    r0 = m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3] - y0
-    r1 = m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7] - y1
-    r2 = m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11] - y2
-    v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
-    v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
-    v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
-    return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    return _residual_norm(m, x0, x1, x2, y0, y1, y2, pout)
 
 
 @njit(fastmath=False, cache=True)
@@ -1418,9 +1416,7 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
                 for i in range(3):
                     xi[i] += c * nodes_x[cz + dz, cy + dy, cx + dx, i]
             gx, gy, gz = g[2], g[1], g[0]
-            y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
-            y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
-            y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+            y0, y1, y2 = _affine(opm, gx, gy, gz)
             rn = _residual_at(xi[0], xi[1], xi[2], y0, y1, y2, pout, wpi, wfull, woff, widx, wval,
                               onehot, field, fwd, dq, blend, winterp, acc, touched, m)
             if not rn <= _CELL_FACTOR * tol:  # NaN (weights not loaded) fails too
@@ -1493,17 +1489,14 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
     cls = _CELL_EMPTY
     for xi in range(bx):
         gx = xi + ooff[2]
-        y0 = opm[0, 0] * gx + opm[0, 1] * gy + opm[0, 2] * gz + opm[0, 3]
-        y1 = opm[1, 0] * gx + opm[1, 1] * gy + opm[1, 2] * gz + opm[1, 3]
-        y2 = opm[2, 0] * gx + opm[2, 1] * gy + opm[2, 2] * gz + opm[2, 3]
+        y0, y1, y2 = _affine(opm, gx, gy, gz)
         # bone priority
         done = False
         for a in range(nact):
             b = active[a]
             if gx < rigid_lo[b, 2] or gx > rigid_hi[b, 2]:
                 continue
-            for i in range(3):
-                x[i] = inv[b, i, 0] * y0 + inv[b, i, 1] * y1 + inv[b, i, 2] * y2 + inv[b, i, 3]
+            x[0], x[1], x[2] = _affine(inv[b], y0, y1, y2)
             jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(x[0], x[1], x[2], wpi, wfull, woff,
                                                                  winterp)
             sz_, sy_, sx_ = onehot.shape
