@@ -30,7 +30,9 @@ is the expensive part, so the output grid is covered by coarse cells of ``coarse
 3. **Bone priority.**  Where the blended mapping folds (a finger flexed against the palm) an
    output voxel can have several pre-images; bone is solid, so an output voxel covered by a posed
    bone ``b`` whose rigid pre-image ``T_b^-1 y`` lies in a trilinear cell of ``b``'s one-hot
-   voxels takes that pre-image.
+   voxels takes that pre-image.  One whose rigid pre-image lies in a cell with only some corners
+   in ``b`` (the bone's surface layer, most of a small bone) is solved from ``T_b^-1 y`` first,
+   and takes that pre-image when the fixed point converges there.
 
 The rest volume is then sampled trilinearly at ``x`` (through the rest image's own origin, spacing
 and direction).  Output voxels whose best residual exceeds ``max_residual`` voxels, or whose
@@ -1018,6 +1020,14 @@ def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _touches_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1, b):
+    """Whether a corner of the cell is one-hot of bone ``b``."""
+    return (onehot[iz0, iy0, ix0] == b or onehot[iz0, iy0, ix1] == b or onehot[iz0, iy1, ix0] == b
+            or onehot[iz0, iy1, ix1] == b or onehot[iz1, iy0, ix0] == b or onehot[iz1, iy0, ix1] == b
+            or onehot[iz1, iy1, ix0] == b or onehot[iz1, iy1, ix1] == b)
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
                 touched, m):
     """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
@@ -1468,6 +1478,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
     xa = np.empty(3)
     xe = np.empty(3)
     xc = np.empty(3)
+    xr = np.empty(3)
     active = np.empty(nb, np.int64)
     corner_w = np.empty(8)
     gz = z + ooff[0]
@@ -1492,6 +1503,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
         y0, y1, y2 = _affine(opm, gx, gy, gz)
         # bone priority
         done = False
+        near_bone = False
         for a in range(nact):
             b = active[a]
             if gx < rigid_lo[b, 2] or gx > rigid_hi[b, 2]:
@@ -1505,6 +1517,9 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
             if _unloaded(onehot, jx0, jy0, jz0, jx1, jy1, jz1):
                 continue  # a tile without weight of b (else it would have been read): not b's bone
             if _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1) != b:
+                if not near_bone and _touches_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1, b):
+                    near_bone = True  # the bone's surface layer: solved below if no bone holds it
+                    xr[0], xr[1], xr[2] = x[0], x[1], x[2]
                 continue
             val, inside, ms = _sample(rest, roff, rfull, rpi, x[0], x[1], x[2], nearest, default)
             if ms:
@@ -1515,6 +1530,23 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                 _set(out, status, residual, z, y, xi, val, _VALID, 0.0)
                 done = True
                 break
+        if not done and near_bone:
+            # a rigid pre-image in a cell at the surface of bone b: the blend there is nearly
+            # T_b, so the fixed point from T_b^-1 y finds the pre-image next to the bone, which
+            # wins over a fold's other pre-images as the bone's interior does
+            rn, ms = _solve(y0, y1, y2, xr, xs, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+            if ms:
+                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+                done = True
+            elif rn <= tol:
+                val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
+                if ms:
+                    _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+                    done = True
+                elif inside:
+                    _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                    done = True
         if done:
             have = False
             continue
