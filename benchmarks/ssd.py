@@ -29,7 +29,6 @@ import SimpleITK as sitk
 from numba import njit, prange
 
 from volpipe import deform, kinematics
-from volpipe.io import image_geometry
 from volpipe.spatial import rotation_matrix
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
@@ -140,20 +139,26 @@ def _hand_block(z0, y0, x0, nz, ny, nx, to_phys, seg_a, seg_b, r_bone, r_flesh, 
     return img, idx, wts
 
 
-def make_grid(size_xyz: tuple[int, int, int]) -> sitk.Image:
-    img = sitk.Image([int(n) for n in size_xyz], sitk.sitkUInt8)
-    img.SetSpacing((0.6, 0.6, 1.2))
-    img.SetOrigin((-40.0, 12.5, 30.0))
+def grid_geometry(size_xyz: tuple[int, int, int]) -> dict:
+    """The benchmark grid (anisotropic, oblique, non-zero origin) as a geometry record, without
+    allocating it (a 1024 x 1024 x 512 image would take 512 MB before the SSD starts)."""
     d = rotation_matrix([0.0, 0.0, 1.0], math.radians(10)) @ rotation_matrix([1.0, 0.0, 0.0], math.radians(5))
-    img.SetDirection(tuple(d.ravel()))
-    return img
+    return {"size": [int(n) for n in size_xyz], "spacing": [0.6, 0.6, 1.2], "origin": [-40.0, 12.5, 30.0],
+            "direction": [float(v) for v in d.ravel()]}
+
+
+def index_to_physical(geometry: dict) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.array(geometry["direction"]).reshape(3, 3) * np.array(geometry["spacing"])
+    m[:3, 3] = geometry["origin"]
+    return m
 
 
 def hand_setup(size_xyz, flex_scale=1.0):
-    grid = make_grid(size_xyz)
-    d = np.array(grid.GetDirection()).reshape(3, 3)
-    extent = np.array(grid.GetSpacing()) * (np.array(size_xyz) - 1)
-    skel, seg_a, seg_b = hand_skeleton(extent, d, np.array(grid.GetOrigin()))
+    geom = grid_geometry(size_xyz)
+    d = np.array(geom["direction"]).reshape(3, 3)
+    extent = np.array(geom["spacing"]) * (np.array(size_xyz) - 1)
+    skel, seg_a, seg_b = hand_skeleton(extent, d, np.array(geom["origin"]))
     scale = extent[1] / 150.0  # bone sizes follow the hand's length
     r_bone = np.full(len(seg_a), 3.0 * scale)
     r_bone[0] = 8.0 * scale
@@ -166,22 +171,22 @@ def hand_setup(size_xyz, flex_scale=1.0):
                 a["abduction"] = flex_scale * (-1) ** f * 5.0
             angles[f"{finger}_{phal}_joint"] = a
     transforms = kinematics.pose_from_angles(skel, angles)
-    return grid, skel, seg_a, seg_b, r_bone, 6.0 * scale, 2.0 * scale, transforms
+    return geom, skel, seg_a, seg_b, r_bone, 6.0 * scale, 2.0 * scale, transforms
 
 
 def build_in_memory(size_xyz, seed=0, flex_scale=1.0):
     from volpipe.weights import VoxelWeights
 
-    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size_xyz, flex_scale)
-    m = np.eye(4)
-    m[:3, :3] = np.array(grid.GetDirection()).reshape(3, 3) * np.array(grid.GetSpacing())
-    m[:3, 3] = grid.GetOrigin()
+    geom, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size_xyz, flex_scale)
+    m = index_to_physical(geom)
     nx, ny, nz = size_xyz
     img, idx, wts = _hand_block(0, 0, 0, nz, ny, nx, m, seg_a, seg_b, r_bone, r_flesh, lam, 4, seed)
     rest = sitk.GetImageFromArray(img)
-    rest.CopyInformation(grid)
+    rest.SetSpacing(geom["spacing"])
+    rest.SetOrigin(geom["origin"])
+    rest.SetDirection(geom["direction"])
     vw = VoxelWeights(indices=idx, weights=wts, bones=[b["name"] for b in skel["bones"]],
-                      geometry=image_geometry(grid), method="synthetic")
+                      geometry=geom, method="synthetic")
     return rest, vw, transforms
 
 
@@ -248,11 +253,8 @@ def run_chunked(args) -> None:
     nx, ny, nz = size
     nvox = int(np.prod(size))
     c = args.chunks
-    grid, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size, args.flex_scale)
-    m = np.eye(4)
-    m[:3, :3] = np.array(grid.GetDirection()).reshape(3, 3) * np.array(grid.GetSpacing())
-    m[:3, 3] = grid.GetOrigin()
-    geom = image_geometry(grid)
+    geom, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size, args.flex_scale)
+    m = index_to_physical(geom)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="ssd-bench-"))
     rest_p, w_p, out_p = work / "rest.zarr", work / "weights.zarr", work / "out.zarr"
     t0 = time.perf_counter()

@@ -372,3 +372,87 @@ def test_bone_priority_gives_posed_bone_voxels_their_bone(scene):
         ok = np.all((idx >= 0) & (idx < np.array(SIZE)), axis=1)
         got = moved[idx[ok, 2], idx[ok, 1], idx[ok, 0]]
         assert np.mean(got == value) > 0.9, (bone, np.mean(got == value))
+
+
+# ----------------------------------------------------------------------------- body priority
+FOLD_SHIFT_MM = 8.0
+
+
+class FoldScene:
+    """A body (t > 0 along the grid's y axis, textured) and air (t < 0, zero); bone "b" shifts
+    everything by ``FOLD_SHIFT_MM`` into the air, the body carries 0.9 of it and the air 0.1 (no
+    voxel is one-hot, as soft tissue and air are not), so output voxels with -6.2 < t < -1.8 have
+    two pre-images: body (x = y + 0.9 s) and air (x = y + 0.1 s)."""
+
+    def __init__(self):
+        self.grid = _grid(angle=0.2)
+        pts = grid_points(self.grid)
+        d = np.array(self.grid.GetDirection()).reshape(3, 3)
+        nx, ny, nz = self.grid.GetSize()
+        self.center = pts[nz // 2, ny // 2, nx // 2]
+        self.axis = d[:, 1]
+        self.t = (pts - self.center) @ self.axis
+        inside = self.t > 0
+        self.rest = self.image(np.where(inside, _texture(pts), 0.0).astype(np.float32))
+        self.body = self.image(inside.astype(np.uint8))
+        u = np.clip((self.t + 1.0) / 2.0, 0.0, 1.0)
+        wb = (0.1 + 0.8 * (3 * u**2 - 2 * u**3)).astype(np.float32)
+        idx = np.stack([np.ones_like(wb), np.zeros_like(wb)], -1).astype(np.uint8)
+        w = np.stack([wb, 1 - wb], -1).astype(np.float32)
+        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        shift = np.eye(4)
+        shift[:3, 3] = -FOLD_SHIFT_MM * self.axis
+        self.transforms = {"a": np.eye(4), "b": shift}
+
+    def image(self, array: np.ndarray) -> sitk.Image:
+        img = sitk.GetImageFromArray(array)
+        img.CopyInformation(self.grid)
+        return img
+
+    def folded_body(self) -> tuple[np.ndarray, np.ndarray]:
+        """Output voxels in the fold whose body pre-image lies 2 voxels inside the grid, and the
+        rest volume moved rigidly by 0.9 of the shift (the body's exact motion) there."""
+        pts = grid_points(self.grid)
+        pre = pts + 0.9 * FOLD_SHIFT_MM * self.axis
+        u = physical_to_continuous_index(self.grid, pre)
+        inside = np.all((u >= 2) & (u <= np.array(self.grid.GetSize()) - 3), axis=-1)
+        moved = np.eye(4)
+        moved[:3, 3] = -0.9 * FOLD_SHIFT_MM * self.axis
+        return inside & (self.t > -5.5) & (self.t < -2.5), _rigid_reference(self.rest, moved, self.grid)
+
+
+def test_body_priority_tissue_wins_over_air_where_the_mapping_folds():
+    fold = FoldScene()
+    where, expected = fold.folded_body()
+    assert where.sum() > 200
+    # both pre-images exist: the air one is where the body pre-image is not
+    assert np.all(fold.t[where] + 0.1 * FOLD_SHIFT_MM < -1.0) and np.all(fold.t[where] + 0.9 * FOLD_SHIFT_MM > 1.0)
+    res = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body)
+    got = sitk.GetArrayFromImage(res.image)
+    assert np.all(sitk.GetArrayFromImage(res.valid)[where] == 1)
+    np.testing.assert_allclose(got[where], expected[where], atol=1e-2 * np.abs(expected[where]).max())
+    # the labels take the same pre-images
+    labels = fold.image((fold.t > 0).astype(np.uint16))
+    moved = sitk.GetArrayFromImage(deform.deform_labels(labels, fold.weights, fold.transforms, body=fold.body))
+    assert np.all(moved[where] == 1)
+
+
+def test_body_priority_chunked_equals_in_memory(tmp_path):
+    fold = FoldScene()
+    rest = deform.write_volume_zarr(fold.rest, tmp_path / "rest.zarr", chunks=16, body=fold.body)
+    weights = write_weights(fold.weights, tmp_path / "weights.zarr", chunks=16)
+    mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body, segment=16)
+    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=16)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                               sitk.GetArrayFromImage(mem.image), atol=1e-5)
+    body_back = deform.read_volume_zarr(rest, array="labels/body/0")
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(body_back), sitk.GetArrayFromImage(fold.body))
+
+
+def test_body_mask_on_another_grid_is_an_input_error():
+    fold = FoldScene()
+    other = sitk.Image([8, 8, 8], sitk.sitkUInt8)
+    with pytest.raises(InputError, match="body mask"):
+        deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=other)

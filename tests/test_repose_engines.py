@@ -12,6 +12,7 @@ import SimpleITK as sitk
 
 from volpipe import deform, stages
 from volpipe.io import SPACE, InputError, image_geometry, write_image, write_json
+from volpipe.segment import body_mask
 from volpipe.spatial import (
     grid_points,
     invert_rigid,
@@ -110,9 +111,11 @@ def test_chunked_engine_on_a_local_cluster_equals_the_threaded_scheduler(case, t
     np.testing.assert_array_equal(distributed, threaded)
     assert distributed_figures == threaded_figures
     assert threaded_figures["engine"] == "chunked"
-    # and it is deform_chunked's result on the scan's grid, from the base scan and weights.zarr
-    direct = deform.deform_chunked(deform.write_volume_zarr(sitk.ReadImage(str(case["base"])), tmp_path / "rest.zarr"),
-                                   case["weights"], _transforms(case), tmp_path / "direct.zarr", chunks=16,
+    # and it is deform_chunked's result on the scan's grid, from the base scan (with the body mask
+    # that the weights stage uses) and weights.zarr
+    base = sitk.ReadImage(str(case["base"]))
+    rest = deform.write_volume_zarr(base, tmp_path / "rest.zarr", body=body_mask(base))
+    direct = deform.deform_chunked(rest, case["weights"], _transforms(case), tmp_path / "direct.zarr", chunks=16,
                                    reference=sitk.ReadImage(str(case["scan"])))
     np.testing.assert_array_equal(threaded, sitk.GetArrayFromImage(deform.read_volume_zarr(direct)))
     assert 0.5 < threaded_figures["ssd"]["valid_fraction"] <= 1.0

@@ -133,6 +133,7 @@ def deform_volume(
     coarse: int = 4,
     return_residual: bool = False,
     bone_priority: bool = True,
+    body: sitk.Image | None = None,
 ) -> Deformed:
     """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
 
@@ -175,6 +176,11 @@ def deform_volume(
         Where the blended mapping folds and an output voxel has several pre-images, the one in a
         posed bone wins (bone is solid; see :func:`_rigid_boxes`).  :func:`deform_chunked`
         does the same.
+    body : SimpleITK.Image, optional
+        Body mask of the rest volume (non-zero inside the skin; on the rest grid).  Where the
+        mapping folds, a pre-image in the body wins over one in the air around it (a fingertip
+        pressed into the palm stays tissue instead of taking the air that was there in the base
+        pose); output voxels whose pre-image is not in the body are tried from every bone.
 
     Returns
     -------
@@ -193,7 +199,7 @@ def deform_volume(
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
         segment=segment, coarse=coarse, want_residual=return_residual,
-        bone_priority=bone_priority,
+        bone_priority=bone_priority, body=_body_array(body, rest),
     )
     return Deformed(
         image=_image_like(image, out),
@@ -216,6 +222,7 @@ def deform_labels(
     coarse: int = 4,
     bone_priority: bool = True,
     interpolation: str = "linear",
+    body: sitk.Image | None = None,
 ) -> sitk.Image:
     """Move a label map through the same backward mapping.
 
@@ -223,8 +230,8 @@ def deform_labels(
     ----------
     labels : SimpleITK.Image
         Integer label map on the rest grid (values below 2**24).
-    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority
-        As :func:`deform_volume`.
+    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority, body
+        As :func:`deform_volume` (the same ``body`` gives the same pre-images as the volume's).
     interpolation : {"linear", "nearest"}
         ``"linear"``: every output voxel takes the label with the largest trilinear weight
         among the 8 rest voxels around its pre-image (a label boundary moves by fractions of a
@@ -237,7 +244,7 @@ def deform_labels(
     """
     arr = _check_labels(labels)
     options = dict(blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
-                   segment=segment, coarse=coarse, bone_priority=bone_priority)
+                   segment=segment, coarse=coarse, bone_priority=bone_priority, body=_body_array(body, labels))
 
     def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
         image, status, _ = _deform_array(
@@ -282,6 +289,17 @@ def _check_labels(labels: sitk.Image) -> np.ndarray:
     if arr.dtype.kind == "f" or (arr.size and int(np.max(arr)) >= 2**24):
         raise InputError("deform_labels: labels must be an integer image with values below 2**24")
     return arr
+
+
+def _body_array(body: sitk.Image | None, rest: sitk.Image) -> np.ndarray | None:
+    """The body mask as a uint8 array on the rest grid (checked), or None."""
+    if body is None:
+        return None
+    if tuple(body.GetSize()) != tuple(rest.GetSize()) or not np.allclose(
+            index_to_physical_matrix(body), index_to_physical_matrix(rest), atol=1e-4):
+        raise InputError(f"deform: the body mask (size {body.GetSize()}) is not on the rest grid "
+                         f"(size {rest.GetSize()}, same spacing, origin and direction needed)")
+    return np.ascontiguousarray(sitk.GetArrayViewFromImage(body) != 0, dtype=np.uint8)
 
 
 def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk.Image | None,
@@ -399,7 +417,8 @@ def deform_chunked(
     ----------
     rest_zarr : path-like
         Rest volume store written by :func:`write_volume_zarr` (OME-Zarr 0.5 group with a
-        ``geometry`` attribute).
+        ``geometry`` attribute); its label image ``labels/body``, when present, is the body mask
+        of :func:`deform_volume`'s ``body``.
     weights_zarr : path-like
         ``weights.zarr`` store (:func:`volpipe.weights.write_weights`).
     transforms : mapping of str to ndarray of shape (4, 4)
@@ -446,6 +465,10 @@ def deform_chunked(
     if tuple(rest_group["0"].shape) != tuple(int(n) for n in rest_geom["size"][::-1]):
         raise InputError(f"rest volume store {rest_p}: array '0' of shape {rest_group['0'].shape} does not "
                          f"match the geometry size {rest_geom['size']} (x, y, z)")
+    has_body = "labels/body/0" in rest_group
+    if has_body and tuple(rest_group["labels/body/0"].shape) != tuple(rest_group["0"].shape):
+        raise InputError(f"rest volume store {rest_p}: label image 'labels/body' of shape "
+                         f"{rest_group['labels/body/0'].shape} does not match the image {rest_group['0'].shape}")
     if tuple(weights_group["indices"].shape[:3]) != tuple(int(n) for n in w_geom["size"][::-1]):
         raise InputError(f"weights store {weights_p}: arrays do not match the geometry size {w_geom['size']}")
     if isinstance(reference, sitk.Image):
@@ -467,35 +490,33 @@ def deform_chunked(
         blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
-        segment=int(chunks), pad=int(pad), coarse=int(coarse),
+        segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body,
     )
-    template = da.zeros(out_shape, chunks=(chunks,) * 3, dtype=np.float32)
-    raw = da.map_blocks(partial(_deform_block, params=params), template, dtype=np.float32,
-                        meta=np.empty((0, 0, 0), np.float32))
-    invalid = da.isnan(raw)
-    image = da.where(invalid, np.float32(default), raw)
-    valid = (~invalid).astype(np.uint8)
-
     out_p = Path(out_zarr)
     with atomic_path(out_p, directory=True) as tmp:
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
         z_img = group.create_array("0", shape=out_shape, dtype=np.float32,
                                    chunks=(chunks,) * 3, fill_value=float(default))
         labels = group.create_group("labels")
-        z_valid = labels.create_group("valid").create_array(
+        labels.create_group("valid").create_array(
             "0", shape=out_shape, dtype=np.uint8, chunks=(chunks,) * 3, fill_value=0)
-        stored = da.store([image, valid], [z_img, z_valid], lock=False, compute=False)
+        # each task deforms one output chunk and writes it to both arrays (whole chunks: no
+        # lock), returning only its count of valid voxels, so that no block waits in memory
+        template = da.zeros(out_shape, chunks=(chunks,) * 3, dtype=np.float32)
+        counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp)), template,
+                               chunks=tuple((1,) * len(c) for c in template.chunks), dtype=np.int64,
+                               meta=np.empty((0, 0, 0), np.int64))
         if scheduler is None:
             import dask
 
-            dask.compute(stored, scheduler="threads")
+            dask.compute(counts, scheduler="threads")
         else:
             client = scheduler
             if isinstance(scheduler, str):
                 from distributed import Client
 
                 client = Client(scheduler)
-            client.compute(stored, sync=True)
+            client.compute(counts, sync=True)
         _write_ome_attrs(group, out_geom, name="deformed")
         _write_ome_attrs(labels["valid"], out_geom, name="valid", label=True)
         labels.attrs["ome"] = {"version": "0.5", "labels": ["valid"]}
@@ -505,7 +526,8 @@ def deform_chunked(
 
 
 def write_volume_zarr(
-    image: sitk.Image, path: str | os.PathLike[str], *, chunks: int = 64, name: str = "image"
+    image: sitk.Image, path: str | os.PathLike[str], *, chunks: int = 64, name: str = "image",
+    body: sitk.Image | None = None,
 ) -> Path:
     """Write a 3-D image as an OME-Zarr 0.5 store (zarr v3), atomically.
 
@@ -513,17 +535,26 @@ def write_volume_zarr(
     metadata carries the per-axis spacing (``scale``) and the origin (``translation``) for viewers
     such as napari, and the ``geometry`` attribute the full SimpleITK geometry (size, spacing,
     origin, direction), which is what volpipe reads back (OME-Zarr has no direction matrix).
+    A ``body`` mask (on the image's grid) goes to the label image ``labels/body``, which
+    :func:`deform_chunked` then uses as :func:`deform_volume` uses its ``body``.
     """
     import zarr
 
     arr = sitk.GetArrayViewFromImage(image)
     geom = image_geometry(image)
+    mask = _body_array(body, image)
+    block = tuple(min(chunks, n) for n in arr.shape)
     with atomic_path(path, directory=True) as tmp:
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
-        z = group.create_array("0", shape=arr.shape, dtype=arr.dtype,
-                               chunks=tuple(min(chunks, n) for n in arr.shape), fill_value=0)
+        z = group.create_array("0", shape=arr.shape, dtype=arr.dtype, chunks=block, fill_value=0)
         z[...] = arr
         _write_ome_attrs(group, geom, name=name)
+        if mask is not None:
+            labels = group.create_group("labels")
+            body_group = labels.create_group("body")
+            body_group.create_array("0", shape=arr.shape, dtype=np.uint8, chunks=block, fill_value=0)[...] = mask
+            _write_ome_attrs(body_group, geom, name="body", label=True)
+            labels.attrs["ome"] = {"version": "0.5", "labels": ["body"]}
     return Path(path)
 
 
@@ -679,6 +710,7 @@ def _deform_array(
     coarse: int,
     want_residual: bool,
     bone_priority: bool = False,
+    body: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-memory driver shared by the public functions: (image, status uint8, residual)."""
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
@@ -706,7 +738,8 @@ def _deform_array(
         _run_parallel(
             out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
             np.ascontiguousarray(out_grid.to_index[:3, :3]),
-            np.ascontiguousarray(rest_arr, dtype=np.float32), zero3,
+            np.ascontiguousarray(rest_arr, dtype=np.float32),
+            np.zeros((0, 0, 0), np.uint8) if body is None else body, zero3,
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
             idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, lo, hi, presence, int(segment), rigid_lo, rigid_hi,
@@ -1261,6 +1294,43 @@ def _inside(rfull, rpi, x0, x1, x2):
                 or uz > rfull[0] - 0.5)
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence, ptile):
+    """Bone j's start ``T_j^-1 y`` into ``x``: -1 when outside the bone's influence box or in a
+    tile without its weight, 2 when the weights there were not read, else 1 when the nearest
+    voxel carries weight of j and 0 when it does not."""
+    x[0], x[1], x[2] = _affine(inv[j], y0, y1, y2)
+    ux, uy, uz = _affine(wpi, x[0], x[1], x[2])
+    if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
+            or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+        return -1
+    jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
+    jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
+    jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
+    if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
+        return -1  # no weight of bone j anywhere in that tile
+    if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
+            or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
+        return 2
+    for s in range(widx.shape[3]):
+        if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
+            return 1
+    return 0
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _in_body(body, roff, rfull, rpi, x0, x1, x2):
+    """Body mask (on the rest grid, read from ``roff``) at the voxel nearest physical x: 1 inside,
+    0 outside, 2 when that voxel was not read."""
+    ux, uy, uz = _affine(rpi, x0, x1, x2)
+    ix = min(max(int(math.floor(ux + 0.5)), 0), rfull[2] - 1) - roff[2]
+    iy = min(max(int(math.floor(uy + 0.5)), 0), rfull[1] - 1) - roff[1]
+    iz = min(max(int(math.floor(uz + 0.5)), 0), rfull[0] - 1) - roff[0]
+    if ix < 0 or iy < 0 or iz < 0 or ix >= body.shape[2] or iy >= body.shape[1] or iz >= body.shape[0]:
+        return 2
+    return 1 if body[iz, iy, ix] != 0 else 0
+
+
 @njit(fastmath=False, cache=True)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
               woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
@@ -1282,25 +1352,14 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             if best <= tol or (cand >= nb and (best <= max_res or tried)):
                 break
             j = cand % nb
-            x[0], x[1], x[2] = _affine(inv[j], y0, y1, y2)
-            ux, uy, uz = _affine(wpi, x[0], x[1], x[2])
-            if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
-                    or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
+            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi,
+                               presence, ptile)
+            if code < 0:
                 continue
-            jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
-            jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
-            jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
-            if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
-                continue  # no weight of bone j anywhere in that tile
-            if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
-                    or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
+            if code == 2:
                 miss = True
                 break
-            has = False
-            for s in range(widx.shape[3]):
-                if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
-                    has = True
-            if has != (cand < nb):
+            if (code == 1) != (cand < nb):
                 continue
             if cand < nb:
                 tried = True
@@ -1451,7 +1510,7 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 
 
 @njit(fastmath=False, cache=True)
-def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
                nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, cells, koff,
                want_residual):
@@ -1462,7 +1521,11 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
     its coarse cell: interpolated from the cell's nodes, solved from the interpolated start,
     solved from the pre-images of its valid nodes (mixed cells), or no pre-image (empty cells).
     Without coarse nodes (``step == 1``) every voxel is solved, warm-started from the previous
-    voxel of its row segment.
+    voxel of its row segment.  With a body mask (``body`` not empty), a voxel left without a
+    pre-image in the body (none, or one outside the body) and not taken by a bone is then tried
+    from every bone's ``T_j^-1 y`` in the body: a pre-image in the body wins (tissue is matter,
+    the air around it is not; where the mapping folds, a fingertip pressed into the palm must
+    not come out as the air that was there in the base pose).
     """
     bz, by, bx = out.shape
     z = task // by
@@ -1479,6 +1542,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
     xe = np.empty(3)
     xc = np.empty(3)
     xr = np.empty(3)
+    use_body = body.shape[0] > 0
+    settled = np.zeros(bx if use_body else 0, np.bool_)  # taken by a bone or in the body
     active = np.empty(nb, np.int64)
     corner_w = np.empty(8)
     gz = z + ooff[0]
@@ -1528,6 +1593,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                 break
             if inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, 0.0)
+                if use_body:
+                    settled[xi] = True
                 done = True
                 break
         if not done and near_bone:
@@ -1546,6 +1613,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                     done = True
                 elif inside:
                     _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                    if use_body:
+                        settled[xi] = True
                     done = True
         if done:
             have = False
@@ -1592,6 +1661,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                                       touched, m)
                 if inside:
                     _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                    if use_body:
+                        settled[xi] = _in_body(body, roff, rfull, rpi, xst[0], xst[1], xst[2]) == 1
                 else:
                     _set(out, status, residual, z, y, xi, default, _INVALID, rn)
                 continue
@@ -1650,14 +1721,44 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, 
                 continue
             if inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                if use_body:
+                    settled[xi] = _in_body(body, roff, rfull, rpi, xs[0], xs[1], xs[2]) == 1
                 if not coarse:
                     have = True
                     xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
                 continue
         _set(out, status, residual, z, y, xi, default, _INVALID, rn)
+    if not use_body:
+        return
+    # body priority: the voxels whose pre-image (if any) is not in the body
+    for xi in range(bx):
+        if settled[xi] or status[z, y, xi] == _MISS:
+            continue
+        gx = xi + ooff[2]
+        y0, y1, y2 = _affine(opm, gx, gy, gz)
+        for j in range(nb):
+            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi,
+                               presence, ptile)
+            if code != 1 or _in_body(body, roff, rfull, rpi, x[0], x[1], x[2]) != 1:
+                continue
+            rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+            inb = 0 if ms or rn > tol else _in_body(body, roff, rfull, rpi, xb[0], xb[1], xb[2])
+            if ms or inb == 2:
+                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+                break
+            if inb == 0:
+                continue
+            val, inside, ms = _sample(rest, roff, rfull, rpi, xb[0], xb[1], xb[2], nearest, default)
+            if ms:
+                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+                break
+            if inside:
+                _set(out, status, residual, z, y, xi, val, _VALID, rn)
+                break
 
 
-def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx, wval,
+def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
                 onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
                 winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
@@ -1672,7 +1773,7 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
                       onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
-        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, roff, rfull, rpi, widx,
+        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx,
                    wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
                    blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, cells, koff, want_residual)
@@ -1788,6 +1889,22 @@ def _rest_region(grid: _Grid, w_grid: _Grid, w_start: np.ndarray, w_stop: np.nda
     return start[::-1], stop[::-1]
 
 
+def _deform_and_store(template: np.ndarray, *, params: dict[str, Any], out_path: str,
+                      block_info: Any = None) -> np.ndarray:
+    """One task of :func:`deform_chunked`: deform the block, write it to the output store's image
+    and valid arrays; returns its count of valid voxels, shape (1, 1, 1)."""
+    import zarr
+
+    out = _deform_block(template, params=params, block_info=block_info)
+    (z0, z1), (y0, y1), (x0, x1) = block_info[0]["array-location"]
+    where = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
+    group = zarr.open_group(store=out_path, mode="r+")
+    valid = np.isfinite(out)
+    group["0"][where] = np.where(valid, out, np.float32(params["default"]))
+    group["labels/valid/0"][where] = valid.astype(np.uint8)
+    return np.full((1, 1, 1), int(np.count_nonzero(valid)), np.int64)
+
+
 def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: Any = None) -> np.ndarray:
     """Deform one output block; NaN marks voxels without a pre-image.
 
@@ -1825,8 +1942,10 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
         ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, w_g)
         we = ws + np.asarray(onehot.shape)
         rs, re_ = _rest_region(rest_grid, w_grid, ws, we, params["pad"])
-        rest = np.ascontiguousarray(rest_g["0"][tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))],
-                                    dtype=np.float32)
+        region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
+        rest = np.ascontiguousarray(rest_g["0"][region], dtype=np.float32)
+        body = (np.ascontiguousarray(rest_g["labels/body/0"][region], dtype=np.uint8) if params["body"]
+                else np.zeros((0, 0, 0), np.uint8))
         field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
                            _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
         nodes_x, nodes_s, cells, koff = _coarse_arrays((oz0, oy0, ox0), (oz1, oy1, ox1),
@@ -1835,7 +1954,7 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
         _run_serial(
             out, status, residual, np.array([oz0, oy0, ox0], np.int64),
             np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
-            np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, np.asarray(rs, np.int64),
+            np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, np.asarray(rs, np.int64),
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
             field, ws, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"], tile,

@@ -442,13 +442,15 @@ DEFORM_ENGINES = ("memory", "chunked")
 :func:`volpipe.deform.deform_chunked` block by block through dask."""
 
 
-def _ssd_chunked(base_image: Any, weights: PathLike, transforms: Mapping[str, np.ndarray], reference: Any, *,
+def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapping[str, np.ndarray],
+                 reference: Any, *,
                  blend: str, chunks: int, scheduler: str | None, out_image: Path, threads: int) -> tuple[Any, Any]:
     """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder beside ``out_image``.
 
     The folder is ``.<out_image name>.chunked-<random>``, removed at the end; one left by a killed
     run of the same output (Snakemake runs one job per output at a time) is removed first.
-    The base scan goes to an OME-Zarr store there; ``weights`` is the rule's ``weights.zarr``.
+    The base scan (with its ``body`` mask as label image) goes to an OME-Zarr store there;
+    ``weights`` is the rule's ``weights.zarr``.
     Without ``scheduler`` dask's threaded scheduler runs the blocks on ``threads`` threads; with
     it, the workers of the dask distributed scheduler at that address do (they must see
     ``work_dir`` and ``weights`` at the same paths).  Returns the reposed image and valid mask.
@@ -468,7 +470,7 @@ def _ssd_chunked(base_image: Any, weights: PathLike, transforms: Mapping[str, np
         shutil.rmtree(stale, ignore_errors=True)
     with tempfile.TemporaryDirectory(prefix=prefix, dir=work_dir) as tmp_name:
         tmp = Path(tmp_name).resolve()
-        rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks)
+        rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks, body=body)
         args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
         options = {"chunks": chunks, "reference": reference, "blend": blend}
         if scheduler:
@@ -540,7 +542,7 @@ def repose_scan(
     """
     import SimpleITK as sitk
 
-    from volpipe import deform, evaluate
+    from volpipe import deform, evaluate, segment
     from volpipe import weights as weights_mod
 
     opts = dict(options or {})
@@ -569,10 +571,13 @@ def repose_scan(
         t = transforms[j["parent"]]
         centers_pose.append(t[:3, :3] @ c + t[:3, 3])
 
+    body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
+
     def ssd() -> Any:
         if engine == "memory":
-            return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend)
-        image, valid = _ssd_chunked(base_image, weights, transforms, scan_image, blend=blend,
+            return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
+                                        body=body)
+        image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend,
                                     chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
                                     out_image=Path(out_image), threads=threads)
         return deform.Deformed(image=image, valid=valid)
@@ -588,7 +593,7 @@ def repose_scan(
         seconds = time.perf_counter() - start
         if name == "ssd":
             moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
-                                                blend=blend)
+                                                blend=blend, body=body)
         else:
             moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
                                                          reference=scan_image)
@@ -619,7 +624,7 @@ def render_animation(
     """Pose the base volume along an animation's keyframes and render every frame and the movie."""
     from volpipe import animation as animation_mod
     from volpipe import deform as deform_mod
-    from volpipe import kinematics
+    from volpipe import kinematics, segment
     from volpipe import render as render_mod
     from volpipe import weights as weights_mod
     from volpipe.io import atomic_path
@@ -631,6 +636,7 @@ def render_animation(
     anim = animation_mod.read_animation(animation, skel_json,
                                         out_of_limits=render_opts.get("out_of_limits", "clamp"))
     base_image = read_image(base, what="base pose scan")
+    body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
     voxel_weights = weights_mod.read_weights(weights)
     frames = []
     rotations = animation_mod.sample_rotations(anim, skel_json)
@@ -640,7 +646,7 @@ def render_animation(
         for i, frame_rotations in enumerate(rotations):
             transforms = kinematics.pose_bones(skel_json, frame_rotations)
             posed = deform_mod.deform_volume(base_image, voxel_weights, transforms,
-                                             blend=deform_opts.get("blend", "linear"))
+                                             blend=deform_opts.get("blend", "linear"), body=body)
             rgb = render_mod.render(posed.image, camera=anim.camera, size=size,
                                     transfer=anim.transfer or render_opts.get("transfer", "mri-skin"),
                                     mode=render_opts.get("mode", "composite"), clip_plane=anim.clip_plane)
