@@ -5,7 +5,9 @@ read pose k's joint angles off its registered bone transforms (in the left-out f
 hinges keep their flexion only), pose the skeleton by forward kinematics from those angles (the
 root bone at its registered transform), deform the base scan with the volume SSD and compare with
 the scan of pose k.  The figures beside them are those of the direct reposing with pose k's own
-registered transforms.  Usage::
+registered transforms.  The weights' sharpness is calibrated again without pose k
+(:func:`volpipe.weights.calibrate_sharpness` on the other poses), so that nothing of pose k's
+scan is used to reach it.  Usage::
 
     python benchmarks/leave_one_out.py results/phantom
 """
@@ -21,9 +23,10 @@ import SimpleITK as sitk
 from volpipe import deform, evaluate, joints, kinematics
 from volpipe.io import read_image, read_json
 from volpipe.register import joint_pivot
+from volpipe.segment import body_mask
 from volpipe.skeleton import read_skeleton
 from volpipe.spatial import rotation_matrix
-from volpipe.weights import read_weights
+from volpipe.weights import calibrate_sharpness, read_weights, sharpen_weights
 
 
 def _rotation(record: dict, angles: dict[str, float]) -> np.ndarray:
@@ -51,11 +54,18 @@ def main() -> None:
         registrations[rec["pose"]] = {b: np.array(e["matrix"]) for b, e in rec["bones"].items() if e["ok"]}
     base_pose = read_json(res / "skeleton.json")["base_pose"]
     base = read_image(res / f"phantom/poses/{base_pose}.nii.gz")
-    weights = read_weights(res / "weights.zarr")
+    stored = read_weights(res / "weights.zarr")
+    computed = sharpen_weights(stored, 1.0 / stored.sharpness)  # the weights before the calibration
+    body = body_mask(base)
+    scans = {p: read_image(res / f"phantom/poses/{p}.nii.gz") for p in registrations}
     for pose in registrations:
         if pose == base_pose:
             continue
         others = {p: t for p, t in registrations.items() if p != pose}
+        power, _ = calibrate_sharpness(base, computed, [(scans[p], others[p]) for p in others if p != base_pose],
+                                       body=body)
+        weights = sharpen_weights(computed, power)
+        print(f"{pose} sharpness calibrated without it: {power:g} (all poses: {stored.sharpness:g})")
         fitted = joints.fit_joints(skel, others, summaries, base_pose=base_pose, priors=priors)
         target = registrations[pose]
         rotations = {}
@@ -66,11 +76,11 @@ def main() -> None:
                 angles = {"flexion": angles["flexion"]}
             rotations[rec["name"]] = _rotation(rec, angles)
         posed = kinematics.pose_bones(fitted, rotations, root=target[skel.root.name])
-        scan = read_image(res / f"phantom/poses/{pose}.nii.gz")
+        scan = scans[pose]
         truth = read_image(res / f"phantom/truth/labels-{pose}.nii.gz", pixel_type=sitk.sitkUInt16)
         for name, transforms in (("joint angles, pose left out", posed), ("registered transforms", target)):
-            moved = deform.deform_volume(base, weights, transforms, reference=scan)
-            moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan)
+            moved = deform.deform_volume(base, weights, transforms, reference=scan, body=body)
+            moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan, body=body)
             f = evaluate.compare_to_scan(moved.image, scan, valid=moved.valid, reposed_labels=moved_labels,
                                          true_labels=truth, skeleton=skel)
             print(f"{pose} {name:28s} ncc_smoothed {f['ncc_smoothed']:.3f}  body_dice {f['body_dice']:.3f}  "

@@ -393,3 +393,81 @@ def test_write_rejects_inconsistent_weights(rod_weights, tmp_path):
     with pytest.raises(InputError, match="shape"):
         write_weights(bad, tmp_path / "bad.zarr")
     assert not (tmp_path / "bad.zarr").exists()
+
+
+# ----------------------------------------------------------------------------- sharpness
+def test_sharpen_weights_keeps_the_invariants_and_composes(oblique_rod, rod_weights):
+    from volpipe.weights import sharpen_weights
+
+    labels, _, _, _ = oblique_rod
+    sharp = sharpen_weights(rod_weights, 2.0)
+    _check_invariants(sharp, labels, TWO)
+    np.testing.assert_array_equal(sharp.indices, rod_weights.indices)
+    assert sharp.sharpness == 2.0 and rod_weights.sharpness == 1.0
+    # sharper: the largest weight never drops, and rises where the voxel was blended
+    top, top0 = sharp.weights[..., 0], rod_weights.weights[..., 0]
+    assert np.all(top >= top0 - 1e-6)
+    blended = (top0 > 0.55) & (top0 < 0.95)
+    assert blended.sum() > 50 and np.all(top[blended] > top0[blended] + 1e-3)
+    twice = sharpen_weights(sharpen_weights(rod_weights, 1.5), 2.0)
+    np.testing.assert_allclose(twice.weights, sharpen_weights(rod_weights, 3.0).weights, atol=1e-5)
+    assert twice.sharpness == 3.0
+    np.testing.assert_array_equal(sharpen_weights(rod_weights, 1).weights, rod_weights.weights)
+    back = sharpen_weights(twice, 1.0 / twice.sharpness)
+    np.testing.assert_allclose(back.weights, rod_weights.weights, atol=1e-5)
+    assert back.sharpness == pytest.approx(1.0)
+    for bad in (0, -1.0, float("nan"), "2", True):
+        with pytest.raises(InputError, match="sharpness"):
+            sharpen_weights(rod_weights, bad)
+
+
+def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, rod_weights):
+    """A 'scanned' pose made with weights sharpened by 2: the calibration picks 2."""
+    from volpipe import deform
+    from volpipe.spatial import rigid_matrix
+    from volpipe.weights import calibrate_sharpness, sharpen_weights
+
+    labels, body, centre, axis = oblique_rod
+    pts = grid_points(labels)
+    s = (pts - centre) @ axis
+    texture = 300 + 60 * np.sin(0.7 * pts[..., 0]) * np.cos(0.5 * pts[..., 1]) + 40 * np.sin(0.6 * pts[..., 2]) + 4 * s
+    lab = sitk.GetArrayFromImage(labels)
+    inside = sitk.GetArrayFromImage(body) > 0
+    base = sitk.GetImageFromArray(np.where(lab > 0, 600.0, np.where(inside, texture, 20.0)).astype(np.float32))
+    base.CopyInformation(labels)
+    normal = np.cross(axis, [0.0, 0.0, 1.0])
+    transforms = {"upper": np.eye(4),
+                  "lower": rigid_matrix(rotation_matrix(normal / np.linalg.norm(normal), np.radians(45.0)),
+                                        np.zeros(3), center=centre)}
+    scan = deform.deform_volume(base, sharpen_weights(rod_weights, 2.0), transforms, body=body).image
+    best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body)
+    assert best == 2.0, scores
+    assert set(scores) == {1.0, 1.5, 2.0, 2.5, 3.0}
+    assert scores[2.0] > scores[1.0] and scores[2.0] > scores[3.0]
+    with pytest.raises(InputError, match="no scanned pose"):
+        calibrate_sharpness(base, rod_weights, [], body=body)
+
+
+def test_sharpness_is_stored(rod_weights, tmp_path):
+    from volpipe.weights import sharpen_weights
+
+    path = write_weights(sharpen_weights(rod_weights, 2.5), tmp_path / "w.zarr",
+                         extra_attrs={"sharpness_calibration": {"scores": {"1": 0.9, "2.5": 0.95}}})
+    assert read_weights(path).sharpness == 2.5
+    import zarr
+
+    assert zarr.open_group(str(path), mode="r").attrs["sharpness_calibration"]["scores"]["2.5"] == 0.95
+
+
+def test_coarse_comparison_grid_covers_the_scan():
+    from volpipe.weights import _coarse_reference
+
+    scan = _grid((40, 30, 21), (0.8, 0.7, 1.1), OBLIQUE)
+    assert _coarse_reference(scan, 40 * 30 * 21) is scan
+    coarse = _coarse_reference(scan, 3000)  # factor 2 leaves 3300 voxels, 3 leaves 980
+    assert coarse.GetSize() == (14, 10, 7)
+    assert coarse.GetDirection() == pytest.approx(scan.GetDirection())
+    assert coarse.GetSpacing() == pytest.approx(tuple(3 * s for s in scan.GetSpacing()))
+    # a coarse voxel's centre is the centre of its 3 x 3 x 3 fine voxels
+    np.testing.assert_allclose(coarse.TransformIndexToPhysicalPoint((0, 0, 0)),
+                               scan.TransformContinuousIndexToPhysicalPoint((1.0, 1.0, 1.0)), atol=1e-9)

@@ -82,6 +82,12 @@ properties:
       method: {type: string, enum: [harmonic, rbf], default: harmonic}
       max_influences: {type: integer, minimum: 1, maximum: 8, default: 4}
       chunk: {type: integer, minimum: 16, default: 64}
+      sharpness:
+        oneOf:
+          - {type: string, enum: [auto]}
+          - {type: number, minimum: 1}
+        default: auto
+        description: "power the soft-tissue weights are raised to (then renormalised; bone voxels stay one-hot): auto picks it from 1, 1.5, 2, 2.5, 3 by how well the base scan reposed with each agrees with the subject's other scanned poses (mean smoothed NCC); 1 keeps the weights as computed"
   deform:
     type: object
     additionalProperties: false

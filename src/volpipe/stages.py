@@ -398,13 +398,20 @@ def compute_weights(
     skeleton: PathLike,
     out_weights: PathLike,
     surface: PathLike | None = None,
+    scans: Sequence[PathLike] = (),
+    registrations: Sequence[PathLike] = (),
     options: Mapping[str, Any] | None = None,
     threads: int = 1,
 ) -> None:
     """Per-voxel skinning weights on the base grid; writes ``weights.zarr``.
 
     The features are the bones (one-hot) and, where :func:`align_model` aligned a skinned
-    model, its vertices carrying their surface weights (``surface``, a ``.npz``).
+    model, its vertices carrying their surface weights (``surface``, a ``.npz``).  With
+    ``options["sharpness"]`` ``"auto"`` (the default) the weights are sharpened by the power
+    that best reposes the base scan onto the other scanned poses
+    (:func:`volpipe.weights.calibrate_sharpness`; ``scans`` and ``registrations`` in the same
+    pose order, the base pose and poses with a failed bone registration skipped); a number
+    sets the power.
     """
     import SimpleITK as sitk
 
@@ -428,7 +435,45 @@ def compute_weights(
     result = weights.compute_weights(label_image, body, skel, method=method,
                                      surface_points=points, surface_weights=values,
                                      max_influences=int(opts.get("max_influences", 4)))
-    weights.write_weights(result, out_weights, chunks=int(opts.get("chunk", 64)))
+    sharpness = opts.get("sharpness", "auto")
+    extra: dict[str, Any] = {}
+    if sharpness == "auto":
+        poses = _calibration_poses(scans, registrations)
+        if poses:
+            power, scores = weights.calibrate_sharpness(image, result, poses, body=body)
+            extra["sharpness_calibration"] = {"criterion": "mean smoothed NCC over the other poses",
+                                              "poses": len(poses),
+                                              "scores": {f"{c:g}": v for c, v in scores.items()}}
+            log.info("sharpness calibrated on %d poses: %g (mean smoothed NCC %s)", len(poses), power,
+                     ", ".join(f"{c:g}: {v:.4f}" for c, v in scores.items()))
+        else:
+            power = 1.0
+            log.info("no other scanned pose to calibrate the sharpness on: weights left as computed")
+    else:
+        try:
+            power = float(sharpness)
+        except (TypeError, ValueError):
+            raise InputError(f"config weights/sharpness: {sharpness!r} is neither 'auto' nor a number >= 1") from None
+    result = weights.sharpen_weights(result, power)
+    weights.write_weights(result, out_weights, chunks=int(opts.get("chunk", 64)), extra_attrs=extra)
+
+
+def _calibration_poses(scans: Sequence[PathLike], registrations: Sequence[PathLike]) -> list[tuple[Any, Any]]:
+    """(scan, bone transforms) of every pose but the base whose bones all registered."""
+    if len(scans) != len(registrations):
+        raise InputError(f"compute_weights: {len(scans)} pose scans but {len(registrations)} registration files")
+    poses = []
+    for scan, registration in zip(scans, registrations, strict=True):
+        transforms, record = _registration_transforms(registration)
+        if record.get("pose") == record.get("base_pose"):
+            continue
+        failed = [b for b, e in record["bones"].items() if not e.get("ok", True)]
+        if failed:
+            log.warning("pose %s left out of the sharpness calibration: registration failed for %s",
+                        record.get("pose"), ", ".join(failed))
+            continue
+        poses.append((read_image(scan, what=f"pose {record.get('pose')!r} scan"), transforms))
+    return poses
 
 
 # ----------------------------------------------------------------------------- stage 5: volume SSD

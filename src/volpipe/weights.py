@@ -30,6 +30,12 @@ domain cell, blended into a Gaussian-smoothed copy held on a coarser grid as the
 the skin grows; then the field is interpolated trilinearly to the full grid, bone voxels are set
 one-hot, the ``K`` largest weights are kept and renormalised (one numba pass).
 
+Sharpness: :func:`sharpen_weights` raises the soft-tissue weights to a power and renormalises
+them (bone voxels stay one-hot; sums, bounds and the top-``K`` bones are kept), which narrows the
+blend zones around the joints; :func:`calibrate_sharpness` picks that power from the subject's
+own scanned poses: the one whose reposed base scan agrees best (smoothed NCC) with the scans of
+the other poses, through their registered bone transforms.
+
 Memory: the solve grid holds one (bones) row per domain cell plus one int32 and two float32
 values per cell; no (voxels x bones) array is ever built.  On 255 x 255 x 100 grids the peak
 is about 0.45 GB (phantom, 10 bones, factor 1) to 0.55 GB (16-bone hand, factor 2 + full-grid
@@ -41,9 +47,10 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
@@ -59,6 +66,9 @@ __all__ = [
     "METHODS",
     "VoxelWeights",
     "compute_weights",
+    "sharpen_weights",
+    "calibrate_sharpness",
+    "SHARPNESS_CANDIDATES",
     "write_weights",
     "read_weights",
     "dense_weights",
@@ -68,6 +78,8 @@ METHODS = ("harmonic", "rbf")
 _SEED = 0
 _AUTO_UNKNOWNS = {"harmonic": 250_000, "rbf": 40_000}
 _CUTOFF = 1e-6  # weights below this are dropped before renormalising
+SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 2.5, 3.0)
+"""Powers :func:`calibrate_sharpness` tries (1: the weights as computed)."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +99,8 @@ class VoxelWeights:
         ``volpipe.io.image_geometry`` of the base image (size, spacing, origin, direction).
     method : str
         How the weights were computed.
+    sharpness : float
+        The power the computed weights were raised to (:func:`sharpen_weights`; 1: none).
     """
 
     indices: np.ndarray
@@ -94,6 +108,7 @@ class VoxelWeights:
     bones: list[str]
     geometry: dict
     method: str = "harmonic"
+    sharpness: float = 1.0
 
     @property
     def max_influences(self) -> int:
@@ -879,7 +894,130 @@ def dense_weights(weights: VoxelWeights, *, bones: Sequence[str] | None = None) 
     return out
 
 
-def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks: int = 64) -> Path:
+def sharpen_weights(weights: VoxelWeights, power: float) -> VoxelWeights:
+    """The weights raised to ``power`` and renormalised per voxel (a new object).
+
+    ``power > 1`` narrows the blend zones (a voxel that is 0.8 / 0.2 between two bones becomes
+    0.94 / 0.06 with power 2); one-hot voxels, the bones of every voxel, the bounds [0, 1] and the
+    sums to 1 are kept, and sharpening twice composes (``p`` then ``q`` is ``p * q``), so
+    ``1 / weights.sharpness`` gives back the weights as computed.
+
+    Raises
+    ------
+    InputError
+        If ``power`` is not a finite number > 0.
+    """
+    _check_sharpness(power, least=0.0)
+    if power == 1:
+        return replace(weights)
+    w = np.asarray(weights.weights, dtype=np.float64) ** float(power)
+    total = w.sum(axis=-1, keepdims=True)
+    out = np.divide(w, total, out=np.zeros_like(w), where=total > 0).astype(np.float32)
+    return replace(weights, weights=out, sharpness=float(weights.sharpness) * float(power))
+
+
+def calibrate_sharpness(
+    base: sitk.Image,
+    weights: VoxelWeights,
+    poses: Sequence[tuple[sitk.Image, Mapping[str, np.ndarray]]],
+    *,
+    body: sitk.Image | None = None,
+    candidates: Sequence[float] = SHARPNESS_CANDIDATES,
+    smoothing_mm: float = 1.0,
+    max_voxels: int = 2_000_000,
+) -> tuple[float, dict[float, float]]:
+    """The sharpness (:func:`sharpen_weights` power) that best reposes the base scan onto the
+    subject's other scanned poses.
+
+    For every candidate power and pose, the base scan (smoothed by a ``smoothing_mm`` Gaussian,
+    or half the coarse spacing if that is wider) is deformed by the volume SSD with the pose's
+    registered bone transforms onto the pose scan's grid (coarsened by an integer factor to at
+    most ``max_voxels`` voxels) and compared with the equally smoothed scan by normalised cross-correlation over the voxels with a pre-image.  The power
+    with the largest mean NCC over the poses wins (the smallest among equals).
+
+    Parameters
+    ----------
+    base : SimpleITK.Image
+        Base-pose scan (the weights' grid).
+    weights : VoxelWeights
+        Weights as computed (any sharpness: candidates multiply it).
+    poses : sequence of (SimpleITK.Image, mapping of str to ndarray (4, 4))
+        Each other pose's scan and its registered base -> pose bone transforms.
+    body : SimpleITK.Image, optional
+        The base scan's body mask (:func:`volpipe.deform.deform_volume`'s ``body``).
+    candidates : sequence of float
+        Powers to try (each >= 1).
+    smoothing_mm : float
+        Gaussian standard deviation applied to both scans.
+    max_voxels : int
+        Largest comparison grid per pose.
+
+    Returns
+    -------
+    (float, dict of float to float)
+        The chosen power, and the mean NCC of every candidate.
+
+    Raises
+    ------
+    InputError
+        If there is no pose to compare with, or a candidate is not >= 1.
+    """
+    from volpipe import deform
+    from volpipe.evaluate import ncc
+
+    if not poses:
+        raise InputError("calibrate_sharpness: no scanned pose besides the base to calibrate on")
+    for c in candidates:
+        _check_sharpness(c)
+    grids = [_coarse_reference(scan, int(max_voxels)) for scan, _ in poses]
+    # on a coarsened grid the Gaussian also keeps the comparison from aliasing
+    sigma = max([float(smoothing_mm)] + [0.5 * max(g.GetSpacing()) for (scan, _), g in zip(poses, grids, strict=True)
+                                         if g is not scan])
+    base_s = sitk.SmoothingRecursiveGaussian(sitk.Cast(base, sitk.sitkFloat32), sigma)
+    prepared = []
+    for (scan, transforms), grid in zip(poses, grids, strict=True):
+        scan_s = sitk.SmoothingRecursiveGaussian(sitk.Cast(scan, sitk.sitkFloat32), sigma)
+        target = sitk.GetArrayFromImage(sitk.Resample(scan_s, grid, sitk.Transform(), sitk.sitkLinear, 0.0))
+        prepared.append((grid, target, transforms))
+    scores: dict[float, float] = {}
+    for c in candidates:
+        sharp = sharpen_weights(weights, float(c))
+        values = []
+        for grid, target, transforms in prepared:
+            moved = deform.deform_volume(base_s, sharp, transforms, reference=grid, body=body)
+            valid = sitk.GetArrayViewFromImage(moved.valid) > 0
+            values.append(ncc(sitk.GetArrayViewFromImage(moved.image), target, valid))
+        scores[float(c)] = float(np.mean(values))
+    best = max(sorted(scores), key=lambda c: (scores[c], -c))
+    return best, scores
+
+
+def _check_sharpness(power: Any, *, least: float = 1.0) -> None:
+    if (isinstance(power, bool) or not isinstance(power, (int, float)) or not np.isfinite(power)
+            or power < least or power <= 0):
+        raise InputError(f"weights sharpness must be a number >= {least:g} (and > 0), got {power!r}")
+
+
+def _coarse_reference(image: sitk.Image, max_voxels: int) -> sitk.Image:
+    """An empty grid over ``image``'s field of view, coarsened by the smallest integer factor that
+    leaves at most ``max_voxels`` voxels (``image``'s own grid when it already does)."""
+    size = np.asarray(image.GetSize(), dtype=float)
+    factor = 1
+    while np.prod(np.ceil(size / factor)) > max(1, max_voxels):
+        factor += 1
+    if factor == 1:
+        return image
+    grid = sitk.Image([int(n) for n in np.ceil(size / factor)], sitk.sitkUInt8)
+    grid.SetSpacing([s * factor for s in image.GetSpacing()])
+    grid.SetDirection(image.GetDirection())
+    # the coarse voxel centres sit at the centres of factor^3 fine voxels
+    shift = np.asarray(image.GetDirection()).reshape(3, 3) @ (np.asarray(image.GetSpacing()) * (factor - 1) / 2)
+    grid.SetOrigin(tuple(np.asarray(image.GetOrigin()) + shift))
+    return grid
+
+
+def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks: int = 64,
+                  extra_attrs: Mapping[str, Any] | None = None) -> Path:
     """Write ``weights`` as a zarr v3 group, atomically (temporary store beside ``path``, renamed).
 
     Parameters
@@ -889,6 +1027,8 @@ def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks
         Destination store (a directory, ``weights.zarr``); an existing one is replaced.
     chunks : int
         Spatial chunk edge; chunks are (chunks, chunks, chunks, K), clipped to the shape.
+    extra_attrs : mapping, optional
+        More JSON-serialisable attributes (e.g. the sharpness calibration's figures).
 
     Returns
     -------
@@ -907,8 +1047,10 @@ def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks
         "bones": list(weights.bones),
         "joints": list(weights.bones),
         "method": weights.method,
+        "sharpness": float(weights.sharpness),
         "geometry": json.loads(json.dumps(weights.geometry, default=float)),
         "max_influences": k,
+        **json.loads(json.dumps(dict(extra_attrs or {}), default=float)),
     }
     with atomic_path(path, directory=True) as tmp:
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
@@ -951,7 +1093,8 @@ def read_weights(path: str | os.PathLike[str]) -> VoxelWeights:
     except Exception as exc:
         raise InputError(f"{what} is incomplete or damaged: {exc}") from exc
     vw = VoxelWeights(indices=indices, weights=weights, bones=[str(b) for b in attrs["bones"]],
-                      geometry=dict(attrs["geometry"]), method=str(attrs.get("method", "")))
+                      geometry=dict(attrs["geometry"]), method=str(attrs.get("method", "")),
+                      sharpness=float(attrs.get("sharpness", 1.0)))
     _check_weights(vw, what)
     if int(attrs["max_influences"]) != vw.max_influences:
         raise InputError(f"{what}: max_influences {attrs['max_influences']} but arrays have "

@@ -35,6 +35,9 @@ rule compute_weights:
         labels=rules.segment_bones.output.labels,
         skeleton=skeleton_file,
         surface=rules.align_model.output.surface,
+        # the scanned poses and their registrations calibrate the weights' sharpness
+        scans=lambda wildcards: list(SUBJECTS[wildcards.subject].poses.values()),
+        registrations=registration_files,
     output:
         weights=directory(f"{RESULTS}/{{subject}}/weights.zarr"),
     params:

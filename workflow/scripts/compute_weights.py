@@ -2,4 +2,4 @@
 
 from volpipe.stages import compute_weights, run_from_snakemake
 
-run_from_snakemake(snakemake, compute_weights)  # noqa: F821 - injected by Snakemake
+run_from_snakemake(snakemake, compute_weights, lists=("scans", "registrations"))  # noqa: F821 - injected by Snakemake
