@@ -5,10 +5,11 @@ anisotropic grid with a non-zero origin; flesh around the bones; top-4 softmax-o
 skinning weights (one-hot inside the bones); a flexed pose from joint angles through
 volpipe.kinematics.  Times the full SSD (weights preparation, inverse mapping and sampling; numba
 warmed up first) and, in the same run, one ``sitk.Resample`` of the same grid through a dense
-``sitk.DisplacementFieldTransform`` (linear).
+``sitk.DisplacementFieldTransform`` (linear).  The SSD gets the body mask (flesh and bone) as
+the workflow does (body priority where the mapping folds); ``--no-body`` times it without.
 
     python benchmarks/ssd.py                       # 255 x 255 x 100, in memory
-    python benchmarks/ssd.py --shape 1024 1024 512 # chunked path (zarr + dask), bounded memory
+    python benchmarks/ssd.py --shape 1024 1024 512 # chunked path (zarr + dask; memory not bounded yet)
     /usr/bin/time -v python benchmarks/ssd.py --shape 512 512 256 --chunked
 
 Last line: ``ssd: <Mvox/s> Mvox/s, sitk_resample: <Mvox/s> Mvox/s, ratio: <ssd time / resample time>``.
@@ -227,11 +228,16 @@ def run_in_memory(args) -> None:
           f"joint angles x{args.flex_scale:g}")
     onehot = float(np.mean(vw.weights[..., 0] >= 1 - 1e-6))
     print(f"one-hot voxels: {onehot:.3f}")
-    t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend), args.repeats)
+    body = None
+    if not args.no_body:  # as the workflow runs it: tissue wins over air where the mapping folds
+        body = sitk.GetImageFromArray((sitk.GetArrayViewFromImage(rest) > 50).astype(np.uint8))
+        body.CopyInformation(rest)
+    print(f"body priority: {'off' if body is None else 'on'}")
+    t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend, body=body), args.repeats)
     cpu0 = time.process_time()
-    deform.deform_volume(rest, vw, transforms, blend=args.blend)
+    deform.deform_volume(rest, vw, transforms, blend=args.blend, body=body)
     cpu = time.process_time() - cpu0
-    res = deform.deform_volume(rest, vw, transforms, blend=args.blend, return_residual=True)
+    res = deform.deform_volume(rest, vw, transforms, blend=args.blend, return_residual=True, body=body)
     valid = sitk.GetArrayViewFromImage(res.valid) > 0
     out = sitk.GetArrayViewFromImage(res.image)
     tissue = valid & (out > 50)
@@ -301,6 +307,8 @@ def main(argv=None) -> int:
     ap.add_argument("--flex-scale", type=float, default=1.0,
                     help="scale of the pose's joint angles (1: MCP/PIP/DIP up to 35/55/30 deg)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-body", action="store_true",
+                    help="without the body mask (no body priority; the workflow passes one)")
     args = ap.parse_args(argv)
     sitk.ProcessObject_SetGlobalDefaultNumberOfThreads(args.threads)
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
