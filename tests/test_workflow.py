@@ -46,6 +46,7 @@ def test_dry_run_plans_every_stage(tmp_path):
     [
         ({"colour": "red"}, "colour"),
         ({"weights": {"method": "magic"}}, "weights/method"),
+        ({"weights": {"sharpness": 0.5}}, "weights/sharpness"),
         ({"subjects": {"s": {"poses": {"a": "x.nii.gz", "b": "y.nii.gz"}, "base_pose": "c",
                              "skeleton": "k.yaml", "seeds": "z.mrk.json"}}}, "base_pose 'c'"),
     ],
@@ -152,6 +153,11 @@ def test_end_to_end_on_the_small_phantom(completed_run):
     np.testing.assert_allclose(w.sum(axis=-1), 1.0, atol=1e-4)
     seg = sitk.GetArrayFromImage(sitk.ReadImage(str(res / "segmentation/labels.nii.gz")))
     assert np.all(w[seg > 0][:, 0] == 1.0)
+    # the sharpness was calibrated on the 4 other poses: the best-scoring candidate was kept
+    calibration = store.attrs["sharpness_calibration"]
+    assert calibration["poses"] == 4 and len(calibration["scores"]) == 5
+    scores = {float(c): v for c, v in calibration["scores"].items()}
+    assert store.attrs["sharpness"] == max(scores, key=scores.get)
 
     # the reposed volume matches the scan in the bones
     for p in range(1, 5):
