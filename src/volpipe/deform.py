@@ -1295,10 +1295,11 @@ def _inside(rfull, rpi, x0, x1, x2):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence, ptile):
+def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence, ptile,
+                dominant):
     """Bone j's start ``T_j^-1 y`` into ``x``: -1 when outside the bone's influence box or in a
     tile without its weight, 2 when the weights there were not read, else 1 when the nearest
-    voxel carries weight of j and 0 when it does not."""
+    voxel carries weight of j (with ``dominant``: when j is its largest weight) and 0 when not."""
     x[0], x[1], x[2] = _affine(inv[j], y0, y1, y2)
     ux, uy, uz = _affine(wpi, x[0], x[1], x[2])
     if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
@@ -1312,7 +1313,7 @@ def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo,
     if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
             or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
         return 2
-    for s in range(widx.shape[3]):
+    for s in range(1 if dominant else widx.shape[3]):
         if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
             return 1
     return 0
@@ -1329,6 +1330,29 @@ def _in_body(body, roff, rfull, rpi, x0, x1, x2):
     if ix < 0 or iy < 0 or iz < 0 or ix >= body.shape[2] or iy >= body.shape[1] or iz >= body.shape[0]:
         return 2
     return 1 if body[iz, iy, ix] != 0 else 0
+
+
+@njit(fastmath=False, cache=True)
+def _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi, wfull, woff, widx,
+                   wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m):
+    """A pre-image of physical y in the body, into ``xb``: (1 found, 0 none, 2 weights or body
+    not read; residual).  Starts: every bone j's ``T_j^-1 y`` that lies in the body where j has
+    the largest weight (a pre-image where another bone dominates is reached from that bone's)."""
+    for j in range(fwd.shape[0]):
+        code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence,
+                           ptile, True)
+        if code != 1 or _in_body(body, roff, rfull, rpi, x[0], x[1], x[2]) != 1:
+            continue
+        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
+                        field, fwd, dq, blend, winterp, acc, touched, m)
+        if ms:
+            return 2, rn
+        if rn > tol:
+            continue
+        inb = _in_body(body, roff, rfull, rpi, xb[0], xb[1], xb[2])
+        if inb != 0:
+            return inb, rn  # found, or the body there was not read
+    return 0, np.inf
 
 
 @njit(fastmath=False, cache=True)
@@ -1353,7 +1377,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
                 break
             j = cand % nb
             code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi,
-                               presence, ptile)
+                               presence, ptile, False)
             if code < 0:
                 continue
             if code == 2:
@@ -1377,14 +1401,16 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 
 @njit(fastmath=False, cache=True)
-def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi, widx, wval,
-              onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, iterations, tol,
-              max_res):
+def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, roff, rfull, rpi,
+              widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
+              iterations, tol, max_res):
     """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
 
     Each node starts from the previous node's pre-image along the row (restarting every
     ``seg_nodes`` nodes of the global lattice, so that any block aligned to the segments solves
     the same nodes), then from the bones' inverse transforms if that start does not converge.
+    With a body mask, a node without a pre-image in the body then looks for one
+    (:func:`_body_preimage`), which wins; ``nodes_b`` flags the nodes whose pre-image is in it.
     """
     kz_n, ky_n, kx_n = nodes_s.shape
     kz = task // ky_n
@@ -1407,12 +1433,26 @@ def _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, r
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
                                   wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
                                   blend, winterp, acc, touched, m, x, xb)
+        valid = not miss and best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2])
+        in_body = False
+        if body.shape[0] > 0 and not miss:
+            in_body = valid and _in_body(body, roff, rfull, rpi, xs[0], xs[1], xs[2]) == 1
+            if not in_body:
+                code, _ = _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi,
+                                         wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
+                                         presence, ptile, blend, winterp, acc, touched, m)
+                if code == 2:
+                    miss = True
+                elif code == 1 and _inside(rfull, rpi, xb[0], xb[1], xb[2]):
+                    valid = in_body = True
+                    xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+        nodes_b[kz, ky, kx] = in_body
         for i in range(3):
             nodes_x[kz, ky, kx, i] = xs[i]
         if miss:
             nodes_s[kz, ky, kx] = _MISS
             have = False
-        elif best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2]):
+        elif valid:
             nodes_s[kz, ky, kx] = _VALID
             have = True
             xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
@@ -1512,7 +1552,7 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 @njit(fastmath=False, cache=True)
 def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
-               nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, cells, koff,
+               nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, nodes_b, cells, koff,
                want_residual):
     """Every voxel of one output row (z, y) of the block.
 
@@ -1523,7 +1563,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     Without coarse nodes (``step == 1``) every voxel is solved, warm-started from the previous
     voxel of its row segment.  With a body mask (``body`` not empty), a voxel left without a
     pre-image in the body (none, or one outside the body) and not taken by a bone is then tried
-    from every bone's ``T_j^-1 y`` in the body: a pre-image in the body wins (tissue is matter,
+    from every bone's ``T_j^-1 y`` that lies in the body where j has the largest weight (a
+    pre-image where another bone dominates is reached from that bone's start): one in the body wins (tissue is matter,
     the air around it is not; where the mapping folds, a fingertip pressed into the palm must
     not come out as the air that was there in the base pose).
     """
@@ -1730,32 +1771,32 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
         _set(out, status, residual, z, y, xi, default, _INVALID, rn)
     if not use_body:
         return
-    # body priority: the voxels whose pre-image (if any) is not in the body
+    # body priority: the voxels whose pre-image (if any) is not in the body, in cells one of
+    # whose nodes has a pre-image in the body (the nodes searched for one)
     for xi in range(bx):
         if settled[xi] or status[z, y, xi] == _MISS:
             continue
         gx = xi + ooff[2]
+        if coarse:
+            kx = gx // step - koff[2]
+            near = False
+            for corner in range(8):
+                if nodes_b[kz + ((corner >> 2) & 1), ky + ((corner >> 1) & 1), kx + (corner & 1)]:
+                    near = True
+            if not near:
+                continue
         y0, y1, y2 = _affine(opm, gx, gy, gz)
-        for j in range(nb):
-            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi,
-                               presence, ptile)
-            if code != 1 or _in_body(body, roff, rfull, rpi, x[0], x[1], x[2]) != 1:
-                continue
-            rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
-                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
-            inb = 0 if ms or rn > tol else _in_body(body, roff, rfull, rpi, xb[0], xb[1], xb[2])
-            if ms or inb == 2:
-                _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
-                break
-            if inb == 0:
-                continue
+        code, rn = _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi,
+                                  wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence,
+                                  ptile, blend, winterp, acc, touched, m)
+        if code == 2:
+            _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
+        elif code == 1:
             val, inside, ms = _sample(rest, roff, rfull, rpi, xb[0], xb[1], xb[2], nearest, default)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
-                break
-            if inside:
+            elif inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
-                break
 
 
 def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
@@ -1763,12 +1804,13 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff,
                 winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
     """Nodes, then cells, then voxel rows of an output block, each stage over rows."""
+    nodes_b = np.zeros(nodes_s.shape, np.bool_)
     if step > 1:
         seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
-            _node_row(task, nodes_x, nodes_s, koff, step, seg_nodes, ofull, opm, pout, rfull, rpi,
-                      widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend,
-                      winterp, iterations, tol, max_res)
+            _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, roff, rfull,
+                      rpi, widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
+                      blend, winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
                       onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
@@ -1776,7 +1818,7 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff,
         _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx,
                    wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
                    blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
-                   nodes_s, cells, koff, want_residual)
+                   nodes_s, nodes_b, cells, koff, want_residual)
 
 
 # in memory: rows in parallel threads; in a dask task: one thread (dask runs the blocks in parallel)
