@@ -40,7 +40,10 @@ def kill_while_writing(cmd: Sequence[str], *, cwd: Path, folder: Path, pattern: 
         deadline = time.time() + timeout
         matched: list[Path] = []
         while time.time() < deadline and proc.poll() is None:
-            matched = list(folder.rglob(pattern))
+            try:
+                matched = list(folder.rglob(pattern))
+            except FileNotFoundError:  # the run removed a folder while it was being scanned
+                matched = []
             if matched:
                 break
             time.sleep(0.02)
