@@ -90,6 +90,10 @@ _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW vo
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
+# the piecewise-rigid baseline (piecewise_rigid and piecewise_rigid_labels): the hard weights read at
+# the nearest voxel, no blending, every voxel solved from its bones' starts (no coarse nodes)
+_PIECEWISE_OPTIONS = dict(blend="linear", iterations=2, tolerance=1e-6, weight_interpolation="nearest", segment=64,
+                          coarse=0, want_residual=False)
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
 # coarse cell classes (see _cell_row)
@@ -276,9 +280,7 @@ def piecewise_rigid_labels(
     def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
         image, status, _ = _deform_array(
             values, _grid_of(labels), hard, transforms, _grid_of(reference if reference is not None else labels),
-            blend="linear", iterations=2, tolerance=1e-6, max_residual=0.5, default=0.0,
-            weight_interpolation="nearest", nearest_sample=nearest, segment=64, coarse=0,
-            want_residual=False)
+            max_residual=0.5, default=0.0, nearest_sample=nearest, **_PIECEWISE_OPTIONS)
         return image, status
 
     return _move_labels(labels, arr, move, reference, interpolation)
@@ -383,11 +385,8 @@ def piecewise_rigid(
     out = reference if reference is not None else rest
     rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
     image, status, _ = _deform_array(
-        rest_arr, _grid_of(rest), hard, transforms, _grid_of(out),
-        blend="linear", iterations=2, tolerance=1e-6, max_residual=max_residual,
-        default=default, weight_interpolation="nearest", nearest_sample=bool(nearest_sample),
-        segment=64, coarse=0, want_residual=False,
-    )
+        rest_arr, _grid_of(rest), hard, transforms, _grid_of(out), max_residual=max_residual,
+        default=default, nearest_sample=bool(nearest_sample), **_PIECEWISE_OPTIONS)
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
 
 
