@@ -9,8 +9,8 @@ warmed up first) and, in the same run, one ``sitk.Resample`` of the same grid th
 the workflow does (body priority where the mapping folds); ``--no-body`` times it without.
 
     python benchmarks/ssd.py                       # 255 x 255 x 100, in memory
-    python benchmarks/ssd.py --shape 1024 1024 512 # chunked path (zarr + dask; memory not bounded yet)
-    /usr/bin/time -v python benchmarks/ssd.py --shape 512 512 256 --chunked
+    /usr/bin/time -v python benchmarks/ssd.py --shape 1024 1024 512   # chunked path (zarr + dask)
+    python benchmarks/ssd.py --shape 512 512 256 --chunked --workdir /tmp/ssd-stores  # keeps the stores
 
 Last line: ``ssd: <Mvox/s> Mvox/s, sitk_resample: <Mvox/s> Mvox/s, ratio: <ssd time / resample time>``.
 """
@@ -282,7 +282,20 @@ def run_chunked(args) -> None:
         deform._write_ome_attrs(rg, geom, name="rest")
         wg.attrs.update({"space": "LPS-mm", "bones": [b["name"] for b in skel["bones"]], "geometry": geom,
                          "max_influences": 4, "method": "synthetic"})
-    print(f"synthetic stores {size} in {work} ready in {time.perf_counter() - t0:.1f} s")
+    rg = zarr.open_group(store=str(rest_p), mode="r+")
+    if not args.no_body and "labels/body/0" not in rg:  # the body mask, as the workflow writes it
+        labels = rg.require_group("labels")
+        body_group = labels.create_group("body")
+        zb = body_group.create_array("0", shape=(nz, ny, nx), dtype=np.uint8, chunks=(c, c, c), fill_value=0)
+        for z0 in range(0, nz, c):
+            for y0 in range(0, ny, c):
+                zb[z0:z0 + c, y0:y0 + c] = (np.asarray(rg["0"][z0:z0 + c, y0:y0 + c]) > 50).astype(np.uint8)
+        deform._write_ome_attrs(body_group, geom, name="body", label=True)
+        labels.attrs["ome"] = {"version": "0.5", "labels": ["body"]}
+    if args.no_body and "labels" in rg:
+        del rg["labels"]
+    print(f"synthetic stores {size} in {work} ready in {time.perf_counter() - t0:.1f} s; "
+          f"body priority: {'off' if args.no_body else 'on'}")
     # warm-up: compile the block kernels on a tiny run
     small, vws, tws = build_in_memory((24, 24, 12))
     deform.deform_volume(small, vws, tws)

@@ -316,6 +316,25 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     assert np.allclose(nii.GetDirection(), scene.rest.GetDirection(), atol=1e-6)
 
 
+def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, stores, tmp_path, monkeypatch):
+    # with no budget at all every block is halved down to single coarse-cell rows, each read with
+    # its own (smaller) tile set; node rows keep their warm-start chains, so nothing changes
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
+    regions = []
+    real = deform._deform_region
+    monkeypatch.setattr(deform, "_BLOCK_VOXEL_BUDGET", 0)
+    monkeypatch.setattr(deform, "_deform_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
+    blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
+    assert len(regions) > 4 * blocks
+    assert any(b[0] - a[0] <= 4 and b[1] - a[1] <= 4 for a, b in regions)  # down to one cell row
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                               sitk.GetArrayFromImage(mem.image), atol=1e-5)
+
+
 def test_local_cluster_path_equals_default(scene, stores, tmp_path):
     from distributed import Client, LocalCluster
 

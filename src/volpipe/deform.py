@@ -87,6 +87,9 @@ _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _WANDER = 2.0  # residual (output voxels) under which a step out of the loaded weights is a miss
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
+# weight voxels (tiles read, 21 bytes each with the rest value and body mask) above which a chunked
+# block is computed in halves: about 260 MB per block in flight
+_BLOCK_VOXEL_BUDGET = 48 * 64**3
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
@@ -985,8 +988,9 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
 
 def _influence_boxes_zarr(group: Any, nbones: int, block: int,
                           where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_influence_boxes` of a weights store, slab by slab (bounded memory): boxes, the
-    boxes of each bone's one-hot voxels (zyx, inclusive), and the presence map."""
+    """:func:`_influence_boxes` of a weights store, tile by tile (memory bounded by one tile of
+    ``block`` voxels whatever the volume's size): boxes, the boxes of each bone's one-hot voxels
+    (zyx, inclusive), and the presence map."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
     lo, hi = _empty_boxes(nbones)
@@ -994,15 +998,18 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
     presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
-            idx = np.asarray(zi[z0:z0 + block, y0:y0 + block])
-            if idx.size and int(idx.max()) >= nbones:
-                raise InputError(f"weights store {where}: bone index {int(idx.max())} out of range "
-                                 f"for {nbones} bones")
-            w = np.asarray(zw[z0:z0 + block, y0:y0 + block], dtype=np.float32)
-            pres = _presence(idx, w, nbones, block)
-            presence[z0 // block:z0 // block + pres.shape[0], y0 // block:y0 // block + pres.shape[1]] |= pres
-            _boxes_from_presence(pres, np.array([z0, y0, 0]), shape, block, lo, hi)
-            _grow_one_hot_boxes(_one_hot_map(idx, w), np.array([z0, y0, 0], np.int64), olo, ohi)
+            for x0 in range(0, shape[2], block):
+                where_ = (slice(z0, z0 + block), slice(y0, y0 + block), slice(x0, x0 + block))
+                idx = np.asarray(zi[where_])
+                if idx.size and int(idx.max()) >= nbones:
+                    raise InputError(f"weights store {where}: bone index {int(idx.max())} out of range "
+                                     f"for {nbones} bones")
+                w = np.asarray(zw[where_], dtype=np.float32)
+                offset = np.array([z0, y0, x0], np.int64)
+                pres = _presence(idx, w, nbones, block)
+                presence[z0 // block, y0 // block, x0 // block] |= pres[0, 0, 0]
+                _boxes_from_presence(pres, offset, shape, block, lo, hi)
+                _grow_one_hot_boxes(_one_hot_map(idx, w), offset, olo, ohi)
     return lo, hi, olo, ohi, presence
 
 
@@ -1473,13 +1480,15 @@ def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, woff, widx, wval, one
 
 @njit(fastmath=False, cache=True)
 def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval, onehot,
-              field, woff, wfull, wpi, fwd, dq, blend, winterp, tol):
+              field, woff, wfull, wpi, ptile, fwd, dq, blend, winterp, tol):
     """Class of each coarse cell of one row: how its voxels find their pre-images.
 
-    ``_CELL_INTERPOLATE``: its 8 nodes have pre-images and the interpolated pre-images of its
+    ``_CELL_INTERPOLATE``: its 8 nodes have pre-images, the interpolated pre-images of its
     centre and of its 6 face centres have residuals below ``_CELL_FACTOR * tol`` (exact in a
-    rigid cell); ``_CELL_SOLVE``: 8 nodes with pre-images, but the interpolation is not accurate
-    enough; ``_CELL_MIXED``: some nodes have pre-images; ``_CELL_EMPTY``: none has.
+    rigid cell), and the weights (and so, on a shared grid, the rest values) around all of its
+    interpolated pre-images were read (:func:`_hull_loaded`); ``_CELL_SOLVE``: 8 nodes with
+    pre-images, but the interpolation is not accurate enough; ``_CELL_MIXED``: some nodes have
+    pre-images; ``_CELL_EMPTY``: none has.
     """
     cz_n, cy_n, cx_n = cells.shape
     cz = task // cy_n
@@ -1530,7 +1539,38 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
             if not rn <= _CELL_FACTOR * tol:  # NaN (weights not loaded) fails too
                 ok = False
                 break
+        if ok:
+            ok = _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, woff, onehot, ptile)
         cells[cz, cy, cx] = _CELL_INTERPOLATE if ok else _CELL_SOLVE
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, woff, onehot, ptile):
+    """Whether every trilinear cell of the weight grid met by the interpolated pre-images of
+    coarse cell (cz, cy, cx) was read: the index box of its 8 nodes' pre-images (their convex
+    hull holds every interpolated one), one voxel wider above, checked at its 8 corners, which
+    is exact for boxes narrower than a tile (``ptile``) since tiles are read whole.
+    """
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    for corner in range(8):
+        dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
+        ux, uy, uz = _affine(wpi, nodes_x[cz + dz, cy + dy, cx + dx, 0], nodes_x[cz + dz, cy + dy, cx + dx, 1],
+                             nodes_x[cz + dz, cy + dy, cx + dx, 2])
+        lo0, hi0 = min(lo0, uz), max(hi0, uz)
+        lo1, hi1 = min(lo1, uy), max(hi1, uy)
+        lo2, hi2 = min(lo2, ux), max(hi2, ux)
+    iz0 = min(max(int(math.floor(lo0)), 0), wfull[0] - 1) - woff[0]
+    iy0 = min(max(int(math.floor(lo1)), 0), wfull[1] - 1) - woff[1]
+    ix0 = min(max(int(math.floor(lo2)), 0), wfull[2] - 1) - woff[2]
+    iz1 = min(max(int(math.floor(hi0)) + 1, 0), wfull[0] - 1) - woff[0]
+    iy1 = min(max(int(math.floor(hi1)) + 1, 0), wfull[1] - 1) - woff[1]
+    ix1 = min(max(int(math.floor(hi2)) + 1, 0), wfull[2] - 1) - woff[2]
+    sz, sy, sx = onehot.shape
+    if (iz0 < 0 or iy0 < 0 or ix0 < 0 or iz1 >= sz or iy1 >= sy or ix1 >= sx
+            or iz1 - iz0 >= ptile or iy1 - iy0 >= ptile or ix1 - ix0 >= ptile):
+        return False
+    return not _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -1812,7 +1852,7 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff,
                       blend, winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
-                      onehot, field, woff, wfull, wpi, fwd, dq, blend, winterp, tol)
+                      onehot, field, woff, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
         _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx,
                    wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
@@ -1894,10 +1934,17 @@ def _block_tiles(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, 
     return np.argwhere(chosen)
 
 
-def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: Any
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Weights of ``tiles`` in one array spanning their bounding box (other tiles are left as
-    zero pages, never touched, and marked not loaded in the one-hot map): start, idx, w, onehot."""
+def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: Any, rest_g: Any = None,
+                body: bool = False) -> tuple[np.ndarray, ...]:
+    """Weights of ``tiles`` in arrays spanning their bounding box (other tiles are left as zero
+    pages, never touched, and marked not loaded in the one-hot map): start, idx, w, onehot.
+
+    With ``rest_g`` (a rest store on the weights' grid) the rest image of the same tiles follows
+    the same way (and its ``labels/body`` mask when ``body``): start, idx, w, onehot, rest, body
+    (an empty array without ``body``).  The kernel reads a rest value only around a point whose
+    weights it read (:func:`_hull_loaded` for interpolated cells), so the unread tiles' zeros
+    are never used; resident memory follows the tiles read, not their bounding box.
+    """
     full = np.asarray(shape)
     start = tiles.min(axis=0) * tile
     stop = np.minimum((tiles.max(axis=0) + 1) * tile, full)
@@ -1906,6 +1953,8 @@ def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: 
     idx = np.zeros((*size, k), np.uint8)
     wv = np.zeros((*size, k), np.float32)
     onehot = np.full(size, _NOT_LOADED, np.uint8)
+    rest = np.zeros(size, np.float32) if rest_g is not None else None
+    mask = np.zeros(size if body else (0, 0, 0), np.uint8)
     for t in tiles:
         g0 = t * tile
         g1 = np.minimum(g0 + tile, full)
@@ -1914,7 +1963,13 @@ def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: 
         idx[dst] = w_g["indices"][src]
         wv[dst] = w_g["weights"][src]
         onehot[dst] = _one_hot_map(np.ascontiguousarray(idx[dst]), np.ascontiguousarray(wv[dst]))
-    return start.astype(np.int64), idx, wv, onehot
+        if rest is not None:
+            rest[dst] = rest_g["0"][src]
+            if body:
+                mask[dst] = rest_g["labels/body/0"][src]
+    if rest is None:
+        return start.astype(np.int64), idx, wv, onehot
+    return start.astype(np.int64), idx, wv, onehot, rest, mask
 
 
 def _rest_region(grid: _Grid, w_grid: _Grid, w_start: np.ndarray, w_stop: np.ndarray,
@@ -1950,27 +2005,75 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     """Deform one output block; NaN marks voxels without a pre-image.
 
     Reads the weight tiles of :func:`_block_tiles` (not their whole bounding box: bones that move
-    far apart would make it many times the block) and the rest box under them; a voxel whose
+    far apart would make it many times the block) and the rest image of the same tiles when it
+    shares the weights' grid (the workflow's case; otherwise the rest box under them); a voxel whose
     solve needs an unread tile grows the margin (``pad``, times 4 up to ``_MAX_GROW``) and the
-    block is computed again; a voxel that still needs one then gets no pre-image.
+    block is computed again; a voxel that still needs one then gets no pre-image.  A block whose
+    tiles would exceed ``_BLOCK_VOXEL_BUDGET`` voxels is halved across its rows (along z or y,
+    at coarse-cell boundaries, so that every node row keeps its warm-start chain and the result
+    is the same) and the halves are computed one after the other, so that the memory a block
+    holds is bounded whatever the pose spreads its pre-images over.
     """
     import zarr
 
     info = block_info[0]
     (oz0, oz1), (oy0, oy1), (ox0, ox1) = info["array-location"]
-    out_grid = _grid_from_geometry(params["out_geom"])
-    rest_grid = _grid_from_geometry(params["rest_geom"])
-    w_grid = _grid_from_geometry(params["w_geom"])
+    context = _BlockContext(
+        params=params, out_grid=_grid_from_geometry(params["out_geom"]),
+        rest_grid=_grid_from_geometry(params["rest_geom"]), w_grid=_grid_from_geometry(params["w_geom"]),
+        rest_g=zarr.open_group(store=params["rest_path"], mode="r"),
+        w_g=zarr.open_group(store=params["weights_path"], mode="r"),
+    )
+    out, status = _deform_region(context, (oz0, oy0, ox0), (oz1, oy1, ox1))
+    out[status != _VALID] = np.nan
+    return out
+
+
+@dataclass(frozen=True)
+class _BlockContext:
+    """What every region of a chunked block reads: the run's parameters, grids and stores."""
+
+    params: dict[str, Any]
+    out_grid: _Grid
+    rest_grid: _Grid
+    w_grid: _Grid
+    rest_g: Any
+    w_g: Any
+
+    @property
+    def shared_grid(self) -> bool:
+        return self.rest_grid.shape == self.w_grid.shape and bool(
+            np.allclose(self.rest_grid.to_phys, self.w_grid.to_phys, atol=1e-6))
+
+
+def _split_region(start: tuple[int, int, int], stop: tuple[int, int, int],
+                  step: int) -> tuple[tuple[tuple[int, int, int], tuple[int, int, int]], ...] | None:
+    """Two halves of an output region across its rows (z or y, the longer; cut at a multiple of
+    ``step`` so that coarse cells are not cut), or None when neither axis spans two cells."""
+    step = max(step, 1)
+    extents = [b - a for a, b in zip(start, stop, strict=True)]
+    for axis in sorted((0, 1), key=lambda a: -extents[a]):
+        cut = start[axis] + (extents[axis] // 2 // step) * step
+        if start[axis] < cut < stop[axis]:
+            first_stop = tuple(cut if a == axis else stop[a] for a in range(3))
+            second_start = tuple(cut if a == axis else start[a] for a in range(3))
+            return (start, first_stop), (second_start, stop)  # type: ignore[return-value]
+    return None
+
+
+def _deform_region(context: _BlockContext, start: tuple[int, int, int],
+                   stop: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Image and status of the output voxels [start, stop) of a chunked block (see
+    :func:`_deform_block`)."""
+    params = context.params
+    out_grid, rest_grid, w_grid = context.out_grid, context.rest_grid, context.w_grid
     mats: _BoneMatrices = params["mats"]
     tile = params["segment"]
-    nz, ny, nx = out_grid.shape
-    far = [min(b, n - 1) for b, n in zip((oz1, oy1, ox1), (nz, ny, nx), strict=True)]  # next node
-    corners = np.array([[x, y, z] for z in (oz0, far[0]) for y in (oy0, far[1]) for x in (ox0, far[2])],
-                       dtype=float)
+    far = [min(b, n - 1) for b, n in zip(stop, out_grid.shape, strict=True)]  # the next node
+    corners = np.array([[x, y, z] for z in (start[0], far[0]) for y in (start[1], far[1])
+                        for x in (start[2], far[2])], dtype=float)
     corners_phys = corners @ out_grid.to_phys[:3, :3].T + out_grid.to_phys[:3, 3]
-    rest_g = zarr.open_group(store=params["rest_path"], mode="r")
-    w_g = zarr.open_group(store=params["weights_path"], mode="r")
-    shape = (oz1 - oz0, oy1 - oy0, ox1 - ox0)
+    shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     grow = 1
     while True:
         pad = params["pad"] * grow
@@ -1978,22 +2081,31 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
                              tile, pad)
         out = np.full(shape, np.float32(params["default"]))
         status = np.zeros(shape, np.uint8)
-        if not len(tiles):  # no bone can reach the block: no pre-image
+        if not len(tiles):  # no bone can reach the region: no pre-image
             break
-        ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, w_g)
-        we = ws + np.asarray(onehot.shape)
-        rs, re_ = _rest_region(rest_grid, w_grid, ws, we, params["pad"])
-        region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
-        rest = np.ascontiguousarray(rest_g["0"][region], dtype=np.float32)
-        body = (np.ascontiguousarray(rest_g["labels/body/0"][region], dtype=np.uint8) if params["body"]
-                else np.zeros((0, 0, 0), np.uint8))
+        halves = _split_region(start, stop, params["coarse"])
+        if len(tiles) * tile ** 3 > _BLOCK_VOXEL_BUDGET and halves is not None:
+            for lo_, hi_ in halves:
+                part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
+                out[part], status[part] = _deform_region(context, lo_, hi_)
+            break
+        if context.shared_grid:  # the rest image read tile by tile with the weights
+            ws, idx, wv, onehot, rest, body = _load_tiles(tiles, tile, w_grid.shape, context.w_g, context.rest_g,
+                                                          params["body"])
+            rs = ws
+        else:  # the rest box under the tiles' bounding box
+            ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, context.w_g)
+            rs, re_ = _rest_region(rest_grid, w_grid, ws, ws + np.asarray(onehot.shape), params["pad"])
+            region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
+            rest = np.ascontiguousarray(context.rest_g["0"][region], dtype=np.float32)
+            body = (np.ascontiguousarray(context.rest_g["labels/body/0"][region], dtype=np.uint8)
+                    if params["body"] else np.zeros((0, 0, 0), np.uint8))
         field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
                            _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
-        nodes_x, nodes_s, cells, koff = _coarse_arrays((oz0, oy0, ox0), (oz1, oy1, ox1),
-                                                       out_grid.shape, params["coarse"])
+        nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
         residual = np.empty(shape, np.float32)
         _run_serial(
-            out, status, residual, np.array([oz0, oy0, ox0], np.int64),
+            out, status, residual, np.asarray(start, np.int64),
             np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
             np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, np.asarray(rs, np.int64),
             np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
@@ -2003,9 +2115,9 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
             params["iterations"], params["tolerance"], params["max_residual"], params["default"],
             params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
         )
+        del idx, wv, onehot, rest, body, field
         everything = len(tiles) == int(np.prod(params["presence"].shape[:3]))
         if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow >= _MAX_GROW:
             break
         grow *= 4
-    out[status != _VALID] = np.nan
-    return out
+    return out, status
