@@ -323,7 +323,7 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
     mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
     regions = []
     real = deform._deform_region
-    monkeypatch.setattr(deform, "_BLOCK_VOXEL_BUDGET", 0)
+    monkeypatch.setattr(deform, "_BLOCK_TILE_BUDGET", 0)
     monkeypatch.setattr(deform, "_deform_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
     blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
@@ -333,6 +333,18 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
                                sitk.GetArrayFromImage(mem.image), atol=1e-5)
+
+
+def test_resident_bytes_of_tiles_count_whole_pages():
+    data = 64**3 * (4 * 4 + 4 + 1 + 4 + 1)  # weights, indices, one-hot map, rest, body of a 64^3 tile
+    lone = deform._resident_bytes(np.array([[0, 0, 0]]), 64, 4, True)
+    assert data < lone < 1.3 * data
+    run = deform._resident_bytes(np.array([[0, 0, x] for x in range(4)]), 64, 4, True)
+    assert 4 * data < run < 1.8 * 4 * data
+    # the same tiles apart along x, in a wide bounding box: every voxel row makes pages resident
+    apart = deform._resident_bytes(np.array([[0, 0, 0], [0, 0, 4], [0, 0, 8], [0, 0, 12]]), 64, 4, True)
+    assert apart > 2 * run
+    assert deform._resident_bytes(np.zeros((0, 3), np.int64), 64, 4, True) == 0
 
 
 def test_local_cluster_path_equals_default(scene, stores, tmp_path):

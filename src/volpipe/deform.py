@@ -80,16 +80,21 @@ __all__ = [
 
 BLENDS = ("linear", "dq")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
+# one-hot map values: bone b + 1 where a voxel's weights are one-hot of bone b; 0 for voxels in
+# tiles of a block's region that were not read (so that an unread tile is a page of zeros that
+# is never touched), 255 where the weights are not one-hot
+_NOT_LOADED = 0
 _NOT_ONE_HOT = 255
-_NOT_LOADED = 254  # one-hot map value of voxels in tiles of a block's region that were not read
+_MAX_BONES = 254
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _WANDER = 2.0  # residual (output voxels) under which a step out of the loaded weights is a miss
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
-# weight voxels (tiles read, 21 bytes each with the rest value and body mask) above which a chunked
-# block is computed in halves: about 260 MB per block in flight
-_BLOCK_VOXEL_BUDGET = 48 * 64**3
+# tiles a chunked block may read before it is computed in halves (about 15 MB each once read)
+_BLOCK_TILE_BUDGET = 80
+# resident bytes (_resident_bytes) that the chunked blocks running in one process may hold at once
+_PROCESS_MEMORY_BUDGET = 1000 * 2**20
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
@@ -605,8 +610,8 @@ class _BoneMatrices:
 
 
 def _bone_matrices(bones: list[str], transforms: Mapping[str, np.ndarray], what: str) -> _BoneMatrices:
-    if len(bones) > _NOT_LOADED:
-        raise InputError(f"{what}: at most {_NOT_LOADED} bones are supported, got {len(bones)}")
+    if len(bones) > _MAX_BONES:
+        raise InputError(f"{what}: at most {_MAX_BONES} bones are supported, got {len(bones)}")
     missing = [b for b in bones if b not in transforms]
     if missing:
         raise InputError(f"transforms lack bone(s) {missing} of {what}")
@@ -763,9 +768,10 @@ def _grow_one_hot_boxes(onehot: np.ndarray, offset: np.ndarray, lo: np.ndarray, 
     for z in range(nz):
         for y in range(ny):
             for x in range(nx):
-                b = onehot[z, y, x]
-                if b == _NOT_ONE_HOT:
+                code = onehot[z, y, x]
+                if code == _NOT_ONE_HOT or code == _NOT_LOADED:
                     continue
+                b = code - 1
                 g0, g1, g2 = z + offset[0], y + offset[1], x + offset[2]
                 lo[b, 0] = min(lo[b, 0], g0)
                 lo[b, 1] = min(lo[b, 1], g1)
@@ -890,7 +896,7 @@ class _HardWeights:
 # ============================================================================ numba kernels
 @njit(parallel=True, fastmath=False, cache=True)
 def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Bone of every voxel whose weights are one-hot, 255 elsewhere; shape (Z, Y, X) uint8."""
+    """Bone + 1 of every voxel whose weights are one-hot, 255 elsewhere; shape (Z, Y, X) uint8."""
     nz, ny, nx, k = idx.shape
     out = np.empty((nz, ny, nx), np.uint8)
     for z in prange(nz):
@@ -905,7 +911,7 @@ def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
                     if s != best:
                         rest += w[z, y, x, s]
                 if w[z, y, x, best] >= 1.0 - _ONE_HOT_EPS and rest <= _ONE_HOT_EPS:
-                    out[z, y, x] = idx[z, y, x, best]
+                    out[z, y, x] = idx[z, y, x, best] + 1
                 else:
                     out[z, y, x] = _NOT_ONE_HOT
     return out
@@ -1050,17 +1056,18 @@ def _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
 def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
     """The bone when all 8 corners are one-hot of the same bone, else -1."""
     b = onehot[iz0, iy0, ix0]
-    if (b != _NOT_ONE_HOT and onehot[iz0, iy0, ix1] == b and onehot[iz0, iy1, ix0] == b
+    if (b != _NOT_ONE_HOT and b != _NOT_LOADED and onehot[iz0, iy0, ix1] == b and onehot[iz0, iy1, ix0] == b
             and onehot[iz0, iy1, ix1] == b and onehot[iz1, iy0, ix0] == b
             and onehot[iz1, iy0, ix1] == b and onehot[iz1, iy1, ix0] == b
             and onehot[iz1, iy1, ix1] == b):
-        return int(b)
+        return int(b) - 1
     return -1
 
 
 @njit(fastmath=False, cache=True, inline="always")
 def _touches_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1, b):
     """Whether a corner of the cell is one-hot of bone ``b``."""
+    b = b + 1
     return (onehot[iz0, iy0, ix0] == b or onehot[iz0, iy0, ix1] == b or onehot[iz0, iy1, ix0] == b
             or onehot[iz0, iy1, ix1] == b or onehot[iz1, iy0, ix0] == b or onehot[iz1, iy0, ix1] == b
             or onehot[iz1, iy1, ix0] == b or onehot[iz1, iy1, ix1] == b)
@@ -1934,6 +1941,60 @@ def _block_tiles(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, 
     return np.argwhere(chosen)
 
 
+def _resident_bytes(tiles: np.ndarray, tile: int, k: int, body: bool) -> int:
+    """Resident memory that reading ``tiles`` into their bounding-box arrays (:func:`_load_tiles`)
+    costs, counted by 4 KiB pages: the arrays are x-fastest, so where a row of the bounding box
+    is shorter than a page the rows of a (z, y) row of tiles are resident whole, and where it is
+    longer every voxel row of a run of tiles along x makes its own pages resident; rows of tiles
+    without any stay untouched zero pages.  The buffers in which the stores decode their chunks
+    add about a third to this (measured on 64-voxel tiles), which the budgets allow for."""
+    if not len(tiles):
+        return 0
+    page = 4096
+    row_bytes = [4 * k, k, 1, 4] + ([1] if body else [])  # weights, indices, one-hot map, rest, body
+    width = (int(tiles[:, 2].max()) - int(tiles[:, 2].min()) + 1) * tile  # bounding box, voxels along x
+    total = 0.0
+    for row in np.unique(tiles[:, :2], axis=0):
+        xs = np.sort(tiles[np.all(tiles[:, :2] == row, axis=1), 2])
+        runs = np.diff(np.append(np.flatnonzero(np.diff(xs, prepend=xs[0] - 2) != 1), len(xs)))
+        for b in row_bytes:
+            stride = width * b
+            if stride < page:  # one z-slice of the tile row: its voxel rows share pages
+                per_slice = tile * stride / page + 1.0
+            else:
+                per_slice = float(np.sum(tile * (1.0 + runs * tile * b / page)))
+            total += per_slice * tile * page
+    return int(total)
+
+
+class _MemoryBudget:
+    """Bytes that the blocks of :func:`deform_chunked` running in this process may hold at once:
+    a block waits until its tiles fit beside the others' (a block larger than the whole budget
+    runs alone), so that the threads of dask's scheduler do not add up their peaks."""
+
+    def __init__(self, limit: int) -> None:
+        import threading
+
+        self.limit = int(limit)
+        self.held = 0
+        self._cond = threading.Condition()
+
+    def acquire(self, nbytes: int) -> int:
+        with self._cond:
+            while self.held and self.held + nbytes > self.limit:
+                self._cond.wait()
+            self.held += nbytes
+        return nbytes
+
+    def release(self, nbytes: int) -> None:
+        with self._cond:
+            self.held -= nbytes
+            self._cond.notify_all()
+
+
+_MEMORY = _MemoryBudget(_PROCESS_MEMORY_BUDGET)
+
+
 def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: Any, rest_g: Any = None,
                 body: bool = False) -> tuple[np.ndarray, ...]:
     """Weights of ``tiles`` in arrays spanning their bounding box (other tiles are left as zero
@@ -1952,7 +2013,7 @@ def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: 
     k = int(w_g["indices"].shape[3])
     idx = np.zeros((*size, k), np.uint8)
     wv = np.zeros((*size, k), np.float32)
-    onehot = np.full(size, _NOT_LOADED, np.uint8)
+    onehot = np.zeros(size, np.uint8)  # _NOT_LOADED
     rest = np.zeros(size, np.float32) if rest_g is not None else None
     mask = np.zeros(size if body else (0, 0, 0), np.uint8)
     for t in tiles:
@@ -2008,11 +2069,13 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     far apart would make it many times the block) and the rest image of the same tiles when it
     shares the weights' grid (the workflow's case; otherwise the rest box under them); a voxel whose
     solve needs an unread tile grows the margin (``pad``, times 4 up to ``_MAX_GROW``) and the
-    block is computed again; a voxel that still needs one then gets no pre-image.  A block whose
-    tiles would exceed ``_BLOCK_VOXEL_BUDGET`` voxels is halved across its rows (along z or y,
+    block is computed again; a voxel that still needs one then gets no pre-image.  A block that
+    needs more than ``_BLOCK_TILE_BUDGET`` tiles is halved across its rows (along z or y,
     at coarse-cell boundaries, so that every node row keeps its warm-start chain and the result
     is the same) and the halves are computed one after the other, so that the memory a block
-    holds is bounded whatever the pose spreads its pre-images over.
+    holds is bounded whatever the pose spreads its pre-images over; and the blocks running at
+    once in a process hold at most ``_PROCESS_MEMORY_BUDGET`` bytes of tiles together
+    (:class:`_MemoryBudget`; one larger than that runs alone).
     """
     import zarr
 
@@ -2066,7 +2129,7 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
     """Image and status of the output voxels [start, stop) of a chunked block (see
     :func:`_deform_block`)."""
     params = context.params
-    out_grid, rest_grid, w_grid = context.out_grid, context.rest_grid, context.w_grid
+    out_grid, w_grid = context.out_grid, context.w_grid
     mats: _BoneMatrices = params["mats"]
     tile = params["segment"]
     far = [min(b, n - 1) for b, n in zip(stop, out_grid.shape, strict=True)]  # the next node
@@ -2084,40 +2147,58 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
         if not len(tiles):  # no bone can reach the region: no pre-image
             break
         halves = _split_region(start, stop, params["coarse"])
-        if len(tiles) * tile ** 3 > _BLOCK_VOXEL_BUDGET and halves is not None:
+        if len(tiles) > _BLOCK_TILE_BUDGET and halves is not None:
             for lo_, hi_ in halves:
                 part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
                 out[part], status[part] = _deform_region(context, lo_, hi_)
             break
-        if context.shared_grid:  # the rest image read tile by tile with the weights
-            ws, idx, wv, onehot, rest, body = _load_tiles(tiles, tile, w_grid.shape, context.w_g, context.rest_g,
-                                                          params["body"])
-            rs = ws
-        else:  # the rest box under the tiles' bounding box
-            ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, context.w_g)
-            rs, re_ = _rest_region(rest_grid, w_grid, ws, ws + np.asarray(onehot.shape), params["pad"])
-            region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
-            rest = np.ascontiguousarray(context.rest_g["0"][region], dtype=np.float32)
-            body = (np.ascontiguousarray(context.rest_g["labels/body/0"][region], dtype=np.uint8)
-                    if params["body"] else np.zeros((0, 0, 0), np.uint8))
-        field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
-                           _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
-        nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
-        residual = np.empty(shape, np.float32)
-        _run_serial(
-            out, status, residual, np.asarray(start, np.int64),
-            np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
-            np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, np.asarray(rs, np.int64),
-            np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
-            field, ws, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
-            mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"], tile,
-            params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False,
-            params["iterations"], params["tolerance"], params["max_residual"], params["default"],
-            params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
-        )
-        del idx, wv, onehot, rest, body, field
+        held = _MEMORY.acquire(_resident_bytes(tiles, tile, int(context.w_g["indices"].shape[3]), params["body"]))
+        try:
+            out, status, nodes_s = _deform_tiles(context, start, stop, tiles)
+        finally:
+            _MEMORY.release(held)
         everything = len(tiles) == int(np.prod(params["presence"].shape[:3]))
         if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow >= _MAX_GROW:
             break
         grow *= 4
     return out, status
+
+
+def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int],
+                  tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read ``tiles`` and run the kernel over the output voxels [start, stop): image, status and
+    the coarse nodes' status."""
+    params = context.params
+    out_grid, rest_grid, w_grid = context.out_grid, context.rest_grid, context.w_grid
+    mats: _BoneMatrices = params["mats"]
+    tile = params["segment"]
+    shape = tuple(b - a for a, b in zip(start, stop, strict=True))
+    out = np.full(shape, np.float32(params["default"]))
+    status = np.zeros(shape, np.uint8)
+    if context.shared_grid:  # the rest image read tile by tile with the weights
+        ws, idx, wv, onehot, rest, body = _load_tiles(tiles, tile, w_grid.shape, context.w_g, context.rest_g,
+                                                      params["body"])
+        rs = ws
+    else:  # the rest box under the tiles' bounding box
+        ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, context.w_g)
+        rs, re_ = _rest_region(rest_grid, w_grid, ws, ws + np.asarray(onehot.shape), params["pad"])
+        region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
+        rest = np.ascontiguousarray(context.rest_g["0"][region], dtype=np.float32)
+        body = (np.ascontiguousarray(context.rest_g["labels/body/0"][region], dtype=np.uint8)
+                if params["body"] else np.zeros((0, 0, 0), np.uint8))
+    field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
+                       _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
+    nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
+    residual = np.empty(shape, np.float32)
+    _run_serial(
+        out, status, residual, np.asarray(start, np.int64),
+        np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
+        np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, np.asarray(rs, np.int64),
+        np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
+        field, ws, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+        mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"], tile,
+        params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False,
+        params["iterations"], params["tolerance"], params["max_residual"], params["default"],
+        params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
+    )
+    return out, status, nodes_s
