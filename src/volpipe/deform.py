@@ -92,9 +92,9 @@ _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _WANDER = 2.0  # residual (output voxels) under which a step out of the loaded weights is a miss
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
 # tiles a chunked block may read before it is computed in halves (about 15 MB each once read)
-_BLOCK_TILE_BUDGET = 80
+_BLOCK_TILE_BUDGET = 64
 # resident bytes (_resident_bytes) that the chunked blocks running in one process may hold at once
-_PROCESS_MEMORY_BUDGET = 1000 * 2**20
+_PROCESS_MEMORY_BUDGET = 768 * 2**20
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
