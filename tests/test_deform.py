@@ -347,6 +347,30 @@ def test_resident_bytes_of_tiles_count_whole_pages():
     assert deform._resident_bytes(np.zeros((0, 3), np.int64), 64, 4, True) == 0
 
 
+def test_memory_budget_holds_blocks_back_until_their_tiles_fit():
+    import threading
+
+    budget = deform._MemoryBudget(1000)
+    first = budget.acquire(600)
+    got = threading.Event()
+
+    def second() -> None:
+        budget.release(budget.acquire(600))
+        got.set()
+
+    worker = threading.Thread(target=second, daemon=True)
+    worker.start()
+    assert not got.wait(0.2)  # 600 + 600 > 1000: waits for the first block
+    budget.release(first)
+    assert got.wait(5.0)
+    worker.join(5.0)
+    # a block larger than the whole budget runs when it is alone, and holds the others back
+    big = budget.acquire(1500)
+    assert budget.held == 1500
+    budget.release(big)
+    assert budget.held == 0
+
+
 def test_local_cluster_path_equals_default(scene, stores, tmp_path):
     from distributed import Client, LocalCluster
 
