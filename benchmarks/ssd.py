@@ -9,7 +9,8 @@ warmed up first) and, in the same run, one ``sitk.Resample`` of the same grid th
 the workflow does (body priority where the mapping folds); ``--no-body`` times it without.
 
     python benchmarks/ssd.py                       # 255 x 255 x 100, in memory
-    /usr/bin/time -v python benchmarks/ssd.py --shape 1024 1024 512   # chunked path (zarr + dask)
+    /usr/bin/time -v python benchmarks/ssd.py --shape 1024 1024 512   # chunked path (zarr + dask);
+                                                      # peak memory: on a second run (numba's cache)
     python benchmarks/ssd.py --shape 512 512 256 --chunked --workdir /tmp/ssd-stores  # keeps the stores
 
 Last line: ``ssd: <Mvox/s> Mvox/s, sitk_resample: <Mvox/s> Mvox/s, ratio: <ssd time / resample time>``.
@@ -296,9 +297,15 @@ def run_chunked(args) -> None:
         del rg["labels"]
     print(f"synthetic stores {size} in {work} ready in {time.perf_counter() - t0:.1f} s; "
           f"body priority: {'off' if args.no_body else 'on'}")
-    # warm-up: compile the block kernels on a tiny run
+    # warm-up: the block kernels on a tiny chunked run (compiled there on a first run, which then
+    # counts in the peak memory: numba caches them, so measure on a second run)
+    from volpipe.weights import write_weights
+
     small, vws, tws = build_in_memory((24, 24, 12))
-    deform.deform_volume(small, vws, tws)
+    with tempfile.TemporaryDirectory() as warm:
+        deform.deform_chunked(deform.write_volume_zarr(small, Path(warm) / "r.zarr", chunks=16),
+                              write_weights(vws, Path(warm) / "w.zarr", chunks=16), tws, Path(warm) / "o.zarr",
+                              chunks=16)
     t = time.perf_counter()
     deform.deform_chunked(rest_p, w_p, transforms, out_p, chunks=c)
     t_ssd = time.perf_counter() - t

@@ -1648,6 +1648,10 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     kz -= koff[0]
     ky -= koff[1]
     have = False
+    warm = False  # coarse cells: the previous voxel of the row has a pre-image xw (interpolated start xwi)
+    warm_step = False  # and it was not in a mixed cell (so xwi is its interpolated start)
+    xw = np.empty(3)
+    xwi = np.empty(3)
     kx_cur = -1
     cls = _CELL_EMPTY
     for xi in range(bx):
@@ -1704,8 +1708,10 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                         settled[xi] = True
                     done = True
         if done:
-            have = False
+            have = warm = False
             continue
+        use_warm = warm and gx % seg != 0  # warm starts restart with each segment, as the nodes do
+        warm = False
         if not coarse:
             if gx % seg == 0:
                 have = False
@@ -1750,14 +1756,32 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     _set(out, status, residual, z, y, xi, val, _VALID, rn)
                     if use_body:
                         settled[xi] = _in_body(body, roff, rfull, rpi, xst[0], xst[1], xst[2]) == 1
+                    warm = warm_step = True
+                    for i in range(3):
+                        xw[i] = xwi[i] = xst[i]
                 else:
                     _set(out, status, residual, z, y, xi, default, _INVALID, rn)
                 continue
-            if cls == _CELL_SOLVE:  # from the interpolated start; the bones' starts if it fails
-                x[0], x[1], x[2] = xst[0], xst[1], xst[2]
-                best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                    wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
-                                    acc, touched, m)
+            if cls == _CELL_SOLVE:
+                # from the previous voxel's pre-image moved by the interpolation's step (one voxel
+                # away, where the interpolated start is not accurate), then from the interpolated
+                # start, then the bones' starts
+                best = np.inf
+                miss = False
+                if use_warm:
+                    for i in range(3):  # (a pre-image from a mixed cell has no interpolated start)
+                        x[i] = xw[i] + (xst[i] - xwi[i] if warm_step else 0.0)
+                    best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
+                                        wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        acc, touched, m)
+                if not miss and best > _CELL_FACTOR * tol:
+                    x[0], x[1], x[2] = xst[0], xst[1], xst[2]
+                    rn, miss = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
+                                      wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                      acc, touched, m)
+                    if rn < best:
+                        best = rn
+                        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
                 if not miss and best > _CELL_FACTOR * tol:
                     rn, miss, _ = _preimage(y0, y1, y2, False, xst, xb, False, pout, iterations, tol,
                                             max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd,
@@ -1765,7 +1789,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     if rn < best:
                         best = rn
                         xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
-            else:  # mixed: start from the valid nodes, the nearest first
+            else:  # mixed: from the previous voxel's pre-image, then the valid nodes', the nearest first
                 for corner in range(8):
                     dz, dy, dx = (corner >> 2) & 1, (corner >> 1) & 1, corner & 1
                     if nodes_s[kz + dz, ky + dy, kx + dx] == _VALID:
@@ -1775,7 +1799,12 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                         corner_w[corner] = -1.0
                 best = np.inf
                 miss = False
-                for _ in range(_MIXED_STARTS):
+                if use_warm:
+                    x[0], x[1], x[2] = xw[0], xw[1], xw[2]
+                    best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
+                                        wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        acc, touched, m)
+                for _ in range(0 if miss or best <= _CELL_FACTOR * tol else _MIXED_STARTS):
                     pick = 0
                     for corner in range(1, 8):
                         if corner_w[corner] > corner_w[pick]:
@@ -1813,6 +1842,12 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                 if not coarse:
                     have = True
                     xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
+                else:
+                    warm = True
+                    warm_step = cls != _CELL_MIXED
+                    for i in range(3):
+                        xw[i] = xs[i]
+                        xwi[i] = xst[i]
                 continue
         _set(out, status, residual, z, y, xi, default, _INVALID, rn)
     if not use_body:
