@@ -418,7 +418,8 @@ def deform_chunked(
     pad: int = 4,
     nifti: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Deform a zarr rest volume with bounded memory, block by block over the output chunks.
+    """Deform a zarr rest volume block by block over the output chunks, each block reading only
+    the tiles of the stores that it needs (memory bounds: :func:`_deform_block`).
 
     Parameters
     ----------
@@ -2106,9 +2107,10 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     solve needs an unread tile grows the margin (``pad``, times 4 up to ``_MAX_GROW``) and the
     block is computed again; a voxel that still needs one then gets no pre-image.  A block that
     needs more than ``_BLOCK_TILE_BUDGET`` tiles is halved across its rows (along z or y,
-    at coarse-cell boundaries, so that every node row keeps its warm-start chain and the result
-    is the same) and the halves are computed one after the other, so that the memory a block
-    holds is bounded whatever the pose spreads its pre-images over; and the blocks running at
+    at coarse-cell boundaries, so that every node row keeps its warm-start chain: the halves give
+    the block's result wherever their own tiles hold the solves) and the halves are computed one
+    after the other, which keeps a block's tiles few where a pose spreads its pre-images far
+    apart (not below any set size: one cell row still reads a tile per bone); and the blocks running at
     once in a process hold at most ``_PROCESS_MEMORY_BUDGET`` bytes of tiles together
     (:class:`_MemoryBudget`; one larger than that runs alone).
     """
