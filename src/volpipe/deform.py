@@ -2179,13 +2179,11 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
         pad = params["pad"] * grow
         tiles = _block_tiles(corners_phys, mats, params["lo"], params["hi"], params["presence"], w_grid,
                              tile, pad)
-        out = np.full(shape, np.float32(params["default"]))
-        status = np.zeros(shape, np.uint8)
-        if not len(tiles):  # no bone can reach the region: no pre-image
-            break
-        halves = _split_region(start, stop, params["coarse"])
-        if len(tiles) > _BLOCK_TILE_BUDGET and halves is not None:
-            for lo_, hi_ in halves:
+        halves = _split_region(start, stop, params["coarse"]) if len(tiles) > _BLOCK_TILE_BUDGET else None
+        if not len(tiles) or halves is not None:
+            out = np.full(shape, np.float32(params["default"]))
+            status = np.zeros(shape, np.uint8)  # no bone can reach the region: no pre-image
+            for lo_, hi_ in halves or ():
                 part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
                 out[part], status[part] = _deform_region(context, lo_, hi_)
             break
