@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -335,16 +336,52 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
                                sitk.GetArrayFromImage(mem.image), atol=1e-5)
 
 
-def test_resident_bytes_of_tiles_count_whole_pages():
-    data = 64**3 * (4 * 4 + 4 + 1 + 4 + 1)  # weights, indices, one-hot map, rest, body of a 64^3 tile
-    lone = deform._resident_bytes(np.array([[0, 0, 0]]), 64, 4, True)
-    assert data < lone < 1.3 * data
-    run = deform._resident_bytes(np.array([[0, 0, x] for x in range(4)]), 64, 4, True)
-    assert 4 * data < run < 1.8 * 4 * data
-    # the same tiles apart along x, in a wide bounding box: every voxel row makes pages resident
-    apart = deform._resident_bytes(np.array([[0, 0, 0], [0, 0, 4], [0, 0, 8], [0, 0, 12]]), 64, 4, True)
-    assert apart > 2 * run
-    assert deform._resident_bytes(np.zeros((0, 3), np.int64), 64, 4, True) == 0
+def _resident() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs /proc (Linux) to read resident memory")
+def test_tiles_read_far_apart_cost_their_own_memory_not_their_bounding_box(tmp_path):
+    import zarr
+
+    tile, k = 32, 4
+    shape = (8 * tile,) * 3
+    group = zarr.open_group(store=str(tmp_path / "w.zarr"), mode="w", zarr_format=3)
+    zi = group.create_array("indices", shape=(*shape, k), dtype=np.uint8, chunks=(tile,) * 3 + (k,), fill_value=0)
+    zw = group.create_array("weights", shape=(*shape, k), dtype=np.float32, chunks=(tile,) * 3 + (k,),
+                            fill_value=0)
+    tiles = np.array([[0, 0, 0], [7, 7, 7], [0, 7, 3], [5, 1, 7]])
+    rng = np.random.default_rng(0)
+    for t in tiles:
+        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
+        zi[where] = rng.integers(0, 16, (tile, tile, tile, k), dtype=np.uint8)
+        w = rng.random((tile, tile, tile, k), dtype=np.float32)
+        w[: tile // 2] = [1.0, 0.0, 0.0, 0.0]  # one-hot voxels
+        zw[where] = w
+    deform._load_tiles(tiles[:1], tile, shape, zi, zw)  # the stores' decoders warmed up
+    before = _resident()
+    read = deform._load_tiles(tiles, tile, shape, zi, zw)
+    grown = _resident() - before
+    data = len(tiles) * tile**3 * (4 * k + k + 1)  # weights, indices, one-hot codes
+    assert deform._resident_bytes(tiles, tile, k, False) == data + len(tiles) * tile**3 * 4  # and the rest image
+    box = 8**3 * tile**3 * (4 * k + k + 1)  # the tiles' bounding box is the whole grid: 128 times the data
+    assert read.idx.shape[0] * (4 * k + k + 1) == box
+    assert grown < data + 8 * 2**20, (grown, data, box)
+    # each tile read is one contiguous range of elements, holding the store's voxels as the layout says
+    lay = read.layout
+    for t, part in zip(tiles, read.parts, strict=True):
+        z, y, x = np.meshgrid(*(np.arange(a * tile, (a + 1) * tile) - o for a, o in zip(t, lay.offset, strict=True)),
+                              indexing="ij")
+        elements = lay.z[z] + lay.y[y] + lay.x[x]
+        np.testing.assert_array_equal(np.sort(elements.ravel()), np.arange(part.start, part.stop))
+        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
+        np.testing.assert_array_equal(read.idx[elements], zi[where])
+        np.testing.assert_array_equal(read.w[elements], zw[where])
+        codes = read.onehot[elements]
+        assert np.all(codes[: tile // 2] == zi[where][: tile // 2, ..., 0] + 1)
+        assert np.all(codes[tile // 2:] == deform._NOT_ONE_HOT)
+    assert np.count_nonzero(read.onehot) == len(tiles) * tile**3  # every other tile: not loaded
 
 
 def test_memory_budget_holds_blocks_back_until_their_tiles_fit():
@@ -511,3 +548,27 @@ def test_body_mask_on_another_grid_is_an_input_error():
     other = sitk.Image([8, 8, 8], sitk.sitkUInt8)
     with pytest.raises(InputError, match="body mask"):
         deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=other)
+
+
+def test_tile_cache_keeps_recent_tiles_within_its_limit_and_forgets_other_runs():
+    loads = []
+
+    def load(key, nbytes=400):
+        return lambda: loads.append(key) or (np.zeros(nbytes, np.uint8),)
+
+    cache = deform._TileCache(1000)
+    first = cache.get("run-a", (0, 0, 0), load((0, 0, 0)))
+    assert cache.get("run-a", (0, 0, 0), load((0, 0, 0))) is first  # a hit: not decoded again
+    cache.get("run-a", (0, 0, 1), load((0, 0, 1)))
+    cache.get("run-a", (0, 0, 0), load((0, 0, 0)))  # (0, 0, 0) is now the most recent
+    cache.get("run-a", (0, 0, 2), load((0, 0, 2)))  # 1200 bytes > 1000: the least recent, (0, 0, 1), goes
+    assert cache.held == 800
+    cache.get("run-a", (0, 0, 0), load((0, 0, 0)))
+    cache.get("run-a", (0, 0, 1), load((0, 0, 1)))
+    assert loads == [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 0, 1)]
+    cache.get("run-a", (9, 9, 9), load((9, 9, 9), 2000))  # larger than the whole cache: not kept
+    assert cache.held <= 1000
+    cache.get("run-b", (0, 0, 0), load((0, 0, 0)))  # another run: nothing of run-a is served
+    assert loads[-1] == (0, 0, 0) and cache.held == 400
+    cache.forget("run-b")
+    assert cache.held == 0

@@ -48,12 +48,14 @@ from __future__ import annotations
 
 import json
 import math
+import mmap
 import os
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numba
 import numpy as np
@@ -91,10 +93,12 @@ _ONE_HOT_EPS = 1e-6
 _EXACT = 1e-9  # residual (voxels) of an exact rigid pre-image
 _WANDER = 2.0  # residual (output voxels) under which a step out of the loaded weights is a miss
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
-# tiles a chunked block may read before it is computed in halves (about 15 MB each once read)
+# tiles a chunked block may read before it is computed in halves (6.5 MB each with 4 weights and a body mask)
 _BLOCK_TILE_BUDGET = 64
 # resident bytes (_resident_bytes) that the chunked blocks running in one process may hold at once
 _PROCESS_MEMORY_BUDGET = 768 * 2**20
+# decoded tiles that one process keeps for the chunked blocks that follow (_TileCache)
+_TILE_CACHE_BYTES = 512 * 2**20
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
@@ -498,7 +502,7 @@ def deform_chunked(
         blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
-        segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body,
+        segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=uuid.uuid4().hex,
     )
     out_p = Path(out_zarr)
     with atomic_path(out_p, directory=True) as tmp:
@@ -514,17 +518,20 @@ def deform_chunked(
         counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp)), template,
                                chunks=tuple((1,) * len(c) for c in template.chunks), dtype=np.int64,
                                meta=np.empty((0, 0, 0), np.int64))
-        if scheduler is None:
-            import dask
+        try:
+            if scheduler is None:
+                import dask
 
-            dask.compute(counts, scheduler="threads")
-        else:
-            client = scheduler
-            if isinstance(scheduler, str):
-                from distributed import Client
+                dask.compute(counts, scheduler="threads")
+            else:
+                client = scheduler
+                if isinstance(scheduler, str):
+                    from distributed import Client
 
-                client = Client(scheduler)
-            client.compute(counts, sync=True)
+                    client = Client(scheduler)
+                client.compute(counts, sync=True)
+        finally:
+            _TILES.forget(params["run"])
         _write_ome_attrs(group, out_geom, name="deformed")
         _write_ome_attrs(labels["valid"], out_geom, name="valid", label=True)
         labels.attrs["ome"] = {"version": "0.5", "labels": ["valid"]}
@@ -633,6 +640,44 @@ def _bone_matrices(bones: list[str], transforms: Mapping[str, np.ndarray], what:
     return _BoneMatrices(fwd, inv, dq)
 
 
+class _Layout(NamedTuple):
+    """Where the voxels of a region of a grid lie in the kernel's flat arrays: local voxel
+    (z, y, x) of the region is element ``z[z] + y[y] + x[x]`` (times the channels, for arrays of
+    several); ``offset`` is the region's first voxel in the full grid (zyx).
+
+    Dense (:func:`_dense_layout`): the region's own C order.  Tiled (:func:`_tiled_layout`):
+    tile-major, each tile of the chunked path's blocks contiguous, so that a block's resident
+    memory is the tiles it reads, not their bounding box.
+    """
+
+    offset: np.ndarray
+    z: np.ndarray
+    y: np.ndarray
+    x: np.ndarray
+
+
+def _dense_layout(shape: tuple[int, ...], offset: Any = (0, 0, 0)) -> _Layout:
+    """C order over a region of ``shape`` (zyx) starting at ``offset``."""
+    nz, ny, nx = (int(n) for n in shape[:3])
+    return _Layout(np.asarray(offset, np.int64), np.arange(nz, dtype=np.int64) * (ny * nx),
+                   np.arange(ny, dtype=np.int64) * nx, np.arange(nx, dtype=np.int64))
+
+
+def _tiled_layout(extent: tuple[int, int, int], tile: int, offset: Any) -> _Layout:
+    """Tile-major order over a region of ``extent`` voxels (zyx) covered by whole tiles of
+    ``tile`` voxels: tile (tz, ty, tx) of the region fills elements from
+    ``((tz * TY + ty) * TX + tx) * tile**3``, C order inside."""
+    nt = [-(-int(n) // tile) for n in extent]
+    cube = tile ** 3
+
+    def axis(n: int, tile_stride: int, inner_stride: int) -> np.ndarray:
+        i = np.arange(n, dtype=np.int64)
+        return (i // tile) * tile_stride + (i % tile) * inner_stride
+
+    return _Layout(np.asarray(offset, np.int64), axis(extent[0], nt[1] * nt[2] * cube, tile * tile),
+                   axis(extent[1], nt[2] * cube, tile), axis(extent[2], cube, 1))
+
+
 def _dual_quaternion(r: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Unit dual quaternion (real part with w >= 0) of the rigid motion ``x -> r x + t``."""
     q = _quaternion(r)
@@ -726,7 +771,9 @@ def _deform_array(
     mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
     w_grid = _grid_from_geometry(weights.geometry)
     onehot = _one_hot_map(idx, w)
-    field = _field_for(idx, w, mats, blend, weight_interpolation, coarse)
+    k = idx.shape[3]
+    field = _field_for(idx.reshape(-1, k), w.reshape(-1, k), mats, blend, weight_interpolation, coarse,
+                       (slice(None),))
     lo, hi, presence = _influence_boxes(idx, w, len(weights.bones), segment)
     nbones = len(weights.bones)
     if bone_priority:
@@ -739,17 +786,18 @@ def _deform_array(
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
     zero3 = np.zeros(3, np.int64)
+    rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
+    body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     nodes_x, nodes_s, cells, koff = _coarse_arrays((0, 0, 0), out_grid.shape, out_grid.shape, coarse)
     # dynamic scheduling: the cost of a row differs a lot (bone, blended tissue, no pre-image)
     previous_chunksize = numba.set_parallel_chunksize(_PARALLEL_CHUNK)
     try:
         _run_parallel(
             out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
-            np.ascontiguousarray(out_grid.to_index[:3, :3]),
-            np.ascontiguousarray(rest_arr, dtype=np.float32),
-            np.zeros((0, 0, 0), np.uint8) if body is None else body, zero3,
-            np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
-            idx, w, onehot, field, zero3, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+            np.ascontiguousarray(out_grid.to_index[:3, :3]), rest_flat, body_flat,
+            _dense_layout(rest_arr.shape), np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
+            idx.reshape(-1, k), w.reshape(-1, k), onehot.reshape(-1), field,
+            _dense_layout(idx.shape), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, lo, hi, presence, int(segment), rigid_lo, rigid_hi,
             BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
             bool(nearest_sample), int(iterations), float(tolerance), float(max_residual),
@@ -826,12 +874,18 @@ def _coarse_arrays(start: tuple[int, int, int], stop: tuple[int, int, int],
 
 
 def _field_for(idx: np.ndarray, w: np.ndarray, mats: _BoneMatrices, blend: str,
-               weight_interpolation: str, coarse: int) -> np.ndarray:
-    """Per-voxel blend matrices for trilinear linear blending without coarse nodes (where most
-    voxels evaluate the blend, so that the field pays); an empty array otherwise."""
+               weight_interpolation: str, coarse: int, parts: tuple[slice, ...]) -> np.ndarray:
+    """Per-voxel blend matrices (flat, (N, 12)) of the flat (N, k) weights for trilinear linear
+    blending without coarse nodes (where most voxels evaluate the blend, so that the field pays),
+    filled over the element ranges ``parts`` (the tiles read); an empty (0, 12) array otherwise."""
     if blend == "linear" and weight_interpolation == "linear" and coarse <= 1 and idx.size:
-        return _matrix_field(idx, w, mats.forward)
-    return np.zeros((0, 0, 0, 12), np.float32)
+        k = idx.shape[1]
+        field = np.zeros((idx.shape[0], 12), np.float32)
+        for part in parts:
+            field[part] = _matrix_field(idx[part].reshape(-1, 1, 1, k), w[part].reshape(-1, 1, 1, k),
+                                        mats.forward).reshape(-1, 12)
+        return field
+    return np.zeros((0, 12), np.float32)
 
 
 def _blend_name(code: int) -> str:
@@ -1021,8 +1075,10 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp):
-    """Corner indices (region coordinates) and fractions of physical x in the weight grid."""
+def _weight_cell(x0, x1, x2, wpi, wfull, wlay, winterp):
+    """The trilinear cell of physical x in the weight grid: (whether its corners lie in the
+    region of ``wlay``, the corners' element offsets along x, y, z (``wlay``'s tables; an element
+    is the sum of its three), the fractions)."""
     nz, ny, nx = wfull[0], wfull[1], wfull[2]
     ux, uy, uz = _affine(wpi, x0, x1, x2)
     ux = min(max(ux, 0.0), nx - 1.0)
@@ -1040,27 +1096,37 @@ def _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp):
         iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
         ix1, iy1, iz1 = min(ix0 + 1, nx - 1), min(iy0 + 1, ny - 1), min(iz0 + 1, nz - 1)
         fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
-    return (ix0 - woff[2], iy0 - woff[1], iz0 - woff[0], ix1 - woff[2], iy1 - woff[1],
-            iz1 - woff[0], fx, fy, fz)
+    ix0 -= wlay.offset[2]
+    iy0 -= wlay.offset[1]
+    iz0 -= wlay.offset[0]
+    ix1 -= wlay.offset[2]
+    iy1 -= wlay.offset[1]
+    iz1 -= wlay.offset[0]
+    if (ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= wlay.x.shape[0] or iy1 >= wlay.y.shape[0]
+            or iz1 >= wlay.z.shape[0]):
+        return False, 0, 0, 0, 0, 0, 0, fx, fy, fz
+    return (True, wlay.x[ix0], wlay.y[iy0], wlay.z[iz0], wlay.x[ix1], wlay.y[iy1], wlay.z[iz1],
+            fx, fy, fz)
 
 
 @njit(fastmath=False, cache=True, inline="always")
 def _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
-    """Whether a corner of the cell lies in a tile of the region that was not read."""
-    return (onehot[iz0, iy0, ix0] == _NOT_LOADED or onehot[iz0, iy0, ix1] == _NOT_LOADED
-            or onehot[iz0, iy1, ix0] == _NOT_LOADED or onehot[iz0, iy1, ix1] == _NOT_LOADED
-            or onehot[iz1, iy0, ix0] == _NOT_LOADED or onehot[iz1, iy0, ix1] == _NOT_LOADED
-            or onehot[iz1, iy1, ix0] == _NOT_LOADED or onehot[iz1, iy1, ix1] == _NOT_LOADED)
+    """Whether a corner of the cell (element offsets of :func:`_weight_cell`) lies in a tile of
+    the region that was not read."""
+    return (onehot[iz0 + iy0 + ix0] == _NOT_LOADED or onehot[iz0 + iy0 + ix1] == _NOT_LOADED
+            or onehot[iz0 + iy1 + ix0] == _NOT_LOADED or onehot[iz0 + iy1 + ix1] == _NOT_LOADED
+            or onehot[iz1 + iy0 + ix0] == _NOT_LOADED or onehot[iz1 + iy0 + ix1] == _NOT_LOADED
+            or onehot[iz1 + iy1 + ix0] == _NOT_LOADED or onehot[iz1 + iy1 + ix1] == _NOT_LOADED)
 
 
 @njit(fastmath=False, cache=True, inline="always")
 def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
     """The bone when all 8 corners are one-hot of the same bone, else -1."""
-    b = onehot[iz0, iy0, ix0]
-    if (b != _NOT_ONE_HOT and b != _NOT_LOADED and onehot[iz0, iy0, ix1] == b and onehot[iz0, iy1, ix0] == b
-            and onehot[iz0, iy1, ix1] == b and onehot[iz1, iy0, ix0] == b
-            and onehot[iz1, iy0, ix1] == b and onehot[iz1, iy1, ix0] == b
-            and onehot[iz1, iy1, ix1] == b):
+    b = onehot[iz0 + iy0 + ix0]
+    if (b != _NOT_ONE_HOT and b != _NOT_LOADED and onehot[iz0 + iy0 + ix1] == b and onehot[iz0 + iy1 + ix0] == b
+            and onehot[iz0 + iy1 + ix1] == b and onehot[iz1 + iy0 + ix0] == b
+            and onehot[iz1 + iy0 + ix1] == b and onehot[iz1 + iy1 + ix0] == b
+            and onehot[iz1 + iy1 + ix1] == b):
         return int(b) - 1
     return -1
 
@@ -1069,23 +1135,21 @@ def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
 def _touches_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1, b):
     """Whether a corner of the cell is one-hot of bone ``b``."""
     b = b + 1
-    return (onehot[iz0, iy0, ix0] == b or onehot[iz0, iy0, ix1] == b or onehot[iz0, iy1, ix0] == b
-            or onehot[iz0, iy1, ix1] == b or onehot[iz1, iy0, ix0] == b or onehot[iz1, iy0, ix1] == b
-            or onehot[iz1, iy1, ix0] == b or onehot[iz1, iy1, ix1] == b)
+    return (onehot[iz0 + iy0 + ix0] == b or onehot[iz0 + iy0 + ix1] == b or onehot[iz0 + iy1 + ix0] == b
+            or onehot[iz0 + iy1 + ix1] == b or onehot[iz1 + iy0 + ix0] == b or onehot[iz1 + iy0 + ix1] == b
+            or onehot[iz1 + iy1 + ix0] == b or onehot[iz1 + iy1 + ix1] == b)
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+def _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
                 touched, m):
     """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
 
     Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
     a blended transform, -2 when the weights needed lie outside the loaded region.
     """
-    ix0, iy0, iz0, ix1, iy1, iz1, fx, fy, fz = _weight_cell(x0, x1, x2, wpi, wfull, woff, winterp)
-    sz, sy, sx = onehot.shape
-    if (ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz
-            or _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1)):
+    inside, ix0, iy0, iz0, ix1, iy1, iz1, fx, fy, fz = _weight_cell(x0, x1, x2, wpi, wfull, wlay, winterp)
+    if not inside or _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
         return -2
     b = _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
     if b >= 0:
@@ -1098,12 +1162,12 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq
         c0, c1, c2, c3 = gz * gy * gx, gz * gy * fx, gz * fy * gx, gz * fy * fx
         c4, c5, c6, c7 = fz * gy * gx, fz * gy * fx, fz * fy * gx, fz * fy * fx
         for i in range(12):
-            m[i] = (c0 * field[iz0, iy0, ix0, i] + c1 * field[iz0, iy0, ix1, i]
-                    + c2 * field[iz0, iy1, ix0, i] + c3 * field[iz0, iy1, ix1, i]
-                    + c4 * field[iz1, iy0, ix0, i] + c5 * field[iz1, iy0, ix1, i]
-                    + c6 * field[iz1, iy1, ix0, i] + c7 * field[iz1, iy1, ix1, i])
+            m[i] = (c0 * field[iz0 + iy0 + ix0, i] + c1 * field[iz0 + iy0 + ix1, i]
+                    + c2 * field[iz0 + iy1 + ix0, i] + c3 * field[iz0 + iy1 + ix1, i]
+                    + c4 * field[iz1 + iy0 + ix0, i] + c5 * field[iz1 + iy0 + ix1, i]
+                    + c6 * field[iz1 + iy1 + ix0, i] + c7 * field[iz1 + iy1 + ix1, i])
         return -1
-    k = widx.shape[3]
+    k = widx.shape[1]
     nt = 0
     for corner in range(8):
         if corner & 1:
@@ -1122,9 +1186,9 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq
         if cw <= 0.0:
             continue
         for s in range(k):
-            wv = wval[jz, jy, jx, s]
+            wv = wval[jz + jy + jx, s]
             if wv > 0.0:
-                bb = widx[jz, jy, jx, s]
+                bb = widx[jz + jy + jx, s]
                 if acc[bb] == 0.0:
                     touched[nt] = bb
                     nt += 1
@@ -1133,7 +1197,7 @@ def _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq
     for t in range(nt):
         total += acc[touched[t]]
     if nt == 0 or total <= 0.0:
-        bb = widx[iz0, iy0, ix0, 0]
+        bb = widx[iz0 + iy0 + ix0, 0]
         for t in range(nt):
             acc[touched[t]] = 0.0
         for r in range(3):
@@ -1233,7 +1297,7 @@ def _affine(a, x0, x1, x2):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
+def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot,
            field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
 
@@ -1243,7 +1307,7 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
     best = np.inf
     last = np.inf
     for it in range(iterations + 1):
-        code = _eval_blend(x[0], x[1], x[2], wpi, wfull, woff, widx, wval, onehot, field, fwd,
+        code = _eval_blend(x[0], x[1], x[2], wpi, wfull, wlay, widx, wval, onehot, field, fwd,
                            dq, blend, winterp, acc, touched, m)
         if code == -2:  # the weights there were not read (a block of the chunked path)
             # the start itself, or a step from near convergence: the block needs more of the
@@ -1264,7 +1328,7 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wva
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
+def _sample(rest, rlay, rfull, rpi, x0, x1, x2, nearest, default):
     """Rest value at physical x: (value, inside, miss)."""
     nz, ny, nx = rfull[0], rfull[1], rfull[2]
     ux, uy, uz = _affine(rpi, x0, x1, x2)
@@ -1273,28 +1337,32 @@ def _sample(rest, roff, rfull, rpi, x0, x1, x2, nearest, default):
     ux = min(max(ux, 0.0), nx - 1.0)
     uy = min(max(uy, 0.0), ny - 1.0)
     uz = min(max(uz, 0.0), nz - 1.0)
-    sz, sy, sx = rest.shape
+    sz, sy, sx = rlay.z.shape[0], rlay.y.shape[0], rlay.x.shape[0]
     if nearest:
-        ix = int(math.floor(ux + 0.5)) - roff[2]
-        iy = int(math.floor(uy + 0.5)) - roff[1]
-        iz = int(math.floor(uz + 0.5)) - roff[0]
+        ix = int(math.floor(ux + 0.5)) - rlay.offset[2]
+        iy = int(math.floor(uy + 0.5)) - rlay.offset[1]
+        iz = int(math.floor(uz + 0.5)) - rlay.offset[0]
         if ix < 0 or iy < 0 or iz < 0 or ix >= sx or iy >= sy or iz >= sz:
             return default, True, True
-        return rest[iz, iy, ix], True, False
+        return rest[rlay.z[iz] + rlay.y[iy] + rlay.x[ix]], True, False
     ix0 = min(int(math.floor(ux)), max(nx - 2, 0))
     iy0 = min(int(math.floor(uy)), max(ny - 2, 0))
     iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
     fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
-    ix1, iy1, iz1 = min(ix0 + 1, nx - 1) - roff[2], min(iy0 + 1, ny - 1) - roff[1], min(iz0 + 1, nz - 1) - roff[0]
-    ix0 -= roff[2]
-    iy0 -= roff[1]
-    iz0 -= roff[0]
+    ix1 = min(ix0 + 1, nx - 1) - rlay.offset[2]
+    iy1 = min(iy0 + 1, ny - 1) - rlay.offset[1]
+    iz1 = min(iz0 + 1, nz - 1) - rlay.offset[0]
+    ix0 -= rlay.offset[2]
+    iy0 -= rlay.offset[1]
+    iz0 -= rlay.offset[0]
     if ix0 < 0 or iy0 < 0 or iz0 < 0 or ix1 >= sx or iy1 >= sy or iz1 >= sz:
         return default, True, True
-    c00 = rest[iz0, iy0, ix0] * (1.0 - fx) + rest[iz0, iy0, ix1] * fx
-    c01 = rest[iz0, iy1, ix0] * (1.0 - fx) + rest[iz0, iy1, ix1] * fx
-    c10 = rest[iz1, iy0, ix0] * (1.0 - fx) + rest[iz1, iy0, ix1] * fx
-    c11 = rest[iz1, iy1, ix0] * (1.0 - fx) + rest[iz1, iy1, ix1] * fx
+    ix0, iy0, iz0 = rlay.x[ix0], rlay.y[iy0], rlay.z[iz0]
+    ix1, iy1, iz1 = rlay.x[ix1], rlay.y[iy1], rlay.z[iz1]
+    c00 = rest[iz0 + iy0 + ix0] * (1.0 - fx) + rest[iz0 + iy0 + ix1] * fx
+    c01 = rest[iz0 + iy1 + ix0] * (1.0 - fx) + rest[iz0 + iy1 + ix1] * fx
+    c10 = rest[iz1 + iy0 + ix0] * (1.0 - fx) + rest[iz1 + iy0 + ix1] * fx
+    c11 = rest[iz1 + iy1 + ix0] * (1.0 - fx) + rest[iz1 + iy1 + ix1] * fx
     c0 = c00 * (1.0 - fy) + c01 * fy
     c1 = c10 * (1.0 - fy) + c11 * fy
     return c0 * (1.0 - fz) + c1 * fz, True, False
@@ -1309,7 +1377,7 @@ def _inside(rfull, rpi, x0, x1, x2):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence, ptile,
+def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi, presence, ptile,
                 dominant):
     """Bone j's start ``T_j^-1 y`` into ``x``: -1 when outside the bone's influence box or in a
     tile without its weight, 2 when the weights there were not read, else 1 when the nearest
@@ -1319,51 +1387,54 @@ def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo,
     if (ux < lo[j, 0] - 1.0 or ux > hi[j, 0] + 1.0 or uy < lo[j, 1] - 1.0
             or uy > hi[j, 1] + 1.0 or uz < lo[j, 2] - 1.0 or uz > hi[j, 2] + 1.0):
         return -1
-    jx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1) - woff[2]
-    jy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1) - woff[1]
-    jz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1) - woff[0]
-    if not presence[(jz + woff[0]) // ptile, (jy + woff[1]) // ptile, (jx + woff[2]) // ptile, j]:
+    gx = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1)
+    gy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1)
+    gz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1)
+    if not presence[gz // ptile, gy // ptile, gx // ptile, j]:
         return -1  # no weight of bone j anywhere in that tile
-    if (jx < 0 or jy < 0 or jz < 0 or jx >= widx.shape[2] or jy >= widx.shape[1]
-            or jz >= widx.shape[0] or onehot[jz, jy, jx] == _NOT_LOADED):
+    jx, jy, jz = gx - wlay.offset[2], gy - wlay.offset[1], gz - wlay.offset[0]
+    if jx < 0 or jy < 0 or jz < 0 or jx >= wlay.x.shape[0] or jy >= wlay.y.shape[0] or jz >= wlay.z.shape[0]:
         return 2
-    for s in range(1 if dominant else widx.shape[3]):
-        if widx[jz, jy, jx, s] == j and wval[jz, jy, jx, s] > 0.0:
+    v = wlay.z[jz] + wlay.y[jy] + wlay.x[jx]
+    if onehot[v] == _NOT_LOADED:
+        return 2
+    for s in range(1 if dominant else widx.shape[1]):
+        if widx[v, s] == j and wval[v, s] > 0.0:
             return 1
     return 0
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _in_body(body, roff, rfull, rpi, x0, x1, x2):
-    """Body mask (on the rest grid, read from ``roff``) at the voxel nearest physical x: 1 inside,
+def _in_body(body, rlay, rfull, rpi, x0, x1, x2):
+    """Body mask (on the rest grid, read from ``rlay``) at the voxel nearest physical x: 1 inside,
     0 outside, 2 when that voxel was not read."""
     ux, uy, uz = _affine(rpi, x0, x1, x2)
-    ix = min(max(int(math.floor(ux + 0.5)), 0), rfull[2] - 1) - roff[2]
-    iy = min(max(int(math.floor(uy + 0.5)), 0), rfull[1] - 1) - roff[1]
-    iz = min(max(int(math.floor(uz + 0.5)), 0), rfull[0] - 1) - roff[0]
-    if ix < 0 or iy < 0 or iz < 0 or ix >= body.shape[2] or iy >= body.shape[1] or iz >= body.shape[0]:
+    ix = min(max(int(math.floor(ux + 0.5)), 0), rfull[2] - 1) - rlay.offset[2]
+    iy = min(max(int(math.floor(uy + 0.5)), 0), rfull[1] - 1) - rlay.offset[1]
+    iz = min(max(int(math.floor(uz + 0.5)), 0), rfull[0] - 1) - rlay.offset[0]
+    if ix < 0 or iy < 0 or iz < 0 or ix >= rlay.x.shape[0] or iy >= rlay.y.shape[0] or iz >= rlay.z.shape[0]:
         return 2
-    return 1 if body[iz, iy, ix] != 0 else 0
+    return 1 if body[rlay.z[iz] + rlay.y[iy] + rlay.x[ix]] != 0 else 0
 
 
 @njit(fastmath=False, cache=True)
-def _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi, wfull, woff, widx,
+def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi, wfull, wlay, widx,
                    wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m):
     """A pre-image of physical y in the body, into ``xb``: (1 found, 0 none, 2 weights or body
     not read; residual).  Starts: every bone j's ``T_j^-1 y`` that lies in the body where j has
     the largest weight (a pre-image where another bone dominates is reached from that bone's)."""
     for j in range(fwd.shape[0]):
-        code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi, presence,
+        code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi, presence,
                            ptile, True)
-        if code != 1 or _in_body(body, roff, rfull, rpi, x[0], x[1], x[2]) != 1:
+        if code != 1 or _in_body(body, rlay, rfull, rpi, x[0], x[1], x[2]) != 1:
             continue
-        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval, onehot,
+        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot,
                         field, fwd, dq, blend, winterp, acc, touched, m)
         if ms:
             return 2, rn
         if rn > tol:
             continue
-        inb = _in_body(body, roff, rfull, rpi, xb[0], xb[1], xb[2])
+        inb = _in_body(body, rlay, rfull, rpi, xb[0], xb[1], xb[2])
         if inb != 0:
             return inb, rn  # found, or the body there was not read
     return 0, np.inf
@@ -1371,7 +1442,7 @@ def _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, 
 
 @njit(fastmath=False, cache=True)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
-              woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
+              wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
               m, x, xb):
     """Pre-image of physical y into ``xs``. Returns (best residual in voxels, miss, searched).
 
@@ -1390,7 +1461,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             if best <= tol or (cand >= nb and (best <= max_res or tried)):
                 break
             j = cand % nb
-            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, woff, widx, wval, onehot, lo, hi,
+            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi,
                                presence, ptile, False)
             if code < 0:
                 continue
@@ -1403,7 +1474,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
                 tried = True
         else:
             x[0], x[1], x[2] = xst[0], xst[1], xst[2]
-        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
                         onehot, field, fwd, dq, blend, winterp, acc, touched, m)
         if ms:
             miss = True
@@ -1415,8 +1486,8 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 
 @njit(fastmath=False, cache=True)
-def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, roff, rfull, rpi,
-              widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
+def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull, rpi,
+              widx, wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
               iterations, tol, max_res):
     """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
 
@@ -1430,7 +1501,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
     kz = task // ky_n
     ky = task % ky_n
     acc = np.zeros(fwd.shape[0])
-    touched = np.empty(8 * widx.shape[3], np.int64)
+    touched = np.empty(8 * widx.shape[1], np.int64)
     m = np.empty(12)
     x = np.empty(3)
     xb = np.empty(3)
@@ -1445,15 +1516,15 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
         gx = min((kx + koff[2]) * step, ofull[2] - 1)
         y0, y1, y2 = _affine(opm, gx, gy, gz)
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                  wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
+                                  wpi, wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
                                   blend, winterp, acc, touched, m, x, xb)
         valid = not miss and best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2])
         in_body = False
         if body.shape[0] > 0 and not miss:
-            in_body = valid and _in_body(body, roff, rfull, rpi, xs[0], xs[1], xs[2]) == 1
+            in_body = valid and _in_body(body, rlay, rfull, rpi, xs[0], xs[1], xs[2]) == 1
             if not in_body:
-                code, _ = _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi,
-                                         wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
+                code, _ = _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi,
+                                         wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
                                          presence, ptile, blend, winterp, acc, touched, m)
                 if code == 2:
                     miss = True
@@ -1476,10 +1547,10 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq,
+def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq,
                  blend, winterp, acc, touched, m):
     """|M(x) x - y| in output voxels; NaN when the weights at x are not loaded."""
-    code = _eval_blend(x0, x1, x2, wpi, wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+    code = _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
                        acc, touched, m)
     if code == -2:
         return np.nan
@@ -1488,7 +1559,7 @@ def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, woff, widx, wval, one
 
 @njit(fastmath=False, cache=True)
 def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval, onehot,
-              field, woff, wfull, wpi, ptile, fwd, dq, blend, winterp, tol):
+              field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol):
     """Class of each coarse cell of one row: how its voxels find their pre-images.
 
     ``_CELL_INTERPOLATE``: its 8 nodes have pre-images, the interpolated pre-images of its
@@ -1502,7 +1573,7 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
     cz = task // cy_n
     cy = task % cy_n
     acc = np.zeros(fwd.shape[0])
-    touched = np.empty(8 * widx.shape[3], np.int64)
+    touched = np.empty(8 * widx.shape[1], np.int64)
     m = np.empty(12)
     t = np.empty(3)
     g = np.empty(3)
@@ -1542,18 +1613,18 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
                     xi[i] += c * nodes_x[cz + dz, cy + dy, cx + dx, i]
             gx, gy, gz = g[2], g[1], g[0]
             y0, y1, y2 = _affine(opm, gx, gy, gz)
-            rn = _residual_at(xi[0], xi[1], xi[2], y0, y1, y2, pout, wpi, wfull, woff, widx, wval,
+            rn = _residual_at(xi[0], xi[1], xi[2], y0, y1, y2, pout, wpi, wfull, wlay, widx, wval,
                               onehot, field, fwd, dq, blend, winterp, acc, touched, m)
             if not rn <= _CELL_FACTOR * tol:  # NaN (weights not loaded) fails too
                 ok = False
                 break
         if ok:
-            ok = _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, woff, onehot, ptile)
+            ok = _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, wlay, onehot, ptile)
         cells[cz, cy, cx] = _CELL_INTERPOLATE if ok else _CELL_SOLVE
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, woff, onehot, ptile):
+def _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, wlay, onehot, ptile):
     """Whether every trilinear cell of the weight grid met by the interpolated pre-images of
     coarse cell (cz, cy, cx) was read: the index box of its 8 nodes' pre-images (their convex
     hull holds every interpolated one), one voxel wider above, checked at its 8 corners, which
@@ -1568,17 +1639,16 @@ def _hull_loaded(nodes_x, cz, cy, cx, wpi, wfull, woff, onehot, ptile):
         lo0, hi0 = min(lo0, uz), max(hi0, uz)
         lo1, hi1 = min(lo1, uy), max(hi1, uy)
         lo2, hi2 = min(lo2, ux), max(hi2, ux)
-    iz0 = min(max(int(math.floor(lo0)), 0), wfull[0] - 1) - woff[0]
-    iy0 = min(max(int(math.floor(lo1)), 0), wfull[1] - 1) - woff[1]
-    ix0 = min(max(int(math.floor(lo2)), 0), wfull[2] - 1) - woff[2]
-    iz1 = min(max(int(math.floor(hi0)) + 1, 0), wfull[0] - 1) - woff[0]
-    iy1 = min(max(int(math.floor(hi1)) + 1, 0), wfull[1] - 1) - woff[1]
-    ix1 = min(max(int(math.floor(hi2)) + 1, 0), wfull[2] - 1) - woff[2]
-    sz, sy, sx = onehot.shape
-    if (iz0 < 0 or iy0 < 0 or ix0 < 0 or iz1 >= sz or iy1 >= sy or ix1 >= sx
-            or iz1 - iz0 >= ptile or iy1 - iy0 >= ptile or ix1 - ix0 >= ptile):
+    iz0 = min(max(int(math.floor(lo0)), 0), wfull[0] - 1) - wlay.offset[0]
+    iy0 = min(max(int(math.floor(lo1)), 0), wfull[1] - 1) - wlay.offset[1]
+    ix0 = min(max(int(math.floor(lo2)), 0), wfull[2] - 1) - wlay.offset[2]
+    iz1 = min(max(int(math.floor(hi0)) + 1, 0), wfull[0] - 1) - wlay.offset[0]
+    iy1 = min(max(int(math.floor(hi1)) + 1, 0), wfull[1] - 1) - wlay.offset[1]
+    ix1 = min(max(int(math.floor(hi2)) + 1, 0), wfull[2] - 1) - wlay.offset[2]
+    if (iz0 < 0 or iy0 < 0 or ix0 < 0 or iz1 >= wlay.z.shape[0] or iy1 >= wlay.y.shape[0]
+            or ix1 >= wlay.x.shape[0] or iz1 - iz0 >= ptile or iy1 - iy0 >= ptile or ix1 - ix0 >= ptile):
         return False
-    return not _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
+    return not _unloaded(onehot, wlay.x[ix0], wlay.y[iy0], wlay.z[iz0], wlay.x[ix1], wlay.y[iy1], wlay.z[iz1])
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -1597,8 +1667,8 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 
 
 @njit(fastmath=False, cache=True)
-def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
-               onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
+def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
+               onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
                nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, nodes_b, cells, koff,
                want_residual):
     """Every voxel of one output row (z, y) of the block.
@@ -1620,7 +1690,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     y = task % by
     nb = fwd.shape[0]
     acc = np.zeros(nb)
-    touched = np.empty(8 * widx.shape[3], np.int64)
+    touched = np.empty(8 * widx.shape[1], np.int64)
     m = np.empty(12)
     x = np.empty(3)
     xb = np.empty(3)
@@ -1666,10 +1736,9 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             if gx < rigid_lo[b, 2] or gx > rigid_hi[b, 2]:
                 continue
             x[0], x[1], x[2] = _affine(inv[b], y0, y1, y2)
-            jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(x[0], x[1], x[2], wpi, wfull, woff,
-                                                                 winterp)
-            sz_, sy_, sx_ = onehot.shape
-            if jx0 < 0 or jy0 < 0 or jz0 < 0 or jx1 >= sx_ or jy1 >= sy_ or jz1 >= sz_:
+            there, jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(x[0], x[1], x[2], wpi, wfull, wlay,
+                                                                        winterp)
+            if not there:
                 continue
             if _unloaded(onehot, jx0, jy0, jz0, jx1, jy1, jz1):
                 continue  # a tile without weight of b (else it would have been read): not b's bone
@@ -1678,7 +1747,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     near_bone = True  # the bone's surface layer: solved below if no bone holds it
                     xr[0], xr[1], xr[2] = x[0], x[1], x[2]
                 continue
-            val, inside, ms = _sample(rest, roff, rfull, rpi, x[0], x[1], x[2], nearest, default)
+            val, inside, ms = _sample(rest, rlay, rfull, rpi, x[0], x[1], x[2], nearest, default)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                 done = True
@@ -1693,13 +1762,13 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             # a rigid pre-image in a cell at the surface of bone b: the blend there is nearly
             # T_b, so the fixed point from T_b^-1 y finds the pre-image next to the bone, which
             # wins over a fold's other pre-images as the bone's interior does
-            rn, ms = _solve(y0, y1, y2, xr, xs, pout, iterations, tol, wpi, wfull, woff, widx, wval,
+            rn, ms = _solve(y0, y1, y2, xr, xs, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
                             onehot, field, fwd, dq, blend, winterp, acc, touched, m)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                 done = True
             elif rn <= tol:
-                val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
+                val, inside, ms = _sample(rest, rlay, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
                 if ms:
                     _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                     done = True
@@ -1717,7 +1786,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             if gx % seg == 0:
                 have = False
             best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                      wpi, wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo,
+                                      wpi, wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo,
                                       hi, presence, ptile, blend, winterp, acc, touched, m, x, xb)
             have = False
         else:
@@ -1743,20 +1812,20 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             for i in range(3):
                 xst[i] = xa[i] + tx * (xe[i] - xa[i])
             if cls == _CELL_INTERPOLATE:
-                val, inside, ms = _sample(rest, roff, rfull, rpi, xst[0], xst[1], xst[2], nearest,
+                val, inside, ms = _sample(rest, rlay, rfull, rpi, xst[0], xst[1], xst[2], nearest,
                                           default)
                 if ms:
                     _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                     continue
                 rn = np.nan
                 if want_residual:
-                    rn = _residual_at(xst[0], xst[1], xst[2], y0, y1, y2, pout, wpi, wfull, woff,
+                    rn = _residual_at(xst[0], xst[1], xst[2], y0, y1, y2, pout, wpi, wfull, wlay,
                                       widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
                                       touched, m)
                 if inside:
                     _set(out, status, residual, z, y, xi, val, _VALID, rn)
                     if use_body:
-                        settled[xi] = _in_body(body, roff, rfull, rpi, xst[0], xst[1], xst[2]) == 1
+                        settled[xi] = _in_body(body, rlay, rfull, rpi, xst[0], xst[1], xst[2]) == 1
                     warm = warm_step = True
                     for i in range(3):
                         xw[i] = xwi[i] = xst[i]
@@ -1773,19 +1842,19 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     for i in range(3):  # (a pre-image from a mixed cell has no interpolated start)
                         x[i] = xw[i] + (xst[i] - xwi[i] if warm_step else 0.0)
                     best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                        wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
                                         acc, touched, m)
                 if not miss and best > _CELL_FACTOR * tol:
                     x[0], x[1], x[2] = xst[0], xst[1], xst[2]
                     rn, miss = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                      wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                      wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
                                       acc, touched, m)
                     if rn < best:
                         best = rn
                         xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
                 if not miss and best > _CELL_FACTOR * tol:
                     rn, miss, _ = _preimage(y0, y1, y2, False, xst, xb, False, pout, iterations, tol,
-                                            max_res, wpi, wfull, woff, widx, wval, onehot, field, fwd,
+                                            max_res, wpi, wfull, wlay, widx, wval, onehot, field, fwd,
                                             inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m, x, xc)
                     if rn < best:
                         best = rn
@@ -1803,7 +1872,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                 if use_warm:
                     x[0], x[1], x[2] = xw[0], xw[1], xw[2]
                     best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                        wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
                                         acc, touched, m)
                 for _ in range(0 if miss or best <= _CELL_FACTOR * tol else _MIXED_STARTS):
                     pick = 0
@@ -1817,7 +1886,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     for i in range(3):
                         x[i] = nodes_x[kz + dz, ky + dy, kx + dx, i]
                     rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                    wfull, woff, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                    wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
                                     acc, touched, m)
                     if ms:
                         miss = True
@@ -1832,14 +1901,14 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             continue
         rn = best if best < np.inf else np.nan
         if best <= max_res:
-            val, inside, ms = _sample(rest, roff, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
+            val, inside, ms = _sample(rest, rlay, rfull, rpi, xs[0], xs[1], xs[2], nearest, default)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                 continue
             if inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
                 if use_body:
-                    settled[xi] = _in_body(body, roff, rfull, rpi, xs[0], xs[1], xs[2]) == 1
+                    settled[xi] = _in_body(body, rlay, rfull, rpi, xs[0], xs[1], xs[2]) == 1
                 if not coarse:
                     have = True
                     xst[0], xst[1], xst[2] = xs[0], xs[1], xs[2]
@@ -1868,21 +1937,21 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             if not near:
                 continue
         y0, y1, y2 = _affine(opm, gx, gy, gz)
-        code, rn = _body_preimage(y0, y1, y2, x, xb, body, roff, rfull, rpi, pout, iterations, tol, wpi,
-                                  wfull, woff, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence,
+        code, rn = _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi,
+                                  wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence,
                                   ptile, blend, winterp, acc, touched, m)
         if code == 2:
             _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
         elif code == 1:
-            val, inside, ms = _sample(rest, roff, rfull, rpi, xb[0], xb[1], xb[2], nearest, default)
+            val, inside, ms = _sample(rest, rlay, rfull, rpi, xb[0], xb[1], xb[2], nearest, default)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
             elif inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
 
 
-def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx, wval,
-                onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
+def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
+                onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
                 winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
     """Nodes, then cells, then voxel rows of an output block, each stage over rows."""
@@ -1890,15 +1959,15 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, roff,
     if step > 1:
         seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
-            _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, roff, rfull,
-                      rpi, widx, wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
+            _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull,
+                      rpi, widx, wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
                       blend, winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
-                      onehot, field, woff, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
+                      onehot, field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
-        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, roff, rfull, rpi, widx,
-                   wval, onehot, field, woff, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
+        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx,
+                   wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
                    blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, nodes_b, cells, koff, want_residual)
 
@@ -1978,29 +2047,11 @@ def _block_tiles(corners_phys: np.ndarray, mats: _BoneMatrices, lo: np.ndarray, 
 
 
 def _resident_bytes(tiles: np.ndarray, tile: int, k: int, body: bool) -> int:
-    """Resident memory that reading ``tiles`` into their bounding-box arrays (:func:`_load_tiles`)
-    costs, counted by 4 KiB pages: the arrays are x-fastest, so where a row of the bounding box
-    is shorter than a page the rows of a (z, y) row of tiles are resident whole, and where it is
-    longer every voxel row of a run of tiles along x makes its own pages resident; rows of tiles
-    without any stay untouched zero pages.  The buffers in which the stores decode their chunks
-    add about a third to this (measured on 64-voxel tiles), which the budgets allow for."""
-    if not len(tiles):
-        return 0
-    page = 4096
-    row_bytes = [4 * k, k, 1, 4] + ([1] if body else [])  # weights, indices, one-hot map, rest, body
-    width = (int(tiles[:, 2].max()) - int(tiles[:, 2].min()) + 1) * tile  # bounding box, voxels along x
-    total = 0.0
-    for row in np.unique(tiles[:, :2], axis=0):
-        xs = np.sort(tiles[np.all(tiles[:, :2] == row, axis=1), 2])
-        runs = np.diff(np.append(np.flatnonzero(np.diff(xs, prepend=xs[0] - 2) != 1), len(xs)))
-        for b in row_bytes:
-            stride = width * b
-            if stride < page:  # one z-slice of the tile row: its voxel rows share pages
-                per_slice = tile * stride / page + 1.0
-            else:
-                per_slice = float(np.sum(tile * (1.0 + runs * tile * b / page)))
-            total += per_slice * tile * page
-    return int(total)
+    """Resident memory that reading ``tiles`` costs (:func:`_load_tiles`): each tile is
+    contiguous in the block's tile-major arrays (:func:`_tiled_layout`), so a tile costs its own
+    voxels' weights, indices, one-hot code, rest value (and body mask), whatever the tiles'
+    bounding box; tiles not read stay untouched zero pages."""
+    return int(len(tiles)) * tile ** 3 * (4 * k + k + 1 + 4 + (1 if body else 0))
 
 
 class _MemoryBudget:
@@ -2031,42 +2082,148 @@ class _MemoryBudget:
 _MEMORY = _MemoryBudget(_PROCESS_MEMORY_BUDGET)
 
 
-def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], w_g: Any, rest_g: Any = None,
-                body: bool = False) -> tuple[np.ndarray, ...]:
-    """Weights of ``tiles`` in arrays spanning their bounding box (other tiles are left as zero
-    pages, never touched, and marked not loaded in the one-hot map): start, idx, w, onehot.
+class _TileCache:
+    """Decoded tiles of one chunked run's stores, shared by the blocks that this process runs:
+    neighbouring output blocks read mostly the same tiles, and decoding a tile costs far more
+    than copying it.  Holds at most ``limit`` bytes, least recently used out first; a new run
+    (``run``, a token of :func:`deform_chunked`'s call) empties it, so that no tile outlives the
+    run that read it (beyond the next run's first tile, in a worker that a finished run leaves)."""
 
-    With ``rest_g`` (a rest store on the weights' grid) the rest image of the same tiles follows
-    the same way (and its ``labels/body`` mask when ``body``): start, idx, w, onehot, rest, body
-    (an empty array without ``body``).  The kernel reads a rest value only around a point whose
-    weights it read (:func:`_hull_loaded` for interpolated cells), so the unread tiles' zeros
-    are never used; resident memory follows the tiles read, not their bounding box.
+    def __init__(self, limit: int) -> None:
+        import threading
+        from collections import OrderedDict
+
+        self.limit = int(limit)
+        self.held = 0
+        self._run = ""
+        self._tiles: OrderedDict[tuple[int, ...], tuple[np.ndarray, ...]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, run: str, key: tuple[int, ...], load: Any) -> tuple[np.ndarray, ...]:
+        """The arrays of tile ``key`` of run ``run``: cached, else ``load()`` (outside the lock,
+        so that threads decode in parallel), kept while they fit."""
+        with self._lock:
+            if run != self._run:
+                self._empty(run)
+            hit = self._tiles.get(key)
+            if hit is not None:
+                self._tiles.move_to_end(key)
+                return hit
+        value = tuple(load())
+        nbytes = sum(a.nbytes for a in value)
+        with self._lock:
+            if run == self._run and key not in self._tiles and nbytes <= self.limit:
+                self._tiles[key] = value
+                self.held += nbytes
+                while self.held > self.limit:
+                    _, old = self._tiles.popitem(last=False)
+                    self.held -= sum(a.nbytes for a in old)
+        return value
+
+    def forget(self, run: str) -> None:
+        """Drop the tiles of ``run`` (its end)."""
+        with self._lock:
+            if run == self._run:
+                self._empty("")
+
+    def _empty(self, run: str) -> None:
+        self._tiles.clear()
+        self.held = 0
+        self._run = run
+
+
+_TILES = _TileCache(_TILE_CACHE_BYTES)
+
+
+@dataclass(frozen=True)
+class _TileArrays:
+    """The tiles of a chunked block in tile-major flat arrays (:func:`_load_tiles`)."""
+
+    layout: _Layout  # of the tiles' bounding box (weight grid; the rest grid too when shared)
+    idx: np.ndarray  # (N, k) uint8 bone indices
+    w: np.ndarray  # (N, k) float32 weights
+    onehot: np.ndarray  # (N,) uint8 one-hot codes, _NOT_LOADED in tiles not read
+    rest: np.ndarray | None  # (N,) float32 rest image on a shared grid, else None
+    body: np.ndarray  # (N,) uint8 body mask on a shared grid with ``body``, else empty
+    parts: tuple[slice, ...]  # element ranges of the tiles read
+
+
+def _load_tiles(tiles: np.ndarray, tile: int, shape: tuple[int, int, int], indices: Any, weights: Any,
+                rest: Any = None, body: Any = None, *, cache: _TileCache | None = None,
+                run: str = "") -> _TileArrays:
+    """Read the weights of ``tiles`` (zyx tile indices) into tile-major arrays over their
+    bounding box (:func:`_tiled_layout`): each tile read fills its own contiguous elements, and the
+    others stay untouched zero pages (marked not loaded in the one-hot map), so resident memory
+    follows the tiles read (:func:`_resident_bytes`), not their bounding box.
+
+    ``indices`` and ``weights`` are the weight store's (opened) arrays; with ``rest`` (the rest
+    image's array, on the weights' grid) the rest image of the same tiles follows on the same
+    layout, and with ``body`` (its body mask's array) the body mask.  The kernel reads a rest value
+    only around a point whose weights it read (:func:`_hull_loaded` for interpolated cells), so
+    the unread tiles' zeros are never used.  With ``cache``, decoded tiles of run ``run`` are
+    taken from it and kept in it.
     """
     full = np.asarray(shape)
-    start = tiles.min(axis=0) * tile
+    t0 = tiles.min(axis=0)
+    start = t0 * tile
     stop = np.minimum((tiles.max(axis=0) + 1) * tile, full)
-    size = tuple(int(n) for n in stop - start)
-    k = int(w_g["indices"].shape[3])
-    idx = np.zeros((*size, k), np.uint8)
-    wv = np.zeros((*size, k), np.float32)
-    onehot = np.zeros(size, np.uint8)  # _NOT_LOADED
-    rest = np.zeros(size, np.float32) if rest_g is not None else None
-    mask = np.zeros(size if body else (0, 0, 0), np.uint8)
+    extent = tuple(int(n) for n in stop - start)
+    nt = [-(-n // tile) for n in extent]
+    cube = tile ** 3
+    n = nt[0] * nt[1] * nt[2] * cube
+    k = int(indices.shape[3])
+    idx = _lazy_zeros((n, k), np.uint8)
+    wv = _lazy_zeros((n, k), np.float32)
+    onehot = _lazy_zeros((n,), np.uint8)  # _NOT_LOADED
+    rest_v = _lazy_zeros((n,), np.float32) if rest is not None else None
+    mask = _lazy_zeros((n if body is not None and rest is not None else 0,), np.uint8)
+    parts = []
     for t in tiles:
         g0 = t * tile
         g1 = np.minimum(g0 + tile, full)
         src = tuple(slice(int(a), int(b)) for a, b in zip(g0, g1, strict=True))
-        dst = tuple(slice(int(a - s0), int(b - s0)) for a, b, s0 in zip(g0, g1, start, strict=True))
-        idx[dst] = w_g["indices"][src]
-        wv[dst] = w_g["weights"][src]
-        onehot[dst] = _one_hot_map(np.ascontiguousarray(idx[dst]), np.ascontiguousarray(wv[dst]))
-        if rest is not None:
-            rest[dst] = rest_g["0"][src]
-            if body:
-                mask[dst] = rest_g["labels/body/0"][src]
-    if rest is None:
-        return start.astype(np.int64), idx, wv, onehot
-    return start.astype(np.int64), idx, wv, onehot, rest, mask
+        sub = tuple(slice(0, int(b - a)) for a, b in zip(g0, g1, strict=True))
+        rel = t - t0
+        slot = int((rel[0] * nt[1] + rel[1]) * nt[2] + rel[2])
+        part = slice(slot * cube, (slot + 1) * cube)
+        parts.append(part)
+        load = partial(_decode_tile, src, indices, weights, rest, body if mask.size else None)
+        arrays = load() if cache is None else cache.get(run, tuple(int(v) for v in t), load)
+        idx[part].reshape(tile, tile, tile, k)[sub] = arrays[0]
+        wv[part].reshape(tile, tile, tile, k)[sub] = arrays[1]
+        onehot[part].reshape(tile, tile, tile)[sub] = arrays[2]
+        if rest_v is not None:
+            rest_v[part].reshape(tile, tile, tile)[sub] = arrays[3]
+            if mask.size:
+                mask[part].reshape(tile, tile, tile)[sub] = arrays[4]
+    return _TileArrays(_tiled_layout(extent, tile, start), idx, wv, onehot, rest_v, mask, tuple(parts))
+
+
+def _lazy_zeros(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    """Zeros whose memory becomes resident only in the pages written: anonymous memory without
+    transparent huge pages (numpy asks for huge pages for large arrays, and then every tile
+    written into a block's bounding box would make whole 2 MiB pages resident)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if nbytes == 0:
+        return np.zeros(shape, dtype)
+    buf = mmap.mmap(-1, nbytes)
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):
+        buf.madvise(mmap.MADV_NOHUGEPAGE)
+    return np.frombuffer(buf, dtype=dtype).reshape(shape)
+
+
+def _decode_tile(src: tuple[slice, ...], indices: Any, weights: Any, rest: Any,
+                 body: Any) -> tuple[np.ndarray, ...]:
+    """One tile of the stores' arrays: indices, weights, one-hot codes, then (with ``rest``) the
+    rest image and (with ``body``) the body mask."""
+    ti = np.asarray(indices[src], dtype=np.uint8)
+    tw = np.asarray(weights[src], dtype=np.float32)
+    arrays = [ti, tw, _one_hot_map(ti, tw)]
+    if rest is not None:
+        arrays.append(np.asarray(rest[src], dtype=np.float32))
+        if body is not None:
+            arrays.append(np.asarray(body[src], dtype=np.uint8))
+    return tuple(arrays)
 
 
 def _rest_region(grid: _Grid, w_grid: _Grid, w_start: np.ndarray, w_stop: np.ndarray,
@@ -2112,21 +2269,41 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     after the other, which keeps a block's tiles few where a pose spreads its pre-images far
     apart (not below any set size: one cell row still reads a tile per bone); and the blocks running at
     once in a process hold at most ``_PROCESS_MEMORY_BUDGET`` bytes of tiles together
-    (:class:`_MemoryBudget`; one larger than that runs alone).
+    (:class:`_MemoryBudget`; one larger than that runs alone).  A block's tiles are contiguous in
+    its arrays (:func:`_tiled_layout`), so a tile costs its own data (6.5 MB for a 64-voxel tile
+    with 4 weights and a body mask), and decoded tiles are shared with the blocks that follow
+    (:class:`_TileCache`, ``_TILE_CACHE_BYTES`` per process): a process holds at most about
+    those two budgets of tiles.
     """
-    import zarr
-
     info = block_info[0]
     (oz0, oz1), (oy0, oy1), (ox0, ox1) = info["array-location"]
     context = _BlockContext(
         params=params, out_grid=_grid_from_geometry(params["out_geom"]),
         rest_grid=_grid_from_geometry(params["rest_geom"]), w_grid=_grid_from_geometry(params["w_geom"]),
-        rest_g=zarr.open_group(store=params["rest_path"], mode="r"),
-        w_g=zarr.open_group(store=params["weights_path"], mode="r"),
+        stores=_Stores.open(params),
     )
     out, status = _deform_region(context, (oz0, oy0, ox0), (oz1, oy1, ox1))
     out[status != _VALID] = np.nan
     return out
+
+
+@dataclass(frozen=True)
+class _Stores:
+    """The arrays that a chunked block reads, opened once per block (opening a zarr array reads
+    its metadata, which costs more than decoding a tile)."""
+
+    indices: Any
+    weights: Any
+    rest: Any
+    body: Any  # None without a body mask
+
+    @classmethod
+    def open(cls, params: Mapping[str, Any]) -> _Stores:
+        import zarr
+
+        rest_g = zarr.open_group(store=params["rest_path"], mode="r")
+        w_g = zarr.open_group(store=params["weights_path"], mode="r")
+        return cls(w_g["indices"], w_g["weights"], rest_g["0"], rest_g["labels/body/0"] if params["body"] else None)
 
 
 @dataclass(frozen=True)
@@ -2137,8 +2314,7 @@ class _BlockContext:
     out_grid: _Grid
     rest_grid: _Grid
     w_grid: _Grid
-    rest_g: Any
-    w_g: Any
+    stores: _Stores
 
     @property
     def shared_grid(self) -> bool:
@@ -2187,7 +2363,7 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
                 part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
                 out[part], status[part] = _deform_region(context, lo_, hi_)
             break
-        held = _MEMORY.acquire(_resident_bytes(tiles, tile, int(context.w_g["indices"].shape[3]), params["body"]))
+        held = _MEMORY.acquire(_resident_bytes(tiles, tile, int(context.stores.indices.shape[3]), params["body"]))
         try:
             out, status, nodes_s = _deform_tiles(context, start, stop, tiles)
         finally:
@@ -2210,27 +2386,31 @@ def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tup
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     out = np.full(shape, np.float32(params["default"]))
     status = np.zeros(shape, np.uint8)
-    if context.shared_grid:  # the rest image read tile by tile with the weights
-        ws, idx, wv, onehot, rest, body = _load_tiles(tiles, tile, w_grid.shape, context.w_g, context.rest_g,
-                                                      params["body"])
-        rs = ws
+    shared = context.shared_grid
+    stores = context.stores
+    read = _load_tiles(tiles, tile, w_grid.shape, stores.indices, stores.weights, stores.rest if shared else None,
+                       stores.body if shared else None, cache=_TILES, run=params["run"])
+    if shared:  # the rest image read tile by tile with the weights
+        rest, body, rlay = read.rest, read.body, read.layout
     else:  # the rest box under the tiles' bounding box
-        ws, idx, wv, onehot = _load_tiles(tiles, tile, w_grid.shape, context.w_g)
-        rs, re_ = _rest_region(rest_grid, w_grid, ws, ws + np.asarray(onehot.shape), params["pad"])
+        w_start = read.layout.offset
+        w_stop = w_start + np.array([len(read.layout.z), len(read.layout.y), len(read.layout.x)])
+        rs, re_ = _rest_region(rest_grid, w_grid, w_start, w_stop, params["pad"])
         region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
-        rest = np.ascontiguousarray(context.rest_g["0"][region], dtype=np.float32)
-        body = (np.ascontiguousarray(context.rest_g["labels/body/0"][region], dtype=np.uint8)
-                if params["body"] else np.zeros((0, 0, 0), np.uint8))
-    field = _field_for(idx, wv, mats, _blend_name(params["blend"]),
-                       _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
+        rest_box = np.ascontiguousarray(stores.rest[region], dtype=np.float32)
+        rest, rlay = rest_box.reshape(-1), _dense_layout(rest_box.shape, rs)
+        body = (np.ascontiguousarray(stores.body[region], dtype=np.uint8).reshape(-1)
+                if stores.body is not None else np.zeros(0, np.uint8))
+    field = _field_for(read.idx, read.w, mats, _blend_name(params["blend"]),
+                       _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"], read.parts)
     nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
     residual = np.empty(shape, np.float32)
     _run_serial(
         out, status, residual, np.asarray(start, np.int64),
         np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
-        np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, np.asarray(rs, np.int64),
-        np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), idx, wv, onehot,
-        field, ws, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+        np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, rlay,
+        np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), read.idx, read.w, read.onehot,
+        field, read.layout, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
         mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"], tile,
         params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False,
         params["iterations"], params["tolerance"], params["max_residual"], params["default"],
