@@ -10,7 +10,7 @@ import pytest
 import scipy.ndimage as ndi
 import SimpleITK as sitk
 
-from volpipe import deform
+from volpipe import deform, preimage
 from volpipe.io import InputError, image_geometry
 from volpipe.spatial import (
     grid_points,
@@ -318,13 +318,14 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
 
 
 def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, stores, tmp_path, monkeypatch):
-    # with no budget at all every block is halved down to single coarse-cell rows, each read with
-    # its own (smaller) tile set; node rows keep their warm-start chains, so nothing changes
+    # with a tile pool that holds no tile every block is halved down to single coarse-cell rows,
+    # each read with its own (smaller) tile set and run alone; node rows keep their warm-start
+    # chains, so nothing changes
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
     mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
     regions = []
     real = deform._deform_region
-    monkeypatch.setattr(deform, "_BLOCK_TILE_BUDGET", 0)
+    monkeypatch.setattr(deform, "_TILES", deform._TilePool(0))
     monkeypatch.setattr(deform, "_deform_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
     blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
@@ -334,6 +335,125 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
                                sitk.GetArrayFromImage(mem.image), atol=1e-5)
+    assert deform._TILES.held == 0  # the run's end emptied the pool
+
+
+def _resident() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class _CountingArray:
+    """A store array that counts the tiles read from it."""
+
+    def __init__(self, array: np.ndarray) -> None:
+        self.array, self.shape, self.reads = array, array.shape, []
+
+    def __getitem__(self, where):
+        self.reads.append(tuple(s.start for s in where[:3]))
+        return self.array[where]
+
+
+def _pool_source(tile: int = 16, n: int = 4, k: int = 4, *, rest: bool = True):
+    rng = np.random.default_rng(0)
+    shape = (n * tile,) * 3
+    idx = rng.integers(0, 16, (*shape, k), dtype=np.uint8)
+    w = rng.random((*shape, k), dtype=np.float32)
+    w[:, :, np.arange(shape[2]) % tile < tile // 2] = [1.0, 0.0, 0.0, 0.0]  # one-hot voxels in every tile
+    image = rng.random(shape, dtype=np.float32) if rest else None
+    source = deform._TileSource(shape, tile, _CountingArray(idx), w, image)
+    return source, idx, w, image
+
+
+def test_tile_pool_views_hold_the_stores_tiles_and_only_the_blocks_own():
+    source, idx, w, image = _pool_source()
+    tile = source.tile
+    pool = deform._TilePool(100 * source.tile_bytes)
+    other = pool.acquire("run", np.array([[1, 1, 1]]), source)  # another block's tile
+    tiles = np.array([[0, 0, 0], [3, 3, 3], [0, 3, 2], [2, 1, 3]])
+    read = pool.acquire("run", tiles, source)
+    lay = read.layout
+    for t, part in zip(tiles, read.parts, strict=True):
+        z, y, x = np.meshgrid(*(np.arange(a * tile, (a + 1) * tile) for a in t), indexing="ij")
+        elements = lay.z[z] + lay.y[y] + lay.x[x]
+        # each tile is one contiguous range of elements, holding the store's voxels as the layout says
+        np.testing.assert_array_equal(np.sort(elements.ravel()), np.arange(part.start, part.stop))
+        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
+        np.testing.assert_array_equal(read.idx[elements], idx[where])
+        np.testing.assert_array_equal(read.w[elements], w[where])
+        np.testing.assert_array_equal(read.rest[elements], image[where])
+        codes = read.onehot[elements]
+        assert np.all(codes[:, :, : tile // 2] == idx[where][:, :, : tile // 2, 0] + 1)
+        assert np.all(codes[:, :, tile // 2:] == preimage._NOT_ONE_HOT)
+    # the other block's tile is in the pool, yet not loaded in this block's view (nor this one's in its)
+    assert np.count_nonzero(read.onehot) == len(tiles) * tile**3
+    assert np.count_nonzero(other.onehot) == tile**3
+    assert read.idx is other.idx  # one pool, nothing copied but the one-hot codes
+    assert len(source.indices.reads) == 5 and pool.held == 5 * source.tile_bytes
+
+
+def test_tile_pool_decodes_a_tile_once_and_evicts_the_least_recent_unpinned_tiles():
+    source, idx, *_ = _pool_source()
+    reads = source.indices.reads
+    pool = deform._TilePool(3 * source.tile_bytes)
+    a, b, c, d = np.array([[0, 0, 0]]), np.array([[0, 0, 1]]), np.array([[0, 0, 2]]), np.array([[0, 0, 3]])
+    for t in (a, b, c, a):  # a read again: a hit, not decoded again, and now the most recent
+        pool.acquire("run", t, source)
+        pool.release("run", t)
+    assert reads == [(0, 0, 0), (0, 0, 16), (0, 0, 32)]
+    pool.acquire("run", d, source)  # 4 tiles > 3: b, the least recently used, goes
+    pool.release("run", d)
+    assert pool.held == 3 * source.tile_bytes
+    view = pool.acquire("run", np.concatenate([a, c, d]), source)  # still there
+    assert len(reads) == 4
+    pool.release("run", np.concatenate([a, c, d]))
+    view = pool.acquire("run", b, source)  # decoded again (a, released first, goes), and whole
+    assert reads[-1] == (0, 0, 16) and len(reads) == 5
+    np.testing.assert_array_equal(view.idx[pool._part((0, 0, 1))].reshape(16, 16, 16, 4), idx[:16, :16, 16:32])
+
+
+def test_tile_pool_holds_blocks_back_until_their_tiles_fit_and_runs_a_large_one_alone():
+    import threading
+
+    source, *_ = _pool_source()
+    pool = deform._TilePool(2 * source.tile_bytes)
+    first = np.array([[0, 0, 0], [0, 0, 1]])
+    pool.acquire("run", first, source)  # pinned: the pool is full
+    got = threading.Event()
+
+    def second() -> None:
+        pool.acquire("run", np.array([[1, 1, 1]]), source)
+        got.set()
+
+    worker = threading.Thread(target=second, daemon=True)
+    worker.start()
+    assert not got.wait(0.2)  # its tile does not fit beside the pinned two: it waits
+    pool.release("run", first)
+    assert got.wait(5.0)
+    worker.join(5.0)
+    assert pool.held == 2 * source.tile_bytes  # one of the released tiles made room
+    pool.release("run", np.array([[1, 1, 1]]))
+    big = np.array([[0, 0, t] for t in range(4)])  # more than the whole pool: it runs alone
+    pool.acquire("run", big, source)
+    assert pool.held == 4 * source.tile_bytes
+    pool.release("run", big)
+
+
+def test_tile_pool_serves_no_tile_of_another_run_and_forgets_a_run_at_its_end():
+    source, *_ = _pool_source()
+    reads = source.indices.reads
+    pool = deform._TilePool(10 * source.tile_bytes)
+    t = np.array([[0, 0, 0]])
+    pool.acquire("run-a", t, source)
+    pool.release("run-a", t)
+    view = pool.acquire("run-b", t, source)  # another run: decoded again, into a new pool
+    assert reads == [(0, 0, 0), (0, 0, 0)] and pool.held == source.tile_bytes
+    pool.forget("run-b")  # a block of run-b still pins its tile: nothing is dropped
+    assert pool.held == source.tile_bytes
+    pool.release("run-b", t)
+    pool.forget("run-b")
+    assert pool.held == 0
+    assert np.count_nonzero(view.onehot) == source.tile**3  # a view outlives the pool's emptying
 
 
 def _resident() -> int:
@@ -342,70 +462,33 @@ def _resident() -> int:
 
 
 @pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs /proc (Linux) to read resident memory")
-def test_tiles_read_far_apart_cost_their_own_memory_not_their_bounding_box(tmp_path):
-    import zarr
-
-    tile, k = 32, 4
-    shape = (8 * tile,) * 3
-    group = zarr.open_group(store=str(tmp_path / "w.zarr"), mode="w", zarr_format=3)
-    zi = group.create_array("indices", shape=(*shape, k), dtype=np.uint8, chunks=(tile,) * 3 + (k,), fill_value=0)
-    zw = group.create_array("weights", shape=(*shape, k), dtype=np.float32, chunks=(tile,) * 3 + (k,),
-                            fill_value=0)
-    tiles = np.array([[0, 0, 0], [7, 7, 7], [0, 7, 3], [5, 1, 7]])
-    rng = np.random.default_rng(0)
-    for t in tiles:
-        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
-        zi[where] = rng.integers(0, 16, (tile, tile, tile, k), dtype=np.uint8)
-        w = rng.random((tile, tile, tile, k), dtype=np.float32)
-        w[: tile // 2] = [1.0, 0.0, 0.0, 0.0]  # one-hot voxels
-        zw[where] = w
-    deform._load_tiles(tiles[:1], tile, shape, zi, zw)  # the stores' decoders warmed up
+def test_tile_pool_memory_is_its_tiles_not_the_grid_and_evicted_tiles_give_it_back():
+    tile, k, n = 64, 4, 4
+    shape = (n * tile,) * 3
+    idx = np.zeros((*shape, k), np.uint8)
+    w = np.zeros((*shape, k), np.float32)
+    w[..., 0] = 1.0
+    source = deform._TileSource(shape, tile, idx, w, np.ones(shape, np.float32))
+    per_tile = tile**3 * (4 * k + k + 1 + 4)  # weights, indices, one-hot codes, rest image
+    assert source.tile_bytes == per_tile
+    pool = deform._TilePool(4 * per_tile)
+    pool.acquire("run", np.array([[0, 0, 0]]), source)  # the pool's arrays made, decoders warmed up
+    pool.release("run", np.array([[0, 0, 0]]))
+    tiles = np.array([[3, 3, 3], [0, 3, 2], [2, 1, 3]])
     before = _resident()
-    read = deform._load_tiles(tiles, tile, shape, zi, zw)
+    view = pool.acquire("run", tiles, source)
     grown = _resident() - before
-    data = len(tiles) * tile**3 * (4 * k + k + 1)  # weights, indices, one-hot codes
-    assert deform._resident_bytes(tiles, tile, k, False) == data + len(tiles) * tile**3 * 4  # and the rest image
-    box = 8**3 * tile**3 * (4 * k + k + 1)  # the tiles' bounding box is the whole grid: 128 times the data
-    assert read.idx.shape[0] * (4 * k + k + 1) == box
-    assert grown < data + 8 * 2**20, (grown, data, box)
-    # each tile read is one contiguous range of elements, holding the store's voxels as the layout says
-    lay = read.layout
-    for t, part in zip(tiles, read.parts, strict=True):
-        z, y, x = np.meshgrid(*(np.arange(a * tile, (a + 1) * tile) - o for a, o in zip(t, lay.offset, strict=True)),
-                              indexing="ij")
-        elements = lay.z[z] + lay.y[y] + lay.x[x]
-        np.testing.assert_array_equal(np.sort(elements.ravel()), np.arange(part.start, part.stop))
-        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
-        np.testing.assert_array_equal(read.idx[elements], zi[where])
-        np.testing.assert_array_equal(read.w[elements], zw[where])
-        codes = read.onehot[elements]
-        assert np.all(codes[: tile // 2] == zi[where][: tile // 2, ..., 0] + 1)
-        assert np.all(codes[tile // 2:] == deform._NOT_ONE_HOT)
-    assert np.count_nonzero(read.onehot) == len(tiles) * tile**3  # every other tile: not loaded
-
-
-def test_memory_budget_holds_blocks_back_until_their_tiles_fit():
-    import threading
-
-    budget = deform._MemoryBudget(1000)
-    first = budget.acquire(600)
-    got = threading.Event()
-
-    def second() -> None:
-        budget.release(budget.acquire(600))
-        got.set()
-
-    worker = threading.Thread(target=second, daemon=True)
-    worker.start()
-    assert not got.wait(0.2)  # 600 + 600 > 1000: waits for the first block
-    budget.release(first)
-    assert got.wait(5.0)
-    worker.join(5.0)
-    # a block larger than the whole budget runs when it is alone, and holds the others back
-    big = budget.acquire(1500)
-    assert budget.held == 1500
-    budget.release(big)
-    assert budget.held == 0
+    data = len(tiles) * (per_tile + tile**3)  # and the view's own one-hot codes
+    grid = n**3 * per_tile  # the pool spans the whole grid: 64 times a tile
+    assert view.idx.shape[0] * (4 * k + k + 1 + 4) == grid
+    assert grown < data + 8 * 2**20, (grown, data, grid)
+    pool.release("run", tiles)
+    del view
+    far = np.array([[1, 2, t] for t in range(4)])
+    before = _resident()
+    pool.acquire("run", far, source)  # evicts all four others, whose pages go back
+    assert pool.held == 4 * per_tile
+    assert _resident() - before < per_tile + 8 * 2**20  # 4 tiles in (26 MB), 4 out (and a view's codes)
 
 
 def test_local_cluster_path_equals_default(scene, stores, tmp_path):
@@ -548,27 +631,3 @@ def test_body_mask_on_another_grid_is_an_input_error():
     other = sitk.Image([8, 8, 8], sitk.sitkUInt8)
     with pytest.raises(InputError, match="body mask"):
         deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=other)
-
-
-def test_tile_cache_keeps_recent_tiles_within_its_limit_and_forgets_other_runs():
-    loads = []
-
-    def load(key, nbytes=400):
-        return lambda: loads.append(key) or (np.zeros(nbytes, np.uint8),)
-
-    cache = deform._TileCache(1000)
-    first = cache.get("run-a", (0, 0, 0), load((0, 0, 0)))
-    assert cache.get("run-a", (0, 0, 0), load((0, 0, 0))) is first  # a hit: not decoded again
-    cache.get("run-a", (0, 0, 1), load((0, 0, 1)))
-    cache.get("run-a", (0, 0, 0), load((0, 0, 0)))  # (0, 0, 0) is now the most recent
-    cache.get("run-a", (0, 0, 2), load((0, 0, 2)))  # 1200 bytes > 1000: the least recent, (0, 0, 1), goes
-    assert cache.held == 800
-    cache.get("run-a", (0, 0, 0), load((0, 0, 0)))
-    cache.get("run-a", (0, 0, 1), load((0, 0, 1)))
-    assert loads == [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 0, 1)]
-    cache.get("run-a", (9, 9, 9), load((9, 9, 9), 2000))  # larger than the whole cache: not kept
-    assert cache.held <= 1000
-    cache.get("run-b", (0, 0, 0), load((0, 0, 0)))  # another run: nothing of run-a is served
-    assert loads[-1] == (0, 0, 0) and cache.held == 400
-    cache.forget("run-b")
-    assert cache.held == 0
