@@ -343,6 +343,46 @@ def _resident() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def test_chunked_blocks_read_the_tiles_their_misses_name(scene, stores, tmp_path, monkeypatch):
+    # every block starts from its own tile only and its margin never grows: each further tile comes
+    # from a miss that names it, and the result still equals the in-memory one
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
+
+    def own_tile(corners_phys, mats, lo, hi, presence, grid, tile, pad):
+        u = corners_phys @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]
+        return (np.clip(np.floor(u.min(axis=0)), 0, None).astype(np.int64) // tile)[None, ::-1]
+
+    counts = []
+    real = deform._deform_tiles
+    monkeypatch.setattr(deform, "_block_tiles", own_tile)
+    monkeypatch.setattr(deform, "_MAX_GROW", 1)
+    monkeypatch.setattr(deform, "_deform_tiles", lambda c, a, b, t, r: counts.append(len(t)) or real(c, a, b, t, r))
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
+    blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
+    assert len(counts) > blocks and max(counts) > 1  # blocks ran again with the tiles named
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                               sitk.GetArrayFromImage(mem.image), atol=1e-5)
+
+
+def test_tile_slots_follow_the_tiled_layout_and_flags_name_their_tiles():
+    tile, extent = 8, (20, 9, 30)
+    lay = deform._tiled_layout(extent, tile, (0, 0, 0))
+    slots = deform._tile_slots(lay, tile)
+    assert slots.shape == (3, 2, 4)
+    np.testing.assert_array_equal(np.sort(slots.ravel()), np.arange(slots.size))  # one slot per tile
+    for t in np.ndindex(slots.shape):
+        z, y, x = np.meshgrid(*(np.arange(a * tile, min((a + 1) * tile, n)) for a, n in zip(t, extent, strict=True)),
+                              indexing="ij")
+        elements = lay.z[z] + lay.y[y] + lay.x[x]  # the tile's voxels lie in its slot
+        assert elements.min() >= slots[t] * tile**3 and elements.max() < (slots[t] + 1) * tile**3
+    flags = np.zeros(slots.size, np.uint8)
+    flags[slots[2, 1, 3]] = flags[slots[0, 0, 1]] = 1
+    np.testing.assert_array_equal(deform._flagged_tiles(flags, lay, tile), [[0, 0, 1], [2, 1, 3]])
+
+
 class _CountingArray:
     """A store array that counts the tiles read from it."""
 

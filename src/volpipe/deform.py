@@ -98,6 +98,7 @@ _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _MAX_BONES = 254
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
+_MAX_PASSES = 8  # passes of a chunked block that read the tiles its misses asked for
 # bytes of decoded tiles that the chunked blocks of one process share (_TilePool; a 64-voxel tile
 # with 4 weights, the rest image and a body mask is 6.5 MiB)
 _TILE_POOL_BYTES = 1024 * 2**20
@@ -793,7 +794,7 @@ def _deform_array(
             out, status, residual, zero3, np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3],
             np.ascontiguousarray(out_grid.to_index[:3, :3]), rest_flat, body_flat,
             _dense_layout(rest_arr.shape), np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(),
-            idx.reshape(-1, k), w.reshape(-1, k), onehot.reshape(-1), field,
+            idx.reshape(-1, k), w.reshape(-1, k), onehot.reshape(-1), np.zeros(0, np.uint8), field,
             _dense_layout(idx.shape), np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
             mats.forward, mats.inverse, mats.dual_quat, lo, hi, presence, int(segment), rigid_lo, rigid_hi,
             BLENDS.index(blend), _WEIGHT_INTERPOLATIONS.index(weight_interpolation),
@@ -1124,6 +1125,7 @@ class _TilePool:
         self._run = ""
         self._arrays: _TileArrays | None = None
         self._source: _TileSource | None = None
+        self._slots = np.zeros((0, 0, 0), np.int64)  # tile (zyx) -> its slot in the arrays
         self._loaded: dict[tuple[int, int, int], bool] = {}  # tile -> decoded (False: being decoded)
         self._pins: dict[tuple[int, int, int], int] = {}
         self._idle: OrderedDict[tuple[int, int, int], None] = OrderedDict()  # loaded, unpinned; oldest first
@@ -1212,12 +1214,11 @@ class _TilePool:
         self._cond.notify_all()
 
     def _part(self, key: tuple[int, int, int]) -> slice:
-        """Elements of tile ``key``: its first voxel's element (from the layout's tables), then
-        the tile's voxels in C order."""
-        assert self._arrays is not None and self._source is not None
-        lay, tile = self._arrays.layout, self._source.tile
-        first = int(lay.z[key[0] * tile] + lay.y[key[1] * tile] + lay.x[key[2] * tile])
-        return slice(first, first + tile ** 3)
+        """Elements of tile ``key``: the tile's voxels in C order from its slot's first element."""
+        assert self._source is not None
+        cube = self._source.tile ** 3
+        first = int(self._slots[key]) * cube
+        return slice(first, first + cube)
 
     def _store(self, arrays: _TileArrays, key: tuple[int, int, int], values: tuple[np.ndarray, ...]) -> None:
         assert self._source is not None
@@ -1255,8 +1256,8 @@ class _TilePool:
         if source is None:
             return
         layout = _tiled_layout(source.shape, source.tile, (0, 0, 0))
-        nt = [-(-n // source.tile) for n in source.shape]
-        n = nt[0] * nt[1] * nt[2] * source.tile ** 3
+        self._slots = _tile_slots(layout, source.tile)
+        n = self._slots.size * source.tile ** 3
         shared = source.rest is not None
         self._arrays = _TileArrays(
             layout, _lazy_zeros((n, source.k), np.uint8), _lazy_zeros((n, source.k), np.float32),
@@ -1267,6 +1268,19 @@ class _TilePool:
 
 
 _TILES = _TilePool(_TILE_POOL_BYTES)
+
+
+def _tile_slots(layout: _Layout, tile: int) -> np.ndarray:
+    """Slot of every tile (zyx tile index -> int) of a tile-major layout (:func:`_tiled_layout`):
+    the element of the tile's first voxel, from the layout's own tables, over the tile's size."""
+    tz, ty, tx = np.meshgrid(*(np.arange(0, len(axis), tile) for axis in (layout.z, layout.y, layout.x)),
+                             indexing="ij")
+    return (layout.z[tz] + layout.y[ty] + layout.x[tx]) // tile ** 3
+
+
+def _flagged_tiles(flags: np.ndarray, layout: _Layout, tile: int) -> np.ndarray:
+    """Tiles (zyx tile indices, (N, 3)) whose slot is flagged in ``flags`` (one per slot)."""
+    return np.argwhere(flags[_tile_slots(layout, tile)] != 0)
 
 
 def _lazy_zeros(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
@@ -1334,9 +1348,12 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     far apart would make it many times the block) and the rest image of the same tiles when it
     shares the weights' grid (the workflow's case; otherwise the rest box under them), through
     the process's tile pool (:class:`_TilePool`, ``_TILE_POOL_BYTES``), which the blocks that
-    follow share; a voxel whose solve needs an unread tile grows the margin (``pad``, times 4 up
-    to ``_MAX_GROW``) and the block is computed again; a voxel that still needs one then gets no
-    pre-image.  A block that needs more tiles than the pool holds is halved across its rows (along
+    follow share.  A voxel or node whose solve needs a tile that was not read names it (the
+    kernel flags it), and the block is computed again with the named tiles added, up to
+    ``_MAX_PASSES`` times (far from the hand, where the weights blend distant bones, pre-images
+    lie between the bones' inverse motions, in tiles that no bone's margin reaches); misses that
+    name no tile (the rest box off a shared grid) grow the margin instead (``pad``, times 4 up to
+    ``_MAX_GROW``); a voxel that still misses then gets no pre-image.  A block that needs more tiles than the pool holds is halved across its rows (along
     z or y, at coarse-cell boundaries, so that every node row keeps its warm-start chain: the
     halves give the block's result wherever their own tiles hold the solves) and the halves are
     computed one after the other (one cell row that still needs more runs alone, beyond the
@@ -1411,11 +1428,14 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
                         for x in (start[2], far[2])], dtype=float)
     corners_phys = corners @ out_grid.to_phys[:3, :3].T + out_grid.to_phys[:3, 3]
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
-    grow = 1
+    grow, passes = 1, 0
+    wanted = np.zeros((0, 3), np.int64)  # tiles that misses asked for
     while True:
         pad = params["pad"] * grow
         tiles = _block_tiles(corners_phys, mats, params["lo"], params["hi"], params["presence"], w_grid,
                              tile, pad)
+        if len(wanted):
+            tiles = np.unique(np.concatenate([tiles, wanted]), axis=0)
         halves = (_split_region(start, stop, params["coarse"])
                   if len(tiles) > _TILES.capacity(context.source) else None)
         if not len(tiles) or halves is not None:
@@ -1427,20 +1447,27 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
             break
         read = _TILES.acquire(params["run"], tiles, context.source)
         try:
-            out, status, nodes_s = _deform_tiles(context, start, stop, tiles, read)
+            out, status, nodes_s, asked = _deform_tiles(context, start, stop, tiles, read)
         finally:
             _TILES.release(params["run"], tiles)
         everything = len(tiles) == int(np.prod(params["presence"].shape[:3]))
-        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything or grow >= _MAX_GROW:
+        if not (np.any(status == _MISS) or np.any(nodes_s == _MISS)) or everything:
             break
-        grow *= 4
+        if len(asked) and passes < _MAX_PASSES:  # read the tiles that the misses asked for
+            wanted = np.concatenate([wanted, asked])
+            passes += 1
+            continue
+        if grow >= _MAX_GROW:
+            break
+        grow *= 4  # misses that name no tile (the rest box off a shared grid): a wider margin
     return out, status
 
 
 def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int],
-                  tiles: np.ndarray, read: _TileArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  tiles: np.ndarray, read: _TileArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run the kernel over the output voxels [start, stop) on the block's ``tiles`` (zyx tile
-    indices), acquired as ``read``: image, status and the coarse nodes' status."""
+    indices), acquired as ``read``: image, status, the coarse nodes' status and the tiles (zyx
+    tile indices, (N, 3)) whose absence made misses."""
     params = context.params
     out_grid, rest_grid, w_grid = context.out_grid, context.rest_grid, context.w_grid
     mats: _BoneMatrices = params["mats"]
@@ -1460,15 +1487,17 @@ def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tup
                 if context.body is not None else np.zeros(0, np.uint8))
     nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
     residual = np.empty(shape, np.float32)
+    tile = context.source.tile
+    wanted = np.zeros(read.onehot.shape[0] // tile ** 3, np.uint8)
     _run_serial(
         out, status, residual, np.asarray(start, np.int64),
         np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
         np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, rlay,
         np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), read.idx, read.w, read.onehot,
-        read.field, read.layout, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
+        wanted, read.field, read.layout, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
         mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"],
         params["segment"], params["rigid_lo"], params["rigid_hi"], params["blend"], params["winterp"], False,
         params["iterations"], params["tolerance"], params["max_residual"], params["default"],
         params["segment"], max(params["coarse"], 1), nodes_x, nodes_s, cells, koff, False,
     )
-    return out, status, nodes_s
+    return out, status, nodes_s, _flagged_tiles(wanted, read.layout, tile)

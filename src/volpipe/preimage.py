@@ -185,6 +185,28 @@ def _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _want(wanted, onehot, e):
+    """Flag the tile of element ``e`` in ``wanted`` (one flag per tile of a tile-major layout whose
+    tiles fill ``onehot`` exactly; empty where every tile is loaded): a miss there."""
+    if wanted.shape[0] > 0:
+        wanted[e // (onehot.shape[0] // wanted.shape[0])] = 1
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _want_cell(wanted, onehot, x0, x1, x2, wpi, wfull, wlay, winterp):
+    """Flag the unloaded tiles of the trilinear cell of physical x (:func:`_want`)."""
+    if wanted.shape[0] == 0:
+        return
+    inside, ix0, iy0, iz0, ix1, iy1, iz1, _, _, _ = _weight_cell(x0, x1, x2, wpi, wfull, wlay, winterp)
+    if not inside:
+        return
+    for corner in range(8):
+        e = ((iz1 if corner & 4 else iz0) + (iy1 if corner & 2 else iy0) + (ix1 if corner & 1 else ix0))
+        if onehot[e] == _NOT_LOADED:
+            _want(wanted, onehot, e)
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
     """The bone when all 8 corners are one-hot of the same bone, else -1."""
     b = onehot[iz0 + iy0 + ix0]
@@ -362,12 +384,12 @@ def _affine(a, x0, x1, x2):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot,
+def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted,
            field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
 
     ``miss``: the weights needed were not loaded, at the start or within ``_WANDER`` output
-    voxels of a pre-image.
+    voxels of a pre-image (their tiles then flagged in ``wanted``).
     """
     best = np.inf
     last = np.inf
@@ -377,7 +399,10 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wva
         if code == -2:  # the weights there were not read (a block of the chunked path)
             # the start itself, or a step from near convergence: the block needs more of the
             # stores; a step of a start that is far from converging just ends that start
-            return best, it == 0 or last <= _WANDER
+            if it == 0 or last <= _WANDER:
+                _want_cell(wanted, onehot, x[0], x[1], x[2], wpi, wfull, wlay, winterp)
+                return best, True
+            return best, False
         rn = _residual_norm(m, x[0], x[1], x[2], y0, y1, y2, pout)
         if rn < best:
             best = rn
@@ -434,10 +459,11 @@ def _inside(rfull, rpi, x0, x1, x2):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi, presence, ptile,
+def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, wanted, lo, hi, presence, ptile,
                 dominant):
     """Bone j's start ``T_j^-1 y`` into ``x``: -1 when outside the bone's influence box or in a
-    tile without its weight, 2 when the weights there were not read, else 1 when the nearest
+    tile without its weight, 2 when the weights there were not read (its tile then flagged in
+    ``wanted``), else 1 when the nearest
     voxel carries weight of j (with ``dominant``: when j is its largest weight) and 0 when not."""
     x[0], x[1], x[2] = _affine(inv[j], y0, y1, y2)
     ux, uy, uz = _affine(wpi, x[0], x[1], x[2])
@@ -454,6 +480,7 @@ def _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo,
         return 2
     v = ez + ey + ex
     if onehot[v] == _NOT_LOADED:
+        _want(wanted, onehot, v)
         return 2
     for s in range(1 if dominant else widx.shape[1]):
         if widx[v, s] == j and wval[v, s] > 0.0:
@@ -477,16 +504,16 @@ def _in_body(body, rlay, rfull, rpi, x0, x1, x2):
 
 @njit(fastmath=False, cache=True)
 def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi, wfull, wlay, widx,
-                   wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m):
+                   wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m):
     """A pre-image of physical y in the body, into ``xb``: (1 found, 0 none, 2 weights or body
     not read; residual).  Starts: every bone j's ``T_j^-1 y`` that lies in the body where j has
     the largest weight (a pre-image where another bone dominates is reached from that bone's)."""
     for j in range(fwd.shape[0]):
-        code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi, presence,
+        code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, wanted, lo, hi, presence,
                            ptile, True)
         if code != 1 or _in_body(body, rlay, rfull, rpi, x[0], x[1], x[2]) != 1:
             continue
-        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot,
+        rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted,
                         field, fwd, dq, blend, winterp, acc, touched, m)
         if ms:
             return 2, rn
@@ -500,7 +527,7 @@ def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, 
 
 @njit(fastmath=False, cache=True)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
-              wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
+              wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
               m, x, xb):
     """Pre-image of physical y into ``xs``. Returns (best residual in voxels, miss, searched).
 
@@ -519,7 +546,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
             if best <= tol or (cand >= nb and (best <= max_res or tried)):
                 break
             j = cand % nb
-            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, lo, hi,
+            code = _bone_start(j, y0, y1, y2, x, inv, wpi, wfull, wlay, widx, wval, onehot, wanted, lo, hi,
                                presence, ptile, False)
             if code < 0:
                 continue
@@ -533,7 +560,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
         else:
             x[0], x[1], x[2] = xst[0], xst[1], xst[2]
         rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
-                        onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+                        onehot, wanted, field, fwd, dq, blend, winterp, acc, touched, m)
         if ms:
             miss = True
             break
@@ -545,7 +572,7 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 @njit(fastmath=False, cache=True)
 def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull, rpi,
-              widx, wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
+              widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
               iterations, tol, max_res):
     """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
 
@@ -574,7 +601,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
         gx = min((kx + koff[2]) * step, ofull[2] - 1)
         y0, y1, y2 = _affine(opm, gx, gy, gz)
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                  wpi, wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence, ptile,
+                                  wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile,
                                   blend, winterp, acc, touched, m, x, xb)
         valid = not miss and best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2])
         in_body = False
@@ -582,7 +609,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
             in_body = valid and _in_body(body, rlay, rfull, rpi, xs[0], xs[1], xs[2]) == 1
             if not in_body:
                 code, _ = _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi,
-                                         wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi,
+                                         wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi,
                                          presence, ptile, blend, winterp, acc, touched, m)
                 if code == 2:
                     miss = True
@@ -726,7 +753,7 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 
 @njit(fastmath=False, cache=True)
 def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
-               onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
+               onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
                nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, nodes_b, cells, koff,
                want_residual):
     """Every voxel of one output row (z, y) of the block.
@@ -821,7 +848,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             # T_b, so the fixed point from T_b^-1 y finds the pre-image next to the bone, which
             # wins over a fold's other pre-images as the bone's interior does
             rn, ms = _solve(y0, y1, y2, xr, xs, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
-                            onehot, field, fwd, dq, blend, winterp, acc, touched, m)
+                            onehot, wanted, field, fwd, dq, blend, winterp, acc, touched, m)
             if ms:
                 _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
                 done = True
@@ -844,7 +871,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             if gx % seg == 0:
                 have = False
             best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                      wpi, wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo,
+                                      wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo,
                                       hi, presence, ptile, blend, winterp, acc, touched, m, x, xb)
             have = False
         else:
@@ -900,19 +927,19 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     for i in range(3):  # (a pre-image from a mixed cell has no interpolated start)
                         x[i] = xw[i] + (xst[i] - xwi[i] if warm_step else 0.0)
                     best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                        wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp,
                                         acc, touched, m)
                 if not miss and best > _CELL_FACTOR * tol:
                     x[0], x[1], x[2] = xst[0], xst[1], xst[2]
                     rn, miss = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                      wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                      wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp,
                                       acc, touched, m)
                     if rn < best:
                         best = rn
                         xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
                 if not miss and best > _CELL_FACTOR * tol:
                     rn, miss, _ = _preimage(y0, y1, y2, False, xst, xb, False, pout, iterations, tol,
-                                            max_res, wpi, wfull, wlay, widx, wval, onehot, field, fwd,
+                                            max_res, wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd,
                                             inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m, x, xc)
                     if rn < best:
                         best = rn
@@ -930,7 +957,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                 if use_warm:
                     x[0], x[1], x[2] = xw[0], xw[1], xw[2]
                     best, miss = _solve(y0, y1, y2, x, xs, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                        wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                        wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp,
                                         acc, touched, m)
                 for _ in range(0 if miss or best <= _CELL_FACTOR * tol else _MIXED_STARTS):
                     pick = 0
@@ -944,7 +971,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                     for i in range(3):
                         x[i] = nodes_x[kz + dz, ky + dy, kx + dx, i]
                     rn, ms = _solve(y0, y1, y2, x, xb, pout, iterations, _CELL_FACTOR * tol, wpi,
-                                    wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp,
+                                    wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp,
                                     acc, touched, m)
                     if ms:
                         miss = True
@@ -996,7 +1023,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                 continue
         y0, y1, y2 = _affine(opm, gx, gy, gz)
         code, rn = _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi,
-                                  wfull, wlay, widx, wval, onehot, field, fwd, inv, dq, lo, hi, presence,
+                                  wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence,
                                   ptile, blend, winterp, acc, touched, m)
         if code == 2:
             _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
@@ -1008,23 +1035,26 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
 
 def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
-                onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
+                onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
                 winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
-    """Nodes, then cells, then voxel rows of an output block, each stage over rows."""
+    """Nodes, then cells, then voxel rows of an output block, each stage over rows.
+
+    ``wanted`` (uint8, one flag per tile of the weights' tile-major layout, or empty when every
+    tile is loaded) gets the tiles whose absence made a voxel or node a miss."""
     nodes_b = np.zeros(nodes_s.shape, np.bool_)
     if step > 1:
         seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
             _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull,
-                      rpi, widx, wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
+                      rpi, widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
                       blend, winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
             _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
                       onehot, field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
         _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx,
-                   wval, onehot, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
+                   wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
                    blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, nodes_b, cells, koff, want_residual)
 
