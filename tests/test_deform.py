@@ -317,6 +317,17 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     assert np.allclose(nii.GetDirection(), scene.rest.GetDirection(), atol=1e-6)
 
 
+def test_chunked_output_equals_in_memory_when_every_voxel_is_solved(scene, stores, tmp_path):
+    # coarse=1: the kernel reads per-voxel blend matrices, which the tile pool builds with each tile
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, coarse=1)
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, coarse=1)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                               sitk.GetArrayFromImage(mem.image), atol=1e-5)
+
+
 def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, stores, tmp_path, monkeypatch):
     # with a tile pool that holds no tile every block is halved down to single coarse-cell rows,
     # each read with its own (smaller) tile set and run alone; node rows keep their warm-start
