@@ -1096,7 +1096,6 @@ class _TileArrays:
     rest: np.ndarray | None  # (N,) float32 rest image on a shared grid, else None
     body: np.ndarray  # (N,) uint8 body mask on a shared grid with a body mask, else empty
     field: np.ndarray  # (N, 12) float32 blend matrices when the kernel reads them, else (0, 12)
-    parts: tuple[slice, ...]  # element ranges of the block's tiles
 
 
 class _TilePool:
@@ -1187,10 +1186,10 @@ class _TilePool:
         if missing:
             raise RuntimeError(f"tiles {missing} of the weight store failed to decode in another block")
         onehot = _lazy_zeros(arrays.onehot.shape, np.uint8)  # _NOT_LOADED but for the block's tiles
-        parts = tuple(self._part(key) for key in keys)
-        for part in parts:
+        for key in keys:
+            part = self._part(key)
             onehot[part] = arrays.onehot[part]
-        return dataclasses.replace(arrays, onehot=onehot, parts=parts)
+        return dataclasses.replace(arrays, onehot=onehot)
 
     def release(self, run: str, tiles: np.ndarray) -> None:
         """Unpin ``tiles`` of run ``run`` (a block's end)."""
@@ -1263,7 +1262,7 @@ class _TilePool:
             layout, _lazy_zeros((n, source.k), np.uint8), _lazy_zeros((n, source.k), np.float32),
             _lazy_zeros((n,), np.uint8), _lazy_zeros((n,), np.float32) if shared else None,
             _lazy_zeros((n if shared and source.body is not None else 0,), np.uint8),
-            _lazy_zeros((n if source.forward is not None else 0, 12), np.float32), (),
+            _lazy_zeros((n if source.forward is not None else 0, 12), np.float32),
         )
 
 
