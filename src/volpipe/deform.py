@@ -1097,6 +1097,11 @@ class _TileArrays:
     body: np.ndarray  # (N,) uint8 body mask on a shared grid with a body mask, else empty
     field: np.ndarray  # (N, 12) float32 blend matrices when the kernel reads them, else (0, 12)
 
+    def per_tile(self) -> list[np.ndarray]:
+        """The arrays that hold data of each tile, in the order of :meth:`_TileSource.decode`."""
+        arrays = [self.idx, self.w, self.onehot, self.rest, self.body, self.field]
+        return [a for a in arrays if a is not None and a.size]
+
 
 class _TilePool:
     """Decoded tiles of one chunked run's stores, shared by the blocks that this process runs,
@@ -1137,7 +1142,7 @@ class _TilePool:
     def acquire(self, run: str, tiles: np.ndarray, source: _TileSource) -> _TileArrays:
         """Pin ``tiles`` (zyx tile indices, (N, 3)) of run ``run``, decoding those not in the pool,
         and return the block's view of them; :meth:`release` them when the block is done."""
-        keys = list(dict.fromkeys(tuple(int(v) for v in t) for t in tiles))
+        keys = _tile_keys(tiles)
         wanted = set(keys)
         nbytes = source.tile_bytes
         with self._cond:
@@ -1195,7 +1200,7 @@ class _TilePool:
         """Unpin ``tiles`` of run ``run`` (a block's end)."""
         with self._cond:
             if run == self._run:
-                self._unpin(list(dict.fromkeys(tuple(int(v) for v in t) for t in tiles)))
+                self._unpin(_tile_keys(tiles))
 
     def forget(self, run: str) -> None:
         """Drop the tiles of ``run`` (its end), unless its blocks still pin some."""
@@ -1224,23 +1229,14 @@ class _TilePool:
         tile = self._source.tile
         part = self._part(key)
         sub = tuple(slice(0, n) for n in values[0].shape[:3])
-        targets = [arrays.idx, arrays.w, arrays.onehot]
-        if arrays.rest is not None:
-            targets.append(arrays.rest)
-            if arrays.body.size:
-                targets.append(arrays.body)
-        if arrays.field.size:
-            targets.append(arrays.field)
-        for target, value in zip(targets, values, strict=True):
+        for target, value in zip(arrays.per_tile(), values, strict=True):
             target[part].reshape((tile,) * 3 + target.shape[1:])[sub] = value
 
     def _evict(self, key: tuple[int, int, int]) -> None:
         assert self._arrays is not None
         part = self._part(key)
-        a = self._arrays
-        for array in (a.idx, a.w, a.onehot, a.rest, a.body, a.field):
-            if array is not None and array.size:
-                _drop_pages(array, part)
+        for array in self._arrays.per_tile():
+            _drop_pages(array, part)
         del self._loaded[key]
         self._idle.pop(key, None)
         self.held -= self._source.tile_bytes if self._source is not None else 0
@@ -1267,6 +1263,11 @@ class _TilePool:
 
 
 _TILES = _TilePool(_TILE_POOL_BYTES)
+
+
+def _tile_keys(tiles: np.ndarray) -> list[tuple[int, int, int]]:
+    """The distinct tiles of ``tiles`` (zyx tile indices, (N, 3)) as keys, in their order."""
+    return list(dict.fromkeys(tuple(int(v) for v in t) for t in tiles))
 
 
 def _tile_slots(layout: _Layout, tile: int) -> np.ndarray:
@@ -1352,8 +1353,8 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     ``_MAX_PASSES`` times (far from the hand, where the weights blend distant bones, pre-images
     lie between the bones' inverse motions, in tiles that no bone's margin reaches); misses that
     name no tile (the rest box off a shared grid) grow the margin instead (``pad``, times 4 up to
-    ``_MAX_GROW``); a voxel that still misses then gets no pre-image.  A block that needs more tiles than the pool holds is halved across its rows (along
-    z or y, at coarse-cell boundaries, so that every node row keeps its warm-start chain: the
+    ``_MAX_GROW``); a voxel that still misses then gets no pre-image.  A block that needs more
+    tiles than the pool holds is halved across its rows (along z or y, at coarse-cell boundaries, so that every node row keeps its warm-start chain: the
     halves give the block's result wherever their own tiles hold the solves) and the halves are
     computed one after the other (one cell row that still needs more runs alone, beyond the
     pool's limit).  So a process holds about the pool's bytes of tiles, whatever the volume.
