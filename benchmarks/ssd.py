@@ -293,8 +293,6 @@ def run_chunked(args) -> None:
                 zb[z0:z0 + c, y0:y0 + c] = (np.asarray(rg["0"][z0:z0 + c, y0:y0 + c]) > 50).astype(np.uint8)
         deform._write_ome_attrs(body_group, geom, name="body", label=True)
         labels.attrs["ome"] = {"version": "0.5", "labels": ["body"]}
-    if args.no_body and "labels" in rg:
-        del rg["labels"]
     print(f"synthetic stores {size} in {work} ready in {time.perf_counter() - t0:.1f} s; "
           f"body priority: {'off' if args.no_body else 'on'}")
     # warm-up: the block kernels on a tiny chunked run (compiled there on a first run, which then
@@ -307,7 +305,7 @@ def run_chunked(args) -> None:
                               write_weights(vws, Path(warm) / "w.zarr", chunks=16), tws, Path(warm) / "o.zarr",
                               chunks=16)
     t = time.perf_counter()
-    deform.deform_chunked(rest_p, w_p, transforms, out_p, chunks=c)
+    deform.deform_chunked(rest_p, w_p, transforms, out_p, chunks=c, body=not args.no_body)
     t_ssd = time.perf_counter() - t
     valid = zarr.open_group(store=str(out_p), mode="r")["labels/valid/0"]
     frac = float(np.mean([np.mean(valid[z0:z0 + c]) for z0 in range(0, nz, c)]))

@@ -394,6 +394,18 @@ def test_tile_slots_follow_the_tiled_layout_and_flags_name_their_tiles():
     np.testing.assert_array_equal(deform._flagged_tiles(flags, lay, tile), [[0, 0, 1], [2, 1, 3]])
 
 
+def test_chunked_tasks_list_every_chunk_once_in_a_compact_order():
+    order = deform._chunk_order((100, 130, 70), 16)  # 7 x 9 x 5 chunks, none a power of 2
+    assert order.shape == (7 * 9 * 5, 3)
+    rank = np.full((7, 9, 5), -1)
+    rank[tuple(order.T)] = np.arange(len(order))
+    np.testing.assert_array_equal(np.sort(rank.ravel()), np.arange(len(order)))  # each chunk once
+    # a chunk's neighbour along any axis comes a few tasks later or earlier (in row order, along
+    # z it comes a whole slab of 45 chunks later, after the tiles they share have left the pool)
+    for axis in range(3):
+        assert np.median(np.abs(np.diff(rank, axis=axis))) <= 4
+
+
 class _CountingArray:
     """A store array that counts the tiles read from it."""
 
@@ -665,6 +677,8 @@ def test_body_priority_tissue_wins_over_air_where_the_mapping_folds():
 
 
 def test_body_priority_chunked_equals_in_memory(tmp_path):
+    import zarr
+
     fold = FoldScene()
     rest = deform.write_volume_zarr(fold.rest, tmp_path / "rest.zarr", chunks=16, body=fold.body)
     weights = write_weights(fold.weights, tmp_path / "weights.zarr", chunks=16)
@@ -676,6 +690,15 @@ def test_body_priority_chunked_equals_in_memory(tmp_path):
                                sitk.GetArrayFromImage(mem.image), atol=1e-5)
     body_back = deform.read_volume_zarr(rest, array="labels/body/0")
     np.testing.assert_array_equal(sitk.GetArrayFromImage(body_back), sitk.GetArrayFromImage(fold.body))
+    # body=False leaves the store's mask aside: the in-memory result without a body, where the
+    # folded voxels take their air pre-image
+    bare = deform.deform_volume(fold.rest, fold.weights, fold.transforms, segment=16)
+    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "bare.zarr", chunks=16, body=False)
+    got = sitk.GetArrayFromImage(deform.read_volume_zarr(out))
+    np.testing.assert_allclose(got, sitk.GetArrayFromImage(bare.image), atol=1e-5)
+    where, expected = fold.folded_body()
+    assert np.abs(got[where] - expected[where]).max() > 0.1 * np.abs(expected[where]).max()
+    assert "labels/body/0" in zarr.open_group(store=str(rest), mode="r")  # the store keeps its mask
 
 
 def test_body_mask_on_another_grid_is_an_input_error():

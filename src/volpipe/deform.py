@@ -418,6 +418,7 @@ def deform_chunked(
     coarse: int = 4,
     bone_priority: bool = True,
     pad: int = 4,
+    body: bool = True,
     nifti: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Deform a zarr rest volume block by block over the output chunks, each block reading only
@@ -437,7 +438,8 @@ def deform_chunked(
         Destination OME-Zarr 0.5 store: image ``0`` (float32) and label image ``labels/valid``
         (uint8); written under a temporary name and renamed.
     chunks : int
-        Edge of the output chunks, which are also the dask blocks and the warm-start segments.
+        Edge of the output chunks, which are also the dask tasks' blocks and the warm-start
+        segments.
     scheduler : distributed.Client or str, optional
         A dask distributed client (or its address); the threaded scheduler by default.
     reference : SimpleITK.Image or geometry dict, optional
@@ -447,6 +449,9 @@ def deform_chunked(
         options and ``segment=chunks`` the two agree voxel for voxel.
     pad : int
         Voxels added around each block's input region.
+    body : bool
+        Use the rest store's body mask (label image ``labels/body``) when it has one, as
+        :func:`deform_volume` uses its ``body``; False deforms without it (no body priority).
     nifti : path-like, optional
         Also write the deformed image as NIfTI (reads the whole output into memory).
 
@@ -475,7 +480,7 @@ def deform_chunked(
     if tuple(rest_group["0"].shape) != tuple(int(n) for n in rest_geom["size"][::-1]):
         raise InputError(f"rest volume store {rest_p}: array '0' of shape {rest_group['0'].shape} does not "
                          f"match the geometry size {rest_geom['size']} (x, y, z)")
-    has_body = "labels/body/0" in rest_group
+    has_body = bool(body) and "labels/body/0" in rest_group
     if has_body and tuple(rest_group["labels/body/0"].shape) != tuple(rest_group["0"].shape):
         raise InputError(f"rest volume store {rest_p}: label image 'labels/body' of shape "
                          f"{rest_group['labels/body/0'].shape} does not match the image {rest_group['0'].shape}")
@@ -511,11 +516,16 @@ def deform_chunked(
         labels.create_group("valid").create_array(
             "0", shape=out_shape, dtype=np.uint8, chunks=(chunks,) * 3, fill_value=0)
         # each task deforms one output chunk and writes it to both arrays (whole chunks: no
-        # lock), returning only its count of valid voxels, so that no block waits in memory
-        template = da.zeros(out_shape, chunks=(chunks,) * 3, dtype=np.float32)
-        counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp)), template,
-                               chunks=tuple((1,) * len(c) for c in template.chunks), dtype=np.int64,
-                               meta=np.empty((0, 0, 0), np.int64))
+        # lock), returning only its count of valid voxels, so that no block waits in memory; the
+        # tasks list the chunks in Morton order (dask runs independent tasks in the order of their
+        # keys), so that the blocks that run close in time read nearly the same tiles and the
+        # tile pool serves them (in row order, a block's neighbour in the next row of chunks
+        # comes a whole row later, after the tiles they share have left the pool)
+        order = _chunk_order(out_shape, chunks)
+        chunk_index = da.from_array(order, chunks=(1, 3))
+        counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp), chunks=chunks),
+                               chunk_index, drop_axis=1, chunks=((1,) * len(order),), dtype=np.int64,
+                               meta=np.empty((0,), np.int64))
         try:
             if scheduler is None:
                 import dask
@@ -1325,24 +1335,40 @@ def _rest_region(grid: _Grid, w_grid: _Grid, w_start: np.ndarray, w_stop: np.nda
     return start[::-1], stop[::-1]
 
 
-def _deform_and_store(template: np.ndarray, *, params: dict[str, Any], out_path: str,
-                      block_info: Any = None) -> np.ndarray:
-    """One task of :func:`deform_chunked`: deform the block, write it to the output store's image
-    and valid arrays; returns its count of valid voxels, shape (1, 1, 1)."""
+def _chunk_order(shape: tuple[int, ...], chunks: int) -> np.ndarray:
+    """The chunks (cubes of edge ``chunks``) of a (z, y, x) array of ``shape``, as
+    chunk indices (N, 3), in Morton order (bits of z, y and x interleaved): chunks close in the
+    order are close in space, on every axis."""
+    n = [max(-(-int(s) // chunks), 1) for s in shape]
+    index = np.indices(n).reshape(3, -1).T
+    code = np.zeros(len(index), np.int64)
+    for bit in range(max(n).bit_length()):
+        for axis in range(3):
+            code |= ((index[:, axis] >> bit) & 1) << (3 * bit + 2 - axis)
+    return index[np.argsort(code, kind="stable")]
+
+
+def _deform_and_store(chunk_index: np.ndarray, *, params: dict[str, Any], out_path: str,
+                      chunks: int) -> np.ndarray:
+    """One task of :func:`deform_chunked`: deform the output chunk of ``chunk_index`` ((1, 3),
+    zyx), write it to the output store's image and valid arrays; returns its count of valid
+    voxels, shape (1,)."""
     import zarr
 
-    out = _deform_block(template, params=params, block_info=block_info)
-    (z0, z1), (y0, y1), (x0, x1) = block_info[0]["array-location"]
-    where = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
     group = zarr.open_group(store=out_path, mode="r+")
+    shape = group["0"].shape
+    start = tuple(int(c) * chunks for c in chunk_index[0])
+    stop = tuple(min(a + chunks, n) for a, n in zip(start, shape, strict=True))
+    out = _deform_block(params, start, stop)
+    where = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
     valid = np.isfinite(out)
     group["0"][where] = np.where(valid, out, np.float32(params["default"]))
     group["labels/valid/0"][where] = valid.astype(np.uint8)
-    return np.full((1, 1, 1), int(np.count_nonzero(valid)), np.int64)
+    return np.full(1, int(np.count_nonzero(valid)), np.int64)
 
 
-def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: Any = None) -> np.ndarray:
-    """Deform one output block; NaN marks voxels without a pre-image.
+def _deform_block(params: dict[str, Any], start: tuple[int, int, int], stop: tuple[int, int, int]) -> np.ndarray:
+    """Deform the output block [start, stop) (voxels, zyx); NaN marks voxels without a pre-image.
 
     Reads the weight tiles of :func:`_block_tiles` (not their whole bounding box: bones that move
     far apart would make it many times the block) and the rest image of the same tiles when it
@@ -1354,15 +1380,14 @@ def _deform_block(template: np.ndarray, *, params: dict[str, Any], block_info: A
     lie between the bones' inverse motions, in tiles that no bone's margin reaches); misses that
     name no tile (the rest box off a shared grid) grow the margin instead (``pad``, times 4 up to
     ``_MAX_GROW``); a voxel that still misses then gets no pre-image.  A block that needs more
-    tiles than the pool holds is halved across its rows (along z or y, at coarse-cell boundaries, so that every node row keeps its warm-start chain: the
-    halves give the block's result wherever their own tiles hold the solves) and the halves are
-    computed one after the other (one cell row that still needs more runs alone, beyond the
-    pool's limit).  So a process holds about the pool's bytes of tiles, whatever the volume.
+    tiles than the pool holds is halved across its rows (along z or y, at coarse-cell boundaries,
+    so that every node row keeps its warm-start chain: the halves give the block's result wherever
+    their own tiles hold the solves) and the halves are computed one after the other (one cell
+    row that still needs more runs alone, beyond the pool's limit).  So a process holds about the
+    pool's bytes of tiles, whatever the volume.
     """
-    info = block_info[0]
-    (oz0, oz1), (oy0, oy1), (ox0, ox1) = info["array-location"]
     context = _BlockContext.open(params)
-    out, status = _deform_region(context, (oz0, oy0, ox0), (oz1, oy1, ox1))
+    out, status = _deform_region(context, start, stop)
     out[status != _VALID] = np.nan
     return out
 
