@@ -5,7 +5,12 @@ from snakemake.utils import min_version
 min_version("8.20")
 
 
-configfile: "config/config.yaml"
+# the built-in subject's config, unless the user gives their own (--configfile): Snakemake would
+# merge the two, so that the phantom subject and the default animations always ran beside the
+# user's; every key missing from a config gets its default from workflow/schemas
+if not workflow.overwrite_configfiles:
+
+    configfile: "config/config.yaml"
 
 
 include: "workflow/rules/common.smk"

@@ -41,6 +41,18 @@ def test_dry_run_plans_every_stage(tmp_path):
     assert text.count("rule register_pose:") == 5 or "register_pose        5" in text.replace("\t", " ")
 
 
+def test_a_users_config_replaces_the_built_in_one(tmp_path):
+    # a config of its own: its subjects and animations only (Snakemake merges a --configfile into
+    # the Snakefile's, which would add the built-in phantom and its animations to every run)
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(yaml.safe_dump({"results": str(tmp_path / "results"), "subjects": {"other": {"phantom": {}}}}))
+    out = _snakemake("--configfile", str(cfg), "--dry-run", "--cores", "1")
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = out.stdout + out.stderr
+    assert "make_phantom_other" in text and "segment_bones" in text
+    assert "make_phantom_phantom" not in text and "render_animation" not in text
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
