@@ -343,6 +343,13 @@ def _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _blend_scratch(nbones, k):
+    """Scratch arrays of :func:`_eval_blend`, allocated once per row: per-bone weight sums (zeros,
+    which it leaves zero), the bones it touched, and the blended 3x4 matrix (flattened)."""
+    return np.zeros(nbones), np.empty(8 * k, np.int64), np.empty(12)
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _invert_apply(m, y0, y1, y2, x):
     """x = A^-1 (y - t) for m = [A | t] (3x4 flattened); False when A is singular."""
     a, b, c, d = m[0], m[1], m[2], m[3]
@@ -527,8 +534,8 @@ def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, 
 
 @njit(fastmath=False, cache=True)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
-              wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched,
-              m, x, xb):
+              wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
+              acc, touched, m, x, xb):
     """Pre-image of physical y into ``xs``. Returns (best residual in voxels, miss, searched).
 
     Starts: the given start ``xst`` (when ``have_start``), then bone j's ``T_j^-1 y`` for the
@@ -572,8 +579,8 @@ def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_
 
 @njit(fastmath=False, cache=True)
 def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull, rpi,
-              widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
-              iterations, tol, max_res):
+              widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, blend,
+              winterp, iterations, tol, max_res):
     """Pre-images of one row of coarse nodes (node k sits at voxel min(k*step, n-1)).
 
     Each node starts from the previous node's pre-image along the row (restarting every
@@ -585,9 +592,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
     kz_n, ky_n, kx_n = nodes_s.shape
     kz = task // ky_n
     ky = task % ky_n
-    acc = np.zeros(fwd.shape[0])
-    touched = np.empty(8 * widx.shape[1], np.int64)
-    m = np.empty(12)
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
     x = np.empty(3)
     xb = np.empty(3)
     xs = np.empty(3)
@@ -601,8 +606,8 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
         gx = min((kx + koff[2]) * step, ofull[2] - 1)
         y0, y1, y2 = _affine(opm, gx, gy, gz)
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
-                                  wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile,
-                                  blend, winterp, acc, touched, m, x, xb)
+                                  wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi,
+                                  presence, ptile, blend, winterp, acc, touched, m, x, xb)
         valid = not miss and best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2])
         in_body = False
         if body.shape[0] > 0 and not miss:
@@ -657,9 +662,7 @@ def _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx,
     cz_n, cy_n, cx_n = cells.shape
     cz = task // cy_n
     cy = task % cy_n
-    acc = np.zeros(fwd.shape[0])
-    touched = np.empty(8 * widx.shape[1], np.int64)
-    m = np.empty(12)
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
     t = np.empty(3)
     g = np.empty(3)
     glo = np.empty(3)
@@ -753,9 +756,9 @@ def _set(out, status, residual, z, y, xi, value, code, res):
 
 @njit(fastmath=False, cache=True)
 def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
-               onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend, winterp,
-               nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, nodes_b, cells, koff,
-               want_residual):
+               onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
+               blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s, nodes_b,
+               cells, koff, want_residual):
     """Every voxel of one output row (z, y) of the block.
 
     Per voxel: first the posed bones whose box holds it (bone priority: a rigid pre-image
@@ -774,9 +777,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     z = task // by
     y = task % by
     nb = fwd.shape[0]
-    acc = np.zeros(nb)
-    touched = np.empty(8 * widx.shape[1], np.int64)
-    m = np.empty(12)
+    acc, touched, m = _blend_scratch(nb, widx.shape[1])
     x = np.empty(3)
     xb = np.empty(3)
     xs = np.empty(3)
@@ -1034,9 +1035,10 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             elif inside:
                 _set(out, status, residual, z, y, xi, val, _VALID, rn)
 
+
 def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx, wval,
-                onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi, blend,
-                winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
+                onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo,
+                rigid_hi, blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x, nodes_s,
                 cells, koff, want_residual):
     """Nodes, then cells, then voxel rows of an output block, each stage over rows.
 
@@ -1054,8 +1056,8 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay,
                       onehot, field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
         _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx,
-                   wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo, rigid_hi,
-                   blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
+                   wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo,
+                   rigid_hi, blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, nodes_b, cells, koff, want_residual)
 
 # in memory: rows in parallel threads; in a dask task: one thread, without the GIL (dask's threads
