@@ -256,6 +256,8 @@ def run_in_memory(args) -> None:
 def run_chunked(args) -> None:
     import zarr
 
+    from volpipe.weights import weight_store_compressors
+
     size = tuple(args.shape)
     nx, ny, nz = size
     nvox = int(np.prod(size))
@@ -269,8 +271,10 @@ def run_chunked(args) -> None:
         rg = zarr.open_group(store=str(rest_p), mode="w", zarr_format=3)
         zr = rg.create_array("0", shape=(nz, ny, nx), dtype=np.float32, chunks=(c, c, c), fill_value=0)
         wg = zarr.open_group(store=str(w_p), mode="w", zarr_format=3)
-        zi = wg.create_array("indices", shape=(nz, ny, nx, 4), dtype=np.uint8, chunks=(c, c, c, 4), fill_value=0)
-        zw = wg.create_array("weights", shape=(nz, ny, nx, 4), dtype=np.float32, chunks=(c, c, c, 4), fill_value=0)
+        zi = wg.create_array("indices", shape=(nz, ny, nx, 4), dtype=np.uint8, chunks=(c, c, c, 4), fill_value=0,
+                             compressors=weight_store_compressors("indices"))  # as the weights stage writes them
+        zw = wg.create_array("weights", shape=(nz, ny, nx, 4), dtype=np.float32, chunks=(c, c, c, 4), fill_value=0,
+                             compressors=weight_store_compressors("weights"))
         for z0 in range(0, nz, c):
             for y0 in range(0, ny, c):
                 for x0 in range(0, nx, c):

@@ -319,6 +319,8 @@ def test_write_read_round_trip(rod_weights, tmp_path):
     assert attrs["method"] == "harmonic" and attrs["max_influences"] == 4
     assert group["weights"].chunks == (16, 16, 16, 4)
     assert group["indices"].dtype == np.uint8
+    # the float weights in blosc (lz4, byte shuffle), which the chunked SSD decodes fast
+    assert [type(c).__name__ for c in group["weights"].compressors] == ["BloscCodec"]
     assert not [p for p in tmp_path.iterdir() if p.name != "weights.zarr"], "temporary left behind"
     # the default chunk edge is clipped to the shape
     default = read_weights(write_weights(rod_weights, tmp_path / "w2.zarr"))

@@ -1016,6 +1016,22 @@ def _coarse_reference(image: sitk.Image, max_voxels: int) -> sitk.Image:
     return grid
 
 
+def weight_store_compressors(array: str) -> list[Any]:
+    """Compressors of the ``weights.zarr`` array ``array`` (``indices`` or ``weights``).
+
+    zstd for the bone indices (long runs of one bone: about 150 times smaller), blosc lz4 with
+    byte shuffle for the float weights, which decodes about twice as fast as zstd and is smaller
+    too (the chunked SSD decodes the store tile by tile, many times over a large volume).
+    """
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    if array == "indices":
+        return [ZstdCodec(level=0)]
+    if array == "weights":
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+    raise ValueError(f"weights.zarr has no array {array!r} (it has 'indices' and 'weights')")
+
+
 def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks: int = 64,
                   extra_attrs: Mapping[str, Any] | None = None) -> Path:
     """Write ``weights`` as a zarr v3 group, atomically (temporary store beside ``path``, renamed).
@@ -1056,7 +1072,7 @@ def write_weights(weights: VoxelWeights, path: str | os.PathLike[str], *, chunks
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
         for name, data in (("indices", weights.indices), ("weights", weights.weights)):
             arr = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunk_shape,
-                                     fill_value=0)
+                                     fill_value=0, compressors=weight_store_compressors(name))
             arr[...] = data
         group.attrs.update(attrs)  # last: a store without attrs is visibly incomplete
     return Path(path)
