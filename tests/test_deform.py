@@ -436,8 +436,8 @@ def test_tile_pool_views_hold_the_stores_tiles_and_only_the_blocks_own():
     tiles = np.array([[0, 0, 0], [3, 3, 3], [0, 3, 2], [2, 1, 3]])
     read = pool.acquire("run", tiles, source)
     lay = read.layout
-    for t in tiles:
-        part = pool._part(tuple(int(v) for v in t))
+    for t, key in zip(tiles, deform._tile_keys(tiles), strict=True):
+        part = pool._part(key)
         z, y, x = np.meshgrid(*(np.arange(a * tile, (a + 1) * tile) for a in t), indexing="ij")
         elements = lay.z[z] + lay.y[y] + lay.x[x]
         # each tile is one contiguous range of elements, holding the store's voxels as the layout says

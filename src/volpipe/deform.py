@@ -1356,13 +1356,13 @@ def _deform_and_store(chunk_index: np.ndarray, *, params: dict[str, Any], out_pa
     import zarr
 
     group = zarr.open_group(store=out_path, mode="r+")
-    shape = group["0"].shape
+    image = group["0"]
     start = tuple(int(c) * chunks for c in chunk_index[0])
-    stop = tuple(min(a + chunks, n) for a, n in zip(start, shape, strict=True))
+    stop = tuple(min(a + chunks, n) for a, n in zip(start, image.shape, strict=True))
     out = _deform_block(params, start, stop)
     where = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
     valid = np.isfinite(out)
-    group["0"][where] = np.where(valid, out, np.float32(params["default"]))
+    image[where] = np.where(valid, out, np.float32(params["default"]))
     group["labels/valid/0"][where] = valid.astype(np.uint8)
     return np.full(1, int(np.count_nonzero(valid)), np.int64)
 
