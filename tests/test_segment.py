@@ -288,6 +288,18 @@ def test_segment_bones_on_the_small_phantom_reaches_dice_090_for_every_bone():
     assert min(dice.values()) >= 0.90, dice
 
 
+def test_segment_bones_keeps_its_accuracy_on_coarser_voxels():
+    # 0.98 x 0.98 x 1.25 mm voxels: the 0.7 mm cortex is thinner than a voxel, so its shell has
+    # gaps, and a gap beside the bright interior must not be taken for the layer inside the shell
+    phantom_module = pytest.importorskip("volpipe.phantom")
+    ph = phantom_module.make_phantom("small", seed=0, n_poses=2, voxel_scale=1.25)
+    base = ph.base_pose
+    labels = sitk.GetArrayFromImage(segment_bones(ph.images[base], ph.skeleton, ph.seeds))
+    truth = sitk.GetArrayFromImage(ph.labels[base])
+    dice = {n: _dice(labels == v, truth == v) for n, v in ph.skeleton.labels.items()}
+    assert np.mean(list(dice.values())) >= 0.92 and min(dice.values()) >= 0.85, dice
+
+
 # ----------------------------------------------------------------------------- the real knee
 KNEE = Path(__file__).resolve().parents[2] / "shared" / "data" / "knee-mri-2poses"
 FIXTURES = Path(__file__).resolve().parent / "fixtures"

@@ -421,7 +421,8 @@ def segment_bones(
     After the interiors: only components holding a bone seed are kept and their holes filled
     (a hole holding a background seed is not); the dark cortical shell is added (see
     ``_cortex``: a signal-void core, then a partial-volume band decided by a second small
-    graph cut against the local level of the tissue outside); the bone mask is split among
+    graph cut against the local level of the tissue outside), with the partial-volume layer
+    between the interior and the shell (see ``_inner_layer``); the bone mask is split among
     the bones by seeded competition (a watershed of the interiors' negated distance map from
     the seeds, then growth of each labelled interior through the rest of the mask), so that
     every connected component carries exactly one bone and bone voxels no seed reaches are
@@ -509,9 +510,7 @@ def segment_bones(
         _normalised(image, inside, sigma_mm=cortex_sigma_mm), interior, inside, spacing_zyx,
         r_cortex,
     )
-    # the partial-volume layer between the bright interior and the dark shell: voxels that
-    # are face neighbours of both
-    between = ndi.binary_dilation(interior) & ndi.binary_dilation(cortex)
+    between = _inner_layer(interior, cortex, spacing_zyx)
     bones = _fill_capped(interior | cortex | between, bg_seed_mask) & inside & ~bg_seed_mask
 
     labels = _split(bones, interior, inside & ~bg_seed_mask, bone_vox, skeleton, spacing_zyx, hmax)
@@ -795,6 +794,25 @@ def _cortex_in_box(
     out = core.copy()
     out[box] |= cut & band[box]
     return out
+
+
+def _inner_layer(interior: np.ndarray, cortex: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """The partial-volume layer between the bright interior and the dark shell.
+
+    Voxels that are face neighbours of the interior and of a cortex voxel lying further out
+    (farther from the interior by at least half the finest spacing), so that a gap in a shell
+    that is one voxel thin (coarse voxels) is not taken for the layer inside it.
+    """
+    if not interior.any() or not cortex.any():
+        return np.zeros_like(interior)
+    depth = ndi.distance_transform_edt(~interior, sampling=spacing)
+    candidate = ndi.binary_dilation(interior) & ~interior & ~cortex
+    step = 0.5 * float(spacing.min())
+    outward = np.zeros_like(interior)
+    for ax in range(3):
+        for near, far in ((_cut(ax, 0), _cut(ax, 1)), (_cut(ax, 1), _cut(ax, 0))):
+            outward[near] |= candidate[near] & cortex[far] & (depth[far] >= depth[near] + step)
+    return outward
 
 
 def _split(
