@@ -288,11 +288,13 @@ def test_segment_bones_on_the_small_phantom_reaches_dice_090_for_every_bone():
     assert min(dice.values()) >= 0.90, dice
 
 
-def test_segment_bones_keeps_its_accuracy_on_coarser_voxels():
-    # 0.98 x 0.98 x 1.25 mm voxels: the 0.7 mm cortex is thinner than a voxel, so its shell has
-    # gaps, and a gap beside the bright interior must not be taken for the layer inside the shell
+@pytest.mark.parametrize("voxel_scale", [1.25, 1.5])
+def test_segment_bones_keeps_its_accuracy_on_coarser_voxels(voxel_scale):
+    # voxels up to 1.17 x 1.17 x 1.5 mm: the 0.7 mm cortex is thinner than a voxel, so its shell
+    # has gaps (a gap beside the bright interior is not the layer inside the shell), and the
+    # seeds' training balls reach past the marrow of the small bones
     phantom_module = pytest.importorskip("volpipe.phantom")
-    ph = phantom_module.make_phantom("small", seed=0, n_poses=2, voxel_scale=1.25)
+    ph = phantom_module.make_phantom("small", seed=0, n_poses=2, voxel_scale=voxel_scale)
     base = ph.base_pose
     labels = sitk.GetArrayFromImage(segment_bones(ph.images[base], ph.skeleton, ph.seeds))
     truth = sitk.GetArrayFromImage(ph.labels[base])

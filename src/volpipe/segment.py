@@ -401,8 +401,9 @@ def segment_bones(
     smoothness : float
         Weight of the boundary term of the graph cut relative to the data terms.
     seed_radius_mm : float, optional
-        Radius of the balls around the seeds whose intensities train the models; default
-        1.5 times the largest spacing.
+        Radius of the balls around the seeds whose intensities train the models (the bone
+        model takes only the bright voxels of its balls connected to the seeds); default 1.5
+        times the largest spacing.
     cortex_mm : float, optional
         Largest thickness (mm) of the dark cortical shell added around the bright interior
         found by the cut; default ``max(2.5, 3 * largest spacing)``.
@@ -470,7 +471,10 @@ def segment_bones(
     # intensity models from the seeds' neighbourhoods (and the skin band for the background)
     depth = ndi.distance_transform_edt(inside, sampling=spacing_zyx)
     skin_band = inside & (depth <= 1.5 * hmax)
-    bone_train = _balls(inside.shape, all_bone, spacing_zyx, r_seed) & inside
+    bone_train = _marrow_sample(
+        intensity, bone_seed_mask, _balls(inside.shape, all_bone, spacing_zyx, r_seed) & inside,
+        body_low=float(np.percentile(intensity[inside], 25.0)),
+    )
     bg_train = (_balls(inside.shape, bg_vox, spacing_zyx, r_seed) | skin_band) & inside
     bg_train &= ~bone_train
     llr = _log_likelihood_ratio(intensity, intensity[bone_train], intensity[bg_train])
@@ -516,6 +520,23 @@ def segment_bones(
     labels = _split(bones, interior, inside & ~bg_seed_mask, bone_vox, skeleton, spacing_zyx, hmax)
     dtype = np.uint8 if max(skeleton.labels.values()) < 256 else np.uint16
     return _like(labels.astype(dtype), image)
+
+
+def _marrow_sample(
+    intensity: np.ndarray, seeds: np.ndarray, ball: np.ndarray, *, body_low: float
+) -> np.ndarray:
+    """The voxels that train the bone's intensity model: those of ``ball`` (the balls around
+    the seeds) connected to the seeds through voxels brighter than halfway between
+    ``body_low`` (the body's lower quartile, the darker soft tissue) and the seeds' median.
+
+    So the sample is the marrow, without the cortex or the tissue beyond it where the ball is
+    wider than the bone (coarse voxels, small bones).  When that leaves fewer voxels than half
+    the seeds' own, the whole ball is kept.
+    """
+    level = float(np.median(intensity[seeds]))
+    bright = ball & (intensity > 0.5 * (body_low + level))
+    sample = _components_with(bright | seeds, seeds) & ball
+    return sample if sample.sum() >= 0.5 * seeds.sum() else ball
 
 
 def _threshold_interior(
