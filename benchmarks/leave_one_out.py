@@ -1,13 +1,16 @@
 """Leave-one-pose-out validation of the animatable volume on a finished workflow run.
 
 For every pose k but the base: fit the joints from the registrations of the other poses only,
-read pose k's joint angles off its registered bone transforms (in the left-out fit's joint frames;
-hinges keep their flexion only), pose the skeleton by forward kinematics from those angles (the
-root bone at its registered transform), deform the base scan with the volume SSD and compare with
-the scan of pose k.  The figures beside them are those of the direct reposing with pose k's own
-registered transforms.  The weights' sharpness is calibrated again without pose k
-(:func:`volpipe.weights.calibrate_sharpness` on the other poses), so that nothing of pose k's
-scan is used to reach it.  Usage::
+read pose k's joint angles off its registered bone transforms (in the left-out fit's joint frames),
+pose the skeleton by forward kinematics from those angles (the root bone at its registered
+transform), deform the base scan with the volume SSD and compare with the scan of pose k.  Two
+rows: ``all angles`` (the left-out skeleton's geometry: centres and frames) and ``angles within
+limits`` (each angle clipped to the left-out fit's limits, which is what joint control accepts: a
+hinge's abduction and twist only within a narrow band around what the other poses showed, every
+angle at most ``margin_deg`` beyond the observed range; the angles beyond are printed).  The third
+row is the direct reposing with pose k's own registered transforms.  The weights' sharpness is
+calibrated again without pose k (:func:`volpipe.weights.calibrate_sharpness` on the other poses),
+so that nothing of pose k's scan is used to reach it.  Usage::
 
     python benchmarks/leave_one_out.py results/phantom
 """
@@ -25,17 +28,21 @@ from volpipe.io import read_image, read_json
 from volpipe.register import joint_pivot
 from volpipe.segment import body_mask
 from volpipe.skeleton import read_skeleton
-from volpipe.spatial import rotation_matrix
 from volpipe.weights import calibrate_sharpness, read_weights, sharpen_weights
 
 
-def _rotation(record: dict, angles: dict[str, float]) -> np.ndarray:
-    r = np.eye(3)
-    for name in ("flexion", "abduction", "twist"):
-        axis = record["frame"].get(name)
-        if axis is not None and angles.get(name):
-            r = r @ rotation_matrix(np.asarray(axis, dtype=float), np.radians(angles[name]))
-    return r
+def _within_limits(record: dict, angles: dict[str, float]) -> dict:
+    """The joint's angles clipped to its limits (what joint control can reach), with
+    ``"clipped"``: angle name -> degrees beyond the limit, for those that were."""
+    out: dict = {"clipped": {}}
+    for name, value in angles.items():
+        if record["frame"].get(name) is None:
+            continue
+        lo, hi = record.get("limits_deg", {}).get(name, (-180.0, 180.0))
+        out[name] = float(np.clip(value, lo, hi))
+        if out[name] != value:
+            out["clipped"][name] = value - out[name]
+    return out
 
 
 def main() -> None:
@@ -68,30 +75,33 @@ def main() -> None:
         print(f"{pose} sharpness calibrated without it: {power:g} (all poses: {stored.sharpness:g})")
         fitted = joints.fit_joints(skel, others, summaries, base_pose=base_pose, priors=priors)
         target = registrations[pose]
-        rotations = {}
+        unlimited, limited, clipped = {}, {}, []
         for rec in fitted["joints"]:
             rel = np.linalg.inv(target[rec["parent"]]) @ target[rec["child"]]
             angles = joints.joint_angles(rec, rel)
-            if rec["kind"] == "hinge":
-                angles = {"flexion": angles["flexion"]}
-            rotations[rec["name"]] = _rotation(rec, angles)
-        posed = kinematics.pose_bones(fitted, rotations, root=target[skel.root.name])
+            unlimited[rec["name"]] = kinematics.joint_rotation({**rec, "limits_deg": {}}, angles)
+            reachable = _within_limits(rec, angles)
+            clipped += [f"{rec['name']} {k} {d:+.1f}" for k, d in reachable.pop("clipped").items()]
+            limited[rec["name"]] = kinematics.joint_rotation(rec, reachable)
+        print(f"{pose} angles beyond the left-out fit's limits (degrees): {', '.join(clipped) or 'none'}")
         scan = scans[pose]
         truth = read_image(res / f"phantom/truth/labels-{pose}.nii.gz", pixel_type=sitk.sitkUInt16)
-        for name, transforms in (("joint angles, pose left out", posed), ("registered transforms", target)):
+        for name, rotations in (("all angles", unlimited), ("angles within limits", limited), ("registered", None)):
+            transforms = (target if rotations is None
+                          else kinematics.pose_bones(fitted, rotations, root=target[skel.root.name]))
             moved = deform.deform_volume(base, weights, transforms, reference=scan, body=body)
             moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan, body=body)
             f = evaluate.compare_to_scan(moved.image, scan, valid=moved.valid, reposed_labels=moved_labels,
                                          true_labels=truth, skeleton=skel)
-            print(f"{pose} {name:28s} ncc_smoothed {f['ncc_smoothed']:.3f}  body_dice {f['body_dice']:.3f}  "
-                  f"bone_dice_mean {f['bone_dice_mean']:.3f}  skin_distance {f['skin_distance_mm']:.2f} mm",
-                  flush=True)
-        err = {b: float(np.linalg.norm((posed[b] - target[b])[:3] @ np.append(summaries[b]["centroid"], 1.0)))
-               for b in target}
-        worst = max(err, key=err.get)
-        print(f"{pose} bone centroids, joint angles vs registration: mean {np.mean(list(err.values())):.2f} mm, "
-              f"max {err[worst]:.2f} mm ({worst})")
-
+            line = (f"{pose} {name:20s} ncc_smoothed {f['ncc_smoothed']:.3f}  body_dice {f['body_dice']:.3f}  "
+                    f"bone_dice_mean {f['bone_dice_mean']:.3f}  skin_distance {f['skin_distance_mm']:.2f} mm")
+            if rotations is not None:
+                err = {b: float(np.linalg.norm((transforms[b] - target[b])[:3]
+                                               @ np.append(summaries[b]["centroid"], 1.0))) for b in target}
+                worst = max(err, key=err.get)
+                line += (f"  bone centroids vs registered: mean {np.mean(list(err.values())):.2f} mm, "
+                         f"max {err[worst]:.2f} mm ({worst})")
+            print(line, flush=True)
 
 if __name__ == "__main__":
     main()
