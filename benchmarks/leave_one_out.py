@@ -31,18 +31,18 @@ from volpipe.skeleton import read_skeleton
 from volpipe.weights import calibrate_sharpness, read_weights, sharpen_weights
 
 
-def _within_limits(record: dict, angles: dict[str, float]) -> dict:
-    """The joint's angles clipped to its limits (what joint control can reach), with
-    ``"clipped"``: angle name -> degrees beyond the limit, for those that were."""
-    out: dict = {"clipped": {}}
+def _within_limits(record: dict, angles: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+    """The joint's angles clipped to its limits (what joint control can reach), and the degrees
+    beyond the limit of those that were clipped (angle name -> degrees)."""
+    reachable, beyond = {}, {}
     for name, value in angles.items():
         if record["frame"].get(name) is None:
             continue
         lo, hi = record.get("limits_deg", {}).get(name, (-180.0, 180.0))
-        out[name] = float(np.clip(value, lo, hi))
-        if out[name] != value:
-            out["clipped"][name] = value - out[name]
-    return out
+        reachable[name] = float(np.clip(value, lo, hi))
+        if reachable[name] != value:
+            beyond[name] = value - reachable[name]
+    return reachable, beyond
 
 
 def main() -> None:
@@ -80,8 +80,8 @@ def main() -> None:
             rel = np.linalg.inv(target[rec["parent"]]) @ target[rec["child"]]
             angles = joints.joint_angles(rec, rel)
             unlimited[rec["name"]] = kinematics.joint_rotation({**rec, "limits_deg": {}}, angles)
-            reachable = _within_limits(rec, angles)
-            clipped += [f"{rec['name']} {k} {d:+.1f}" for k, d in reachable.pop("clipped").items()]
+            reachable, beyond = _within_limits(rec, angles)
+            clipped += [f"{rec['name']} {k} {d:+.1f}" for k, d in beyond.items()]
             limited[rec["name"]] = kinematics.joint_rotation(rec, reachable)
         print(f"{pose} angles beyond the left-out fit's limits (degrees): {', '.join(clipped) or 'none'}")
         scan = scans[pose]
@@ -102,6 +102,7 @@ def main() -> None:
                 line += (f"  bone centroids vs registered: mean {np.mean(list(err.values())):.2f} mm, "
                          f"max {err[worst]:.2f} mm ({worst})")
             print(line, flush=True)
+
 
 if __name__ == "__main__":
     main()

@@ -824,16 +824,22 @@ def _inner_layer(interior: np.ndarray, cortex: np.ndarray, spacing: np.ndarray) 
     (farther from the interior by at least half the finest spacing), so that a gap in a shell
     that is one voxel thin (coarse voxels) is not taken for the layer inside it.
     """
+    out = np.zeros_like(interior)
     if not interior.any() or not cortex.any():
-        return np.zeros_like(interior)
-    depth = ndi.distance_transform_edt(~interior, sampling=spacing)
-    candidate = ndi.binary_dilation(interior) & ~interior & ~cortex
+        return out
+    # the layer and the cortex voxels beside it lie within two voxels of the interior, and
+    # their nearest interior voxel is in the interior's box
+    box = _bbox(interior, pad=2)
+    inner, shell = interior[box], cortex[box]
+    depth = ndi.distance_transform_edt(~inner, sampling=spacing)
+    candidate = ndi.binary_dilation(inner) & ~inner & ~shell
     step = 0.5 * float(spacing.min())
-    outward = np.zeros_like(interior)
+    outward = np.zeros_like(inner)
     for ax in range(3):
         for near, far in ((_cut(ax, 0), _cut(ax, 1)), (_cut(ax, 1), _cut(ax, 0))):
-            outward[near] |= candidate[near] & cortex[far] & (depth[far] >= depth[near] + step)
-    return outward
+            outward[near] |= candidate[near] & shell[far] & (depth[far] >= depth[near] + step)
+    out[box] = outward
+    return out
 
 
 def _split(
