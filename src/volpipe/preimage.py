@@ -57,6 +57,7 @@ def _grow_one_hot_boxes(onehot: np.ndarray, offset: np.ndarray, lo: np.ndarray, 
                 hi[b, 1] = max(hi[b, 1], g1)
                 hi[b, 2] = max(hi[b, 2], g2)
 
+
 # ============================================================================ numba kernels
 
 
@@ -390,7 +391,10 @@ def _affine(a, x0, x1, x2):
             a[2, 0] * x0 + a[2, 1] * x1 + a[2, 2] * x2 + a[2, 3])
 
 
-@njit(fastmath=False, cache=True, inline="always")
+# _solve and _residual_at hold the blend (_eval_blend): they are called, not inlined into their
+# many call sites, which keeps the compilation of _run_parallel / _run_serial near 2 minutes each
+# instead of 10 (the call costs some 8 % of the in-memory SSD's time)
+@njit(fastmath=False, cache=True)
 def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted,
            field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
@@ -636,7 +640,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
             have = False
 
 
-@njit(fastmath=False, cache=True, inline="always")
+@njit(fastmath=False, cache=True)
 def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq,
                  blend, winterp, acc, touched, m):
     """|M(x) x - y| in output voxels; NaN when the weights at x are not loaded."""
