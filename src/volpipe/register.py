@@ -27,8 +27,10 @@ bone (:func:`nearest_bone`), so that neighbouring bones, which move differently,
 voxels and a wide dilation does not pull a bone towards its neighbours.
 
 Accuracy: after the ITK levels, every final candidate is polished (:func:`_polish`) on both scans
-smoothed by a Gaussian of 0.75 voxel (anti-aliasing: linear interpolation of under-sampled thin
-structures such as a sub-voxel cortex biased the minimum by up to half a voxel on small bones),
+smoothed by an isotropic Gaussian of 0.75 times the finest voxel spacing (anti-aliasing: linear
+interpolation of under-sampled thin structures such as a sub-voxel cortex biased the minimum by up
+to half a voxel on small bones; the same width in mm along every axis, so that a bone that turned
+between the scans is smoothed alike in both),
 with cubic B-spline sampling of the pose scan and Tukey-biweight re-weighting of the voxels (soft
 tissue that does not follow the bone drops out).
 
@@ -391,8 +393,10 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
     - the receive-coil sensitivity (bias field) is fixed in the scanner, so a bone that moves
       changes brightness, unevenly over its length.
 
-    So the polish works on both scans smoothed by a Gaussian of ``sigma_vox`` voxels per axis
-    (which band-limits them to the sampling grid), samples the pose scan with cubic B-splines,
+    So the polish works on both scans smoothed by an isotropic Gaussian of ``sigma_vox`` times
+    the finest spacing of the two scans (which band-limits them to the sampling grid; isotropic in
+    mm, because with anisotropic voxels a Gaussian of so many voxels per axis is itself
+    anisotropic, and it no longer matches between the scans once the bone has turned), samples the pose scan with cubic B-splines,
     and, with ``robust``, weights the voxels by Tukey's biweight of their residual (cut-off
     4.685 robust standard deviations, from the median absolute deviation), re-weighted over
     ``rounds`` rounds (iteratively re-weighted least squares): voxels that do not follow the
@@ -510,7 +514,8 @@ class _Context:
     def polish_arrays(self, sigma_vox: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """Scans for :func:`_polish`, made once per ``sigma_vox``.
 
-        Returns the base scan smoothed by a Gaussian of ``sigma_vox`` voxels per axis, the pose
+        Returns the base scan smoothed by an isotropic Gaussian of ``sigma_vox`` times the finest
+        spacing of the two scans (in mm), the pose
         scan smoothed alike as cubic B-spline coefficients, its gradient per voxel index (shape
         (3, Z, Y, X), x/y/z, Gaussian derivative filters) and the interpolation order (3); with
         ``sigma_vox <= 0``: the raw scans, the central-difference gradient and order 1.
@@ -520,10 +525,13 @@ class _Context:
             if key <= 0:
                 self.polish_cache[key] = (self.base_array, self.pose_array, self.pose_gradient(), 1)
             else:
-                base_s = ndimage.gaussian_filter(self.base_array, key).astype(np.float32)
-                pose_s = ndimage.gaussian_filter(self.pose_array, key)
+                base_spacing = np.asarray(self.base.GetSpacing())[::-1]  # zyx, as the arrays
+                pose_spacing = np.asarray(self.pose.GetSpacing())[::-1]
+                sigma_mm = key * float(min(base_spacing.min(), pose_spacing.min()))
+                base_s = ndimage.gaussian_filter(self.base_array, sigma_mm / base_spacing).astype(np.float32)
+                pose_s = ndimage.gaussian_filter(self.pose_array, sigma_mm / pose_spacing)
                 coeffs = ndimage.spline_filter(pose_s, order=3, mode="mirror", output=np.float32)
-                grad = np.stack([ndimage.gaussian_filter(self.pose_array, key, order=o)
+                grad = np.stack([ndimage.gaussian_filter(self.pose_array, sigma_mm / pose_spacing, order=o)
                                  for o in ((0, 0, 1), (0, 1, 0), (1, 0, 0))]).astype(np.float32)
                 self.polish_cache[key] = (base_s, coeffs, grad, 3)
         return self.polish_cache[key]
