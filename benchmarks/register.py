@@ -11,7 +11,7 @@ the true axis, and the axis angle), all in voxels.  Targets: mean <= 0.3 and max
 every pose, <= 5 s per bone and pose, centre error <= 1 voxel.  Times are wall clock and process
 (CPU) time per bone, the latter being the honest figure on a machine shared with other jobs.  Usage::
 
-    python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1] [--dilate-mm 1.5]
+    python benchmarks/register.py [--preset small] [--seed 0] [--poses 5] [--threads 1] [--dilate-mm 2.5]
         [--snr 20] [--bias 0.15] [--voxel-scale 1]
 """
 
@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--poses", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--dilate-mm", type=float, default=1.5, help="dilation of each bone's region")
+    parser.add_argument("--dilate-mm", type=float, default=2.5, help="dilation of each bone's region")
     parser.add_argument("--snr", type=float, default=20.0, help="phantom signal-to-noise ratio (0: noise-free)")
     parser.add_argument("--bias", type=float, default=0.15, help="phantom bias-field half range")
     parser.add_argument("--voxel-scale", type=float, default=1.0, help="phantom voxel size factor")

@@ -17,7 +17,7 @@ segmentation:
   method: graphcut
 
 registration:
-  dilate_mm: 1.5
+  dilate_mm: 2.5
   sampling: 0.5
   seed: 20070101
   optimizer: lbfgs2

@@ -63,7 +63,7 @@ properties:
     additionalProperties: false
     default: {}
     properties:
-      dilate_mm: {type: number, minimum: 0, default: 1.5}
+      dilate_mm: {type: number, minimum: 0, default: 2.5}
       sampling: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.5}
       seed: {type: integer, minimum: 0, default: 20070101}
       optimizer: {type: string, enum: [lbfgs2, gradient], default: lbfgs2}

@@ -1010,7 +1010,7 @@ def _anatomical_check(anatomy: _Anatomy, name: str, matrix: np.ndarray,
 
 
 def register_pose(base: sitk.Image, pose: sitk.Image, labels: sitk.Image, skeleton: Skeleton, *,
-                  dilate_mm: float = 1.5, levels: tuple[int, ...] = (4, 2, 1),
+                  dilate_mm: float = 2.5, levels: tuple[int, ...] = (4, 2, 1),
                   sampling: float = 0.5, seed: int = 20070101, optimizer: str = "lbfgs2",
                   iterations: int = 200, threads: int | None = None, summaries: Mapping[str, dict] | None = None,
                   search_deg: float = 110.0, search_step_deg: float = 10.0,
