@@ -271,3 +271,24 @@ def test_dilate_mask_uses_physical_distance():
     inside = np.linalg.norm(grid * np.array(spacing_xyz)[::-1], axis=1) <= 3.0
     assert inside.sum() == out.sum()
     assert not mask[0, 0, 0] and mask.sum() == 1  # input untouched
+
+
+def test_register_pose_is_accurate_on_coarse_anisotropic_voxels():
+    # 0.98 x 0.98 x 1.25 mm voxels, fingers flexed up to 55 degrees: the polish's smoothing must
+    # be isotropic in mm (a Gaussian of so many voxels per axis is anisotropic, and no longer
+    # matches between the scans once the bone has turned), and the region's shell of soft tissue
+    # wide enough to fix the twist of shafts that are nearly symmetric about their axis
+    phantom_module = pytest.importorskip("volpipe.phantom")
+    ph = phantom_module.make_phantom("small", seed=5, n_poses=5, voxel_scale=1.25)
+    base, labels = ph.images[ph.base_pose], ph.labels[ph.base_pose]
+    lab = sitk.GetArrayFromImage(labels)
+    spacing = float(np.mean(base.GetSpacing()))
+    results = register_pose(base, ph.images["pose2"], labels, ph.skeleton, threads=1)
+    errors = {}
+    for bone, res in results.items():
+        pts = voxel_points(base, lab == ph.skeleton.bone(bone).label)
+        err = np.linalg.norm(apply_matrix(res.matrix, pts) - apply_matrix(ph.transforms["pose2"][bone], pts),
+                             axis=1) / spacing
+        errors[bone] = (round(float(err.mean()), 3), round(float(err.max()), 3))
+        assert res.ok, (bone, res.reason)
+    assert all(m <= 0.3 and x <= 0.6 for m, x in errors.values()), errors
