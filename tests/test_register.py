@@ -140,8 +140,9 @@ def test_register_pose_recovers_both_bones_at_75_degrees(flexed):
 def test_registration_raises_ncc_over_the_unregistered_state(flexed):
     base, pose, labels, _, _, results = flexed
     lab = sitk.GetArrayFromImage(labels)
-    # the bone's region: its label dilated by 1.5 mm, less the voxels nearer to the other bone
-    mask = dilate_mask(lab == 2, base.GetSpacing(), 1.5) & (nearest_bone(lab, base.GetSpacing(), margin_mm=2.0) == 2)
+    # the bone's region: its label dilated by 2.5 mm (register_pose's default), less the voxels
+    # nearer to the other bone
+    mask = dilate_mask(lab == 2, base.GetSpacing(), 2.5) & (nearest_bone(lab, base.GetSpacing(), margin_mm=3.0) == 2)
     before = region_similarity(base, pose, mask)
     after = region_similarity(base, pose, mask, results["child"].matrix)
     assert after["ncc"] > before["ncc"] + 0.5
