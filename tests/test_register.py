@@ -36,6 +36,7 @@ from volpipe.spatial import (
 )
 
 SKELETON = Skeleton((Bone("root", 1), Bone("child", 2, "root", "knuckle")))
+DILATE_MM = 2.5  # each bone's region: its label dilated by this much (register_pose's default)
 
 
 def _unit(v):
@@ -117,7 +118,7 @@ def _errors(base, labels, label, estimate, truth):
 @pytest.fixture(scope="module")
 def flexed():
     base, pose, labels, truth, joint = _scene(75.0)
-    results = register_pose(base, pose, labels, SKELETON, threads=1)
+    results = register_pose(base, pose, labels, SKELETON, dilate_mm=DILATE_MM, threads=1)
     return base, pose, labels, truth, joint, results
 
 
@@ -140,9 +141,9 @@ def test_register_pose_recovers_both_bones_at_75_degrees(flexed):
 def test_registration_raises_ncc_over_the_unregistered_state(flexed):
     base, pose, labels, _, _, results = flexed
     lab = sitk.GetArrayFromImage(labels)
-    # the bone's region: its label dilated by 2.5 mm (register_pose's default), less the voxels
-    # nearer to the other bone
-    mask = dilate_mask(lab == 2, base.GetSpacing(), 2.5) & (nearest_bone(lab, base.GetSpacing(), margin_mm=3.0) == 2)
+    # the bone's region: its label dilated, less the voxels nearer to the other bone
+    mask = (dilate_mask(lab == 2, base.GetSpacing(), DILATE_MM)
+            & (nearest_bone(lab, base.GetSpacing(), margin_mm=DILATE_MM + 0.5) == 2))
     before = region_similarity(base, pose, mask)
     after = region_similarity(base, pose, mask, results["child"].matrix)
     assert after["ncc"] > before["ncc"] + 0.5
@@ -282,14 +283,10 @@ def test_register_pose_is_accurate_on_coarse_anisotropic_voxels():
     phantom_module = pytest.importorskip("volpipe.phantom")
     ph = phantom_module.make_phantom("small", seed=5, n_poses=5, voxel_scale=1.25)
     base, labels = ph.images[ph.base_pose], ph.labels[ph.base_pose]
-    lab = sitk.GetArrayFromImage(labels)
-    spacing = float(np.mean(base.GetSpacing()))
     results = register_pose(base, ph.images["pose2"], labels, ph.skeleton, threads=1)
     errors = {}
     for bone, res in results.items():
-        pts = voxel_points(base, lab == ph.skeleton.bone(bone).label)
-        err = np.linalg.norm(apply_matrix(res.matrix, pts) - apply_matrix(ph.transforms["pose2"][bone], pts),
-                             axis=1) / spacing
-        errors[bone] = (round(float(err.mean()), 3), round(float(err.max()), 3))
+        mean, worst = _errors(base, labels, ph.skeleton.bone(bone).label, res.matrix, ph.transforms["pose2"][bone])
+        errors[bone] = (round(mean, 3), round(worst, 3))
         assert res.ok, (bone, res.reason)
     assert all(m <= 0.3 and x <= 0.6 for m, x in errors.values()), errors

@@ -396,8 +396,8 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
     So the polish works on both scans smoothed by an isotropic Gaussian of ``sigma_vox`` times
     the finest spacing of the two scans (which band-limits them to the sampling grid; isotropic in
     mm, because with anisotropic voxels a Gaussian of so many voxels per axis is itself
-    anisotropic, and it no longer matches between the scans once the bone has turned), samples the pose scan with cubic B-splines,
-    and, with ``robust``, weights the voxels by Tukey's biweight of their residual (cut-off
+    anisotropic, and it no longer matches between the scans once the bone has turned), samples
+    the pose scan with cubic B-splines, and, with ``robust``, weights the voxels by Tukey's biweight of their residual (cut-off
     4.685 robust standard deviations, from the median absolute deviation), re-weighted over
     ``rounds`` rounds (iteratively re-weighted least squares): voxels that do not follow the
     bone drop out.  With ``gain``, the base values are multiplied by a gain linear in space over
@@ -484,6 +484,11 @@ def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarr
     return m
 
 
+def _voxel_sigma(image: sitk.Image, sigma_mm: float) -> np.ndarray:
+    """Per array axis (z, y, x), in voxels, the sigma of a Gaussian of ``sigma_mm`` mm on ``image``'s grid."""
+    return sigma_mm / np.asarray(image.GetSpacing())[::-1]
+
+
 @dataclass
 class _Context:
     """Arrays shared by the registrations of one pose (made once per pose)."""
@@ -505,18 +510,16 @@ class _Context:
 
     def smoothed(self, sigma_mm: float) -> tuple[np.ndarray, np.ndarray]:
         if self.smooth_base is None:
-            sb = sigma_mm / np.asarray(self.base.GetSpacing())[::-1]
-            sp = sigma_mm / np.asarray(self.pose.GetSpacing())[::-1]
-            self.smooth_base = ndimage.gaussian_filter(self.base_array, sb)
-            self.smooth_pose = ndimage.gaussian_filter(self.pose_array, sp)
+            self.smooth_base = ndimage.gaussian_filter(self.base_array, _voxel_sigma(self.base, sigma_mm))
+            self.smooth_pose = ndimage.gaussian_filter(self.pose_array, _voxel_sigma(self.pose, sigma_mm))
         return self.smooth_base, self.smooth_pose  # type: ignore[return-value]
 
     def polish_arrays(self, sigma_vox: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """Scans for :func:`_polish`, made once per ``sigma_vox``.
 
         Returns the base scan smoothed by an isotropic Gaussian of ``sigma_vox`` times the finest
-        spacing of the two scans (in mm), the pose
-        scan smoothed alike as cubic B-spline coefficients, its gradient per voxel index (shape
+        spacing of the two scans (in mm), the pose scan smoothed alike as cubic B-spline
+        coefficients, its gradient per voxel index (shape
         (3, Z, Y, X), x/y/z, Gaussian derivative filters) and the interpolation order (3); with
         ``sigma_vox <= 0``: the raw scans, the central-difference gradient and order 1.
         """
@@ -525,13 +528,12 @@ class _Context:
             if key <= 0:
                 self.polish_cache[key] = (self.base_array, self.pose_array, self.pose_gradient(), 1)
             else:
-                base_spacing = np.asarray(self.base.GetSpacing())[::-1]  # zyx, as the arrays
-                pose_spacing = np.asarray(self.pose.GetSpacing())[::-1]
-                sigma_mm = key * float(min(base_spacing.min(), pose_spacing.min()))
-                base_s = ndimage.gaussian_filter(self.base_array, sigma_mm / base_spacing).astype(np.float32)
-                pose_s = ndimage.gaussian_filter(self.pose_array, sigma_mm / pose_spacing)
+                sigma_mm = key * min(*self.base.GetSpacing(), *self.pose.GetSpacing())
+                pose_sigma = _voxel_sigma(self.pose, sigma_mm)
+                base_s = ndimage.gaussian_filter(self.base_array, _voxel_sigma(self.base, sigma_mm)).astype(np.float32)
+                pose_s = ndimage.gaussian_filter(self.pose_array, pose_sigma)
                 coeffs = ndimage.spline_filter(pose_s, order=3, mode="mirror", output=np.float32)
-                grad = np.stack([ndimage.gaussian_filter(self.pose_array, sigma_mm / pose_spacing, order=o)
+                grad = np.stack([ndimage.gaussian_filter(self.pose_array, pose_sigma, order=o)
                                  for o in ((0, 0, 1), (0, 1, 0), (1, 0, 0))]).astype(np.float32)
                 self.polish_cache[key] = (base_s, coeffs, grad, 3)
         return self.polish_cache[key]
