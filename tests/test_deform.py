@@ -706,3 +706,64 @@ def test_body_mask_on_another_grid_is_an_input_error():
     other = sitk.Image([8, 8, 8], sitk.sitkUInt8)
     with pytest.raises(InputError, match="body mask"):
         deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=other)
+
+
+# ----------------------------------------------------------------------------- stretched tissue
+STRETCH_RAMP_MM, STRETCH_SHIFT_MM = 3.0, 6.0
+
+
+class StretchScene:
+    """Bone "a" (s < -ramp/2) still, bone "b" (s > ramp/2) shifted by ``STRETCH_SHIFT_MM`` along s
+    (the grid's x axis), the weight of b rising linearly over the ramp between them: the ramp's
+    tissue stretches by 1 + shift/ramp = 3.  The fixed point x <- M(x)^-1 y multiplies its error
+    by -shift/ramp = -2 there at every step, so it cannot find the pre-images that do exist:
+    along s, output y = s + 3 (s + ramp/2) has the one pre-image s = (y - shift/2) / 3."""
+
+    def __init__(self):
+        self.grid = _grid(angle=0.25)
+        pts = grid_points(self.grid)
+        d = np.array(self.grid.GetDirection()).reshape(3, 3)
+        nx, ny, nz = self.grid.GetSize()
+        self.center = pts[nz // 2, ny // 2, nx // 2]
+        self.axis = d[:, 0]
+        self.s = (pts - self.center) @ self.axis
+        wb = np.clip((self.s + STRETCH_RAMP_MM / 2) / STRETCH_RAMP_MM, 0.0, 1.0).astype(np.float32)
+        idx = np.stack([np.ones_like(wb), np.zeros_like(wb)], -1).astype(np.uint8)
+        w = np.stack([wb, 1 - wb], -1).astype(np.float32)
+        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        shift = np.eye(4)
+        shift[:3, 3] = STRETCH_SHIFT_MM * self.axis
+        self.transforms = {"a": np.eye(4), "b": shift}
+        self.rest = sitk.GetImageFromArray(self.s.astype(np.float32))  # s itself: sampled exactly
+        self.rest.CopyInformation(self.grid)
+
+    def stretched(self) -> tuple[np.ndarray, np.ndarray]:
+        """Output voxels whose pre-image lies 2 voxels inside the grid and more than a voxel (in
+        the rest grid) inside the ramp, whose weights are linear in trilinear interpolation as
+        well, and the s of that pre-image."""
+        pts = grid_points(self.grid)
+        y = (pts - self.center) @ self.axis
+        s = (y - STRETCH_SHIFT_MM / 2) / (1 + STRETCH_SHIFT_MM / STRETCH_RAMP_MM)
+        pre = pts + (s - y)[..., None] * self.axis
+        u = physical_to_continuous_index(self.grid, pre)
+        inside = np.all((u >= 2) & (u <= np.array(self.grid.GetSize()) - 3), axis=-1)
+        return inside & (np.abs(s) < STRETCH_RAMP_MM / 2 - max(self.grid.GetSpacing())), s
+
+
+def test_tissue_stretched_beyond_the_fixed_points_reach_has_pre_images(tmp_path):
+    scene = StretchScene()
+    where, expected = scene.stretched()
+    assert where.sum() > 300
+    for coarse in (4, 0):  # coarse nodes, and every voxel solved
+        res = deform.deform_volume(scene.rest, scene.weights, scene.transforms, coarse=coarse, return_residual=True)
+        assert np.all(sitk.GetArrayFromImage(res.valid)[where] == 1), coarse
+        assert np.nanmax(res.residual_vox[where]) <= 0.05
+        np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[where], expected[where], atol=0.02)
+    rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=16)
+    weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, scene.transforms, segment=16)
+    out = deform.deform_chunked(rest, weights, scene.transforms, tmp_path / "out.zarr", chunks=16)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                               sitk.GetArrayFromImage(mem.image), atol=1e-5)

@@ -34,6 +34,13 @@ is the expensive part, so the output grid is covered by coarse cells of ``coarse
    in ``b`` (the bone's surface layer, most of a small bone) is solved from ``T_b^-1 y`` first,
    and takes that pre-image when the fixed point converges there.
 
+4. **Newton.**  Where the tissue is stretched to more than twice its length (the fixed point
+   multiplies its error by ``-d dw/dx`` along a weight ramp whose bones move apart by ``d``, and
+   diverges there) no start converges, though a pre-image exists.  A node or voxel whose best
+   start left a residual up to 8 voxels, at a point in the rest grid and in the body (with a
+   body mask), is then solved by damped Newton on ``M(x) x - y`` from that point (Jacobian by
+   finite differences, steps halved until the residual falls), with trilinear weights.
+
 The rest volume is then sampled trilinearly at ``x`` (through the rest image's own origin, spacing
 and direction).  Output voxels whose best residual exceeds ``max_residual`` voxels, or whose
 pre-image lies outside the rest grid, get no pre-image: they are 0 in ``valid`` and hold

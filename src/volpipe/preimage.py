@@ -31,6 +31,10 @@ _WANDER = 2.0  # residual (output voxels) under which a step out of the loaded w
 _STALL = 0.9  # a fixed-point start is dropped when its residual shrinks by less than this factor
 _CELL_FACTOR = 3.0  # a coarse cell is interpolated when its probes' residuals are below this * tolerance
 _MIXED_STARTS = 1  # starts (the nearest valid nodes' pre-images) per voxel of a mixed coarse cell
+_NEWTON_FROM = 8.0  # residual (output voxels) up to which a failed fixed point in the body is handed to Newton
+_NEWTON_STEP = 0.1  # finite-difference step of Newton's Jacobian, in voxels of the weight grid
+_NEWTON_HALVINGS = 4  # step halvings of Newton's line search
+_NEWTON_PATIENCE, _NEWTON_PROGRESS = 2, 0.5  # Newton stops when after this many steps the residual has not halved
 # kernel status codes
 _INVALID, _VALID, _MISS = 0, 1, 2
 # coarse cell classes (see _cell_row)
@@ -374,12 +378,17 @@ def _invert_apply(m, y0, y1, y2, x):
 def _residual_norm(m, x0, x1, x2, y0, y1, y2, pout):
     """|m x - y| in output voxels, for m = [A | t] (3x4 flattened, 12) and ``pout`` the output
     grid's physical-to-index 3x3."""
-    r0 = m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3] - y0
-    r1 = m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7] - y1
-    r2 = m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11] - y2
-    v0 = pout[0, 0] * r0 + pout[0, 1] * r1 + pout[0, 2] * r2
-    v1 = pout[1, 0] * r0 + pout[1, 1] * r1 + pout[1, 2] * r2
-    v2 = pout[2, 0] * r0 + pout[2, 1] * r1 + pout[2, 2] * r2
+    return _output_norm(pout, m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3] - y0,
+                        m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7] - y1,
+                        m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11] - y2)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _output_norm(pout, d0, d1, d2):
+    """Length in output voxels of the physical vector d."""
+    v0 = pout[0, 0] * d0 + pout[0, 1] * d1 + pout[0, 2] * d2
+    v1 = pout[1, 0] * d0 + pout[1, 1] * d1 + pout[1, 2] * d2
+    v2 = pout[2, 0] * d0 + pout[2, 1] * d1 + pout[2, 2] * d2
     return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
 
 
@@ -393,8 +402,11 @@ def _affine(a, x0, x1, x2):
 
 # _solve and _residual_at hold the blend (_eval_blend): they are called, not inlined into their
 # many call sites, which keeps the compilation of _run_parallel / _run_serial near 2 minutes each
-# instead of 10 (the call costs some 8 % of the in-memory SSD's time)
-@njit(fastmath=False, cache=True)
+# instead of 10 (the call costs some 8 % of the in-memory SSD's time).  The called kernels that
+# allocate nothing are compiled without numba's reference counting (_nrt=False): a function that
+# passes its arrays on to another call otherwise counts references to every one of them on entry
+# and exit, which two threads sharing the arrays pay for (about 12 % of the in-memory SSD)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted,
            field, fwd, dq, blend, winterp, acc, touched, m):
     """Fixed point x <- M(x)^-1 y from x; best point into xb. Returns (residual_vox, miss).
@@ -426,6 +438,124 @@ def _solve(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wva
         if not _invert_apply(m, y0, y1, y2, x):
             break
     return best, False
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _mapped(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc, touched, m,
+            f, at):
+    """Posed position ``M(x) x`` of physical x into ``f[at:at + 3]``; False when the weights at x
+    are not loaded."""
+    code = _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                       touched, m)
+    if code == -2:
+        return False
+    f[at] = m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3]
+    f[at + 1] = m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7]
+    f[at + 2] = m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11]
+    return True
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _newton(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd,
+            dq, blend, winterp, acc, touched, m, scratch):
+    """Damped Newton on ``F(x) = M(x) x - y`` from x, for the points where the fixed point
+    ``x <- M(x)^-1 y`` does not contract.  The fixed point leaves out the weights' own change
+    with x: along a weight ramp whose bones move apart by d, its error is multiplied by
+    ``-d * dw/dx`` at every step, so it diverges wherever the blend stretches the tissue to more
+    than twice its length (over a flexed joint, between bones that separate), though the
+    pre-image there is unique.
+
+    The Jacobian of F is taken by forward differences (``_NEWTON_STEP`` voxels of the weight
+    grid) and each step is halved until the residual falls (at most ``_NEWTON_HALVINGS`` times);
+    it gives up when ``_NEWTON_PATIENCE`` steps have not halved the residual (quadratic
+    convergence near a root halves it at every step; a slower fall is a minimum of |F|, the crease
+    of a fold, that is no root).
+    Best point into ``xb``; returns (its residual in output voxels, miss) as :func:`_solve`.
+    ``scratch``: 15 floats.
+    """
+    h = 0.0
+    for r in range(3):
+        h = max(h, math.sqrt(wpi[r, 0] ** 2 + wpi[r, 1] ** 2 + wpi[r, 2] ** 2))
+    h = _NEWTON_STEP / h  # mm
+    f, jac = scratch[0:6], scratch[6:15]
+    if not _mapped(x[0], x[1], x[2], wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                   touched, m, f, 0):
+        _want_cell(wanted, onehot, x[0], x[1], x[2], wpi, wfull, wlay, winterp)
+        return np.inf, True
+    rn = _output_norm(pout, f[0] - y0, f[1] - y1, f[2] - y2)
+    start = rn
+    xb[0], xb[1], xb[2] = x[0], x[1], x[2]
+    for it in range(iterations):
+        if rn <= tol or (it >= _NEWTON_PATIENCE and rn > _NEWTON_PROGRESS * start):
+            break  # converged, or stuck at a fold's crease (a minimum of |F| that is not a root)
+        for c in range(3):
+            t0 = x[0] + (h if c == 0 else 0.0)
+            t1 = x[1] + (h if c == 1 else 0.0)
+            t2 = x[2] + (h if c == 2 else 0.0)
+            if not _mapped(t0, t1, t2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                           touched, m, f, 3):
+                _want_cell(wanted, onehot, t0, t1, t2, wpi, wfull, wlay, winterp)
+                return rn, True
+            for r in range(3):
+                jac[r * 3 + c] = (f[3 + r] - f[r]) / h
+        a, b, c_, d, e, g, i, j, k = jac[0], jac[1], jac[2], jac[3], jac[4], jac[5], jac[6], jac[7], jac[8]
+        c00, c01, c02 = e * k - g * j, g * i - d * k, d * j - e * i
+        det = a * c00 + b * c01 + c_ * c02
+        if abs(det) < 1e-12:
+            break
+        r0, r1, r2 = y0 - f[0], y1 - f[1], y2 - f[2]
+        s0 = (c00 * r0 + (c_ * j - b * k) * r1 + (b * g - c_ * e) * r2) / det
+        s1 = (c01 * r0 + (a * k - c_ * i) * r1 + (c_ * d - a * g) * r2) / det
+        s2 = (c02 * r0 + (b * i - a * j) * r1 + (a * e - b * d) * r2) / det
+        step = 1.0
+        improved = False
+        for _h in range(_NEWTON_HALVINGS + 1):
+            t0, t1, t2 = x[0] + step * s0, x[1] + step * s1, x[2] + step * s2
+            if not _mapped(t0, t1, t2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq, blend, winterp, acc,
+                           touched, m, f, 3):
+                if rn <= _WANDER:
+                    _want_cell(wanted, onehot, t0, t1, t2, wpi, wfull, wlay, winterp)
+                    return rn, True
+                step *= 0.5
+                continue
+            rt = _output_norm(pout, f[3] - y0, f[4] - y1, f[5] - y2)
+            if rt < rn:
+                x[0], x[1], x[2] = t0, t1, t2
+                f[0], f[1], f[2] = f[3], f[4], f[5]
+                rn = rt
+                improved = True
+                break
+            step *= 0.5
+        if not improved:
+            break
+        xb[0], xb[1], xb[2] = x[0], x[1], x[2]
+    return rn, False
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _rescue(y0, y1, y2, best, xs, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, max_res, wpi, wfull, wlay,
+            widx, wval, onehot, wanted, field, fwd, dq, blend, winterp, acc, touched, m, scratch):
+    """Newton (:func:`_newton`) from ``xs``, the best point of the fixed point's starts, when
+    those left physical y without a pre-image (``max_res < best <= _NEWTON_FROM``) and ``xs``
+    lies in the rest grid and in the body (tissue must not tear; with no body mask, anywhere in
+    the grid).  Updates ``xs``; returns (best residual, miss), a miss also when the body at
+    ``xs`` was not read.  The callers test the residual, and that the weights are trilinear
+    (``winterp == 0``: nearest-voxel weights are piecewise constant, without the derivatives
+    Newton needs), before the call, which costs as much as a short solve."""
+    if not _inside(rfull, rpi, xs[0], xs[1], xs[2]):
+        return best, False
+    inb = _in_body(body, rlay, rfull, rpi, xs[0], xs[1], xs[2]) if body.shape[0] > 0 else 1
+    if inb == 2:
+        return best, True
+    if inb == 0:
+        return best, False
+    x[0], x[1], x[2] = xs[0], xs[1], xs[2]
+    rn, miss = _newton(y0, y1, y2, x, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, onehot, wanted,
+                       field, fwd, dq, blend, winterp, acc, touched, m, scratch)
+    if rn < best:
+        xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
+        return rn, miss
+    return best, miss
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -513,7 +643,7 @@ def _in_body(body, rlay, rfull, rpi, x0, x1, x2):
     return 1 if body[ez + ey + ex] != 0 else 0
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, wpi, wfull, wlay, widx,
                    wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp, acc, touched, m):
     """A pre-image of physical y in the body, into ``xb``: (1 found, 0 none, 2 weights or body
@@ -536,7 +666,7 @@ def _body_preimage(y0, y1, y2, x, xb, body, rlay, rfull, rpi, pout, iterations, 
     return 0, np.inf
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _preimage(y0, y1, y2, have_start, xst, xs, skip, pout, iterations, tol, max_res, wpi, wfull,
               wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi, presence, ptile, blend, winterp,
               acc, touched, m, x, xb):
@@ -601,6 +731,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
     xb = np.empty(3)
     xs = np.empty(3)
     xst = np.empty(3)
+    scratch = np.empty(15)  # Newton's (_newton)
     have = False
     gz = min((kz + koff[0]) * step, ofull[0] - 1)
     gy = min((ky + koff[1]) * step, ofull[1] - 1)
@@ -612,6 +743,10 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
         best, miss, _ = _preimage(y0, y1, y2, have, xst, xs, False, pout, iterations, tol, max_res,
                                   wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, inv, dq, lo, hi,
                                   presence, ptile, blend, winterp, acc, touched, m, x, xb)
+        if not miss and winterp == 0 and max_res < best <= _NEWTON_FROM:  # (tested here: a call costs)
+            best, miss = _rescue(y0, y1, y2, best, xs, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, max_res,
+                                 wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp, acc,
+                                 touched, m, scratch)
         valid = not miss and best <= max_res and _inside(rfull, rpi, xs[0], xs[1], xs[2])
         in_body = False
         if body.shape[0] > 0 and not miss:
@@ -640,7 +775,7 @@ def _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm
             have = False
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _residual_at(x0, x1, x2, y0, y1, y2, pout, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq,
                  blend, winterp, acc, touched, m):
     """|M(x) x - y| in output voxels; NaN when the weights at x are not loaded."""
@@ -794,6 +929,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     settled = np.zeros(bx if use_body else 0, np.bool_)  # taken by a bone or in the body
     active = np.empty(nb, np.int64)
     corner_w = np.empty(8)
+    scratch = np.empty(15)  # Newton's (_newton)
     gz = z + ooff[0]
     gy = y + ooff[1]
     nact = 0
@@ -986,6 +1122,10 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
                         xs[0], xs[1], xs[2] = xb[0], xb[1], xb[2]
                     if best <= _CELL_FACTOR * tol:
                         break
+        if not miss and winterp == 0 and max_res < best <= _NEWTON_FROM:  # (tested here: a call costs)
+            best, miss = _rescue(y0, y1, y2, best, xs, x, xb, body, rlay, rfull, rpi, pout, iterations, tol, max_res,
+                                 wpi, wfull, wlay, widx, wval, onehot, wanted, field, fwd, dq, blend, winterp, acc,
+                                 touched, m, scratch)
         if miss:
             _set(out, status, residual, z, y, xi, default, _MISS, np.nan)
             continue
