@@ -1,4 +1,5 @@
-"""Real data: per-bone registration of a knee MRI in two poses and the knee's hinge.
+"""Real data: per-bone registration of a knee MRI in two poses, the knee's hinge, and the base
+scan reposed by the volume SSD.
 
 ``/work/shared/data/knee-mri-2poses`` (FAIR toolbox knee, courtesy Thomas Netsch, Philips): the
 same knee in two flexions.  The bones (femur, tibia, patella) are segmented in the base pose
@@ -52,7 +53,7 @@ def knee():
     priors = {j.name: joint_pivot(labels, skel.bone(j.parent).label, skel.bone(j.child).label)
               for j in skel.joints}
     return {"skeleton": skel, "labels": labels, "results": results, "similarity": similarity,
-            "summaries": bone_summaries(labels, skel), "priors": priors}
+            "summaries": bone_summaries(labels, skel), "priors": priors, "base": base, "pose": pose}
 
 
 def test_registration_raises_ncc_inside_every_bone(knee):
@@ -88,3 +89,34 @@ def test_two_poses_give_hinges_at_the_point_closest_to_the_prior(knee):
     knee_joint = next(j for j in rec["joints"] if {j["parent"], j["child"]} == {"femur", "tibia"})
     # the two flexions differ clearly (see the sagittal slices), well above registration noise
     assert abs(knee_joint["observed_deg"]["R"]["flexion"]) > 10.0
+
+
+def test_the_reposed_knee_has_no_holes_and_beats_the_piecewise_rigid_baseline(knee):
+    """The base scan (T) deformed by the registered bone transforms, compared with the scan of
+    pose R: tissue stretched over the flexed knee has pre-images that the fixed point alone does
+    not find (658 voxels of the posed body without one before the Newton fallback)."""
+    import scipy.ndimage as ndi
+
+    from volpipe import deform, evaluate, weights
+    from volpipe.segment import body_mask
+
+    base, pose = knee["base"], knee["pose"]
+    body = body_mask(base)
+    voxel_weights = weights.compute_weights(knee["labels"], body, knee["skeleton"], method="harmonic")
+    transforms = {name: r.matrix for name, r in knee["results"].items()}
+    ssd = deform.deform_volume(base, voxel_weights, transforms, reference=pose, body=body, return_residual=True)
+    rigid = deform.piecewise_rigid(base, voxel_weights, transforms, reference=pose)
+    # holes: voxels of the posed body (2 voxels in from its skin) that were solved but left
+    # without a pre-image; the field of view's edge, whose tissue lay outside the base scan,
+    # is not solved at all (no residual)
+    inner = ndi.binary_erosion(sitk.GetArrayFromImage(body_mask(pose)) > 0, iterations=2)
+    holes = inner & (sitk.GetArrayFromImage(ssd.valid) == 0) & (ssd.residual_vox > 0.5)
+    print(f"holes: {holes.sum()} of {inner.sum()} voxels of the posed body")
+    assert holes.sum() <= 1e-4 * inner.sum()
+    got = evaluate.compare_to_scan(ssd.image, pose, valid=ssd.valid)
+    baseline = evaluate.compare_to_scan(rigid.image, pose, valid=rigid.valid)
+    for key in ("ncc_smoothed", "body_dice", "skin_distance_mm"):
+        print(f"{key}: SSD {got[key]:.4f}, piecewise rigid {baseline[key]:.4f}")
+    assert got["ncc_smoothed"] > baseline["ncc_smoothed"]
+    assert got["body_dice"] > baseline["body_dice"]
+    assert got["skin_distance_mm"] < baseline["skin_distance_mm"]
