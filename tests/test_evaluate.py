@@ -51,6 +51,22 @@ def test_identical_volumes_agree_perfectly():
     assert all(isinstance(v, float) for v in f.values())
 
 
+def test_voxels_without_pre_image_count_in_the_smoothed_correlation():
+    """A hole (voxels without a pre-image, holding 0) costs ncc_smoothed, which covers the
+    whole field of view, though the raw correlation over the valid voxels stays perfect: a
+    method is not scored on the voxels it could map alone."""
+    g = _grid()
+    scan = _body(g, 7.0)
+    arr = sitk.GetArrayFromImage(scan)
+    hole, _ = _ball(g, 3.0)
+    valid = _image(g, (~hole).astype(np.uint8))
+    holed = compare_to_scan(_image(g, np.where(hole, 0.0, arr)), scan, valid=valid)
+    assert holed["ncc_body"] == pytest.approx(1.0)
+    assert holed["ncc_smoothed"] < 0.98
+    assert holed["valid_fraction"] == pytest.approx(1.0 - hole.mean())
+    assert compare_to_scan(scan, scan, valid=valid)["ncc_smoothed"] == pytest.approx(1.0)
+
+
 def test_skin_distance_is_in_mm_for_concentric_balls():
     g = _grid()
     r1, r2 = 5.0, 7.5

@@ -41,7 +41,10 @@ def compare_to_scan(
     scan : SimpleITK.Image
         Real scan of the pose.
     valid : SimpleITK.Image, optional
-        uint8 mask of reposed voxels that have a pre-image; correlations are computed only there.
+        uint8 mask of reposed voxels that have a pre-image; the raw correlations (``ncc_body``,
+        ``ncc_near_joints``) are computed only there, ``ncc_smoothed`` over the whole field of
+        view (a voxel without a pre-image counts with the value it holds, so that a method is not
+        scored on the voxels it could map alone).
     reposed_labels, true_labels : SimpleITK.Image, optional
         Bone label maps (deformed base labels, and the true labels of the pose); bone Dice is
         reported when both are given.
@@ -62,7 +65,7 @@ def compare_to_scan(
     Returns
     -------
     dict
-        ``ncc_smoothed`` (whole field of view, after the Gaussian), ``ncc_body`` (raw, inside
+        ``ncc_smoothed`` (the whole field of view, after the Gaussian), ``ncc_body`` (raw, inside
         the scan's body), ``ncc_near_joints`` (raw, within ``near_joint_mm`` of a joint centre,
         when centres are known), ``body_dice``, ``skin_distance_mm`` (symmetric mean distance
         between the two skin surfaces), ``valid_fraction``, and with labels ``bone_dice``
@@ -87,7 +90,7 @@ def compare_to_scan(
     body_scan = sitk.GetArrayFromImage(body_mask(scan, threshold=level, skin_level=skin)) > 0
     body_moved = sitk.GetArrayFromImage(body_mask(moved, threshold=level, skin_level=skin)) > 0
     figures: dict[str, Any] = {
-        "ncc_smoothed": ncc(a_s, b_s, ok),
+        "ncc_smoothed": ncc(a_s, b_s),
         "ncc_body": ncc(a, b, ok & body_scan),
         "body_dice": dice(body_moved, body_scan),
         "skin_distance_mm": mean_surface_distance(body_moved, body_scan, scan),
