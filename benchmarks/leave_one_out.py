@@ -26,7 +26,7 @@ import SimpleITK as sitk
 from volpipe import deform, evaluate, joints, kinematics
 from volpipe.io import read_image, read_json
 from volpipe.register import joint_pivot
-from volpipe.segment import body_mask
+from volpipe.segment import air_level, body_mask
 from volpipe.skeleton import read_skeleton
 from volpipe.weights import calibrate_sharpness, read_weights, sharpen_weights
 
@@ -64,6 +64,7 @@ def main() -> None:
     stored = read_weights(res / "weights.zarr")
     computed = sharpen_weights(stored, 1.0 / stored.sharpness)  # the weights before the calibration
     body = body_mask(base)
+    background = air_level(base, body)  # as repose_scan: what voxels without a pre-image hold
     scans = {p: read_image(res / f"phantom/poses/{p}.nii.gz") for p in registrations}
     for pose in registrations:
         if pose == base_pose:
@@ -89,7 +90,8 @@ def main() -> None:
         for name, rotations in (("all angles", unlimited), ("angles within limits", limited), ("registered", None)):
             transforms = (target if rotations is None
                           else kinematics.pose_bones(fitted, rotations, root=target[skel.root.name]))
-            moved = deform.deform_volume(base, weights, transforms, reference=scan, body=body)
+            moved = deform.deform_volume(base, weights, transforms, reference=scan, body=body,
+                                         default=background)
             moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan, body=body)
             f = evaluate.compare_to_scan(moved.image, scan, valid=moved.valid, reposed_labels=moved_labels,
                                          true_labels=truth, skeleton=skel)

@@ -617,6 +617,23 @@ def test_bone_priority_gives_posed_bone_voxels_their_bone(scene):
 FOLD_SHIFT_MM = 8.0
 
 
+def _along_axis(grid: sitk.Image, column: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's points, its central voxel's point, the direction's ``column`` axis and every
+    point's coordinate along that axis from the centre."""
+    pts = grid_points(grid)
+    nx, ny, nz = grid.GetSize()
+    center = pts[nz // 2, ny // 2, nx // 2]
+    axis = np.array(grid.GetDirection()).reshape(3, 3)[:, column]
+    return pts, center, axis, (pts - center) @ axis
+
+
+def _weights_of_b(wb: np.ndarray, grid: sitk.Image) -> VoxelWeights:
+    """Weights of bones "a" and "b" where b's weight is ``wb`` (b listed first, then a)."""
+    wb = wb.astype(np.float32)
+    idx = np.stack([np.ones_like(wb), np.zeros_like(wb)], -1).astype(np.uint8)
+    return VoxelWeights(idx, np.stack([wb, 1 - wb], -1), ["a", "b"], image_geometry(grid), method="test")
+
+
 class FoldScene:
     """A body (t > 0 along the grid's y axis, textured) and air (t < 0, zero); bone "b" shifts
     everything by ``FOLD_SHIFT_MM`` into the air, the body carries 0.9 of it and the air 0.1 (no
@@ -625,20 +642,12 @@ class FoldScene:
 
     def __init__(self):
         self.grid = _grid(angle=0.2)
-        pts = grid_points(self.grid)
-        d = np.array(self.grid.GetDirection()).reshape(3, 3)
-        nx, ny, nz = self.grid.GetSize()
-        self.center = pts[nz // 2, ny // 2, nx // 2]
-        self.axis = d[:, 1]
-        self.t = (pts - self.center) @ self.axis
+        pts, self.center, self.axis, self.t = _along_axis(self.grid, 1)
         inside = self.t > 0
         self.rest = self.image(np.where(inside, _texture(pts), 0.0).astype(np.float32))
         self.body = self.image(inside.astype(np.uint8))
         u = np.clip((self.t + 1.0) / 2.0, 0.0, 1.0)
-        wb = (0.1 + 0.8 * (3 * u**2 - 2 * u**3)).astype(np.float32)
-        idx = np.stack([np.ones_like(wb), np.zeros_like(wb)], -1).astype(np.uint8)
-        w = np.stack([wb, 1 - wb], -1).astype(np.float32)
-        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        self.weights = _weights_of_b(0.1 + 0.8 * (3 * u**2 - 2 * u**3), self.grid)
         shift = np.eye(4)
         shift[:3, 3] = -FOLD_SHIFT_MM * self.axis
         self.transforms = {"a": np.eye(4), "b": shift}
@@ -721,16 +730,8 @@ class StretchScene:
 
     def __init__(self):
         self.grid = _grid(angle=0.25)
-        pts = grid_points(self.grid)
-        d = np.array(self.grid.GetDirection()).reshape(3, 3)
-        nx, ny, nz = self.grid.GetSize()
-        self.center = pts[nz // 2, ny // 2, nx // 2]
-        self.axis = d[:, 0]
-        self.s = (pts - self.center) @ self.axis
-        wb = np.clip((self.s + STRETCH_RAMP_MM / 2) / STRETCH_RAMP_MM, 0.0, 1.0).astype(np.float32)
-        idx = np.stack([np.ones_like(wb), np.zeros_like(wb)], -1).astype(np.uint8)
-        w = np.stack([wb, 1 - wb], -1).astype(np.float32)
-        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        _, self.center, self.axis, self.s = _along_axis(self.grid, 0)
+        self.weights = _weights_of_b(np.clip((self.s + STRETCH_RAMP_MM / 2) / STRETCH_RAMP_MM, 0.0, 1.0), self.grid)
         shift = np.eye(4)
         shift[:3, 3] = STRETCH_SHIFT_MM * self.axis
         self.transforms = {"a": np.eye(4), "b": shift}

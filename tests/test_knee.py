@@ -98,14 +98,16 @@ def test_the_reposed_knee_has_no_holes_and_beats_the_piecewise_rigid_baseline(kn
     import scipy.ndimage as ndi
 
     from volpipe import deform, evaluate, weights
-    from volpipe.segment import body_mask
+    from volpipe.segment import air_level, body_mask
 
     base, pose = knee["base"], knee["pose"]
     body = body_mask(base)
+    background = air_level(base, body)  # as the repose_scan stage fills voxels without a pre-image
     voxel_weights = weights.compute_weights(knee["labels"], body, knee["skeleton"], method="harmonic")
     transforms = {name: r.matrix for name, r in knee["results"].items()}
-    ssd = deform.deform_volume(base, voxel_weights, transforms, reference=pose, body=body, return_residual=True)
-    rigid = deform.piecewise_rigid(base, voxel_weights, transforms, reference=pose)
+    ssd = deform.deform_volume(base, voxel_weights, transforms, reference=pose, body=body, return_residual=True,
+                               default=background)
+    rigid = deform.piecewise_rigid(base, voxel_weights, transforms, reference=pose, default=background)
     # holes: voxels of the posed body (2 voxels in from its skin) that were solved but left
     # without a pre-image; the field of view's edge, whose tissue lay outside the base scan,
     # is not solved at all (no residual)

@@ -12,7 +12,7 @@ import SimpleITK as sitk
 
 from volpipe import deform, stages
 from volpipe.io import SPACE, InputError, image_geometry, write_image, write_json
-from volpipe.segment import body_mask
+from volpipe.segment import air_level, body_mask
 from volpipe.spatial import (
     grid_points,
     invert_rigid,
@@ -112,12 +112,17 @@ def test_chunked_engine_on_a_local_cluster_equals_the_threaded_scheduler(case, t
     assert distributed_figures == threaded_figures
     assert threaded_figures["engine"] == "chunked"
     # and it is deform_chunked's result on the scan's grid, from the base scan (with the body mask
-    # that the weights stage uses) and weights.zarr
+    # that the weights stage uses) and weights.zarr, the voxels without a pre-image at the base
+    # scan's air level
     base = sitk.ReadImage(str(case["base"]))
+    air = air_level(base, body_mask(base))
+    assert threaded_figures["background"] == pytest.approx(air)
     rest = deform.write_volume_zarr(base, tmp_path / "rest.zarr", body=body_mask(base))
     direct = deform.deform_chunked(rest, case["weights"], _transforms(case), tmp_path / "direct.zarr", chunks=16,
-                                   reference=sitk.ReadImage(str(case["scan"])))
+                                   reference=sitk.ReadImage(str(case["scan"])), default=air)
     np.testing.assert_array_equal(threaded, sitk.GetArrayFromImage(deform.read_volume_zarr(direct)))
+    valid = sitk.GetArrayFromImage(deform.read_volume_zarr(direct, array="labels/valid/0")) > 0
+    assert np.all(threaded[~valid] == np.float32(air)) and not valid.all()
     assert 0.5 < threaded_figures["ssd"]["valid_fraction"] <= 1.0
 
 

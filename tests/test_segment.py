@@ -10,7 +10,14 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from volpipe.io import InputError, read_image, write_image, write_markups
-from volpipe.segment import BACKGROUND, body_mask, import_label_map, read_seeds, segment_bones
+from volpipe.segment import (
+    BACKGROUND,
+    air_level,
+    body_mask,
+    import_label_map,
+    read_seeds,
+    segment_bones,
+)
 from volpipe.skeleton import Bone, Skeleton, read_skeleton
 from volpipe.spatial import (
     grid_points,
@@ -119,6 +126,19 @@ def test_body_mask_fills_dark_tissue_open_to_the_field_of_view():
     assert m[tube].mean() > 0.95
     m3 = sitk.GetArrayFromImage(body_mask(dark, slice_axes=())).astype(bool)
     assert m3[tube].mean() < m[tube].mean()
+
+
+def test_air_level_is_the_median_outside_the_body_whatever_the_intensity_scale():
+    image, body, _, _ = _scene(seed=4)
+    arr = sitk.GetArrayFromImage(image)
+    truth = float(np.median(arr[~body]))  # |0.02 + noise|: the level of a magnitude image's air
+    assert air_level(image) == pytest.approx(truth, abs=0.005)
+    ct = sitk.GetImageFromArray((arr * 2000.0 - 1000.0).astype(np.float32))  # air near -1000, as in CT
+    ct.CopyInformation(image)
+    assert air_level(ct) == pytest.approx(truth * 2000.0 - 1000.0, abs=10.0)
+    other = sitk.Image([4, 4, 4], sitk.sitkUInt8)
+    with pytest.raises(InputError, match="air_level: the body mask is not on the image's grid"):
+        air_level(image, other)
 
 
 def test_body_mask_keeps_only_the_largest_component_and_given_threshold():

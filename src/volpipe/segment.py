@@ -25,8 +25,8 @@ from volpipe.io import InputError, image_geometry, read_image, read_markups, sam
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import physical_to_continuous_index
 
-__all__ = ["BACKGROUND", "body_mask", "skin_level", "tissue_threshold", "segment_bones", "import_label_map",
-           "read_seeds"]
+__all__ = ["BACKGROUND", "body_mask", "skin_level", "tissue_threshold", "air_level", "segment_bones",
+           "import_label_map", "read_seeds"]
 
 #: Seed label of points that are not bone.
 BACKGROUND = "background"
@@ -215,6 +215,43 @@ def tissue_threshold(image: sitk.Image, *, smoothing_mm: float | None = None) ->
     it), so that both are cut at the same level.
     """
     return float(_log_otsu(_smoothed_array(image, smoothing_mm)))
+
+
+def air_level(image: sitk.Image, body: sitk.Image | None = None) -> float:
+    """The intensity of the air around the body: the median of ``image`` outside ``body``.
+
+    What a scan holds where there is nothing (noise of a magnitude MRI, -1000 in CT), and so the
+    value to give the voxels of a volume deformed from it that have no pre-image, rather than 0,
+    which in such a scan is neither air nor tissue.
+
+    Parameters
+    ----------
+    image : SimpleITK.Image
+        3-D scalar image.
+    body : SimpleITK.Image, optional
+        Its body mask on the same grid (non-zero inside); by default :func:`body_mask` of
+        ``image``.
+
+    Returns
+    -------
+    float
+        The median of the raw intensities outside the body; the image's minimum when the body
+        fills the whole field of view.
+
+    Raises
+    ------
+    InputError
+        If ``image`` is not 3-D and scalar, or ``body`` is on another grid.
+    """
+    _check_scalar_3d(image, "air_level")
+    arr = sitk.GetArrayViewFromImage(image)
+    if body is None:
+        body = body_mask(image)
+    elif not same_geometry(image, body):
+        raise InputError(f"air_level: the body mask is not on the image's grid (image {image_geometry(image)}, "
+                         f"body {image_geometry(body)})")
+    air = sitk.GetArrayViewFromImage(body) == 0
+    return float(np.median(arr[air])) if air.any() else float(arr.min())
 
 
 def _fill_holes(mask: np.ndarray, slice_axes: Sequence[int] = (0, 1, 2)) -> np.ndarray:

@@ -488,8 +488,8 @@ DEFORM_ENGINES = ("memory", "chunked")
 
 
 def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapping[str, np.ndarray],
-                 reference: Any, *,
-                 blend: str, chunks: int, scheduler: str | None, out_image: Path, threads: int) -> tuple[Any, Any]:
+                 reference: Any, *, blend: str, chunks: int, scheduler: str | None, out_image: Path, threads: int,
+                 default: float) -> tuple[Any, Any]:
     """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder beside ``out_image``.
 
     The folder is ``.<out_image name>.chunked-<random>``, removed at the end; one left by a killed
@@ -517,7 +517,7 @@ def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapp
         tmp = Path(tmp_name).resolve()
         rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks, body=body)
         args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
-        options = {"chunks": chunks, "reference": reference, "blend": blend}
+        options = {"chunks": chunks, "reference": reference, "blend": blend, "default": default}
         if scheduler:
             from distributed import Client
 
@@ -558,7 +558,9 @@ def repose_scan(
     """Deform the base scan with a pose's registered bone transforms and compare with that scan.
 
     Writes the reposed volume and ``reposed/<pose>.json``: agreement figures of the volume SSD and,
-    beside them, of a piecewise-rigid baseline computed in the same run.
+    beside them, of a piecewise-rigid baseline computed in the same run.  Voxels without a
+    pre-image hold the base scan's air level (:func:`volpipe.segment.air_level`, recorded as
+    ``background``), in both.
 
     Parameters
     ----------
@@ -617,21 +619,22 @@ def repose_scan(
         centers_pose.append(t[:3, :3] @ c + t[:3, 3])
 
     body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
+    background = segment.air_level(base_image, body)  # what voxels without a pre-image hold
 
     def ssd() -> Any:
         if engine == "memory":
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
-                                        body=body)
+                                        body=body, default=background)
         image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend,
                                     chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
-                                    out_image=Path(out_image), threads=threads)
+                                    out_image=Path(out_image), threads=threads, default=background)
         return deform.Deformed(image=image, valid=valid)
 
     figures: dict[str, Any] = {}
     for name, run in (
         ("ssd", ssd),
         ("piecewise_rigid", lambda: deform.piecewise_rigid(base_image, voxel_weights, transforms,
-                                                            reference=scan_image)),
+                                                            reference=scan_image, default=background)),
     ):
         start = time.perf_counter()
         result = run()
@@ -650,7 +653,7 @@ def repose_scan(
         if name == "ssd":
             write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
-                "blend": blend, "engine": engine, **figures}, out_figures)
+                "blend": blend, "engine": engine, "background": background, **figures}, out_figures)
 
 
 # ----------------------------------------------------------------------------- stage 6: rendering
