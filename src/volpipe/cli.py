@@ -139,6 +139,7 @@ def _base_scan(subject_dir: Path, args: argparse.Namespace) -> str:
 def _cmd_pose(args: argparse.Namespace) -> int:
     from volpipe import deform, kinematics
     from volpipe.io import read_image, read_json, write_image
+    from volpipe.segment import air_level, body_mask
     from volpipe.stages import logging_to
     from volpipe.weights import read_weights
 
@@ -149,7 +150,9 @@ def _cmd_pose(args: argparse.Namespace) -> int:
         angles = kinematics.read_pose(args.pose, skeleton)
         transforms = kinematics.pose_from_angles(skeleton, angles)
         base = read_image(_base_scan(subject_dir, args), what="base pose scan")
-        result = deform.deform_volume(base, read_weights(files["weights"]), transforms, blend=args.blend)
+        body = body_mask(base)  # as repose_scan and render_animation: tissue wins over air where it folds
+        result = deform.deform_volume(base, read_weights(files["weights"]), transforms, blend=args.blend,
+                                      body=body, default=air_level(base, body))
         write_image(result.image, args.out)
     print(args.out)
     return 0

@@ -685,6 +685,7 @@ def render_animation(
                                         out_of_limits=render_opts.get("out_of_limits", "clamp"))
     base_image = read_image(base, what="base pose scan")
     body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
+    background = segment.air_level(base_image, body)  # as repose_scan: what voxels without a pre-image hold
     voxel_weights = weights_mod.read_weights(weights)
     frames = []
     rotations = animation_mod.sample_rotations(anim, skel_json)
@@ -694,7 +695,8 @@ def render_animation(
         for i, frame_rotations in enumerate(rotations):
             transforms = kinematics.pose_bones(skel_json, frame_rotations)
             posed = deform_mod.deform_volume(base_image, voxel_weights, transforms,
-                                             blend=deform_opts.get("blend", "linear"), body=body)
+                                             blend=deform_opts.get("blend", "linear"), body=body,
+                                             default=background)
             rgb = render_mod.render(posed.image, camera=anim.camera, size=size,
                                     transfer=anim.transfer or render_opts.get("transfer", "mri-skin"),
                                     mode=render_opts.get("mode", "composite"), clip_plane=anim.clip_plane)
