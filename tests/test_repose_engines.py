@@ -11,81 +11,14 @@ import pytest
 import SimpleITK as sitk
 
 from volpipe import deform, stages
-from volpipe.io import SPACE, InputError, image_geometry, write_image, write_json
+from volpipe.io import InputError
 from volpipe.segment import air_level, body_mask
-from volpipe.spatial import (
-    grid_points,
-    invert_rigid,
-    rigid_matrix,
-    rotation_matrix,
-    sitk_from_matrix,
-)
-from volpipe.weights import VoxelWeights, write_weights
-
-SIZE = (28, 22, 20)  # x, y, z
-BLEND_MM = 5.0
-
-
-def _grid() -> sitk.Image:
-    img = sitk.Image(list(SIZE), sitk.sitkFloat32)
-    img.SetSpacing((0.9, 0.8, 1.1))
-    img.SetOrigin((-8.0, 15.0, 3.0))
-    img.SetDirection(tuple(rotation_matrix([1.0, -2.0, 2.5], 0.3).ravel()))
-    return img
-
-
-def _like(array: np.ndarray, grid: sitk.Image) -> sitk.Image:
-    img = sitk.GetImageFromArray(array)
-    img.CopyInformation(grid)
-    return img
 
 
 @pytest.fixture(scope="module")
-def case(tmp_path_factory) -> dict[str, Path]:
-    """Files of a two-bone subject ("a" the root, "b" its child along the grid's x axis): base
-    scan, a scan of the pose (the base scan turned rigidly by "b"'s 25-degree flexion), label
-    map, weights.zarr, registration and skeleton.json."""
-    d = tmp_path_factory.mktemp("repose")
-    grid = _grid()
-    pts = grid_points(grid)
-    direction = np.array(grid.GetDirection()).reshape(3, 3)
-    nx, ny, nz = SIZE
-    center = pts[nz // 2, ny // 2, nx // 2]
-    rel = pts - center
-    s = rel @ direction[:, 0]
-    radial = np.linalg.norm(rel - s[..., None] * direction[:, 0], axis=-1)
-    body = (radial < 6.5) & (np.abs(s) < 10.5)
-    texture = 60 + 15 * np.sin(0.7 * pts[..., 0]) * np.cos(0.5 * pts[..., 1]) + 10 * np.sin(0.6 * pts[..., 2])
-    bone = (radial < 2.5) & (np.abs(s) > BLEND_MM) & (np.abs(s) < 9.0)
-    rest = np.where(body, texture, 0.0) + np.where(bone, 80.0, 0.0)
-    labels = np.where(bone & (s < 0), 1, np.where(bone & (s > 0), 2, 0)).astype(np.uint16)
-
-    t = np.clip((s + BLEND_MM) / (2 * BLEND_MM), 0.0, 1.0)
-    wb = (3 * t**2 - 2 * t**3).astype(np.float32)
-    wa = (1 - wb).astype(np.float32)
-    first_b = wb > wa
-    idx = np.stack([np.where(first_b, 1, 0), np.where(first_b, 0, 1)], -1).astype(np.uint8)
-    w = np.stack([np.maximum(wa, wb), np.minimum(wa, wb)], -1).astype(np.float32)
-    idx[..., 1] = np.where(w[..., 1] > 0, idx[..., 1], idx[..., 0])
-    weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(grid), method="test")
-
-    bend = rigid_matrix(rotation_matrix(direction[:, 2], np.radians(25.0)), np.zeros(3), center=center)
-    transforms = {"a": np.eye(4), "b": bend}
-    rest_image = _like(rest.astype(np.float32), grid)
-    scan = sitk.Resample(rest_image, grid, sitk_from_matrix(invert_rigid(bend)), sitk.sitkLinear, 0.0)
-    files = {"base": d / "base.nii.gz", "scan": d / "bent.nii.gz", "labels": d / "labels.nii.gz",
-             "weights": d / "weights.zarr", "registration": d / "bent.json", "skeleton": d / "skeleton.json"}
-    write_image(rest_image, files["base"])
-    write_image(scan, files["scan"])
-    write_image(_like(labels, grid), files["labels"])
-    write_weights(weights, files["weights"], chunks=16)
-    write_json({"space": SPACE, "base_pose": "rest", "pose": "bent",
-                "bones": {b: {"matrix": m.tolist()} for b, m in transforms.items()}}, files["registration"])
-    write_json({"space": SPACE, "base_pose": "rest", "root": "a",
-                "bones": [{"name": "a", "label": 1, "parent": None}, {"name": "b", "label": 2, "parent": "a"}],
-                "joints": [{"name": "b", "parent": "a", "child": "b", "center": center.tolist()}]},
-               files["skeleton"])
-    return files
+def case(bent_subject: dict[str, Path]) -> dict[str, Path]:
+    """The two-bone subject of ``conftest.bent_subject``."""
+    return bent_subject
 
 
 def _repose(case: dict[str, Path], out: Path, **kwargs) -> tuple[np.ndarray, dict]:
@@ -93,7 +26,8 @@ def _repose(case: dict[str, Path], out: Path, **kwargs) -> tuple[np.ndarray, dic
                        out_figures=out / "bent.json", threads=2, **kwargs)
     assert not list(out.glob(".*.chunked-*")), "the chunked engine left its temporary stores"
     image = sitk.ReadImage(str(out / "bent.nii.gz"))
-    assert image.GetSize() == SIZE and np.allclose(image.GetDirection(), _grid().GetDirection())
+    grid = sitk.ReadImage(str(case["scan"]))
+    assert image.GetSize() == grid.GetSize() and np.allclose(image.GetDirection(), grid.GetDirection())
     return sitk.GetArrayFromImage(image), json.loads((out / "bent.json").read_text())
 
 
