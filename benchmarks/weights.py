@@ -13,6 +13,12 @@ the Dirichlet energy (mean over body voxels of sum_j |grad w_j|^2, mm^-2, on the
 stencil) and the Laplacian energy (mean over interior soft-tissue voxels of sum_j (lap w_j)^2,
 mm^-4).  Both energies are lower for smoother weights; harmonic weights minimise the first one.
 
+Contacts: each method runs with ``contacts="separate"`` (the default: no weight diffuses across
+a contact of two fingers' flesh) and ``"attached"``; printed is the weight that soft tissue
+carries of *unrelated* bones (neither ancestors nor descendants of its nearest bone: for a
+finger's flesh, the other fingers'): its 99th percentile over the body's soft tissue, and the
+share of that tissue where it exceeds 0.05 (the flesh that an unrelated bone's motion drags).
+
 Reposing error (phantom only, it has ground-truth poses): the noise-free base scan is deformed
 with ``volpipe.deform.deform_volume`` and the phantom's true bone transforms of pose 1 (and
 more with ``--poses``); printed are the mean absolute intensity error inside the true pose's
@@ -30,11 +36,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import scipy.ndimage as ndi
 import SimpleITK as sitk
 
 from volpipe.skeleton import Bone, Skeleton
 from volpipe.spatial import grid_points, rotation_matrix
-from volpipe.weights import METHODS, VoxelWeights, compute_weights, write_weights
+from volpipe.weights import CONTACTS, METHODS, VoxelWeights, compute_weights, write_weights
 
 PRESETS = {"small": (96, 96, 40), "paper": (255, 255, 100)}
 
@@ -164,12 +171,41 @@ def energies(vw: VoxelWeights, body: np.ndarray, bone: np.ndarray, spacing_zyx: 
     return dirichlet / max(int(body.sum()), 1), laplace / max(int(interior.sum()), 1)
 
 
+def unrelated_weight(vw: VoxelWeights, lab: np.ndarray, body: np.ndarray, skeleton,
+                     spacing_zyx: np.ndarray) -> tuple[float, float]:
+    """(99th percentile, share above 0.05) over soft-tissue voxels of the weight of bones
+    unrelated to the voxel's nearest bone (neither its ancestors nor its descendants)."""
+    names = skeleton.names
+    parent = {b.name: b.parent for b in skeleton.bones}
+
+    def ancestors(name):
+        out = set()
+        while parent[name] is not None:
+            name = parent[name]
+            out.add(name)
+        return out
+
+    related = np.zeros((len(names), len(names)), dtype=bool)
+    for i, a in enumerate(names):
+        for j, b in enumerate(names):
+            related[i, j] = a == b or b in ancestors(a) or a in ancestors(b)
+    index_of_label = {skeleton.labels[n]: i for i, n in enumerate(names)}
+    _, nearest = ndi.distance_transform_edt(lab == 0, sampling=spacing_zyx, return_indices=True)
+    near_label = lab[tuple(nearest)]
+    tissue = body & (lab == 0)
+    near = np.vectorize(index_of_label.get)(near_label[tissue])
+    idx, w = vw.indices[tissue], vw.weights[tissue].astype(np.float64)
+    unrelated = np.sum(np.where(~related[near[:, None], idx], w, 0.0), axis=1)
+    return float(np.percentile(unrelated, 99)), float(np.mean(unrelated > 0.05))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--synthetic", action="store_true", help="use the synthetic capsule hand")
     parser.add_argument("--poses", type=int, default=1, help="non-base poses for the reposing error")
+    parser.add_argument("--contacts", nargs="+", choices=CONTACTS, default=list(CONTACTS))
     args = parser.parse_args()
     labels, body, skeleton, source, ph = load_case(args.preset, synthetic=args.synthetic,
                                                    n_poses=args.poses)
@@ -185,9 +221,9 @@ def main() -> None:
             from volpipe import deform
         except ImportError:
             print("reposing error: not measured (volpipe.deform not available)")
-    for method in args.methods:
+    for method, contacts in ((m, c) for m in args.methods for c in args.contacts):
         t0, c0 = time.perf_counter(), time.process_time()
-        vw = compute_weights(labels, body, skeleton, method=method)
+        vw = compute_weights(labels, body, skeleton, method=method, contacts=contacts)
         t_compute, c_compute = time.perf_counter() - t0, time.process_time() - c0
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -195,9 +231,12 @@ def main() -> None:
             t_write = time.perf_counter() - t0
         sums = vw.weights.sum(axis=-1, dtype=np.float64)
         e_dir, e_lap = energies(vw, bmask, lab > 0, spacing)
-        print(f"{method:9s} compute {t_compute:6.2f} s (cpu {c_compute:5.2f} s)  write {t_write:5.2f} s  "
-              f"|sum-1|max {np.abs(sums - 1).max():.2e}  range [{vw.weights.min():.3g}, {vw.weights.max():.3g}]  "
-              f"dirichlet {e_dir:.5f} mm^-2  laplacian {e_lap:.6f} mm^-4")
+        p99, share = unrelated_weight(vw, lab, bmask, skeleton, spacing)
+        print(f"{method:9s} contacts {contacts}: compute {t_compute:6.2f} s (cpu {c_compute:5.2f} s)  "
+              f"write {t_write:5.2f} s  |sum-1|max {np.abs(sums - 1).max():.2e}  "
+              f"range [{vw.weights.min():.3g}, {vw.weights.max():.3g}]  "
+              f"dirichlet {e_dir:.5f} mm^-2  laplacian {e_lap:.6f} mm^-4  "
+              f"unrelated weight p99 {p99:.3f}, above 0.05 in {100 * share:.1f} % of the tissue")
         if deform is not None:
             errs = reposing_errors(ph, lambda pose, vw=vw: deform.deform_volume(
                 ph.images[ph.base_pose], vw, ph.transforms[pose], reference=ph.images[pose]).image)

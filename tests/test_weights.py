@@ -255,6 +255,84 @@ def test_detached_tissue_missing_bone_and_bone_outside_body(oblique_rod, method)
     assert d[2, 2, 2, three.names.index(nearer)] > 0.5
 
 
+HAND = Skeleton((Bone("palm", 1), Bone("left", 2, parent="palm"), Bone("right", 3, parent="palm")),
+                source="two-finger skeleton")
+
+
+@pytest.fixture(scope="module")
+def touching_fingers():
+    """A palm and two fingers (children of the palm) whose flesh touches along their length, on
+    an oblique anisotropic grid; and the finger (1 left, 2 right) whose axis is nearer, per voxel."""
+    ref = _grid((44, 26, 14), (1.0, 0.9, 1.2), OBLIQUE)
+    local = (grid_points(ref) - np.asarray(ref.GetOrigin())) @ OBLIQUE  # mm along the grid's axes
+    x, y, z = local[..., 0], local[..., 1], local[..., 2] - 7.8
+    palm = (x < 12.0) & (np.abs(y - 11.7) < 10.0) & (np.abs(z) < 5.0)
+    labels = np.zeros(x.shape, np.uint8)
+    labels[(x > 2.0) & (x < 9.0) & (np.abs(y - 11.7) < 8.0) & (np.abs(z) < 1.5)] = 1
+    body = palm.copy()
+    side = np.zeros(x.shape, np.uint8)
+    p = np.stack([x, y, z], -1)
+    for label, yc in ((2, 11.7 - 4.3), (3, 11.7 + 4.3)):  # flesh of radius 4.6: a 0.6 mm overlap
+        body |= _segment_distance(p, np.array([10.0, yc, 0.0]), np.array([41.0, yc, 0.0])) < 4.6
+        labels[_segment_distance(p, np.array([16.0, yc, 0.0]), np.array([38.0, yc, 0.0])) < 1.6] = label
+        side[np.abs(y - yc) < 4.3] = label - 1
+    return _on(ref, labels), _on(ref, body), side, x, y
+
+
+@pytest.mark.parametrize("method", ["harmonic", "rbf"])
+def test_touching_fingers_do_not_share_weight_but_each_blends_with_the_palm(touching_fingers, method):
+    labels, body, side, x, y = touching_fingers
+    lab = sitk.GetArrayFromImage(labels)
+    flesh = (sitk.GetArrayFromImage(body) > 0) & (lab == 0)
+    # the fingers' flesh far from the palm, up to a voxel from the contact (where either side's
+    # voxel may fall in the other finger's region)
+    along = flesh & (x > 22.0) & (side > 0) & (np.abs(y - 11.7) > 1.0)
+    separate = compute_weights(labels, body, HAND, method=method, factor=1)
+    attached = compute_weights(labels, body, HAND, method=method, factor=1, contacts="attached")
+    _check_invariants(separate, labels, HAND)
+    for vw, worst in ((separate, "separate"), (attached, "attached")):
+        d = dense_weights(vw)
+        other = np.where(side == 1, d[..., 2], d[..., 1])  # the weight of the other finger
+        if worst == "separate":
+            assert other[along].max() < 0.05, other[along].max()
+        else:  # what the separation removes: across the contact the other finger's weight is large
+            assert other[along].max() > 0.15, other[along].max()
+    # a finger and the palm share a joint: their flesh still blends at the finger's base
+    d = dense_weights(separate)
+    base = flesh & (x > 10.0) & (x < 16.0)
+    for finger in (1, 2):
+        mine = base & (side == finger)
+        assert np.any((d[..., 0] > 0.25) & (d[..., finger] > 0.25) & mine)
+
+
+def test_bones_side_by_side_deep_in_the_body_stay_attached():
+    """Two children of one bone, a few mm apart inside one thick limb (a radius and an ulna):
+    their regions meet deep in the body, not in a contact, so their tissue blends as without
+    the separation."""
+    ref = _grid((40, 24, 22), (1.0, 0.9, 1.1), OBLIQUE)
+    local = (grid_points(ref) - np.asarray(ref.GetOrigin())) @ OBLIQUE
+    p = local - np.array([0.0, 10.8, 11.55])
+    body = _segment_distance(p, np.array([1.0, 0.0, 0.0]), np.array([39.0, 0.0, 0.0])) < 9.5
+    labels = np.zeros(body.shape, np.uint8)
+    labels[_segment_distance(p, np.array([3.0, 0.0, 0.0]), np.array([9.0, 0.0, 0.0])) < 3.0] = 1
+    for label, y in ((2, -3.0), (3, 3.0)):
+        labels[_segment_distance(p, np.array([14.0, y, 0.0]), np.array([37.0, y, 0.0])) < 1.2] = label
+    labels, body = _on(ref, labels), _on(ref, body)
+    forearm = Skeleton((Bone("upper", 1), Bone("radius", 2, parent="upper"), Bone("ulna", 3, parent="upper")),
+                       source="forearm skeleton")
+    separate = dense_weights(compute_weights(labels, body, forearm, factor=1))
+    attached = dense_weights(compute_weights(labels, body, forearm, factor=1, contacts="attached"))
+    np.testing.assert_allclose(separate, attached, atol=1e-6)
+    between = (np.abs(p[..., 1]) < 0.8) & (np.abs(p[..., 2]) < 1.5) & (p[..., 0] > 18.0) & (p[..., 0] < 33.0)
+    assert np.all(separate[between, 1] > 0.25) and np.all(separate[between, 2] > 0.25)
+
+
+def test_unknown_contacts_option_is_an_input_error(touching_fingers):
+    labels, body, *_ = touching_fingers
+    with pytest.raises(InputError, match="contacts"):
+        compute_weights(labels, body, HAND, contacts="glued")
+
+
 @pytest.mark.parametrize("method", ["harmonic", "rbf"])
 def test_degenerate_inputs(oblique_rod, method):
     """One bone: weight 1 everywhere; an empty body mask: still valid weights everywhere."""

@@ -81,6 +81,11 @@ properties:
     properties:
       method: {type: string, enum: [harmonic, rbf], default: harmonic}
       max_influences: {type: integer, minimum: 1, maximum: 8, default: 4}
+      contacts:
+        type: string
+        enum: [separate, attached]
+        default: separate
+        description: "separate: the soft tissue of two bones that share no joint is not attached where it touches (adducted fingers pressed together): no weight diffuses across that contact, and a finger's flesh does not follow the finger beside it; attached: the body is one block of tissue, weights diffuse across every contact"
       chunk: {type: integer, minimum: 16, default: 64}
       sharpness:
         oneOf:

@@ -434,7 +434,8 @@ def compute_weights(
              f" with {len(points)} surface features" if points is not None else " from the bones alone")
     result = weights.compute_weights(label_image, body, skel, method=method,
                                      surface_points=points, surface_weights=values,
-                                     max_influences=int(opts.get("max_influences", 4)))
+                                     max_influences=int(opts.get("max_influences", 4)),
+                                     contacts=opts.get("contacts", "separate"))
     sharpness = opts.get("sharpness", "auto")
     extra: dict[str, Any] = {}
     if sharpness == "auto":

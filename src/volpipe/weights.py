@@ -25,6 +25,19 @@ Two methods fill in the soft tissue between the features:
     the feature points, evaluated on the (coarse) grid inside the body, then clipped to [0, 1]
     and renormalised, which fixes the overshoot of the plain RBF.
 
+Contacts (``contacts="separate"``, the default): every soft-tissue cell lies in the region of a
+bone (its nearest bone cell, grown through the body so that each region is connected to its
+bone). Two bones that share no joint are in *contact* where their regions meet only in a layer
+of tissue that reaches no deeper from the skin than about its distance to the bones: two
+adducted fingers pressed together in the scan. Their tissue is not attached there: ``harmonic``
+drops the stencil's links across the contact (Neumann there, as at the skin) and a surface
+feature's weights of the bones not linked to its cell's region (in contact with it, or apart
+from it: regions that do not meet); ``rbf`` drops a cell's weights of those bones (both
+renormalise what is left). Without it, a finger's flesh at the contact carried up to half the
+weight of the finger beside it and was dragged along when only that one moved. Regions that meet
+deep in the body (the tissue between a radius and an ulna, or between metacarpals) stay
+attached. ``contacts="attached"`` diffuses across every contact (the body as one block).
+
 Outside the body (and in body parts that hold no bone) the weights are those of the nearest
 domain cell, blended into a Gaussian-smoothed copy held on a coarser grid as the distance from
 the skin grows; then the field is interpolated trilinearly to the full grid, bone voxels are set
@@ -57,6 +70,7 @@ import numpy as np
 import scipy.ndimage as ndi
 import scipy.sparse as sp
 import SimpleITK as sitk
+from skimage.segmentation import watershed
 
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, same_geometry
 from volpipe.skeleton import Skeleton
@@ -64,6 +78,7 @@ from volpipe.spatial import apply_matrix, index_to_physical_matrix, physical_to_
 
 __all__ = [
     "METHODS",
+    "CONTACTS",
     "VoxelWeights",
     "compute_weights",
     "sharpen_weights",
@@ -75,9 +90,11 @@ __all__ = [
 ]
 
 METHODS = ("harmonic", "rbf")
+CONTACTS = ("separate", "attached")
 _SEED = 0
 _AUTO_UNKNOWNS = {"harmonic": 250_000, "rbf": 40_000}
 _CUTOFF = 1e-6  # weights below this are dropped before renormalising
+_CONTACT_DEPTH = 1.5  # (depth of a contact) / (its distance to the bones) below which it is one
 SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 2.5, 3.0)
 """Powers :func:`calibrate_sharpness` tries (1: the weights as computed)."""
 
@@ -141,6 +158,7 @@ def compute_weights(
     rbf_neighbors: int | None = None,
     rbf_kernel: str = "thin_plate_spline",
     rbf_smoothing: float = 0.0,
+    contacts: str = "separate",
 ) -> VoxelWeights:
     """Skinning weights for every voxel of the base-pose grid.
 
@@ -186,6 +204,10 @@ def compute_weights(
         Passed to ``scipy.interpolate.RBFInterpolator`` (local RBF); None: global.
     rbf_kernel, rbf_smoothing
         Passed to ``RBFInterpolator``.
+    contacts : {"separate", "attached"}
+        ``"separate"``: the tissue of two bones that share no joint is not attached where their
+        regions touch (see the module docstring); ``"attached"``: weights diffuse across
+        every contact.
 
     Returns
     -------
@@ -200,6 +222,8 @@ def compute_weights(
     """
     if method not in METHODS:
         raise InputError(f"weights option 'method' must be one of {METHODS}, got {method!r}")
+    if contacts not in CONTACTS:
+        raise InputError(f"weights option 'contacts' must be one of {CONTACTS}, got {contacts!r}")
     if isinstance(max_influences, bool) or not isinstance(max_influences, int) or not 1 <= max_influences <= 255:
         raise InputError(f"weights option 'max_influences' must be an integer in 1..255, got {max_influences!r}")
     if factor is not None and (isinstance(factor, bool) or not isinstance(factor, int) or factor < 1):
@@ -228,17 +252,22 @@ def compute_weights(
         budget = max_unknowns if max_unknowns is not None else _AUTO_UNKNOWNS[method]
         factor = _auto_factor(int(np.count_nonzero(body_mask)), int(budget))
     grid = _coarse_grid(bone_index, body_mask, n_bones, factor, spacing_zyx)
+    attached = _attachment(skeleton) if contacts == "separate" else None
     if method == "harmonic":
-        values = _harmonic(grid, labels, features, tolerance=tolerance, stiffness=surface_stiffness)
+        values = _harmonic(grid, labels, features, tolerance=tolerance, stiffness=surface_stiffness,
+                           attached=attached)
         if factor > 1 and refine > 0:
             fine = _coarse_grid(bone_index, body_mask, n_bones, 1, spacing_zyx)
             values = _harmonic(fine, labels, features, tolerance=tolerance,
-                               stiffness=surface_stiffness,
+                               stiffness=surface_stiffness, attached=attached,
                                initial=_upsample_rows(values, grid, fine), sweeps=refine)
             grid = fine
     else:
         values = _rbf(grid, labels, features, bone_index, centers=rbf_centers,
                       neighbors=rbf_neighbors, kernel=rbf_kernel, smoothing=rbf_smoothing)
+        if attached is not None:
+            region, linked = _contacts(grid, attached)
+            values = _detached(values, linked[region])
     field = _outside_field(values, grid, sigma_mm=outside_sigma_mm)
     del values
     indices, weights = _assemble(field, grid, bone_index, max_influences)
@@ -400,6 +429,92 @@ def _nearest_fixed(grid: _Grid, rows: np.ndarray) -> np.ndarray:
     return grid.composition[fixed_row[rows_of_near]]
 
 
+# ---------------------------------------------------------------------------- contacts
+def _attachment(skeleton: Skeleton) -> np.ndarray:
+    """(J, J) bool, ``skeleton.names`` order: bones whose soft tissue is attached where it
+    touches: a bone and itself, its parent and its children (the bones it shares a joint with)."""
+    position = {name: i for i, name in enumerate(skeleton.names)}
+    attached = np.eye(len(position), dtype=bool)
+    for bone in skeleton.bones:
+        if bone.parent is not None:
+            i, j = position[bone.name], position[bone.parent]
+            attached[i, j] = attached[j, i] = True
+    return attached
+
+
+def _regions(grid: _Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bone of every domain row, its distance (mm) to the nearest bone cell and to the nearest
+    cell off the domain (the skin, or the edge of the field of view), each of shape (D,).
+
+    A row's bone is the region of its nearest bone cell, grown through the domain (a watershed
+    of the distance to the bone cells, the bone cells its markers, a cell's marker its largest
+    bone), so that every bone's region is connected to the bone."""
+    zyx = np.unravel_index(grid.cells, grid.shape)
+    lo = np.array([c.min() for c in zyx]) - 1  # one cell of margin: off the domain
+    shape = tuple(int(c.max()) - int(o) + 2 for c, o in zip(zyx, lo, strict=True))
+    local = tuple(c - o for c, o in zip(zyx, lo, strict=True))
+    domain = np.zeros(shape, dtype=bool)
+    domain[local] = True
+    markers = np.zeros(shape, dtype=np.int32)
+    fixed = tuple(c[grid.fixed] for c in local)
+    markers[fixed] = np.argmax(grid.composition, axis=1).astype(np.int32) + 1
+    to_bone = ndi.distance_transform_edt(markers == 0, sampling=grid.spacing).astype(np.float32)
+    grown = watershed(to_bone, markers, mask=domain, connectivity=1)
+    del markers
+    to_skin = ndi.distance_transform_edt(domain, sampling=grid.spacing).astype(np.float32)
+    return grown[local].astype(np.int64) - 1, to_bone[local], to_skin[local]
+
+
+def _contacts(grid: _Grid, attached: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The domain rows' bones (:func:`_regions`) and the (J, J) bool pairs of bones whose tissue
+    is linked: bones that share a joint (``attached``), and bones whose regions meet deep in the
+    body (the tissue between a radius and an ulna).  Two bones that share no joint and whose
+    regions meet only near the skin are in contact (two adducted fingers pressed together), and
+    two whose regions do not meet are apart: neither is linked.
+
+    The meeting of two regions is a contact when its deepest link (distance to the skin) lies
+    less deep than ``_CONTACT_DEPTH`` times the median distance of its links to the bones: about
+    1 for two fingers' flesh pressed together (a thin layer, as far from the skin as from the
+    bones), 3 or more between a radius and an ulna (a few mm apart, deep in the forearm)."""
+    region, to_bone, to_skin = _regions(grid)
+    n = grid.n_bones
+    row = np.full(grid.domain.shape, -1, dtype=np.int64)
+    row.ravel()[grid.cells] = np.arange(len(grid.cells))
+    keys, skin, bone = [], [], []
+    for axis in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis] = slice(None, -1)
+        hi[axis] = slice(1, None)
+        p, q = row[tuple(lo)], row[tuple(hi)]
+        both = (p >= 0) & (q >= 0)
+        p, q = p[both], q[both]
+        a, b = region[p], region[q]
+        meet = ~attached[a, b]
+        p, q, a, b = p[meet], q[meet], a[meet], b[meet]
+        keys.append(np.minimum(a, b) * n + np.maximum(a, b))
+        skin.append(0.5 * (to_skin[p] + to_skin[q]))
+        bone.append(0.5 * (to_bone[p] + to_bone[q]))
+    key, depth, reach = np.concatenate(keys), np.concatenate(skin), np.concatenate(bone)
+    linked = attached.copy()
+    for k in np.unique(key):
+        here = key == k
+        if depth[here].max() >= _CONTACT_DEPTH * np.median(reach[here]):
+            linked[k // n, k % n] = linked[k % n, k // n] = True
+    return region, linked
+
+
+def _detached(values: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """``values`` (N, J) without the weights that ``allowed`` (N, J bool) forbids, renormalised;
+    a row that would be left with nothing keeps its values."""
+    kept = np.where(allowed, values, 0.0)
+    total = kept.sum(axis=1, keepdims=True)
+    empty = total[:, 0] <= 1e-12
+    kept[empty] = values[empty]
+    total[empty] = 1.0
+    return (kept / total).astype(values.dtype)
+
+
 # ---------------------------------------------------------------------------- harmonic
 def _harmonic(
     grid: _Grid,
@@ -408,13 +523,17 @@ def _harmonic(
     *,
     tolerance: float,
     stiffness: float,
+    attached: np.ndarray | None = None,
     initial: np.ndarray | None = None,
     sweeps: int = 0,
 ) -> np.ndarray:
     """Harmonic weights at the domain cells, shape (D, J) float32, rows summing to 1.
 
-    With ``initial`` (D, J) and ``sweeps`` > 0 the system is not solved but relaxed: that many
-    weighted-Jacobi sweeps from ``initial`` (the refinement of a coarse solution).
+    With ``attached`` ((J, J) bool, :func:`_attachment`) the stencil has no link between the
+    regions of two bones whose tissue is not linked (:func:`_contacts`: a contact), and a
+    surface feature drops its weights of the bones not linked to its cell's region.  With ``initial`` (D, J) and
+    ``sweeps`` > 0 the system is not solved but relaxed: that many weighted-Jacobi sweeps from
+    ``initial`` (the refinement of a coarse solution).
     """
     n_dom = len(grid.cells)
     is_fixed = np.zeros(n_dom, dtype=bool)
@@ -431,6 +550,7 @@ def _harmonic(
     fid[grid.fixed] = np.arange(len(grid.fixed))
     row = np.full(grid.domain.shape, -1, dtype=np.int64)
     row.ravel()[grid.cells] = np.arange(n_dom)
+    region, linked = _contacts(grid, attached) if attached is not None else (None, None)
 
     diag = np.zeros(n_free)
     rows, cols, vals = [], [], []
@@ -444,6 +564,9 @@ def _harmonic(
         p, q = row[tuple(lo)], row[tuple(hi)]
         both = (p >= 0) & (q >= 0)
         p, q = p[both], q[both]
+        if region is not None:  # no link across a contact
+            across = linked[region[p], region[q]]
+            p, q = p[across], q[across]
         for a, b in ((p, q), (q, p)):
             fa = ~is_fixed[a]
             diag += np.bincount(uid[a[fa]], minlength=n_free) * c
@@ -464,6 +587,10 @@ def _harmonic(
     if features is not None:
         cells, targets = _feature_rows(grid, reference, features)
         keep = ~is_fixed[cells]
+        if region is not None:  # (a feature of the finger beside this one's region is dropped)
+            allowed = linked[region[cells]]
+            keep &= np.any(allowed & (targets > 0), axis=1)
+            targets = _detached(targets, allowed)
         if np.any(keep):
             lam = stiffness * 2.0 * float(np.sum(1.0 / grid.spacing**2))
             np.add.at(diag, uid[cells[keep]], lam)
