@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scenes import smoothstep_weights
 
 from volpipe.io import SPACE, image_geometry, write_image, write_json
 from volpipe.spatial import (
@@ -21,7 +22,7 @@ from volpipe.spatial import (
     rotation_matrix,
     sitk_from_matrix,
 )
-from volpipe.weights import VoxelWeights, write_weights
+from volpipe.weights import write_weights
 
 
 def kill_while_writing(cmd: Sequence[str], *, cwd: Path, folder: Path, pattern: str,
@@ -115,14 +116,7 @@ def bent_subject(tmp_path_factory) -> dict[str, Path]:
     rest = np.where(body, texture, 0.0) + np.where(bone, 80.0, 0.0)
     labels = np.where(bone & (s < 0), 1, np.where(bone & (s > 0), 2, 0)).astype(np.uint16)
 
-    t = np.clip((s + _BENT_BLEND_MM) / (2 * _BENT_BLEND_MM), 0.0, 1.0)
-    wb = (3 * t**2 - 2 * t**3).astype(np.float32)
-    wa = (1 - wb).astype(np.float32)
-    first_b = wb > wa
-    idx = np.stack([np.where(first_b, 1, 0), np.where(first_b, 0, 1)], -1).astype(np.uint8)
-    w = np.stack([np.maximum(wa, wb), np.minimum(wa, wb)], -1).astype(np.float32)
-    idx[..., 1] = np.where(w[..., 1] > 0, idx[..., 1], idx[..., 0])
-    weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(grid), method="test")
+    weights = smoothstep_weights(s, _BENT_BLEND_MM, image_geometry(grid))
 
     bend = rigid_matrix(rotation_matrix(direction[:, 2], np.radians(25.0)), np.zeros(3), center=center)
     transforms = {"a": np.eye(4), "b": bend}

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import SimpleITK as sitk
+from scenes import smoothstep_weights
 
 from volpipe import deform, preimage
 from volpipe.io import InputError, image_geometry
@@ -53,14 +54,7 @@ class Scene:
         self.normal = d[:, 2]
         self.s = (pts - self.center) @ self.axis
         self.rest = self.image(_texture(pts))
-        t = np.clip((self.s + BLEND_HALF_MM) / (2 * BLEND_HALF_MM), 0.0, 1.0)
-        wb = (3 * t**2 - 2 * t**3).astype(np.float32)
-        wa = (1 - wb).astype(np.float32)
-        first_b = wb > wa
-        idx = np.stack([np.where(first_b, 1, 0), np.where(first_b, 0, 1)], -1).astype(np.uint8)
-        w = np.stack([np.maximum(wa, wb), np.minimum(wa, wb)], -1).astype(np.float32)
-        idx[..., 1] = np.where(w[..., 1] > 0, idx[..., 1], idx[..., 0])
-        self.weights = VoxelWeights(idx, w, ["a", "b"], image_geometry(self.grid), method="test")
+        self.weights = smoothstep_weights(self.s, BLEND_HALF_MM, image_geometry(self.grid))
         labels = np.zeros(self.s.shape, np.uint16)
         labels[self.s < -BLEND_HALF_MM] = 1
         labels[self.s > BLEND_HALF_MM] = 2

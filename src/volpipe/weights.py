@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -430,6 +430,21 @@ def _nearest_fixed(grid: _Grid, rows: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- contacts
+def _links(grid: _Grid) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """The stencil's links, per grid axis: (axis, p, q), the rows of the domain cells that are
+    neighbours along that axis (q one cell further than p)."""
+    row = np.full(grid.domain.shape, -1, dtype=np.int64)
+    row.ravel()[grid.cells] = np.arange(len(grid.cells))
+    for axis in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis] = slice(None, -1)
+        hi[axis] = slice(1, None)
+        p, q = row[tuple(lo)], row[tuple(hi)]
+        both = (p >= 0) & (q >= 0)
+        yield axis, p[both], q[both]
+
+
 def _attachment(skeleton: Skeleton) -> np.ndarray:
     """(J, J) bool, ``skeleton.names`` order: bones whose soft tissue is attached where it
     touches: a bone and itself, its parent and its children (the bones it shares a joint with)."""
@@ -478,17 +493,8 @@ def _contacts(grid: _Grid, attached: np.ndarray) -> tuple[np.ndarray, np.ndarray
     bones), 3 or more between a radius and an ulna (a few mm apart, deep in the forearm)."""
     region, to_bone, to_skin = _regions(grid)
     n = grid.n_bones
-    row = np.full(grid.domain.shape, -1, dtype=np.int64)
-    row.ravel()[grid.cells] = np.arange(len(grid.cells))
     keys, skin, bone = [], [], []
-    for axis in range(3):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis] = slice(None, -1)
-        hi[axis] = slice(1, None)
-        p, q = row[tuple(lo)], row[tuple(hi)]
-        both = (p >= 0) & (q >= 0)
-        p, q = p[both], q[both]
+    for _, p, q in _links(grid):
         a, b = region[p], region[q]
         meet = ~attached[a, b]
         p, q, a, b = p[meet], q[meet], a[meet], b[meet]
@@ -548,22 +554,13 @@ def _harmonic(
     uid[free] = np.arange(n_free)
     fid = np.full(n_dom, -1, dtype=np.int64)
     fid[grid.fixed] = np.arange(len(grid.fixed))
-    row = np.full(grid.domain.shape, -1, dtype=np.int64)
-    row.ravel()[grid.cells] = np.arange(n_dom)
     region, linked = _contacts(grid, attached) if attached is not None else (None, None)
 
     diag = np.zeros(n_free)
     rows, cols, vals = [], [], []
     b_rows, b_cols, b_vals = [], [], []
-    for axis in range(3):
+    for axis, p, q in _links(grid):
         c = 1.0 / grid.spacing[axis] ** 2
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis] = slice(None, -1)
-        hi[axis] = slice(1, None)
-        p, q = row[tuple(lo)], row[tuple(hi)]
-        both = (p >= 0) & (q >= 0)
-        p, q = p[both], q[both]
         if region is not None:  # no link across a contact
             across = linked[region[p], region[q]]
             p, q = p[across], q[across]
@@ -578,7 +575,6 @@ def _harmonic(
             b_rows.append(uid[a[fx]])
             b_cols.append(fid[b[fx]])
             b_vals.append(np.full(int(np.count_nonzero(fx)), c))
-    del row
     coupling = sp.csr_matrix(
         (np.concatenate(b_vals), (np.concatenate(b_rows), np.concatenate(b_cols))),
         shape=(n_free, len(grid.fixed)),
