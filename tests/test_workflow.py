@@ -170,6 +170,7 @@ def test_end_to_end_on_the_small_phantom(completed_run):
     assert calibration["poses"] == 4 and len(calibration["scores"]) == 5
     scores = {float(c): v for c, v in calibration["scores"].items()}
     assert store.attrs["sharpness"] == max(scores, key=scores.get)
+    assert store.attrs["contacts"] == "separate"  # the default: no weight across touching fingers
 
     # the reposed volume matches the scan in the bones
     for p in range(1, 5):

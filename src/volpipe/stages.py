@@ -437,7 +437,7 @@ def compute_weights(
                                      max_influences=int(opts.get("max_influences", 4)),
                                      contacts=opts.get("contacts", "separate"))
     sharpness = opts.get("sharpness", "auto")
-    extra: dict[str, Any] = {}
+    extra: dict[str, Any] = {"contacts": opts.get("contacts", "separate")}
     if sharpness == "auto":
         poses = _calibration_poses(scans, registrations)
         if poses:
