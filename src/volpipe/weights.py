@@ -474,6 +474,7 @@ def _regions(grid: _Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     fixed = tuple(c[grid.fixed] for c in local)
     markers[fixed] = np.argmax(grid.composition, axis=1).astype(np.int32) + 1
     to_bone = ndi.distance_transform_edt(markers == 0, sampling=grid.spacing).astype(np.float32)
+    # every domain cell is reached: the domain is the face-connected components that hold bone
     grown = watershed(to_bone, markers, mask=domain, connectivity=1)
     del markers
     to_skin = ndi.distance_transform_edt(domain, sampling=grid.spacing).astype(np.float32)
