@@ -262,7 +262,9 @@ HAND = Skeleton((Bone("palm", 1), Bone("left", 2, parent="palm"), Bone("right", 
 @pytest.fixture(scope="module")
 def touching_fingers():
     """A palm and two fingers (children of the palm) whose flesh touches along their length, on
-    an oblique anisotropic grid; and the finger (1 left, 2 right) whose axis is nearer, per voxel."""
+    an oblique anisotropic grid: labels, body, the finger (1 left, 2 right) whose axis is nearer
+    per voxel (0 off both), and the voxels' x and y in mm along the grid's axes (the fingers lie
+    along x, their contact at y = 11.7)."""
     ref = _grid((44, 26, 14), (1.0, 0.9, 1.2), OBLIQUE)
     local = (grid_points(ref) - np.asarray(ref.GetOrigin())) @ OBLIQUE  # mm along the grid's axes
     x, y, z = local[..., 0], local[..., 1], local[..., 2] - 7.8
@@ -290,15 +292,14 @@ def test_touching_fingers_do_not_share_weight_but_each_blends_with_the_palm(touc
     separate = compute_weights(labels, body, HAND, method=method, factor=1)
     attached = compute_weights(labels, body, HAND, method=method, factor=1, contacts="attached")
     _check_invariants(separate, labels, HAND)
-    for vw, worst in ((separate, "separate"), (attached, "attached")):
-        d = dense_weights(vw)
-        other = np.where(side == 1, d[..., 2], d[..., 1])  # the weight of the other finger
-        if worst == "separate":
-            assert other[along].max() < 0.05, other[along].max()
-        else:  # what the separation removes: across the contact the other finger's weight is large
-            assert other[along].max() > 0.15, other[along].max()
-    # a finger and the palm share a joint: their flesh still blends at the finger's base
     d = dense_weights(separate)
+    other = np.where(side == 1, d[..., 2], d[..., 1])[along]  # the weight of the other finger
+    assert other.max() < 0.05, other.max()
+    # what the separation removes: across the contact the other finger's weight is large
+    d_attached = dense_weights(attached)
+    other_attached = np.where(side == 1, d_attached[..., 2], d_attached[..., 1])[along]
+    assert other_attached.max() > 0.15, other_attached.max()
+    # a finger and the palm share a joint: their flesh still blends at the finger's base
     base = flesh & (x > 10.0) & (x < 16.0)
     for finger in (1, 2):
         mine = base & (side == finger)

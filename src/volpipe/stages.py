@@ -425,6 +425,7 @@ def compute_weights(
     label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
     body = segment.body_mask(image)
     method = opts.get("method", "harmonic")
+    contacts = opts.get("contacts", "separate")
     points = values = None
     if surface:
         with np.load(surface) as data:
@@ -435,9 +436,9 @@ def compute_weights(
     result = weights.compute_weights(label_image, body, skel, method=method,
                                      surface_points=points, surface_weights=values,
                                      max_influences=int(opts.get("max_influences", 4)),
-                                     contacts=opts.get("contacts", "separate"))
+                                     contacts=contacts)
     sharpness = opts.get("sharpness", "auto")
-    extra: dict[str, Any] = {"contacts": opts.get("contacts", "separate")}
+    extra: dict[str, Any] = {"contacts": contacts}
     if sharpness == "auto":
         poses = _calibration_poses(scans, registrations)
         if poses:

@@ -538,9 +538,9 @@ def _harmonic(
 
     With ``attached`` ((J, J) bool, :func:`_attachment`) the stencil has no link between the
     regions of two bones whose tissue is not linked (:func:`_contacts`: a contact), and a
-    surface feature drops its weights of the bones not linked to its cell's region.  With ``initial`` (D, J) and
-    ``sweeps`` > 0 the system is not solved but relaxed: that many weighted-Jacobi sweeps from
-    ``initial`` (the refinement of a coarse solution).
+    surface feature drops its weights of the bones not linked to its cell's region.  With
+    ``initial`` (D, J) and ``sweeps`` > 0 the system is not solved but relaxed: that many
+    weighted-Jacobi sweeps from ``initial`` (the refinement of a coarse solution).
     """
     n_dom = len(grid.cells)
     is_fixed = np.zeros(n_dom, dtype=bool)
