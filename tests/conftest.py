@@ -12,11 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from scenes import smoothstep_weights
+from scenes import along_axis, smoothstep_weights
 
 from volpipe.io import SPACE, image_geometry, write_image, write_json
 from volpipe.spatial import (
-    grid_points,
     invert_rigid,
     rigid_matrix,
     rotation_matrix,
@@ -103,13 +102,9 @@ def bent_subject(tmp_path_factory) -> dict[str, Path]:
     grid's z axis through the grid's centre)."""
     d = tmp_path_factory.mktemp("bent_subject")
     grid = _bent_grid()
-    pts = grid_points(grid)
+    pts, center, axis, s = along_axis(grid, 0)
     direction = np.array(grid.GetDirection()).reshape(3, 3)
-    nx, ny, nz = _BENT_SIZE
-    center = pts[nz // 2, ny // 2, nx // 2]
-    rel = pts - center
-    s = rel @ direction[:, 0]
-    radial = np.linalg.norm(rel - s[..., None] * direction[:, 0], axis=-1)
+    radial = np.linalg.norm(pts - center - s[..., None] * axis, axis=-1)
     body = (radial < 6.5) & (np.abs(s) < 10.5)
     texture = 60 + 15 * np.sin(0.7 * pts[..., 0]) * np.cos(0.5 * pts[..., 1]) + 10 * np.sin(0.6 * pts[..., 2])
     bone = (radial < 2.5) & (np.abs(s) > _BENT_BLEND_MM) & (np.abs(s) < 9.0)

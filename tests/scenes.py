@@ -5,8 +5,20 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import SimpleITK as sitk
 
+from volpipe.spatial import grid_points
 from volpipe.weights import VoxelWeights
+
+
+def along_axis(grid: sitk.Image, column: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's points (Z, Y, X, 3), its central voxel's point, the direction's ``column``
+    axis and every point's coordinate along that axis from the centre (mm)."""
+    pts = grid_points(grid)
+    nx, ny, nz = grid.GetSize()
+    center = pts[nz // 2, ny // 2, nx // 2]
+    axis = np.array(grid.GetDirection()).reshape(3, 3)[:, column]
+    return pts, center, axis, (pts - center) @ axis
 
 
 def smoothstep_weights(s: np.ndarray, half_mm: float, geometry: dict[str, Any]) -> VoxelWeights:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import SimpleITK as sitk
-from scenes import smoothstep_weights
+from scenes import along_axis, smoothstep_weights
 
 from volpipe import deform, preimage
 from volpipe.io import InputError, image_geometry
@@ -46,13 +46,8 @@ class Scene:
 
     def __init__(self, grid: sitk.Image | None = None):
         self.grid = _grid() if grid is None else grid
-        pts = grid_points(self.grid)
-        d = np.array(self.grid.GetDirection()).reshape(3, 3)
-        nx, ny, nz = self.grid.GetSize()
-        self.center = pts[nz // 2, ny // 2, nx // 2]
-        self.axis = d[:, 0]
-        self.normal = d[:, 2]
-        self.s = (pts - self.center) @ self.axis
+        pts, self.center, self.axis, self.s = along_axis(self.grid, 0)
+        self.normal = np.array(self.grid.GetDirection()).reshape(3, 3)[:, 2]
         self.rest = self.image(_texture(pts))
         self.weights = smoothstep_weights(self.s, BLEND_HALF_MM, image_geometry(self.grid))
         labels = np.zeros(self.s.shape, np.uint16)
@@ -611,16 +606,6 @@ def test_bone_priority_gives_posed_bone_voxels_their_bone(scene):
 FOLD_SHIFT_MM = 8.0
 
 
-def _along_axis(grid: sitk.Image, column: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The grid's points, its central voxel's point, the direction's ``column`` axis and every
-    point's coordinate along that axis from the centre."""
-    pts = grid_points(grid)
-    nx, ny, nz = grid.GetSize()
-    center = pts[nz // 2, ny // 2, nx // 2]
-    axis = np.array(grid.GetDirection()).reshape(3, 3)[:, column]
-    return pts, center, axis, (pts - center) @ axis
-
-
 def _weights_of_b(wb: np.ndarray, grid: sitk.Image) -> VoxelWeights:
     """Weights of bones "a" and "b" where b's weight is ``wb`` (b listed first, then a)."""
     wb = wb.astype(np.float32)
@@ -636,7 +621,7 @@ class FoldScene:
 
     def __init__(self):
         self.grid = _grid(angle=0.2)
-        pts, self.center, self.axis, self.t = _along_axis(self.grid, 1)
+        pts, self.center, self.axis, self.t = along_axis(self.grid, 1)
         inside = self.t > 0
         self.rest = self.image(np.where(inside, _texture(pts), 0.0).astype(np.float32))
         self.body = self.image(inside.astype(np.uint8))
@@ -724,7 +709,7 @@ class StretchScene:
 
     def __init__(self):
         self.grid = _grid(angle=0.25)
-        _, self.center, self.axis, self.s = _along_axis(self.grid, 0)
+        _, self.center, self.axis, self.s = along_axis(self.grid, 0)
         self.weights = _weights_of_b(np.clip((self.s + STRETCH_RAMP_MM / 2) / STRETCH_RAMP_MM, 0.0, 1.0), self.grid)
         shift = np.eye(4)
         shift[:3, 3] = STRETCH_SHIFT_MM * self.axis
