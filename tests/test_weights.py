@@ -259,26 +259,37 @@ HAND = Skeleton((Bone("palm", 1), Bone("left", 2, parent="palm"), Bone("right", 
                 source="two-finger skeleton")
 
 
-@pytest.fixture(scope="module")
-def touching_fingers():
+FINGER_GRID = ((44, 26, 14), (1.0, 0.9, 1.2))
+CONTACT_Y = 11.7  # mm along the grid's y axis: where the two fingers' flesh meets
+FINGER_Y = {"left": CONTACT_Y - 4.3, "right": CONTACT_Y + 4.3}
+
+
+def _fingers(web_half_mm: float = 0.0):
     """A palm and two fingers (children of the palm) whose flesh touches along their length, on
-    an oblique anisotropic grid: labels, body, the finger (1 left, 2 right) whose axis is nearer
-    per voxel (0 off both), and the voxels' x and y in mm along the grid's axes (the fingers lie
-    along x, their contact at y = 11.7)."""
-    ref = _grid((44, 26, 14), (1.0, 0.9, 1.2), OBLIQUE)
+    an oblique anisotropic grid, joined from the palm to x = 26 mm by a web of tissue
+    ``web_half_mm`` thick on either side of their plane (none for 0): labels, body, the finger
+    (1 left, 2 right) whose axis is nearer per voxel (0 off both), and the voxels' x, y and z in
+    mm along the grid's axes (the fingers lie along x, their contact at y = CONTACT_Y, z = 0)."""
+    ref = _grid(*FINGER_GRID, OBLIQUE)
     local = (grid_points(ref) - np.asarray(ref.GetOrigin())) @ OBLIQUE  # mm along the grid's axes
     x, y, z = local[..., 0], local[..., 1], local[..., 2] - 7.8
-    palm = (x < 12.0) & (np.abs(y - 11.7) < 10.0) & (np.abs(z) < 5.0)
+    palm = (x < 12.0) & (np.abs(y - CONTACT_Y) < 10.0) & (np.abs(z) < 5.0)
     labels = np.zeros(x.shape, np.uint8)
-    labels[(x > 2.0) & (x < 9.0) & (np.abs(y - 11.7) < 8.0) & (np.abs(z) < 1.5)] = 1
-    body = palm.copy()
+    labels[(x > 2.0) & (x < 9.0) & (np.abs(y - CONTACT_Y) < 8.0) & (np.abs(z) < 1.5)] = 1
+    body = palm | ((x < 26.0) & (np.abs(y - CONTACT_Y) < 4.3) & (np.abs(z) < web_half_mm))
     side = np.zeros(x.shape, np.uint8)
     p = np.stack([x, y, z], -1)
-    for label, yc in ((2, 11.7 - 4.3), (3, 11.7 + 4.3)):  # flesh of radius 4.6: a 0.6 mm overlap
+    for label, yc in ((2, FINGER_Y["left"]), (3, FINGER_Y["right"])):  # flesh of radius 4.6: a 0.6 mm overlap
         body |= _segment_distance(p, np.array([10.0, yc, 0.0]), np.array([41.0, yc, 0.0])) < 4.6
         labels[_segment_distance(p, np.array([16.0, yc, 0.0]), np.array([38.0, yc, 0.0])) < 1.6] = label
         side[np.abs(y - yc) < 4.3] = label - 1
-    return _on(ref, labels), _on(ref, body), side, x, y
+    return _on(ref, labels), _on(ref, body), side, x, y, z
+
+
+@pytest.fixture(scope="module")
+def touching_fingers():
+    """:func:`_fingers` without a web: labels, body, side, x, y."""
+    return _fingers()[:5]
 
 
 @pytest.mark.parametrize("method", ["harmonic", "rbf"])
@@ -304,6 +315,33 @@ def test_touching_fingers_do_not_share_weight_but_each_blends_with_the_palm(touc
     for finger in (1, 2):
         mine = base & (side == finger)
         assert np.any((d[..., 0] > 0.25) & (d[..., finger] > 0.25) & mine)
+
+
+def test_a_web_between_spreading_fingers_stretches_without_tearing():
+    """Two fingers joined by a web of tissue 3 mm thick spread apart by 12 degrees each: where the
+    web was, between the posed fingers, every output voxel of the volume SSD has a pre-image in
+    the body (the weights split at the contact of the default ``contacts: separate``, but
+    trilinearly interpolated they still change over a voxel, which the web stretches across).
+    The piecewise-rigid baseline tears the web there."""
+    from volpipe import deform
+    from volpipe.spatial import rigid_matrix
+
+    labels, body, _, x, y, z = _fingers(web_half_mm=1.5)
+    direction = np.array(labels.GetDirection()).reshape(3, 3)
+    transforms = {"palm": np.eye(4)}
+    for name, sign in (("left", -1.0), ("right", 1.0)):  # each about its base, in the fingers' plane
+        base = np.asarray(labels.GetOrigin()) + direction @ np.array([12.0, FINGER_Y[name], 7.8])
+        transforms[name] = rigid_matrix(rotation_matrix(direction[:, 2], np.radians(sign * 12.0)), np.zeros(3),
+                                        center=base)
+    web = (x > 13.0) & (x < 25.0) & (np.abs(y - CONTACT_Y) < 1.0) & (np.abs(z) < 0.9)
+    assert web.sum() > 30
+    tissue = sitk.Cast(body, sitk.sitkFloat32)
+    weights = compute_weights(labels, body, HAND, method="harmonic", factor=1)
+    ssd = deform.deform_volume(tissue, weights, transforms, body=body, default=-1.0)
+    assert np.all(sitk.GetArrayFromImage(ssd.valid)[web] == 1)
+    assert sitk.GetArrayFromImage(ssd.image)[web].min() > 0.5
+    torn = sitk.GetArrayFromImage(deform.piecewise_rigid(tissue, weights, transforms, default=-1.0).image)[web] < 0.5
+    assert torn.mean() > 0.5, torn.mean()
 
 
 def test_bones_side_by_side_deep_in_the_body_stay_attached():
