@@ -10,7 +10,8 @@ from volpipe.io import InputError
 def test_defaults_filled():
     cfg = validate_config({"subjects": {"p": {"phantom": {}}}})
     assert cfg["results"] == "results"
-    assert cfg["subjects"]["p"]["phantom"] == {"preset": "small", "seed": 0, "poses": 5, "voxel_scale": 1}
+    assert cfg["subjects"]["p"]["phantom"] == {"preset": "small", "seed": 0, "poses": 5, "voxel_scale": 1,
+                                                 "snr": 20, "bias": 0.15}
     assert cfg["deform"] == {"blend": "linear", "engine": "memory", "chunks": 64}  # no scheduler
     assert cfg["weights"]["method"] == "harmonic"
     assert cfg["registration"]["seed"] == 20070101
@@ -22,6 +23,8 @@ def test_defaults_filled():
         ({"subjects": {"p": {"phantom": {}}}, "bogus": 1}, "unknown key.*'bogus'"),
         ({"subjects": {"p": {"phantom": {"preset": "huge"}}}}, "subjects/p/phantom/preset"),
         ({"subjects": {"p": {"phantom": {"voxel_scale": 3}}}}, "subjects/p/phantom/voxel_scale"),
+        ({"subjects": {"p": {"phantom": {"snr": 0}}}}, "subjects/p/phantom/snr"),
+        ({"subjects": {"p": {"phantom": {"bias": 1}}}}, "subjects/p/phantom/bias"),
         ({"subjects": {"p": {"phantom": {}}}, "deform": {"engine": "gpu"}}, "deform/engine"),
         ({"subjects": {"p": {"phantom": {}}}, "deform": {"chunks": 30}}, "deform/chunks"),
         ({"subjects": {"p": {"poses": {"a": "x", "b": "y"}, "base_pose": 3, "skeleton": "s"}}},

@@ -421,3 +421,20 @@ def test_voxel_scale_gives_a_coarser_grid_of_the_same_hand(phantom: Phantom) -> 
     assert make_phantom("small", seed=0, n_poses=2, voxel_scale=1.0).images["pose0"].GetSize() == PRESETS["small"]
     with pytest.raises(InputError, match="voxel_scale"):
         make_phantom("small", voxel_scale=3.0)
+
+
+def test_the_make_phantom_stage_passes_the_noise_and_bias_through(clean, tmp_path) -> None:
+    """The workflow's phantom keys ``snr`` and ``bias`` reach the scans: a noise-free, unbiased
+    subject is written exactly as make_phantom builds it, and halving the SNR doubles the noise."""
+    from volpipe import stages
+
+    noise_free, _ = clean
+    tissue = _array(noise_free.body["pose0"]) > 0
+    truth = _array(noise_free.images["pose0"])
+    noise = {}
+    for snr in (None, 20.0, 10.0):
+        out = tmp_path / f"snr-{snr}"
+        stages.make_phantom(out_dir=out, seed=2, n_poses=2, snr=snr, bias=0.0)
+        noise[snr] = float(np.std((_array(read_image(out / "poses" / "pose0.nii.gz")) - truth)[tissue]))
+    assert noise[None] == 0.0
+    assert 1.7 < noise[10.0] / noise[20.0] < 2.3, noise

@@ -34,6 +34,17 @@ properties:
                   maximum: 2
                   default: 1
                   description: voxel edges this many times the preset's (0.78, 0.78, 1.0) mm over the same field of view and hand (1.25 gives about half the voxels)
+                snr:
+                  type: [number, "null"]
+                  exclusiveMinimum: 0
+                  default: 20
+                  description: mean noise-free soft-tissue signal of the base pose over the standard deviation of the (Rician) noise; null for noise-free scans
+                bias:
+                  type: number
+                  minimum: 0
+                  exclusiveMaximum: 1
+                  default: 0.15
+                  description: half range of the smooth multiplicative bias field of each scan (0.15 is +-15 %); 0 for none
       else:
           description: a scanned subject
           additionalProperties: false

@@ -141,15 +141,17 @@ def _accepted(stage: Callable[..., Any], kwargs: Mapping[str, Any]) -> dict[str,
 
 # ----------------------------------------------------------------------------- stage 0: phantom
 def make_phantom(*, out_dir: PathLike, preset: str = "small", seed: int = 0, n_poses: int = 5,
-                 voxel_scale: float = 1.0) -> None:
+                 voxel_scale: float = 1.0, snr: float | None = 20.0, bias: float = 0.15) -> None:
     """Write a synthetic phantom subject (scans, skeleton, landmarks, seeds, truth) to ``out_dir``.
 
-    ``voxel_scale`` is :func:`volpipe.phantom.make_phantom`'s (voxels that many times the preset's).
+    ``voxel_scale`` (voxels that many times the preset's), ``snr`` (None: noise-free) and
+    ``bias`` are :func:`volpipe.phantom.make_phantom`'s.
     """
     from volpipe import phantom
 
-    log.info("building the %r phantom, seed %d, %d poses, voxel scale %g", preset, seed, n_poses, voxel_scale)
-    ph = phantom.make_phantom(preset, seed=seed, n_poses=n_poses, voxel_scale=voxel_scale)
+    log.info("building the %r phantom, seed %d, %d poses, voxel scale %g, SNR %s, bias %g", preset, seed, n_poses,
+             voxel_scale, "none" if snr is None else f"{snr:g}", bias)
+    ph = phantom.make_phantom(preset, seed=seed, n_poses=n_poses, voxel_scale=voxel_scale, snr=snr, bias=bias)
     phantom.write_phantom(ph, out_dir)
     log.info("wrote %s", out_dir)
 

@@ -21,8 +21,9 @@ for _sid, _subject in SUBJECTS.items():
             preset=_subject.phantom["preset"],
             seed=_subject.phantom["seed"],
             n_poses=_subject.phantom["poses"],
-            # only when not 1, so that the params (a rerun trigger) of existing phantoms stay as they were
-            **({"voxel_scale": _subject.phantom["voxel_scale"]} if _subject.phantom.get("voxel_scale", 1) != 1 else {}),
+            # only when not the default, so that the params (a rerun trigger) of existing phantoms stay as they were
+            **{key: _subject.phantom[key] for key, default in (("voxel_scale", 1), ("snr", 20), ("bias", 0.15))
+               if _subject.phantom.get(key, default) != default},
             out_dir=lambda wildcards, output: str(Path(output.skeleton).parent),
         log:
             log_path(_sid, "make_phantom"),
