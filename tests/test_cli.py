@@ -35,9 +35,9 @@ def _pose_file(tmp_path: Path, text: str) -> Path:
 
 def test_pose_reaches_the_registered_pose_from_its_joint_angle(bent_subject, tmp_path):
     subject = _subject(bent_subject, tmp_path)
-    out = tmp_path / "posed.nii.gz"
+    out, valid = tmp_path / "posed.nii.gz", tmp_path / "posed-valid.nii.gz"
     code = cli.main(["pose", str(subject), str(_pose_file(tmp_path, "joints:\n  b: {flexion: 25}\n")), str(out),
-                     "--base", str(bent_subject["base"])])
+                     "--base", str(bent_subject["base"]), "--valid", str(valid)])
     assert code == 0
     posed = sitk.ReadImage(str(out))
     base = sitk.ReadImage(str(bent_subject["base"]))
@@ -54,6 +54,14 @@ def test_pose_reaches_the_registered_pose_from_its_joint_angle(bent_subject, tmp
                                     default=air_level(base, body))
     got = sitk.GetArrayFromImage(posed)
     np.testing.assert_allclose(got, sitk.GetArrayFromImage(expected.image), atol=1e-4)
+    # its mask of voxels with a pre-image is the SSD's, on the same grid; the others hold the air level
+    mask = sitk.ReadImage(str(valid))
+    assert mask.GetPixelID() == sitk.sitkUInt8 and mask.GetSize() == base.GetSize()
+    np.testing.assert_allclose(mask.GetOrigin(), base.GetOrigin(), atol=1e-6)
+    mask_array = sitk.GetArrayFromImage(mask)
+    np.testing.assert_array_equal(mask_array, sitk.GetArrayFromImage(expected.valid))
+    assert 0 < (mask_array == 0).sum() < mask_array.size
+    np.testing.assert_allclose(got[mask_array == 0], air_level(base, body), atol=1e-5)
     # and inside bone b, which moves rigidly, it is the scan of the bent pose
     labels = sitk.ReadImage(str(bent_subject["labels"]))
     moved = sitk.Resample(labels, base, sitk_from_matrix(invert_rigid(transforms["b"])), sitk.sitkNearestNeighbor, 0)
@@ -72,7 +80,8 @@ def test_pose_with_a_bad_pose_file_names_it_and_writes_nothing(bent_subject, tmp
     subject = _subject(bent_subject, tmp_path)
     pose = _pose_file(tmp_path, text)
     out = tmp_path / "posed.nii.gz"
-    assert cli.main(["pose", str(subject), str(pose), str(out), "--base", str(bent_subject["base"])]) == 2
+    assert cli.main(["pose", str(subject), str(pose), str(out), "--base", str(bent_subject["base"]),
+                     "--valid", str(tmp_path / "posed-valid.nii.gz")]) == 2
     err = capsys.readouterr().err
     assert str(pose) in err and message in err
     assert not out.exists() and list(tmp_path.glob("*.nii.gz")) == []

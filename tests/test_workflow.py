@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,13 +136,19 @@ def test_end_to_end_on_the_small_phantom(completed_run):
         assert (res / f"reposed/pose{p}.nii.gz").exists()
         figures = json.loads((res / f"reposed/pose{p}.json").read_text())
         assert figures["space"] == "LPS-mm"
+        # the mask of the reposed voxels with a pre-image, on the scan's grid
+        valid = sitk.ReadImage(str(res / f"reposed/pose{p}-valid.nii.gz"))
+        scan = sitk.ReadImage(str(res / f"phantom/poses/pose{p}.nii.gz"))
+        assert valid.GetPixelID() == sitk.sitkUInt8 and valid.GetSize() == scan.GetSize()
+        np.testing.assert_allclose(valid.GetDirection(), scan.GetDirection(), atol=1e-6)
+        mask = sitk.GetArrayFromImage(valid)
+        assert set(np.unique(mask).tolist()) <= {0, 1}
+        assert mask.mean() == pytest.approx(figures["ssd"]["valid_fraction"], abs=1e-9)
     frames = sorted((res / "animation/fist").glob("frame-*.png"))
     assert frames and (res / "animation/fist.gif").stat().st_size > 0
     assert (tmp_path / "results/provenance.json").exists()
 
     # registration against the phantom's truth: error over each bone's base-pose voxels
-    import SimpleITK as sitk
-
     from volpipe.spatial import apply_matrix, voxel_points
 
     truth_tx = json.loads((res / "phantom/truth/transforms.json").read_text())["poses"]

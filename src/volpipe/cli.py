@@ -137,6 +137,8 @@ def _base_scan(subject_dir: Path, args: argparse.Namespace) -> str:
 
 
 def _cmd_pose(args: argparse.Namespace) -> int:
+    import SimpleITK as sitk
+
     from volpipe import deform, kinematics
     from volpipe.io import read_image, read_json, write_image
     from volpipe.segment import air_level, body_mask
@@ -154,6 +156,8 @@ def _cmd_pose(args: argparse.Namespace) -> int:
         result = deform.deform_volume(base, read_weights(files["weights"]), transforms, blend=args.blend,
                                       body=body, default=air_level(base, body))
         write_image(result.image, args.out)
+        if args.valid:
+            write_image(sitk.Cast(result.valid != 0, sitk.sitkUInt8), args.valid)
     print(args.out)
     return 0
 
@@ -208,6 +212,8 @@ def _parser() -> argparse.ArgumentParser:
     pose.add_argument("out", help="output image (.nii.gz)")
     pose.add_argument("--base", help="base pose scan (default: the phantom's)")
     pose.add_argument("--blend", default="linear", choices=["linear", "dq"])
+    pose.add_argument("--valid", help="also write the mask (uint8) of the output voxels with a pre-image here; "
+                                      "the others hold the base scan's air level")
     pose.set_defaults(func=_cmd_pose)
 
     anim = sub.add_parser("animate", help="render an animation file for a processed subject")

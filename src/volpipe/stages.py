@@ -554,6 +554,7 @@ def repose_scan(
     skeleton: PathLike,
     out_image: PathLike,
     out_figures: PathLike,
+    out_valid: PathLike | None = None,
     true_labels: PathLike | None = None,
     options: Mapping[str, Any] | None = None,
     scheduler: str | None = None,
@@ -561,10 +562,10 @@ def repose_scan(
 ) -> None:
     """Deform the base scan with a pose's registered bone transforms and compare with that scan.
 
-    Writes the reposed volume and ``reposed/<pose>.json``: agreement figures of the volume SSD and,
-    beside them, of a piecewise-rigid baseline computed in the same run.  Voxels without a
-    pre-image hold the base scan's air level (:func:`volpipe.segment.air_level`, recorded as
-    ``background``), in both.
+    Writes the reposed volume, its mask of voxels with a pre-image, and ``reposed/<pose>.json``:
+    agreement figures of the volume SSD and, beside them, of a piecewise-rigid baseline computed
+    in the same run.  Voxels without a pre-image hold the base scan's air level
+    (:func:`volpipe.segment.air_level`, recorded as ``background``), in both.
 
     Parameters
     ----------
@@ -573,6 +574,9 @@ def repose_scan(
         JSON and ``skeleton.json``.
     out_image, out_figures : path-like
         Reposed NIfTI and figures JSON.
+    out_valid : path-like, optional
+        Mask NIfTI (uint8, the scan's grid) of the reposed voxels with a pre-image: 1 where the
+        volume SSD found one, 0 where it did not (there the reposed volume holds the air level).
     true_labels : path-like, optional
         True label map of the pose (phantoms), for bone Dice.
     options : mapping, optional
@@ -656,6 +660,8 @@ def repose_scan(
         log.info("%s (%.1f s): %s", name, seconds, {k: v for k, v in figs.items() if not isinstance(v, dict)})
         if name == "ssd":
             write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
+            if out_valid is not None:
+                write_image(sitk.Cast(result.valid != 0, sitk.sitkUInt8), out_valid)
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
                 "blend": blend, "engine": engine, "background": background, **figures}, out_figures)
 
