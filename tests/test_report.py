@@ -136,6 +136,26 @@ def test_difference_image(tmp_path):
     _check_png(out, (600, 600))
 
 
+def _yellow(path) -> int:
+    """Pixels of the outline colour of the voxels without a pre-image (about #ffd400)."""
+    rgb = iio.imread(path)[..., :3].astype(int)
+    return int(np.sum((rgb[..., 0] > 200) & (rgb[..., 1] > 150) & (rgb[..., 2] < 110)))
+
+
+def test_difference_image_outlines_the_voxels_without_a_pre_image(tmp_path):
+    grid, image, _ = _scene()
+    valid = np.ones(SHAPE, np.uint8)
+    valid[:, : SHAPE[1] // 3] = 0  # a slab that the axial and sagittal slices cross
+    plain = difference_image(image, image, tmp_path / "plain.png", size=(600, 600))
+    outlined = difference_image(image, image, tmp_path / "mask.png", size=(600, 600), valid=_like(grid, valid))
+    assert _yellow(plain) == 0 and _yellow(outlined) > 50
+    # a mask with every voxel valid draws no outline
+    assert _yellow(difference_image(image, image, tmp_path / "full.png", size=(600, 600),
+                                    valid=_like(grid, np.ones(SHAPE, np.uint8)))) == 0
+    with pytest.raises(InputError, match="valid mask.*not on the reposed volume's grid"):
+        difference_image(image, image, tmp_path / "x.png", valid=sitk.Image([4, 4, 4], sitk.sitkUInt8))
+
+
 def test_frame_montage(tmp_path):
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 255, size=(40, 50, 3), dtype=np.uint8) for _ in range(11)]

@@ -137,7 +137,7 @@ def test_end_to_end_on_the_small_phantom(completed_run):
         figures = json.loads((res / f"reposed/pose{p}.json").read_text())
         assert figures["space"] == "LPS-mm"
         # the mask of the reposed voxels with a pre-image, on the scan's grid
-        valid = sitk.ReadImage(str(res / f"reposed/pose{p}-valid.nii.gz"))
+        valid = sitk.ReadImage(str(res / f"reposed/valid/pose{p}.nii.gz"))
         scan = sitk.ReadImage(str(res / f"phantom/poses/pose{p}.nii.gz"))
         assert valid.GetPixelID() == sitk.sitkUInt8 and valid.GetSize() == scan.GetSize()
         np.testing.assert_allclose(valid.GetDirection(), scan.GetDirection(), atol=1e-6)

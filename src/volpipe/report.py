@@ -34,6 +34,7 @@ __all__ = [
 
 _DPI = 100
 _PLANES = ("axial (grid k)", "coronal (grid j)", "sagittal (grid i)")
+_NO_PRE_IMAGE = "#ffd400"  # outline of the reposed voxels without a pre-image (difference_image)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -395,6 +396,7 @@ def difference_image(
     path: str | os.PathLike[str],
     *,
     figures: Mapping[str, Any] | None = None,
+    valid: sitk.Image | None = None,
     size: tuple[int, int] = (800, 1200),
     title: str = "reposed vs scan",
 ) -> Path:
@@ -410,9 +412,21 @@ def difference_image(
     figures : mapping, optional
         Agreement figures (``volpipe.evaluate.compare_to_scan``) printed in the title; the
         normalised RMS difference is always printed.
+    valid : SimpleITK.Image, optional
+        Mask of the reposed voxels with a pre-image, on ``reposed``'s grid: the regions without
+        one are outlined on the reposed slices.
     size : (height, width)
+
+    Raises
+    ------
+    InputError
+        If ``valid`` is not on ``reposed``'s grid.
     """
     a = _array(reposed)
+    if valid is not None and not same_geometry(valid, reposed):
+        raise InputError(f"difference_image: the valid mask (size {valid.GetSize()}) is not on the reposed "
+                         f"volume's grid (size {reposed.GetSize()})")
+    missing = None if valid is None else (_array(valid) == 0).astype(float)
     b = _array(scan if same_geometry(reposed, scan) else _on_grid(scan, reposed))
     lo, hi = _window(b)
     diff = (a - b) / (hi - lo)
@@ -430,9 +444,16 @@ def difference_image(
                                       interpolation="nearest")
             if r == 0:
                 axes[r, c].set_title(_PLANES[c], fontsize=9)
+                if missing is not None:
+                    hole = _planes(missing, spacing, centre)[c][0]
+                    if hole.any() and not hole.all():
+                        axes[r, c].contour(hole, levels=[0.5], colors=[_NO_PRE_IMAGE], linewidths=1.0,
+                                           extent=extent, origin="upper")
         axes[r, 0].set_ylabel(label, fontsize=9)
     fig.colorbar(shown, ax=list(axes[2]), fraction=0.02, pad=0.01)
     extra = _title(figures)
+    if missing is not None:
+        extra = (extra + "; " if extra else "") + "outlined on the reposed slices: voxels without a pre-image"
     fig.suptitle(f"{title}: normalised RMS {rms:.4f}" + (f"\n{extra}" if extra else ""), fontsize=9)
     return _save(fig, path)
 

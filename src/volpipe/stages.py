@@ -791,13 +791,16 @@ def plot_weights(*, base: PathLike, weights: PathLike, out_figure: PathLike) -> 
     report.weight_maps(read_image(base, what="base pose scan"), read_weights(weights), out_figure)
 
 
-def plot_reposed(*, image: PathLike, scan: PathLike, figures: PathLike, out_figure: PathLike) -> None:
-    """Reposed volume minus the scan of that pose, with the agreement figures in the title."""
+def plot_reposed(*, image: PathLike, scan: PathLike, figures: PathLike, out_figure: PathLike,
+                 valid: PathLike | None = None) -> None:
+    """Reposed volume minus the scan of that pose, with the agreement figures in the title and the
+    voxels without a pre-image (``valid``: the reposed volume's mask) outlined."""
     from volpipe import report
 
     record = read_json(figures, what="reposed figures")
+    mask = read_image(valid, what="reposed valid mask") if valid else None
     report.difference_image(read_image(image, what="reposed volume"), read_image(scan, what="pose scan"),
-                            out_figure, figures=record.get("ssd"),
+                            out_figure, figures=record.get("ssd"), valid=mask,
                             title=f"reposed {record['base_pose']} -> {record['pose']} vs scan")
 
 

@@ -22,7 +22,7 @@ rule repose_scan:
         true_labels=truth_file("labels-{pose}.nii.gz"),
     output:
         image=f"{RESULTS}/{{subject}}/reposed/{{pose}}.nii.gz",
-        valid=f"{RESULTS}/{{subject}}/reposed/{{pose}}-valid.nii.gz",
+        valid=f"{RESULTS}/{{subject}}/reposed/valid/{{pose}}.nii.gz",
         figures=f"{RESULTS}/{{subject}}/reposed/{{pose}}.json",
     params:
         options=DEFORM_OPTIONS,

@@ -100,6 +100,7 @@ rule plot_weights:
 rule plot_reposed:
     input:
         image=rules.repose_scan.output.image,
+        valid=rules.repose_scan.output.valid,
         scan=pose_scan,
         figures=rules.repose_scan.output.figures,
     output:
