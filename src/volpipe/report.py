@@ -10,6 +10,7 @@ written path.
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ __all__ = [
 
 _DPI = 100
 _PLANES = ("axial (grid k)", "coronal (grid j)", "sagittal (grid i)")
-_NO_PRE_IMAGE = "#ffd400"  # outline of the reposed voxels without a pre-image (difference_image)
+_NO_PRE_IMAGE = "#ffd400"  # yellow: outline of the reposed voxels without a pre-image (difference_image)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -451,10 +452,11 @@ def difference_image(
                                            extent=extent, origin="upper")
         axes[r, 0].set_ylabel(label, fontsize=9)
     fig.colorbar(shown, ax=list(axes[2]), fraction=0.02, pad=0.01)
-    extra = _title(figures)
+    lines = [f"{title}: normalised RMS {rms:.4f}"]
+    lines += textwrap.wrap(_title(figures), width=max(40, size[1] // 7))  # about 7 px a character at 9 pt
     if missing is not None:
-        extra = (extra + "; " if extra else "") + "outlined on the reposed slices: voxels without a pre-image"
-    fig.suptitle(f"{title}: normalised RMS {rms:.4f}" + (f"\n{extra}" if extra else ""), fontsize=9)
+        lines.append("outlined in yellow on the reposed slices: voxels without a pre-image")
+    fig.suptitle("\n".join(lines), fontsize=9)
     return _save(fig, path)
 
 
