@@ -47,7 +47,8 @@ class Subject:
     bone_labels, landmarks, seeds, truth : str or None
         Optional inputs (label map, skin landmarks, segmentation seeds, ground-truth folder).
     phantom : dict or None
-        ``{preset, seed, poses, voxel_scale, snr, bias}`` for a phantom subject, whose files the ``make_phantom`` rule writes.
+        ``{preset, seed, poses, voxel_scale, snr, bias}`` for a phantom subject, whose files the
+        ``make_phantom`` rule writes.
     """
 
     id: str
