@@ -3,7 +3,7 @@
 import pytest
 import yaml
 
-from volpipe.config import load_config, resolve_subjects, validate_config
+from volpipe.config import load_config, phantom_defaults, resolve_subjects, validate_config
 from volpipe.io import InputError
 
 
@@ -12,6 +12,7 @@ def test_defaults_filled():
     assert cfg["results"] == "results"
     assert cfg["subjects"]["p"]["phantom"] == {"preset": "small", "seed": 0, "poses": 5, "voxel_scale": 1,
                                                  "snr": 20, "bias": 0.15}
+    assert phantom_defaults() == cfg["subjects"]["p"]["phantom"]
     assert cfg["deform"] == {"blend": "linear", "engine": "memory", "chunks": 64}  # no scheduler
     assert cfg["weights"]["method"] == "harmonic"
     assert cfg["registration"]["seed"] == 20070101

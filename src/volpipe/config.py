@@ -154,6 +154,12 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return validate_config(data, source=f"config file {p}")
 
 
+def phantom_defaults() -> dict[str, Any]:
+    """The schema's default of every key of a phantom subject (``preset``, ``seed``, ``poses``,
+    ``voxel_scale``, ``snr``, ``bias``)."""
+    return validate_config({"subjects": {"p": {"phantom": {}}}})["subjects"]["p"]["phantom"]
+
+
 def phantom_pose_ids(n_poses: int) -> list[str]:
     """The pose ids of a phantom with ``n_poses`` poses (the first is the base pose)."""
     return [f"pose{i}" for i in range(n_poses)]

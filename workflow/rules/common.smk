@@ -4,7 +4,7 @@ from pathlib import Path
 
 from snakemake.utils import validate
 
-from volpipe.config import check_duplicate_keys, resolve_subjects, validate_config
+from volpipe.config import check_duplicate_keys, phantom_defaults, resolve_subjects, validate_config
 
 for _configfile in workflow.configfiles:
     check_duplicate_keys(_configfile)

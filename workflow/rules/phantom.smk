@@ -1,6 +1,8 @@
 # Stage 0: expand each phantom subject into scans, skeleton, landmarks, seeds and ground truth.
 # One rule per phantom subject, since each declares its own list of pose files.
 
+PHANTOM_DEFAULTS = phantom_defaults()
+
 for _sid, _subject in SUBJECTS.items():
     if _subject.phantom is None:
         continue
@@ -22,8 +24,8 @@ for _sid, _subject in SUBJECTS.items():
             seed=_subject.phantom["seed"],
             n_poses=_subject.phantom["poses"],
             # only when not the default, so that the params (a rerun trigger) of existing phantoms stay as they were
-            **{key: _subject.phantom[key] for key, default in (("voxel_scale", 1), ("snr", 20), ("bias", 0.15))
-               if _subject.phantom.get(key, default) != default},
+            **{key: _subject.phantom[key] for key in ("voxel_scale", "snr", "bias")
+               if _subject.phantom.get(key, PHANTOM_DEFAULTS[key]) != PHANTOM_DEFAULTS[key]},
             out_dir=lambda wildcards, output: str(Path(output.skeleton).parent),
         log:
             log_path(_sid, "make_phantom"),
