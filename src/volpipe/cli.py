@@ -137,8 +137,6 @@ def _base_scan(subject_dir: Path, args: argparse.Namespace) -> str:
 
 
 def _cmd_pose(args: argparse.Namespace) -> int:
-    import SimpleITK as sitk
-
     from volpipe import deform, kinematics
     from volpipe.io import read_image, read_json, write_image
     from volpipe.segment import air_level, body_mask
@@ -157,7 +155,7 @@ def _cmd_pose(args: argparse.Namespace) -> int:
                                       body=body, default=air_level(base, body))
         write_image(result.image, args.out)
         if args.valid:
-            write_image(sitk.Cast(result.valid != 0, sitk.sitkUInt8), args.valid)
+            write_image(result.valid, args.valid)  # uint8: 1 with a pre-image, 0 without
     print(args.out)
     return 0
 

@@ -661,7 +661,7 @@ def repose_scan(
         if name == "ssd":
             write_image(sitk.Cast(result.image, sitk.sitkFloat32), out_image)
             if out_valid is not None:
-                write_image(sitk.Cast(result.valid != 0, sitk.sitkUInt8), out_valid)
+                write_image(result.valid, out_valid)  # uint8: 1 with a pre-image, 0 without
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
                 "blend": blend, "engine": engine, "background": background, **figures}, out_figures)
 
