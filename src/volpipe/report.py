@@ -427,7 +427,6 @@ def difference_image(
     if valid is not None and not same_geometry(valid, reposed):
         raise InputError(f"difference_image: the valid mask (size {valid.GetSize()}) is not on the reposed "
                          f"volume's grid (size {reposed.GetSize()})")
-    missing = None if valid is None else (_array(valid) == 0).astype(float)
     b = _array(scan if same_geometry(reposed, scan) else _on_grid(scan, reposed))
     lo, hi = _window(b)
     diff = (a - b) / (hi - lo)
@@ -437,6 +436,8 @@ def difference_image(
     fig = _figure(size)
     axes = _axes_grid(fig, 3, 3)
     spacing = reposed.GetSpacing()
+    # the slices of the voxels without a pre-image, outlined on the reposed row
+    holes = None if valid is None else [p for p, _ in _planes((_array(valid) == 0).astype(float), spacing, centre)]
     rows = (("reposed", a, "gray", lo, hi), ("scan", b, "gray", lo, hi),
             ("difference", diff, "RdBu_r", -limit, limit))
     for r, (label, arr, cmap, vmin, vmax) in enumerate(rows):
@@ -445,16 +446,14 @@ def difference_image(
                                       interpolation="nearest")
             if r == 0:
                 axes[r, c].set_title(_PLANES[c], fontsize=9)
-                if missing is not None:
-                    hole = _planes(missing, spacing, centre)[c][0]
-                    if hole.any() and not hole.all():
-                        axes[r, c].contour(hole, levels=[0.5], colors=[_NO_PRE_IMAGE], linewidths=1.0,
-                                           extent=extent, origin="upper")
+                if holes is not None and holes[c].any() and not holes[c].all():
+                    axes[r, c].contour(holes[c], levels=[0.5], colors=[_NO_PRE_IMAGE], linewidths=1.0,
+                                       extent=extent, origin="upper")
         axes[r, 0].set_ylabel(label, fontsize=9)
     fig.colorbar(shown, ax=list(axes[2]), fraction=0.02, pad=0.01)
     lines = [f"{title}: normalised RMS {rms:.4f}"]
     lines += textwrap.wrap(_title(figures), width=max(40, size[1] // 7))  # about 7 px a character at 9 pt
-    if missing is not None:
+    if holes is not None:
         lines.append("outlined in yellow on the reposed slices: voxels without a pre-image")
     fig.suptitle("\n".join(lines), fontsize=9)
     return _save(fig, path)
