@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from scenes import along_axis, smoothstep_weights
+from scenes import along_axis, on_grid, smoothstep_weights
 
 from volpipe.io import SPACE, image_geometry, write_image, write_json
 from volpipe.spatial import (
@@ -88,12 +88,6 @@ def _bent_grid() -> sitk.Image:
     return img
 
 
-def _like(array: np.ndarray, grid: sitk.Image) -> sitk.Image:
-    img = sitk.GetImageFromArray(array)
-    img.CopyInformation(grid)
-    return img
-
-
 @pytest.fixture(scope="session")
 def bent_subject(tmp_path_factory) -> dict[str, Path]:
     """Files of a two-bone subject ("a" the root, "b" its child along the grid's x axis): base
@@ -115,13 +109,13 @@ def bent_subject(tmp_path_factory) -> dict[str, Path]:
 
     bend = rigid_matrix(rotation_matrix(direction[:, 2], np.radians(25.0)), np.zeros(3), center=center)
     transforms = {"a": np.eye(4), "b": bend}
-    rest_image = _like(rest.astype(np.float32), grid)
+    rest_image = on_grid(rest.astype(np.float32), grid)
     scan = sitk.Resample(rest_image, grid, sitk_from_matrix(invert_rigid(bend)), sitk.sitkLinear, 0.0)
     files = {"base": d / "base.nii.gz", "scan": d / "bent.nii.gz", "labels": d / "labels.nii.gz",
              "weights": d / "weights.zarr", "registration": d / "bent.json", "skeleton": d / "skeleton.json"}
     write_image(rest_image, files["base"])
     write_image(scan, files["scan"])
-    write_image(_like(labels, grid), files["labels"])
+    write_image(on_grid(labels, grid), files["labels"])
     write_weights(weights, files["weights"], chunks=16)
     write_json({"space": SPACE, "base_pose": "rest", "pose": "bent",
                 "bones": {b: {"matrix": m.tolist()} for b, m in transforms.items()}}, files["registration"])

@@ -21,6 +21,13 @@ def along_axis(grid: sitk.Image, column: int) -> tuple[np.ndarray, np.ndarray, n
     return pts, center, axis, (pts - center) @ axis
 
 
+def on_grid(array: np.ndarray, grid: sitk.Image) -> sitk.Image:
+    """``array`` (Z, Y, X) as an image with ``grid``'s origin, spacing and direction."""
+    image = sitk.GetImageFromArray(array)
+    image.CopyInformation(grid)
+    return image
+
+
 def smoothstep_weights(s: np.ndarray, half_mm: float, geometry: dict[str, Any]) -> VoxelWeights:
     """Weights of two bones, "a" where ``s < 0`` and "b" where ``s > 0``, blended by a smoothstep
     over ``|s| < half_mm`` (``s``: signed mm along the bones' axis, per voxel); the larger weight

@@ -6,6 +6,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scenes import on_grid
 
 from volpipe.io import InputError
 from volpipe.render import Camera
@@ -33,12 +34,6 @@ def _grid() -> sitk.Image:
     return image
 
 
-def _like(grid: sitk.Image, values: np.ndarray) -> sitk.Image:
-    out = sitk.GetImageFromArray(values)
-    out.CopyInformation(grid)
-    return out
-
-
 def _scene():
     grid = _grid()
     pts = grid_points(grid)
@@ -48,7 +43,7 @@ def _scene():
         labels[np.linalg.norm(pts - c, axis=-1) < 3.5] = value
     rng = np.random.default_rng(0)
     values = 40.0 * body + 60.0 * (labels > 0) + rng.normal(0, 2.0, SHAPE)
-    return grid, _like(grid, values.astype(np.float32)), _like(grid, labels)
+    return grid, on_grid(values.astype(np.float32), grid), on_grid(labels, grid)
 
 
 def _check_png(path, size):
@@ -147,11 +142,11 @@ def test_difference_image_outlines_the_voxels_without_a_pre_image(tmp_path):
     valid = np.ones(SHAPE, np.uint8)
     valid[:, : SHAPE[1] // 3] = 0  # a slab that the axial and sagittal slices cross
     plain = difference_image(image, image, tmp_path / "plain.png", size=(600, 600))
-    outlined = difference_image(image, image, tmp_path / "mask.png", size=(600, 600), valid=_like(grid, valid))
+    outlined = difference_image(image, image, tmp_path / "mask.png", size=(600, 600), valid=on_grid(valid, grid))
     assert _yellow(plain) == 0 and _yellow(outlined) > 50
     # a mask with every voxel valid draws no outline
     assert _yellow(difference_image(image, image, tmp_path / "full.png", size=(600, 600),
-                                    valid=_like(grid, np.ones(SHAPE, np.uint8)))) == 0
+                                    valid=on_grid(np.ones(SHAPE, np.uint8), grid))) == 0
     with pytest.raises(InputError, match="valid mask.*not on the reposed volume's grid"):
         difference_image(image, image, tmp_path / "x.png", valid=sitk.Image([4, 4, 4], sitk.sitkUInt8))
 
