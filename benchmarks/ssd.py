@@ -8,7 +8,7 @@ warmed up first) and, in the same run, one ``sitk.Resample`` of the same grid th
 ``sitk.DisplacementFieldTransform`` (linear).  The SSD gets the body mask (flesh and bone) as
 the workflow does (body priority where the mapping folds); ``--no-body`` times it without.
 
-    python benchmarks/ssd.py                       # 255 x 255 x 100, in memory
+    python benchmarks/ssd.py                       # 255 x 255 x 100, in memory (--method fixed-point: the other)
     /usr/bin/time -v python benchmarks/ssd.py --shape 1024 1024 512   # chunked path (zarr + dask);
                                                       # peak memory: on a second run (numba's cache)
     python benchmarks/ssd.py --shape 512 512 256 --chunked --workdir /tmp/ssd-stores  # keeps the stores
@@ -222,7 +222,7 @@ def run_in_memory(args) -> None:
     nvox = int(np.prod(size))
     # warm-up: compile (or load from the numba cache) on a small grid
     small, vws, tws = build_in_memory((24, 24, 12))
-    deform.deform_volume(small, vws, tws)
+    deform.deform_volume(small, vws, tws, method=args.method)
     t0 = time.perf_counter()
     rest, vw, transforms = build_in_memory(size, seed=args.seed, flex_scale=args.flex_scale)
     print(f"built synthetic hand {size} (x, y, z), 16 bones, top-4 weights in {time.perf_counter() - t0:.1f} s; "
@@ -234,17 +234,18 @@ def run_in_memory(args) -> None:
         body = sitk.GetImageFromArray((sitk.GetArrayViewFromImage(rest) > 50).astype(np.uint8))
         body.CopyInformation(rest)
     print(f"body priority: {'off' if body is None else 'on'}")
-    t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, blend=args.blend, body=body), args.repeats)
+    options = dict(blend=args.blend, body=body, method=args.method)
+    t_ssd, _ = timed(lambda: deform.deform_volume(rest, vw, transforms, **options), args.repeats)
     cpu0 = time.process_time()
-    deform.deform_volume(rest, vw, transforms, blend=args.blend, body=body)
+    deform.deform_volume(rest, vw, transforms, **options)
     cpu = time.process_time() - cpu0
-    res = deform.deform_volume(rest, vw, transforms, blend=args.blend, return_residual=True, body=body)
+    res = deform.deform_volume(rest, vw, transforms, return_residual=True, **options)
     valid = sitk.GetArrayViewFromImage(res.valid) > 0
     out = sitk.GetArrayViewFromImage(res.image)
     tissue = valid & (out > 50)
     p99 = float(np.nanpercentile(res.residual_vox[tissue], 99))
     mx = float(np.nanmax(res.residual_vox[tissue]))
-    print(f"ssd ({args.blend}): {t_ssd:.3f} s wall (best of {args.repeats}), {cpu:.3f} s CPU; "
+    print(f"ssd ({args.blend}, {args.method}): {t_ssd:.3f} s wall (best of {args.repeats}), {cpu:.3f} s CPU; "
           f"valid fraction {valid.mean():.4f}; "
           f"tissue residual p99 {p99:.4f} voxel, max {mx:.4f} voxel")
     t_sitk = sitk_resample_time(rest, args.repeats)
@@ -321,6 +322,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shape", type=int, nargs=3, default=[255, 255, 100], metavar=("X", "Y", "Z"))
     ap.add_argument("--blend", choices=deform.BLENDS, default="linear")
+    ap.add_argument("--method", choices=deform.METHODS, default="scan",
+                    help="in memory: deform_volume's method (the chunked path always runs fixed-point)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--chunked", action="store_true", help="use the zarr/dask path (default above 64 Mvox)")
     ap.add_argument("--chunks", type=int, default=64)

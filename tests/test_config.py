@@ -13,7 +13,7 @@ def test_defaults_filled():
     assert cfg["subjects"]["p"]["phantom"] == {"preset": "small", "seed": 0, "poses": 5, "voxel_scale": 1,
                                                  "snr": 20, "bias": 0.15}
     assert phantom_defaults() == cfg["subjects"]["p"]["phantom"]
-    assert cfg["deform"] == {"blend": "linear", "engine": "memory", "chunks": 64}  # no scheduler
+    assert cfg["deform"] == {"blend": "linear", "method": "scan", "engine": "memory", "chunks": 64}  # no scheduler
     assert cfg["weights"]["method"] == "harmonic"
     assert cfg["registration"]["seed"] == 20070101
 
@@ -28,6 +28,7 @@ def test_defaults_filled():
         ({"subjects": {"p": {"phantom": {"bias": 1}}}}, "subjects/p/phantom/bias"),
         ({"subjects": {"p": {"phantom": {}}}, "deform": {"engine": "gpu"}}, "deform/engine"),
         ({"subjects": {"p": {"phantom": {}}}, "deform": {"chunks": 30}}, "deform/chunks"),
+        ({"subjects": {"p": {"phantom": {}}}, "deform": {"method": "newton"}}, "deform/method"),
         ({"subjects": {"p": {"poses": {"a": "x", "b": "y"}, "base_pose": 3, "skeleton": "s"}}},
          "subjects/p/base_pose.*not of type 'string'"),
         ({"subjects": {"p": {"poses": {"a": "x", "b": "y"}, "base_pose": "a"}}}, "'skeleton' is a required"),

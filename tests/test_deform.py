@@ -142,20 +142,27 @@ def test_residual_small_in_tissue_checked_independently(scene):
     np.testing.assert_allclose(r.residual_vox[interior], resid_vox, atol=2e-3)
 
 
-def test_coarse_nodes_agree_with_the_voxel_by_voxel_solve(scene):
-    """Interpolating pre-images inside coarse cells changes neither the mask nor the values
-    beyond the solver's tolerance (against solving every voxel, ``coarse=1``)."""
+@pytest.mark.parametrize("method", deform.METHODS)
+def test_coarse_cells_agree_with_the_voxel_by_voxel_solve(scene, method):
+    """Coarse cells (pre-images interpolated inside output cells for the fixed point; cells of
+    4 weight voxels scan converted, polished where the blend bends) change neither the mask nor
+    the values beyond the solver's tolerance, against cells of one voxel (``coarse=1``).  The
+    scan conversion's pre-images lie between the rest grid's voxel centres, so its masks are
+    compared a voxel inside the grid's faces."""
     tr = scene.flex(45.0, shift=(0.4, -0.3, 0.2))
-    fine = deform.deform_volume(scene.rest, scene.weights, tr, coarse=1, return_residual=True)
-    fast = deform.deform_volume(scene.rest, scene.weights, tr, coarse=4, return_residual=True)
+    fine = deform.deform_volume(scene.rest, scene.weights, tr, coarse=1, return_residual=True, method=method)
+    fast = deform.deform_volume(scene.rest, scene.weights, tr, coarse=4, return_residual=True, method=method)
     vf, vc = (sitk.GetArrayFromImage(r.valid) == 1 for r in (fine, fast))
+    inner = np.zeros(vf.shape, bool)
+    inner[1:-1, 1:-1, 1:-1] = True
     assert vf.mean() > 0.5
-    assert np.mean(vf != vc) < 0.01
+    assert np.mean((vf != vc)[inner]) < 0.01
     both = vf & vc
     diff = np.abs(sitk.GetArrayFromImage(fast.image) - sitk.GetArrayFromImage(fine.image))[both]
     scale = float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
     assert np.percentile(diff, 99) < 0.02 * scale
     assert np.nanpercentile(fast.residual_vox[vc], 99) < 0.2
+    assert np.nanmax(fast.residual_vox[vc]) <= 0.5
 
 
 def test_voxels_without_pre_image_are_masked(scene):
@@ -294,7 +301,7 @@ def test_volume_zarr_round_trip_and_ome_metadata(scene, stores):
 @pytest.mark.parametrize("blend", deform.BLENDS)
 def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16, method="fixed-point")
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, blend=blend,
                                 nifti=tmp_path / "out.nii.gz")
     img = deform.read_volume_zarr(out)
@@ -309,7 +316,7 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
 def test_chunked_output_equals_in_memory_when_every_voxel_is_solved(scene, stores, tmp_path):
     # coarse=1: the kernel reads per-voxel blend matrices, which the tile pool builds with each tile
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, coarse=1)
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, coarse=1, method="fixed-point")
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, coarse=1)
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
@@ -322,7 +329,7 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
     # each read with its own (smaller) tile set and run alone; node rows keep their warm-start
     # chains, so nothing changes
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, method="fixed-point")
     regions = []
     real = deform._deform_region
     monkeypatch.setattr(deform, "_TILES", deform._TilePool(0))
@@ -347,7 +354,7 @@ def test_chunked_blocks_read_the_tiles_their_misses_name(scene, stores, tmp_path
     # every block starts from its own tile only and its margin never grows: each further tile comes
     # from a miss that names it, and the result still equals the in-memory one
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
-    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, method="fixed-point")
 
     def own_tile(corners_phys, mats, lo, hi, presence, grid, tile, pad):
         u = corners_phys @ grid.to_index[:3, :3].T + grid.to_index[:3, 3]
@@ -670,7 +677,8 @@ def test_body_priority_chunked_equals_in_memory(tmp_path):
     fold = FoldScene()
     rest = deform.write_volume_zarr(fold.rest, tmp_path / "rest.zarr", chunks=16, body=fold.body)
     weights = write_weights(fold.weights, tmp_path / "weights.zarr", chunks=16)
-    mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body, segment=16)
+    mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body, segment=16,
+                               method="fixed-point")
     out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=16)
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
@@ -680,7 +688,7 @@ def test_body_priority_chunked_equals_in_memory(tmp_path):
     np.testing.assert_array_equal(sitk.GetArrayFromImage(body_back), sitk.GetArrayFromImage(fold.body))
     # body=False leaves the store's mask aside: the in-memory result without a body, where the
     # folded voxels take their air pre-image
-    bare = deform.deform_volume(fold.rest, fold.weights, fold.transforms, segment=16)
+    bare = deform.deform_volume(fold.rest, fold.weights, fold.transforms, segment=16, method="fixed-point")
     out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "bare.zarr", chunks=16, body=False)
     got = sitk.GetArrayFromImage(deform.read_volume_zarr(out))
     np.testing.assert_allclose(got, sitk.GetArrayFromImage(bare.image), atol=1e-5)
@@ -741,9 +749,98 @@ def test_tissue_stretched_beyond_the_fixed_points_reach_has_pre_images(tmp_path)
         np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[where], expected[where], atol=0.02)
     rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=16)
     weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=16)
-    mem = deform.deform_volume(scene.rest, scene.weights, scene.transforms, segment=16)
+    mem = deform.deform_volume(scene.rest, scene.weights, scene.transforms, segment=16, method="fixed-point")
     out = deform.deform_chunked(rest, weights, scene.transforms, tmp_path / "out.zarr", chunks=16)
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
                                sitk.GetArrayFromImage(mem.image), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- scan conversion
+def test_kuhn_interpolation_is_affine_per_tetrahedron_and_agrees_across_a_shared_face():
+    """The piecewise-affine map of a cell reproduces an affine map exactly and takes its corners'
+    values at the corners; on a face shared by two cells both give the same value (no crack)."""
+    from volpipe.scan_conversion import _kuhn
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    local = np.array([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], float)
+    corner = np.empty((2, 2, 2, 3))
+    for dx, dy, dz in local.astype(int):
+        corner[dz, dy, dx] = a @ [dx, dy, dz] + b
+    for t in rng.random((50, 3)):
+        np.testing.assert_allclose(_kuhn(corner, *t), a @ t + b, atol=1e-12)
+    field = rng.normal(size=(2, 2, 3, 3))  # values at the nodes of two cells side by side along x
+    left, right = field[:, :, 0:2], field[:, :, 1:3]
+    for ty, tz in rng.random((50, 2)):
+        np.testing.assert_allclose(_kuhn(left, 1.0, ty, tz), _kuhn(right, 0.0, ty, tz), atol=1e-12)
+
+
+def test_scan_conversion_and_fixed_point_agree(scene):
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    runs = [deform.deform_volume(scene.rest, scene.weights, tr, method=m, return_residual=True)
+            for m in deform.METHODS]
+    (vs, vf) = (sitk.GetArrayFromImage(r.valid) == 1 for r in runs)
+    # where the fixed point's pre-image lies a voxel inside the rest grid (its rest index, moved)
+    inner = vf.copy()
+    for axis, n in enumerate(scene.rest.GetSize()[::-1]):
+        index = scene.image(np.indices(vf.shape, dtype=np.float32)[axis])
+        pre = sitk.GetArrayFromImage(deform.deform_volume(index, scene.weights, tr, method="fixed-point").image)
+        inner &= (pre >= 1) & (pre <= n - 2)
+    assert inner.mean() > 0.5
+    assert np.mean(~vs[inner]) < 0.005
+    assert not np.any(vs & ~vf)  # the scan's domain (between the voxel centres) is the smaller
+    both = vs & vf
+    diff = np.abs(sitk.GetArrayFromImage(runs[0].image) - sitk.GetArrayFromImage(runs[1].image))[both]
+    assert np.percentile(diff, 99) < 0.02 * float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
+    assert np.nanpercentile(runs[0].residual_vox[vs], 99) < 0.2
+
+
+def test_scan_conversion_does_not_depend_on_the_threads(scene):
+    import numba
+
+    tr = scene.flex(50.0, shift=(0.3, 0.2, -0.1))
+    before = numba.get_num_threads()
+    try:
+        runs = []
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(threads)
+            runs.append(deform.deform_volume(scene.rest, scene.weights, tr))
+    finally:
+        numba.set_num_threads(before)
+    for got in ("image", "valid"):
+        np.testing.assert_array_equal(*(sitk.GetArrayFromImage(getattr(r, got)) for r in runs))
+
+
+def test_scan_conversion_needs_trilinear_weights(scene):
+    with pytest.raises(InputError, match="weight_interpolation"):
+        deform.deform_volume(scene.rest, scene.weights, scene.flex(10.0), weight_interpolation="nearest")
+    with pytest.raises(InputError, match="method"):
+        deform.deform_volume(scene.rest, scene.weights, scene.flex(10.0), method="newton")
+
+
+def test_cut_cells_meet_whole_cells_without_cracks(monkeypatch):
+    """Stretched tissue: the cells of the ramp are cut into sub-cells beside cells that are not;
+    every output voxel whose exact pre-image lies inside the grid gets one, within the residual
+    bound, and the same value as that pre-image gives."""
+    scene = StretchScene()
+    plans = []
+    real = deform._cell_plan
+    monkeypatch.setattr(deform, "_cell_plan", lambda *a, **k: plans.append(real(*a, **k)) or plans[-1])
+    res = deform.deform_volume(scene.rest, scene.weights, scene.transforms, return_residual=True)
+    from volpipe.scan_conversion import _FINE
+
+    assert np.any(plans[0] == _FINE) and np.any(plans[0] != _FINE)
+    pts = grid_points(scene.grid)
+    y = (pts - scene.center) @ scene.axis
+    ramp_end = STRETCH_RAMP_MM / 2
+    s = np.where(y < -ramp_end, y, np.where(y > ramp_end + STRETCH_SHIFT_MM, y - STRETCH_SHIFT_MM,
+                                            (y - STRETCH_SHIFT_MM / 2) / (1 + STRETCH_SHIFT_MM / STRETCH_RAMP_MM)))
+    u = physical_to_continuous_index(scene.grid, pts + (s - y)[..., None] * scene.axis)
+    inside = np.all((u >= 1) & (u <= np.array(scene.grid.GetSize()) - 2), axis=-1)
+    valid = sitk.GetArrayFromImage(res.valid) == 1
+    assert inside.sum() > 2000 and np.all(valid[inside])
+    assert np.nanmax(res.residual_vox[valid]) <= 0.5
+    away = inside & (np.abs(np.abs(s) - ramp_end) > max(scene.grid.GetSpacing()))  # from the ramp's kinks
+    np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[away], s[away], atol=0.02)

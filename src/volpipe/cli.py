@@ -152,7 +152,7 @@ def _cmd_pose(args: argparse.Namespace) -> int:
         base = read_image(_base_scan(subject_dir, args), what="base pose scan")
         body = body_mask(base)  # as repose_scan and render_animation: tissue wins over air where it folds
         result = deform.deform_volume(base, read_weights(files["weights"]), transforms, blend=args.blend,
-                                      body=body, default=air_level(base, body))
+                                      body=body, default=air_level(base, body), method=args.method)
         write_image(result.image, args.out)
         if args.valid:
             write_image(result.valid, args.valid)  # uint8: 1 with a pre-image, 0 without
@@ -170,7 +170,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         render_animation(base=_base_scan(subject_dir, args), weights=files["weights"],
                          skeleton=files["skeleton"], animation=args.animation,
                          out_frames=out, out_movie=out.with_suffix(".gif"),
-                         deform={"blend": args.blend},
+                         deform={"blend": args.blend, "method": args.method},
                          render={"size": [args.size, args.size], "mp4": args.mp4})
     print(out.with_suffix(".gif"))
     return 0
@@ -210,6 +210,8 @@ def _parser() -> argparse.ArgumentParser:
     pose.add_argument("out", help="output image (.nii.gz)")
     pose.add_argument("--base", help="base pose scan (default: the phantom's)")
     pose.add_argument("--blend", default="linear", choices=["linear", "dq"])
+    pose.add_argument("--method", default="scan", choices=["scan", "fixed-point"],
+                      help="how the pre-images are found (volpipe.deform.deform_volume's method)")
     pose.add_argument("--valid", help="also write the mask (uint8) of the output voxels with a pre-image here; "
                                       "the others hold the base scan's air level")
     pose.set_defaults(func=_cmd_pose)
@@ -220,6 +222,8 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("out", help="output folder of frames; the GIF goes beside it")
     anim.add_argument("--base", help="base pose scan (default: the phantom's)")
     anim.add_argument("--blend", default="linear", choices=["linear", "dq"])
+    anim.add_argument("--method", default="scan", choices=["scan", "fixed-point"],
+                      help="how the pre-images are found (volpipe.deform.deform_volume's method)")
     anim.add_argument("--size", type=int, default=256)
     anim.add_argument("--mp4", action="store_true", help="also write an MP4")
     anim.set_defaults(func=_cmd_animate)

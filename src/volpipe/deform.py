@@ -10,9 +10,24 @@ The weights at ``x`` are trilinear interpolations of the per-voxel (bone, weight
 weight store (``weight_interpolation="nearest"`` picks the nearest voxel's).  Bone voxels carry
 one-hot weights, so bone moves exactly rigidly; soft tissue follows the blended transform.
 
-Backward mapping: for every output voxel ``y`` (a physical point of the output grid) the kernel
-solves ``M(x) x = y`` by the skinning-aware fixed point ``x <- M(x)^-1 y``.  Solving every voxel
-is the expensive part, so the output grid is covered by coarse cells of ``coarse`` voxels:
+Backward mapping: every output voxel ``y`` (a physical point of the output grid) gets the rest
+point ``x`` with ``M(x) x = y``, its pre-image.  Two methods find them.
+
+``method="scan"`` (the default in memory; :mod:`volpipe.scan_conversion`) scan-converts the
+forward-mapped rest grid: the weight grid's cells of ``coarse`` voxels are cut into Kuhn
+tetrahedra whose corners are mapped forward exactly, every output voxel inside a posed
+tetrahedron takes the pre-image of the tetrahedron's affine map, and where the blend bends over
+a cell (measured at its centre and face centres) that pre-image starts the chord iteration
+``x <- x + A (y - M(x) x)`` (``A`` the tetrahedron's inverse) down to ``tolerance``; cells whose
+blend bends further than ``max_residual`` are cut in two along each axis first.  Bone priority
+and body priority decide between the pre-images of a fold, as below.  Its pre-images lie between
+the rest grid's voxel centres (the fixed point also takes the half voxel beyond the outer ones),
+and a cell wholly in the air (with a body mask) whose blend bends by more than
+``0.8 * max_residual`` gives none.
+
+``method="fixed-point"`` (the chunked path's, :func:`deform_chunked`) solves ``M(x) x = y`` by
+the skinning-aware fixed point ``x <- M(x)^-1 y``.  Solving every voxel is the expensive part,
+so the output grid is covered by coarse cells of ``coarse`` voxels:
 
 1. **Nodes.**  The cells' corners are solved first, each started from the previous node's
    pre-image along its row (row segments of ``segment`` voxels, aligned to the chunk grid, so that
@@ -46,7 +61,7 @@ and direction).  Output voxels whose best residual exceeds ``max_residual`` voxe
 pre-image lies outside the rest grid, get no pre-image: they are 0 in ``valid`` and hold
 ``default`` in the image.
 
-The kernels are numba, in :mod:`volpipe.preimage` (``parallel=True`` over rows in memory; one
+The fixed point's kernels are numba, in :mod:`volpipe.preimage` (``parallel=True`` over rows in memory; one
 block per dask task, without the GIL, in the chunked path, where :func:`deform_chunked` maps
 :func:`_deform_block` over the output chunks, each block reading only the tiles of the zarr
 stores that can hold its pre-images, through a pool of decoded tiles that the process's blocks
@@ -83,6 +98,11 @@ from volpipe.preimage import (
     _run_parallel,
     _run_serial,
 )
+from volpipe.scan_conversion import _AIR, _FINE, _LINEAR, _POLISH, _SKIP, _scan
+from volpipe.scan_conversion import _cells as _scan_cells
+from volpipe.scan_conversion import _fine_nodes as _scan_fine_nodes
+from volpipe.scan_conversion import _nodes as _scan_nodes
+from volpipe.scan_conversion import _residuals as _scan_residuals
 from volpipe.spatial import index_to_physical_matrix
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -90,6 +110,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "BLENDS",
+    "METHODS",
     "Deformed",
     "deform_volume",
     "deform_chunked",
@@ -101,6 +122,7 @@ __all__ = [
 ]
 
 BLENDS = ("linear", "dq")
+METHODS = ("scan", "fixed-point")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
 _MAX_BONES = 254
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
@@ -114,7 +136,12 @@ _MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswit
 # the piecewise-rigid baseline (piecewise_rigid and piecewise_rigid_labels): the hard weights read at
 # the nearest voxel, no blending, every voxel solved from its bones' starts (no coarse nodes)
 _PIECEWISE_OPTIONS = dict(blend="linear", iterations=2, tolerance=1e-6, weight_interpolation="nearest", segment=64,
-                          coarse=0, want_residual=False)
+                          coarse=0, want_residual=False, method="fixed-point")
+# the scan conversion's cell plans (volpipe.scan_conversion): a cell whose affine error is below
+# this factor times the tolerance is kept linear; one wholly in the air whose error is above this
+# factor times max_residual gives no pre-image
+_SCAN_LINEAR, _SCAN_AIR = 3.0, 0.8
+_SCAN_SPLIT = 2  # a fine cell is cut into this many sub-cells along each axis
 
 
 @dataclass(frozen=True)
@@ -155,6 +182,7 @@ def deform_volume(
     return_residual: bool = False,
     bone_priority: bool = True,
     body: sitk.Image | None = None,
+    method: str = "scan",
 ) -> Deformed:
     """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
 
@@ -202,6 +230,14 @@ def deform_volume(
         mapping folds, a pre-image in the body wins over one in the air around it (a fingertip
         pressed into the palm stays tissue instead of taking the air that was there in the base
         pose); output voxels whose pre-image is not in the body are tried from every bone.
+    method : {"scan", "fixed-point"}
+        How the pre-images are found (see the module notes): ``"scan"`` scan-converts the
+        forward-mapped rest grid's cells of ``coarse`` weight voxels, polishing the pre-images
+        by the chord iteration where the blend is not affine over a cell (``segment`` plays no
+        part); ``"fixed-point"`` solves the output grid's coarse nodes and cells by the fixed
+        point, as :func:`deform_chunked` does (the two agree voxel for voxel).  ``"scan"``
+        needs ``weight_interpolation="linear"`` (the nearest voxel's weights make the forward
+        map tear at every voxel face).
 
     Returns
     -------
@@ -220,7 +256,7 @@ def deform_volume(
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
         segment=segment, coarse=coarse, want_residual=return_residual,
-        bone_priority=bone_priority, body=_body_array(body, rest),
+        bone_priority=bone_priority, body=_body_array(body, rest), method=method,
     )
     return Deformed(
         image=_image_like(image, out),
@@ -244,6 +280,7 @@ def deform_labels(
     bone_priority: bool = True,
     interpolation: str = "linear",
     body: sitk.Image | None = None,
+    method: str = "scan",
 ) -> sitk.Image:
     """Move a label map through the same backward mapping.
 
@@ -251,8 +288,9 @@ def deform_labels(
     ----------
     labels : SimpleITK.Image
         Integer label map on the rest grid (values below 2**24).
-    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority, body
-        As :func:`deform_volume` (the same ``body`` gives the same pre-images as the volume's).
+    weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority, body, method
+        As :func:`deform_volume` (the same ``body`` and ``method`` give the same pre-images as the
+        volume's).
     interpolation : {"linear", "nearest"}
         ``"linear"``: every output voxel takes the label with the largest trilinear weight
         among the 8 rest voxels around its pre-image (a label boundary moves by fractions of a
@@ -265,7 +303,8 @@ def deform_labels(
     """
     arr = _check_labels(labels)
     options = dict(blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
-                   segment=segment, coarse=coarse, bone_priority=bone_priority, body=_body_array(body, labels))
+                   segment=segment, coarse=coarse, bone_priority=bone_priority, body=_body_array(body, labels),
+                   method=method)
 
     def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
         image, status, _ = _deform_array(
@@ -779,12 +818,23 @@ def _deform_array(
     want_residual: bool,
     bone_priority: bool = False,
     body: np.ndarray | None = None,
+    method: str = "scan",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-memory driver shared by the public functions: (image, status uint8, residual)."""
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
+    if method not in METHODS:
+        raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
+    if method == "scan" and weight_interpolation != "linear":
+        raise InputError("deform: method 'scan' needs weight_interpolation 'linear' (nearest-voxel weights tear the "
+                         "forward map at every voxel face); use method 'fixed-point'")
     idx, w = _check_weight_arrays(weights)
     mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
     w_grid = _grid_from_geometry(weights.geometry)
+    if method == "scan" and min(idx.shape[:3]) >= 2:  # a grid one voxel thin has no cells: fixed point
+        return _scan_array(rest_arr, rest_grid, idx, w, mats, w_grid, out_grid, blend=blend, iterations=iterations,
+                           tolerance=tolerance, max_residual=max_residual, default=default,
+                           nearest_sample=nearest_sample, coarse=coarse, want_residual=want_residual,
+                           bone_priority=bone_priority, body=body)
     onehot = _one_hot_map(idx, w)
     k = idx.shape[3]
     field = (_matrix_field(idx, w, mats.forward).reshape(-1, 12) if _needs_field(blend, weight_interpolation, coarse)
@@ -822,6 +872,80 @@ def _deform_array(
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
     return out, status, residual
+
+
+def _scan_array(
+    rest_arr: np.ndarray,
+    rest_grid: _Grid,
+    idx: np.ndarray,
+    w: np.ndarray,
+    mats: _BoneMatrices,
+    w_grid: _Grid,
+    out_grid: _Grid,
+    *,
+    blend: str,
+    iterations: int,
+    tolerance: float,
+    max_residual: float,
+    default: float,
+    nearest_sample: bool,
+    coarse: int,
+    want_residual: bool,
+    bone_priority: bool,
+    body: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``method="scan"`` of :func:`_deform_array` (:mod:`volpipe.scan_conversion`)."""
+    step = max(int(coarse), 1)
+    k = idx.shape[3]
+    widx, wval = idx.reshape(-1, k), w.reshape(-1, k)
+    wlay, rlay = _dense_layout(idx.shape), _dense_layout(rest_arr.shape)
+    wfull, rfull = np.asarray(w_grid.shape, np.int64), np.asarray(rest_grid.shape, np.int64)
+    wtp, wpi = w_grid.to_phys[:3].copy(), w_grid.to_index[:3].copy()
+    rpi = rest_grid.to_index[:3].copy()
+    opm, oti = out_grid.to_phys[:3].copy(), out_grid.to_index[:3].copy()
+    pout = np.ascontiguousarray(out_grid.to_index[:3, :3])
+    code = BLENDS.index(blend)
+    fwd, inv, dq = mats.forward, mats.inverse, mats.dual_quat
+    rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
+    body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
+    same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
+    images, bones = _scan_nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, code, oti)
+    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq,
+                                                    code, oti, body_flat, rlay, rfull, rpi, bool(same_grid))
+    plan = _cell_plan(err, rigid, klass, step=step, tolerance=tolerance, max_residual=max_residual)
+    fine_cells = np.argwhere(plan == _FINE).astype(np.int64)
+    fine_slot = np.full(plan.shape, -1, np.int64)
+    fine_slot[plan == _FINE] = np.arange(len(fine_cells))
+    fine_step = max(step // _SCAN_SPLIT, 1)
+    fine, fine_err = _scan_fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq,
+                                      code, oti)
+    fine_polish = fine_err > _SCAN_LINEAR * tolerance
+    out = np.full(out_grid.shape, default, np.float32)
+    status = np.zeros(out_grid.shape, np.uint8)
+    pre = np.zeros((*out_grid.shape, 3) if want_residual else (1, 1, 1, 3))
+    _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
+          rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default), bool(bone_priority), opm, oti,
+          wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance), float(max_residual),
+          int(iterations))
+    if want_residual:
+        residual = _scan_residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, code)
+    else:
+        residual = np.full(out_grid.shape, np.nan, np.float32)
+    return out, status, residual
+
+
+def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, *, step: int, tolerance: float,
+               max_residual: float) -> np.ndarray:
+    """The scan conversion's plan of every cell from its affine error (output voxels), rigid bone
+    and body class (see :mod:`volpipe.scan_conversion`)."""
+    plan = np.full(err.shape, _LINEAR, np.uint8)
+    curved = (err > _SCAN_LINEAR * tolerance) & (rigid < 0)
+    air = klass == _AIR
+    plan[curved & ~air] = _POLISH
+    if step > 1:  # cut in sub-cells, which are polished where they still bend
+        plan[curved & ~air & (err > max_residual)] = _FINE
+    plan[air & (err > _SCAN_AIR * max_residual) & (rigid < 0)] = _SKIP
+    return plan
 
 
 def _empty_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:

@@ -65,6 +65,24 @@ def _grow_one_hot_boxes(onehot: np.ndarray, offset: np.ndarray, lo: np.ndarray, 
 # ============================================================================ numba kernels
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _one_hot_bone(bones, weights):
+    """The bone of one voxel's (bone, weight) pairs (two length-K rows) when its weights are
+    one-hot, else -1."""
+    k = bones.shape[0]
+    best = 0
+    for s in range(1, k):
+        if weights[s] > weights[best]:
+            best = s
+    rest = 0.0
+    for s in range(k):
+        if s != best:
+            rest += weights[s]
+    if weights[best] >= 1.0 - _ONE_HOT_EPS and rest <= _ONE_HOT_EPS:
+        return int(bones[best])
+    return -1
+
+
 @njit(parallel=True, fastmath=False, cache=True)
 def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Bone + 1 of every voxel whose weights are one-hot, 255 elsewhere; shape (Z, Y, X) uint8."""
@@ -73,18 +91,8 @@ def _one_hot_map(idx: np.ndarray, w: np.ndarray) -> np.ndarray:
     for z in prange(nz):
         for y in range(ny):
             for x in range(nx):
-                best = 0
-                for s in range(1, k):
-                    if w[z, y, x, s] > w[z, y, x, best]:
-                        best = s
-                rest = 0.0
-                for s in range(k):
-                    if s != best:
-                        rest += w[z, y, x, s]
-                if w[z, y, x, best] >= 1.0 - _ONE_HOT_EPS and rest <= _ONE_HOT_EPS:
-                    out[z, y, x] = idx[z, y, x, best] + 1
-                else:
-                    out[z, y, x] = _NOT_ONE_HOT
+                b = _one_hot_bone(idx[z, y, x], w[z, y, x])
+                out[z, y, x] = b + 1 if b >= 0 else _NOT_ONE_HOT
     return out
 
 
@@ -238,12 +246,15 @@ def _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq
     """Blended transform at physical point x into ``m`` (3x4 flattened, 12).
 
     Returns the one-hot bone when every interpolation corner is one-hot of the same bone, -1 for
-    a blended transform, -2 when the weights needed lie outside the loaded region.
+    a blended transform, -2 when the weights needed lie outside the loaded region.  With an empty
+    ``onehot`` (the scan conversion's, :mod:`volpipe.scan_conversion`, which reads every weight it
+    needs and does not build the map) the weights are always blended.
     """
     inside, ix0, iy0, iz0, ix1, iy1, iz1, fx, fy, fz = _weight_cell(x0, x1, x2, wpi, wfull, wlay, winterp)
-    if not inside or _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1):
+    with_map = onehot.shape[0] > 0
+    if not inside or (with_map and _unloaded(onehot, ix0, iy0, iz0, ix1, iy1, iz1)):
         return -2
-    b = _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1)
+    b = _uniform_bone(onehot, ix0, iy0, iz0, ix1, iy1, iz1) if with_map else -1
     if b >= 0:
         for r in range(3):
             for c in range(4):
@@ -285,11 +296,20 @@ def _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, onehot, field, fwd, dq
                     touched[nt] = bb
                     nt += 1
                 acc[bb] += cw * wv
+    return _blend_matrix(acc, touched, nt, widx[iz0 + iy0 + ix0, 0], fwd, dq, blend, m)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _blend_matrix(acc, touched, nt, fallback, fwd, dq, blend, m):
+    """The blend of the per-bone weights ``acc`` (of the ``nt`` bones in ``touched``) into ``m``
+    (3x4 flattened), leaving ``acc`` zero: linear (``blend`` 0) or dual-quaternion; bone
+    ``fallback``'s own transform when no weight is positive.  Returns the fallback bone then,
+    else -1."""
     total = 0.0
     for t in range(nt):
         total += acc[touched[t]]
     if nt == 0 or total <= 0.0:
-        bb = widx[iz0 + iy0 + ix0, 0]
+        bb = fallback
         for t in range(nt):
             acc[touched[t]] = 0.0
         for r in range(3):

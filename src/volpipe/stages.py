@@ -580,10 +580,13 @@ def repose_scan(
     true_labels : path-like, optional
         True label map of the pose (phantoms), for bone Dice.
     options : mapping, optional
-        The config's ``deform`` section: ``blend`` (linear | dq), ``engine`` (memory | chunked;
-        see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of the chunked engine, which is
-        also its warm-start segment, so the two engines agree voxel for voxel at ``chunks: 64``,
-        the memory engine's segment).
+        The config's ``deform`` section: ``blend`` (linear | dq), ``method`` (scan | fixed-point:
+        how the memory engine finds the pre-images; see :func:`volpipe.deform.deform_volume`),
+        ``engine`` (memory | chunked; see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of
+        the chunked engine, which is also its warm-start segment).  The chunked engine runs the
+        fixed-point method, so the two engines agree voxel for voxel with ``method: fixed-point``
+        and ``chunks: 64``, the memory engine's segment; the moved labels follow the image's
+        method.
     scheduler : str, optional
         Address of a dask distributed scheduler for the chunked engine (the config's
         ``deform/scheduler``); it changes where the blocks run, never the result.
@@ -608,6 +611,9 @@ def repose_scan(
         log.warning("config deform/scheduler %r is ignored: only the chunked engine uses it (engine: %s)",
                     scheduler, engine)
     blend = opts.get("blend", "linear")
+    method = str(opts.get("method", "scan")) if engine == "memory" else "fixed-point"
+    if method not in deform.METHODS:
+        raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
     _pin_threads(threads)
     skel_json = read_json(skeleton, what="skeleton.json")
     transforms, record = _registration_transforms(registration)
@@ -632,7 +638,7 @@ def repose_scan(
     def ssd() -> Any:
         if engine == "memory":
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
-                                        body=body, default=background)
+                                        body=body, default=background, method=method)
         image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend,
                                     chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
                                     out_image=Path(out_image), threads=threads, default=background)
@@ -649,7 +655,7 @@ def repose_scan(
         seconds = time.perf_counter() - start
         if name == "ssd":
             moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
-                                                blend=blend, body=body)
+                                                blend=blend, body=body, method=method)
         else:
             moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
                                                          reference=scan_image)
@@ -663,7 +669,8 @@ def repose_scan(
             if out_valid is not None:
                 write_image(result.valid, out_valid)  # uint8: 1 with a pre-image, 0 without
     write_json({"space": SPACE, "base_pose": record["base_pose"], "pose": record["pose"],
-                "blend": blend, "engine": engine, "background": background, **figures}, out_figures)
+                "blend": blend, "engine": engine, "method": method, "background": background, **figures},
+               out_figures)
 
 
 # ----------------------------------------------------------------------------- stage 6: rendering
@@ -706,7 +713,7 @@ def render_animation(
             transforms = kinematics.pose_bones(skel_json, frame_rotations)
             posed = deform_mod.deform_volume(base_image, voxel_weights, transforms,
                                              blend=deform_opts.get("blend", "linear"), body=body,
-                                             default=background)
+                                             default=background, method=deform_opts.get("method", "scan"))
             rgb = render_mod.render(posed.image, camera=anim.camera, size=size,
                                     transfer=anim.transfer or render_opts.get("transfer", "mri-skin"),
                                     mode=render_opts.get("mode", "composite"), clip_plane=anim.clip_plane)

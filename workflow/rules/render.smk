@@ -11,7 +11,7 @@ rule render_animation:
         frames=directory(f"{RESULTS}/{{subject}}/animation/{{animation}}"),
         movie=f"{RESULTS}/{{subject}}/animation/{{animation}}.gif",
     params:
-        deform={"blend": config["deform"]["blend"]},  # render_animation uses only the blend
+        deform={k: config["deform"][k] for k in ("blend", "method")},  # what render_animation uses
         render=config["render"],
     log:
         f"{RESULTS}/{{subject}}/logs/render_animation-{{animation}}.log",

@@ -1,0 +1,652 @@
+"""The numba kernels of the volume SSD by scan conversion (:mod:`volpipe.deform`, ``method="scan"``).
+
+The rest (weight) grid is cut into coarse cells of ``step`` voxels, each cell into the 6 Kuhn
+tetrahedra that share its main diagonal (a triangulation that is conforming across cells, and
+across cells refined by halving).  The cells' corners are mapped forward exactly, ``y = M(x) x``
+with the blend of the voxel's own weights; inside a tetrahedron the map is taken to be affine,
+so that its inverse is affine too and every output voxel inside a posed tetrahedron gets its
+pre-image by scan conversion: row by row, with the tetrahedron's barycentric coordinates
+(no iteration, no starting guess, and no crack between neighbouring tetrahedra, which share
+their posed faces).
+
+How far the affine map may be trusted is measured per cell: at its centre and face centres
+(voxels, where the blend is exact) the forward map is compared with the piecewise-affine one.
+
+* **Linear** cells (error at most ``3 * tolerance``): the scan-converted pre-image is kept.
+* **Polished** cells (error up to ``max_residual``) in or at the body: every voxel's
+  scan-converted pre-image starts the skinning-aware iteration ``x <- x + A (y - M(x) x)``
+  (``A`` the tetrahedron's inverse, a chord Newton method that, unlike the plain fixed point
+  ``x <- M(x)^-1 y``, also converges where tissue is stretched), until the residual is below
+  ``tolerance``; a voxel whose residual stays above ``max_residual`` gets no pre-image from it.
+* **Fine** cells (error above ``max_residual``) in or at the body: cut into two sub-cells along
+  each axis whose corners are mapped exactly (the corners on a face shared with a cell that is
+  not cut keep that face's affine map, so that no crack opens there); a sub-cell whose own
+  error is above ``3 * tolerance`` is polished.
+* Cells wholly in the **air** (with a body mask) whose error is below ``0.8 * max_residual``
+  are kept linear; the others give no pre-image (air holds no anatomy; the SSD's valid mask
+  says so).  (The factors are :mod:`volpipe.deform`'s ``_SCAN_LINEAR``, ``_SCAN_AIR`` and
+  ``_SCAN_SPLIT``.)
+
+Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
+the highest priority wins: bone (a cell whose corners and test voxels are one-hot of one bone,
+or a rigid pre-image ``T_b^-1 y`` in a trilinear cell of bone b's one-hot voxels, for the one or
+two bones met in the cell), then body, then air; on a tie, a tetrahedron that keeps its
+orientation wins over one turned inside out (the fold's middle layer), then the first.  The
+output is cut into slabs of ``_SLAB`` planes, scan converted in parallel, each slab going
+through the cells in one fixed order, so that the result does not depend on the threads.
+
+They live in their own module, as :mod:`volpipe.preimage`'s do, so that numba's on-disk cache of
+them survives changes to the Python code around them; the blend, sampling, body and residual
+helpers are :mod:`volpipe.preimage`'s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from volpipe.preimage import (
+    _affine,
+    _blend_matrix,
+    _blend_scratch,
+    _eval_blend,
+    _in_body,
+    _one_hot_bone,
+    _residual_at,
+    _sample,
+    _weight_cell,
+)
+
+# cell classes of the body mask
+_AIR, _BODY, _MIXED = 0, 1, 2
+# cell plans
+_LINEAR, _POLISH, _FINE, _SKIP = 0, 1, 2, 3
+# priority levels (x 2, + 1 for a tetrahedron that keeps its orientation)
+_LEVEL_AIR, _LEVEL_BODY, _LEVEL_BONE = 1, 2, 3
+_SLAB = 8  # output planes per parallel task
+_EPS = 1e-7  # barycentric slack: a voxel on a shared face belongs to both tetrahedra
+_EMPTY_U8 = np.zeros(0, np.uint8)
+_EMPTY_FIELD = np.zeros((0, 12), np.float32)
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _forward_point(x0, x1, x2, oti, wpi, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
+    """Output-grid continuous index (x, y, z) of physical rest point x under the blend at x."""
+    _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, _EMPTY_U8, _EMPTY_FIELD, fwd, dq, blend, 0, acc,
+                touched, m)
+    return _affine(oti, m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3], m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7],
+                   m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11])
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
+    """Output-grid continuous index (x, y, z) of weight voxel (gz, gy, gx) under its own blend."""
+    e = wlay.z[gz] + wlay.y[gy] + wlay.x[gx]
+    nt = 0
+    for s in range(widx.shape[1]):
+        wv = wval[e, s]
+        if wv > 0.0:
+            b = widx[e, s]
+            if acc[b] == 0.0:
+                touched[nt] = b
+                nt += 1
+            acc[b] += wv
+    _blend_matrix(acc, touched, nt, widx[e, 0], fwd, dq, blend, m)
+    x0, x1, x2 = _affine(wtp, gx, gy, gz)
+    return _affine(oti, m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3], m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7],
+                   m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11])
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _voxel_bone(widx, wval, wlay, gz, gy, gx):
+    """The one-hot bone of weight voxel (gz, gy, gx), or -1."""
+    e = wlay.z[gz] + wlay.y[gy] + wlay.x[gx]
+    return _one_hot_bone(widx[e], wval[e])
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _cells_shape(wfull, step):
+    """Coarse cells along z, y, x: cell k spans voxels [k * step, min(k * step + step, n - 1)]."""
+    return (wfull[0] - 2) // step + 1, (wfull[1] - 2) // step + 1, (wfull[2] - 2) // step + 1
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _kuhn(corner, t0, t1, t2):
+    """The piecewise-affine (Kuhn) interpolation of corner[dz, dy, dx, :] at local (x, y, z) in
+    [0, 1]^3: the tetrahedron is the one whose axis order sorts the local coordinates."""
+    a0, a1 = 0, 1
+    v0, v1, v2 = t0, t1, t2
+    a2 = 2
+    if v1 > v0:
+        v0, v1 = v1, v0
+        a0, a1 = a1, a0
+    if v2 > v1:
+        v1, v2 = v2, v1
+        a1, a2 = a2, a1
+        if v1 > v0:
+            v0, v1 = v1, v0
+            a0, a1 = a1, a0
+    dx1, dy1, dz1 = int(a0 == 0), int(a0 == 1), int(a0 == 2)
+    dx2, dy2, dz2 = dx1 + int(a1 == 0), dy1 + int(a1 == 1), dz1 + int(a1 == 2)
+    c0, c1, c2, c3 = 1.0 - v0, v0 - v1, v1 - v2, v2
+    return (c0 * corner[0, 0, 0, 0] + c1 * corner[dz1, dy1, dx1, 0] + c2 * corner[dz2, dy2, dx2, 0]
+            + c3 * corner[1, 1, 1, 0],
+            c0 * corner[0, 0, 0, 1] + c1 * corner[dz1, dy1, dx1, 1] + c2 * corner[dz2, dy2, dx2, 1]
+            + c3 * corner[1, 1, 1, 1],
+            c0 * corner[0, 0, 0, 2] + c1 * corner[dz1, dy1, dx1, 2] + c2 * corner[dz2, dy2, dx2, 2]
+            + c3 * corner[1, 1, 1, 2])
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _tet_corners(t):
+    """(dx, dy, dz) of the 4 corners of Kuhn tetrahedron t (0..5: the axis orders) as a tuple of 12."""
+    a0 = (0, 0, 1, 1, 2, 2)[t]
+    a1 = (1, 2, 0, 2, 0, 1)[t]
+    return (0, 0, 0,
+            int(a0 == 0), int(a0 == 1), int(a0 == 2),
+            int(a0 == 0) + int(a1 == 0), int(a0 == 1) + int(a1 == 1), int(a0 == 2) + int(a1 == 2),
+            1, 1, 1)
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti):
+    """Posed output index (x, y, z) and one-hot bone (or -1) of every coarse node; node k of an
+    axis sits at voxel ``min(k * step, n - 1)``."""
+    cz, cy, cx = _cells_shape(wfull, step)
+    images = np.empty((cz + 1, cy + 1, cx + 1, 3))
+    bones = np.empty((cz + 1, cy + 1, cx + 1), np.int16)
+    for kz in prange(cz + 1):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        gz = min(kz * step, wfull[0] - 1)
+        for ky in range(cy + 1):
+            gy = min(ky * step, wfull[1] - 1)
+            for kx in range(cx + 1):
+                gx = min(kx * step, wfull[2] - 1)
+                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                images[kz, ky, kx, 0] = a
+                images[kz, ky, kx, 1] = b
+                images[kz, ky, kx, 2] = c
+                bones[kz, ky, kx] = _voxel_bone(widx, wval, wlay, gz, gy, gx)
+    return images, bones
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
+           same_grid):
+    """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
+    cell's centre and face centres (output voxels); its rigid bone (corners and test voxels
+    one-hot of one bone) or -1; up to two one-hot bones met there (or -1); and its class of the
+    body mask (:data:`_BODY` for every cell without one)."""
+    cz, cy, cx = _cells_shape(wfull, step)
+    err = np.zeros((cz, cy, cx), np.float32)
+    rigid = np.full((cz, cy, cx), -1, np.int16)
+    bone_a = np.full((cz, cy, cx), -1, np.int16)
+    bone_b = np.full((cz, cy, cx), -1, np.int16)
+    klass = np.full((cz, cy, cx), _BODY, np.uint8)
+    with_body = body.shape[0] > 0
+    for kz in prange(cz):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        corner = np.empty((2, 2, 2, 3))
+        tests = np.empty((7, 3), np.int64)
+        z0 = kz * step
+        ez = min(z0 + step, wfull[0] - 1) - z0
+        for ky in range(cy):
+            y0 = ky * step
+            ey = min(y0 + step, wfull[1] - 1) - y0
+            for kx in range(cx):
+                x0 = kx * step
+                ex = min(x0 + step, wfull[2] - 1) - x0
+                first = bones[kz, ky, kx]
+                same = first >= 0
+                ba = first
+                bb = -1
+                for dz in range(2):
+                    for dy in range(2):
+                        for dx in range(2):
+                            for i in range(3):
+                                corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
+                            b = bones[kz + dz, ky + dy, kx + dx]
+                            if b != first:
+                                same = False
+                            if b >= 0:
+                                if ba < 0:
+                                    ba = b
+                                elif b != ba and bb < 0:
+                                    bb = b
+                hx, hy, hz = ex // 2, ey // 2, ez // 2
+                tests[0, 0], tests[0, 1], tests[0, 2] = hx, hy, hz
+                tests[1, 0], tests[1, 1], tests[1, 2] = 0, hy, hz
+                tests[2, 0], tests[2, 1], tests[2, 2] = ex, hy, hz
+                tests[3, 0], tests[3, 1], tests[3, 2] = hx, 0, hz
+                tests[4, 0], tests[4, 1], tests[4, 2] = hx, ey, hz
+                tests[5, 0], tests[5, 1], tests[5, 2] = hx, hy, 0
+                tests[6, 0], tests[6, 1], tests[6, 2] = hx, hy, ez
+                e = 0.0
+                for p in range(7):
+                    gx, gy, gz = x0 + tests[p, 0], y0 + tests[p, 1], z0 + tests[p, 2]
+                    a, b_, c = _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                    r0, r1, r2 = _kuhn(corner, tests[p, 0] / ex, tests[p, 1] / ey, tests[p, 2] / ez)
+                    e = max(e, math.sqrt((a - r0) ** 2 + (b_ - r1) ** 2 + (c - r2) ** 2))
+                    b = _voxel_bone(widx, wval, wlay, gz, gy, gx)
+                    if b != first:
+                        same = False
+                    if b >= 0:
+                        if ba < 0:
+                            ba = b
+                        elif b != ba and bb < 0:
+                            bb = b
+                err[kz, ky, kx] = e
+                if same:
+                    rigid[kz, ky, kx] = first
+                bone_a[kz, ky, kx] = ba
+                bone_b[kz, ky, kx] = bb
+                if with_body:
+                    inside = 0
+                    total = 0
+                    for gz in range(z0, z0 + ez + 1):
+                        for gy in range(y0, y0 + ey + 1):
+                            if same_grid:  # the rest grid's C order
+                                row = (gz * rfull[1] + gy) * rfull[2]
+                                for gx in range(x0, x0 + ex + 1):
+                                    inside += body[row + gx] != 0
+                            else:
+                                for gx in range(x0, x0 + ex + 1):
+                                    p0, p1, p2 = _affine(wtp, gx, gy, gz)
+                                    inside += _in_body(body, rlay, rfull, rpi, p0, p1, p2) == 1
+                            total += ex + 1
+                    klass[kz, ky, kx] = _AIR if inside == 0 else (_BODY if inside == total else _MIXED)
+    return err, rigid, bone_a, bone_b, klass
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
+    """Posed output index of the corners of the sub-cells of ``fine_step`` voxels of each fine
+    cell (``fine_cells``: (F, 3) zyx; sub-cell corner i of an axis at voxel offset
+    ``min(i * fine_step, edge)``): mapped exactly, except on a face, edge or corner shared with a
+    cell that is not fine, where they keep that cell's piecewise-affine map (so that no crack
+    opens between the two); and each sub-cell's affine error (F, n, n, n)."""
+    cz, cy, cx = plan.shape
+    n = -(-step // fine_step)
+    out = np.zeros((max(fine_cells.shape[0], 1), n + 1, n + 1, n + 1, 3))
+    err = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.float32)
+    for t in prange(fine_cells.shape[0]):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        corner = np.empty((2, 2, 2, 3))
+        kz, ky, kx = fine_cells[t, 0], fine_cells[t, 1], fine_cells[t, 2]
+        z0, y0, x0 = kz * step, ky * step, kx * step
+        ez = min(z0 + step, wfull[0] - 1) - z0
+        ey = min(y0 + step, wfull[1] - 1) - y0
+        ex = min(x0 + step, wfull[2] - 1) - x0
+        for dz in range(2):
+            for dy in range(2):
+                for dx in range(2):
+                    for i in range(3):
+                        corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
+        for k in range(-(-ez // fine_step) + 1):
+            oz_ = min(k * fine_step, ez)
+            for j in range(-(-ey // fine_step) + 1):
+                oy_ = min(j * fine_step, ey)
+                for i in range(-(-ex // fine_step) + 1):
+                    ox_ = min(i * fine_step, ex)
+                    shared = False
+                    for oz in range(-1 if oz_ == 0 else 0, (1 if oz_ == ez else 0) + 1):
+                        for oy in range(-1 if oy_ == 0 else 0, (1 if oy_ == ey else 0) + 1):
+                            for ox in range(-1 if ox_ == 0 else 0, (1 if ox_ == ex else 0) + 1):
+                                nz_, ny_, nx_ = kz + oz, ky + oy, kx + ox
+                                if (0 <= nz_ < cz and 0 <= ny_ < cy and 0 <= nx_ < cx
+                                        and plan[nz_, ny_, nx_] != _FINE):
+                                    shared = True
+                    if shared:
+                        a, b, c = _kuhn(corner, ox_ / ex, oy_ / ey, oz_ / ez)
+                    else:
+                        a, b, c = _forward_voxel(x0 + ox_, y0 + oy_, z0 + oz_, oti, wtp, wlay, widx, wval, fwd, dq,
+                                                 blend, acc, touched, m)
+                    out[t, k, j, i, 0] = a
+                    out[t, k, j, i, 1] = b
+                    out[t, k, j, i, 2] = c
+        # each sub-cell's affine error at its centre and face centres, as _cells measures a cell's
+        for k in range(-(-ez // fine_step)):
+            sz0, sz1 = k * fine_step, min((k + 1) * fine_step, ez)
+            for j in range(-(-ey // fine_step)):
+                sy0, sy1 = j * fine_step, min((j + 1) * fine_step, ey)
+                for i in range(-(-ex // fine_step)):
+                    sx0, sx1 = i * fine_step, min((i + 1) * fine_step, ex)
+                    for dz in range(2):
+                        for dy in range(2):
+                            for dx in range(2):
+                                for c in range(3):
+                                    corner[dz, dy, dx, c] = out[t, k + dz, j + dy, i + dx, c]
+                    hx, hy, hz = (sx0 + sx1) // 2, (sy0 + sy1) // 2, (sz0 + sz1) // 2
+                    e = 0.0
+                    for p in range(7):
+                        px = sx0 if p == 1 else (sx1 if p == 2 else hx)
+                        py = sy0 if p == 3 else (sy1 if p == 4 else hy)
+                        pz = sz0 if p == 5 else (sz1 if p == 6 else hz)
+                        a, b, c = _forward_voxel(x0 + px, y0 + py, z0 + pz, oti, wtp, wlay, widx, wval, fwd, dq,
+                                                 blend, acc, touched, m)
+                        r0, r1, r2 = _kuhn(corner, (px - sx0) / (sx1 - sx0), (py - sy0) / (sy1 - sy0),
+                                           (pz - sz0) / (sz1 - sz0))
+                        e = max(e, math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2))
+                    err[t, k, j, i] = e
+    return out, err
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _nearest_bone(x0, x1, x2, wpi, wfull, wlay, widx, wval):
+    """The one-hot bone of the weight voxel nearest physical x, or -1."""
+    ux, uy, uz = _affine(wpi, x0, x1, x2)
+    ix = min(max(int(math.floor(ux + 0.5)), 0), wfull[2] - 1)
+    iy = min(max(int(math.floor(uy + 0.5)), 0), wfull[1] - 1)
+    iz = min(max(int(math.floor(uz + 0.5)), 0), wfull[0] - 1)
+    return _voxel_bone(widx, wval, wlay, iz, iy, ix)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _rigid_at(x0, x1, x2, b, wpi, wfull, wlay, widx, wval):
+    """Whether physical x lies in a trilinear cell of the weight grid whose 8 voxels are one-hot
+    of bone b (where the blend is exactly T_b)."""
+    _, ix0, iy0, iz0, ix1, iy1, iz1, _, _, _ = _weight_cell(x0, x1, x2, wpi, wfull, wlay, 0)
+    for corner in range(8):
+        e = ((iz1 if corner & 4 else iz0) + (iy1 if corner & 2 else iy0) + (ix1 if corner & 1 else ix0))
+        if _one_hot_bone(widx[e], wval[e]) != b:
+            return False
+    return True
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
+    """Scan-convert one tetrahedron (posed output-index corners ``v`` (4, 3) and physical rest
+    corners ``u`` (4, 3)) into the output planes [z_lo, z_hi).
+
+    The arguments come in tuples (numba inlines no function of more than some 30 arguments):
+    ``arrays`` (out, status, prio, pre, rest, body, widx, wval), ``grids`` (rlay, rfull, rpi, opm,
+    oti, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
+    body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
+    tol, max_res, iterations) and ``scratch`` (the blend's)."""
+    out, status, prio, pre, rest, body, widx, wval = arrays
+    rlay, rfull, rpi, opm, oti, wpi, wfull, wlay = grids
+    fwd, inv, dq = bones
+    rigid, bone_a, bone_b, klass, polish = cell
+    keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations = options
+    acc, touched, m = scratch
+    nz, ny, nx = out.shape
+    d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
+    d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
+    d20, d21, d22 = v[1, 2] - v[0, 2], v[2, 2] - v[0, 2], v[3, 2] - v[0, 2]
+    det = d00 * (d11 * d22 - d12 * d21) - d01 * (d10 * d22 - d12 * d20) + d02 * (d10 * d21 - d11 * d20)
+    if abs(det) < 1e-12:
+        return
+    r = 1.0 / det
+    # D^-1: output index offset -> barycentric coordinates 1..3
+    i00, i01, i02 = (d11 * d22 - d12 * d21) * r, (d02 * d21 - d01 * d22) * r, (d01 * d12 - d02 * d11) * r
+    i10, i11, i12 = (d12 * d20 - d10 * d22) * r, (d00 * d22 - d02 * d20) * r, (d02 * d10 - d00 * d12) * r
+    i20, i21, i22 = (d10 * d21 - d11 * d20) * r, (d01 * d20 - d00 * d21) * r, (d00 * d11 - d01 * d10) * r
+    u00, u01, u02 = u[1, 0] - u[0, 0], u[2, 0] - u[0, 0], u[3, 0] - u[0, 0]
+    u10, u11, u12 = u[1, 1] - u[0, 1], u[2, 1] - u[0, 1], u[3, 1] - u[0, 1]
+    u20, u21, u22 = u[1, 2] - u[0, 2], u[2, 2] - u[0, 2], u[3, 2] - u[0, 2]
+    udet = u00 * (u11 * u22 - u12 * u21) - u01 * (u10 * u22 - u12 * u20) + u02 * (u10 * u21 - u11 * u20)
+    keeps = (udet > 0) == (det > 0)  # the tetrahedron keeps its orientation (not a fold's middle layer)
+    # A = U D^-1: output index offset -> physical rest offset
+    a00, a01, a02 = u00 * i00 + u01 * i10 + u02 * i20, u00 * i01 + u01 * i11 + u02 * i21, u00 * i02 + u01 * i12 + u02 * i22
+    a10, a11, a12 = u10 * i00 + u11 * i10 + u12 * i20, u10 * i01 + u11 * i11 + u12 * i21, u10 * i02 + u11 * i12 + u12 * i22
+    a20, a21, a22 = u20 * i00 + u21 * i10 + u22 * i20, u20 * i01 + u21 * i11 + u22 * i21, u20 * i02 + u21 * i12 + u22 * i22
+    lo0 = min(min(v[0, 0], v[1, 0]), min(v[2, 0], v[3, 0]))
+    hi0 = max(max(v[0, 0], v[1, 0]), max(v[2, 0], v[3, 0]))
+    lo1 = min(min(v[0, 1], v[1, 1]), min(v[2, 1], v[3, 1]))
+    hi1 = max(max(v[0, 1], v[1, 1]), max(v[2, 1], v[3, 1]))
+    lo2 = min(min(v[0, 2], v[1, 2]), min(v[2, 2], v[3, 2]))
+    hi2 = max(max(v[0, 2], v[1, 2]), max(v[2, 2], v[3, 2]))
+    zlo = max(int(math.ceil(lo2 - _EPS)), z_lo, 0)
+    zhi = min(int(math.floor(hi2 + _EPS)), z_hi - 1, nz - 1)
+    ylo = max(int(math.ceil(lo1 - _EPS)), 0)
+    yhi = min(int(math.floor(hi1 + _EPS)), ny - 1)
+    xlo = max(int(math.ceil(lo0 - _EPS)), 0)
+    xhi = min(int(math.floor(hi0 + _EPS)), nx - 1)
+    if zlo > zhi or ylo > yhi or xlo > xhi:
+        return
+    # barycentric coordinate q along a row: al_q * x + be_q(y, z); the 4th is 1 minus the others
+    al0, al1, al2 = i00, i10, i20
+    al3 = -(i00 + i10 + i20)
+    r0 = 1.0 / al0 if al0 != 0.0 else 0.0
+    r1 = 1.0 / al1 if al1 != 0.0 else 0.0
+    r2 = 1.0 / al2 if al2 != 0.0 else 0.0
+    r3 = 1.0 / al3 if al3 != 0.0 else 0.0
+    snap = bone_priority and rigid < 0 and bone_a >= 0
+    if rigid >= 0:
+        level = _LEVEL_BONE
+    elif klass == _AIR:
+        level = _LEVEL_AIR
+    else:
+        level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
+    top = 2 * (_LEVEL_BONE if snap else level) + 1
+    for z in range(zlo, zhi + 1):
+        pz = z - v[0, 2]
+        py = ylo - v[0, 1]
+        px0 = -v[0, 0]
+        b1 = i01 * py + i02 * pz + i00 * px0
+        b2 = i11 * py + i12 * pz + i10 * px0
+        b3 = i21 * py + i22 * pz + i20 * px0
+        c0 = u[0, 0] + a00 * px0 + a01 * py + a02 * pz
+        c1 = u[0, 1] + a10 * px0 + a11 * py + a12 * pz
+        c2 = u[0, 2] + a20 * px0 + a21 * py + a22 * pz
+        for y in range(ylo, yhi + 1):
+            lo = float(xlo)
+            hi = float(xhi)
+            b4 = 1.0 - b1 - b2 - b3
+            if al0 > 0.0:
+                lo = max(lo, (-_EPS - b1) * r0)
+            elif al0 < 0.0:
+                hi = min(hi, (-_EPS - b1) * r0)
+            elif b1 < -_EPS:
+                hi = -1.0
+            if al1 > 0.0:
+                lo = max(lo, (-_EPS - b2) * r1)
+            elif al1 < 0.0:
+                hi = min(hi, (-_EPS - b2) * r1)
+            elif b2 < -_EPS:
+                hi = -1.0
+            if al2 > 0.0:
+                lo = max(lo, (-_EPS - b3) * r2)
+            elif al2 < 0.0:
+                hi = min(hi, (-_EPS - b3) * r2)
+            elif b3 < -_EPS:
+                hi = -1.0
+            if al3 > 0.0:
+                lo = max(lo, (-_EPS - b4) * r3)
+            elif al3 < 0.0:
+                hi = min(hi, (-_EPS - b4) * r3)
+            elif b4 < -_EPS:
+                hi = -1.0
+            if lo <= hi:
+                for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
+                    if top <= prio[z, y, x]:
+                        continue
+                    w0 = c0 + a00 * x
+                    w1 = c1 + a10 * x
+                    w2 = c2 + a20 * x
+                    lev = level
+                    snapped = False
+                    near = _nearest_bone(w0, w1, w2, wpi, wfull, wlay, widx, wval) if snap else -1
+                    if near >= 0:
+                        y0, y1, y2 = _affine(opm, x, y, z)
+                        for which in range(2):
+                            b = bone_a if which == 0 else bone_b
+                            if b != near:
+                                continue
+                            s0, s1, s2 = _affine(inv[b], y0, y1, y2)
+                            if _rigid_at(s0, s1, s2, b, wpi, wfull, wlay, widx, wval):
+                                w0, w1, w2 = s0, s1, s2
+                                lev = _LEVEL_BONE
+                                snapped = True
+                                break
+                    if polish and not snapped:
+                        rn = 0.0
+                        for it in range(iterations + 1):
+                            f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq,
+                                                        blend, acc, touched, m)
+                            e0, e1, e2 = x - f0, y - f1, z - f2
+                            rn = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                            if rn <= tol or it == iterations:
+                                break
+                            w0 += a00 * e0 + a01 * e1 + a02 * e2
+                            w1 += a10 * e0 + a11 * e1 + a12 * e2
+                            w2 += a20 * e0 + a21 * e1 + a22 * e2
+                        if not rn <= max_res:
+                            continue
+                    if klass == _MIXED and not snapped and rigid < 0:
+                        lev = _LEVEL_BODY if _in_body(body, rlay, rfull, rpi, w0, w1, w2) == 1 else _LEVEL_AIR
+                    p = 2 * lev + (1 if keeps else 0)
+                    if p <= prio[z, y, x]:
+                        continue
+                    val, inside, _ = _sample(rest, rlay, rfull, rpi, w0, w1, w2, nearest, default)
+                    if not inside:
+                        continue
+                    prio[z, y, x] = p
+                    out[z, y, x] = val
+                    status[z, y, x] = 1
+                    if keep_pre:
+                        pre[z, y, x, 0] = w0
+                        pre[z, y, x, 1] = w1
+                        pre[z, y, x, 2] = w2
+            b1 += i01
+            b2 += i11
+            b3 += i21
+            c0 += a01
+            c1 += a11
+            c2 += a21
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass, rest, body,
+          rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull, wlay, widx, wval, fwd, inv,
+          dq, blend, tol, max_res, iterations):
+    """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
+    physical pre-images, when ``keep_pre``), slab by slab of output planes in parallel."""
+    nz = out.shape[0]
+    cz, cy, cx = plan.shape
+    zmin = np.empty((cz, cy, cx), np.int64)
+    zmax = np.empty((cz, cy, cx), np.int64)
+    for kz in prange(cz):
+        for ky in range(cy):
+            for kx in range(cx):
+                lo = np.inf
+                hi = -np.inf
+                if plan[kz, ky, kx] == _FINE:
+                    q = fine_slot[kz, ky, kx]
+                    ez = min(kz * step + step, wfull[0] - 1) - kz * step
+                    ey = min(ky * step + step, wfull[1] - 1) - ky * step
+                    ex = min(kx * step + step, wfull[2] - 1) - kx * step
+                    for a in range(-(-ez // fine_step) + 1):
+                        for b in range(-(-ey // fine_step) + 1):
+                            for c in range(-(-ex // fine_step) + 1):
+                                lo = min(lo, fine[q, a, b, c, 2])
+                                hi = max(hi, fine[q, a, b, c, 2])
+                else:
+                    for dz in range(2):
+                        for dy in range(2):
+                            for dx in range(2):
+                                lo = min(lo, images[kz + dz, ky + dy, kx + dx, 2])
+                                hi = max(hi, images[kz + dz, ky + dy, kx + dx, 2])
+                zmin[kz, ky, kx] = int(math.floor(lo)) if np.isfinite(lo) else 1 << 40
+                zmax[kz, ky, kx] = int(math.ceil(hi)) if np.isfinite(hi) else -(1 << 40)
+    prio = np.full(out.shape, -1, np.int8)
+    nslab = (nz + _SLAB - 1) // _SLAB
+    for sl in prange(nslab):
+        _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
+                   klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull,
+                   wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax)
+
+
+@njit(fastmath=False, cache=True)
+def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
+               rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull, wlay,
+               widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax):
+    """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)),
+    in the cells' order."""
+    nz = out.shape[0]
+    cz, cy, cx = plan.shape
+    z_lo = sl * _SLAB
+    z_hi = min(z_lo + _SLAB, nz)
+    scratch = _blend_scratch(fwd.shape[0], widx.shape[1])
+    arrays = (out, status, prio, pre, rest, body, widx, wval)
+    grids = (rlay, rfull, rpi, opm, oti, wpi, wfull, wlay)
+    bones = (fwd, inv, dq)
+    options = (keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations)
+    v = np.empty((4, 3))
+    u = np.empty((4, 3))
+    cv = np.empty((2, 2, 2, 3))
+    cu = np.empty((2, 2, 2, 3))
+    for kz in range(cz):
+        for ky in range(cy):
+            for kx in range(cx):
+                pl = plan[kz, ky, kx]
+                if pl == _SKIP or zmax[kz, ky, kx] < z_lo or zmin[kz, ky, kx] >= z_hi:
+                    continue
+                z0, y0, x0 = kz * step, ky * step, kx * step
+                ez = min(z0 + step, wfull[0] - 1) - z0
+                ey = min(y0 + step, wfull[1] - 1) - y0
+                ex = min(x0 + step, wfull[2] - 1) - x0
+                polish = pl != _LINEAR
+                if pl == _FINE:
+                    q = fine_slot[kz, ky, kx]
+                    nk, nj, ni = -(-ez // fine_step), -(-ey // fine_step), -(-ex // fine_step)
+                else:
+                    q = -1
+                    nk = nj = ni = 1
+                for k in range(nk):
+                    for j in range(nj):
+                        for i in range(ni):
+                            lo = np.inf
+                            hi = -np.inf
+                            for dz in range(2):
+                                for dy in range(2):
+                                    for dx in range(2):
+                                        if q >= 0:
+                                            gz = z0 + min((k + dz) * fine_step, ez)
+                                            gy = y0 + min((j + dy) * fine_step, ey)
+                                            gx = x0 + min((i + dx) * fine_step, ex)
+                                            for c in range(3):
+                                                cv[dz, dy, dx, c] = fine[q, k + dz, j + dy, i + dx, c]
+                                        else:
+                                            gz, gy, gx = z0 + dz * ez, y0 + dy * ey, x0 + dx * ex
+                                            for c in range(3):
+                                                cv[dz, dy, dx, c] = images[kz + dz, ky + dy, kx + dx, c]
+                                        lo = min(lo, cv[dz, dy, dx, 2])
+                                        hi = max(hi, cv[dz, dy, dx, 2])
+                                        p0, p1, p2 = _affine(wtp, gx, gy, gz)
+                                        cu[dz, dy, dx, 0] = p0
+                                        cu[dz, dy, dx, 1] = p1
+                                        cu[dz, dy, dx, 2] = p2
+                            if not (hi >= z_lo - _EPS and lo <= z_hi - 1 + _EPS):
+                                continue
+                            if q >= 0:
+                                polish = fine_polish[q, k, j, i]
+                            for t in range(6):
+                                corners = _tet_corners(t)
+                                for n in range(4):
+                                    dx, dy, dz = corners[3 * n], corners[3 * n + 1], corners[3 * n + 2]
+                                    for c in range(3):
+                                        v[n, c] = cv[dz, dy, dx, c]
+                                        u[n, c] = cu[dz, dy, dx, c]
+                                _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones,
+                                          (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx],
+                                           polish), options, scratch)
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, blend):
+    """|M(x) x - y| in output voxels of every output voxel with a pre-image (NaN elsewhere)."""
+    nz, ny, nx = status.shape
+    res = np.full((nz, ny, nx), np.nan, np.float32)
+    for z in prange(nz):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        for y in range(ny):
+            for x in range(nx):
+                if status[z, y, x]:
+                    y0, y1, y2 = _affine(opm, x, y, z)
+                    res[z, y, x] = _residual_at(pre[z, y, x, 0], pre[z, y, x, 1], pre[z, y, x, 2], y0, y1, y2, pout,
+                                                wpi, wfull, wlay, widx, wval, _EMPTY_U8, _EMPTY_FIELD, fwd, dq, blend,
+                                                0, acc, touched, m)
+    return res
