@@ -70,12 +70,19 @@ def test_memory_engine_is_the_default_ignores_a_scheduler_and_equals_chunked(cas
     with caplog.at_level("WARNING", logger="volpipe"):
         same, _ = _repose(case, tmp_path / "memory", options={"engine": "memory"}, scheduler="tcp://127.0.0.1:9")
     np.testing.assert_array_equal(same, default)
-    assert figures["engine"] == "memory"
-    # the chunked engine with the memory engine's warm-start segment (64) gives its result
-    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 64})
-    np.testing.assert_allclose(chunked, default, atol=1e-4)
-    assert chunked_figures["ssd"] == pytest.approx(figures["ssd"], abs=1e-6)
+    assert figures["engine"] == "memory" and figures["method"] == "scan"
+    # the chunked engine with the memory engine's warm-start segment (64) gives the result of its
+    # fixed-point method
+    fixed, fixed_figures = _repose(case, tmp_path / "fixed", options={"method": "fixed-point"})
+    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 64,
+                                                                           "method": "scan"})
+    assert chunked_figures["method"] == "fixed-point"
+    np.testing.assert_allclose(chunked, fixed, atol=1e-4)
+    assert chunked_figures["ssd"] == pytest.approx(fixed_figures["ssd"], abs=1e-6)
     assert "only the chunked engine uses it" in caplog.text
+    # the scan conversion reposes the scan as well
+    for name in ("ncc_smoothed", "body_dice", "skin_distance_mm"):
+        assert figures["ssd"][name] == pytest.approx(fixed_figures["ssd"][name], abs=0.01), name
 
 
 def test_unknown_engine_is_an_input_error(case, tmp_path):

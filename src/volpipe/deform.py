@@ -20,10 +20,8 @@ tetrahedron takes the pre-image of the tetrahedron's affine map, and where the b
 a cell (measured at its centre and face centres) that pre-image starts the chord iteration
 ``x <- x + A (y - M(x) x)`` (``A`` the tetrahedron's inverse) down to ``tolerance``; cells whose
 blend bends further than ``max_residual`` are cut in two along each axis first.  Bone priority
-and body priority decide between the pre-images of a fold, as below.  Its pre-images lie between
-the rest grid's voxel centres (the fixed point also takes the half voxel beyond the outer ones),
-and a cell wholly in the air (with a body mask) whose blend bends by more than
-``0.8 * max_residual`` gives none.
+and body priority decide between the pre-images of a fold, as below.  A cell wholly in the air
+(with a body mask) whose blend bends by more than ``0.8 * max_residual`` gives no pre-images.
 
 ``method="fixed-point"`` (the chunked path's, :func:`deform_chunked`) solves ``M(x) x = y`` by
 the skinning-aware fixed point ``x <- M(x)^-1 y``.  Solving every voxel is the expensive part,

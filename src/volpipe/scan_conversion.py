@@ -81,8 +81,29 @@ def _forward_point(x0, x1, x2, oti, wpi, wfull, wlay, widx, wval, fwd, dq, blend
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
-    """Output-grid continuous index (x, y, z) of weight voxel (gz, gy, gx) under its own blend."""
+def _outer(g, n):
+    """Where weight voxel ``g`` of an axis of ``n`` voxels stands: the outermost voxel centres move
+    out by half a voxel to the grid's faces, where the weights are still theirs (trilinear
+    interpolation clamps there), so that the cells cover the half voxel beyond the outermost
+    centres, which the fixed point also takes pre-images in."""
+    if g == 0:
+        return -0.5
+    if g == n - 1:
+        return n - 0.5
+    return float(g)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _local(g, lo, hi, n):
+    """Local coordinate in [0, 1] of voxel ``g`` between voxels ``lo`` and ``hi`` of an axis of ``n``."""
+    a = _outer(lo, n)
+    return (_outer(g, n) - a) / (_outer(hi, n) - a)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
+    """Output-grid continuous index (x, y, z) of weight voxel (gz, gy, gx) (where it stands: see
+    :func:`_outer`) under its own blend."""
     e = wlay.z[gz] + wlay.y[gy] + wlay.x[gx]
     nt = 0
     for s in range(widx.shape[1]):
@@ -94,7 +115,7 @@ def _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, 
                 nt += 1
             acc[b] += wv
     _blend_matrix(acc, touched, nt, widx[e, 0], fwd, dq, blend, m)
-    x0, x1, x2 = _affine(wtp, gx, gy, gz)
+    x0, x1, x2 = _affine(wtp, _outer(gx, wfull[2]), _outer(gy, wfull[1]), _outer(gz, wfull[0]))
     return _affine(oti, m[0] * x0 + m[1] * x1 + m[2] * x2 + m[3], m[4] * x0 + m[5] * x1 + m[6] * x2 + m[7],
                    m[8] * x0 + m[9] * x1 + m[10] * x2 + m[11])
 
@@ -164,7 +185,7 @@ def _nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti):
             gy = min(ky * step, wfull[1] - 1)
             for kx in range(cx + 1):
                 gx = min(kx * step, wfull[2] - 1)
-                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
                 images[kz, ky, kx, 0] = a
                 images[kz, ky, kx, 1] = b
                 images[kz, ky, kx, 2] = c
@@ -226,8 +247,9 @@ def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blen
                 e = 0.0
                 for p in range(7):
                     gx, gy, gz = x0 + tests[p, 0], y0 + tests[p, 1], z0 + tests[p, 2]
-                    a, b_, c = _forward_voxel(gx, gy, gz, oti, wtp, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
-                    r0, r1, r2 = _kuhn(corner, tests[p, 0] / ex, tests[p, 1] / ey, tests[p, 2] / ez)
+                    a, b_, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                    r0, r1, r2 = _kuhn(corner, _local(gx, x0, x0 + ex, wfull[2]), _local(gy, y0, y0 + ey, wfull[1]),
+                                       _local(gz, z0, z0 + ez, wfull[0]))
                     e = max(e, math.sqrt((a - r0) ** 2 + (b_ - r1) ** 2 + (c - r2) ** 2))
                     b = _voxel_bone(widx, wval, wlay, gz, gy, gx)
                     if b != first:
@@ -299,9 +321,10 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
                                         and plan[nz_, ny_, nx_] != _FINE):
                                     shared = True
                     if shared:
-                        a, b, c = _kuhn(corner, ox_ / ex, oy_ / ey, oz_ / ez)
+                        a, b, c = _kuhn(corner, _local(x0 + ox_, x0, x0 + ex, wfull[2]),
+                                        _local(y0 + oy_, y0, y0 + ey, wfull[1]), _local(z0 + oz_, z0, z0 + ez, wfull[0]))
                     else:
-                        a, b, c = _forward_voxel(x0 + ox_, y0 + oy_, z0 + oz_, oti, wtp, wlay, widx, wval, fwd, dq,
+                        a, b, c = _forward_voxel(x0 + ox_, y0 + oy_, z0 + oz_, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
                                                  blend, acc, touched, m)
                     out[t, k, j, i, 0] = a
                     out[t, k, j, i, 1] = b
@@ -324,10 +347,11 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
                         px = sx0 if p == 1 else (sx1 if p == 2 else hx)
                         py = sy0 if p == 3 else (sy1 if p == 4 else hy)
                         pz = sz0 if p == 5 else (sz1 if p == 6 else hz)
-                        a, b, c = _forward_voxel(x0 + px, y0 + py, z0 + pz, oti, wtp, wlay, widx, wval, fwd, dq,
+                        a, b, c = _forward_voxel(x0 + px, y0 + py, z0 + pz, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
                                                  blend, acc, touched, m)
-                        r0, r1, r2 = _kuhn(corner, (px - sx0) / (sx1 - sx0), (py - sy0) / (sy1 - sy0),
-                                           (pz - sz0) / (sz1 - sz0))
+                        r0, r1, r2 = _kuhn(corner, _local(x0 + px, x0 + sx0, x0 + sx1, wfull[2]),
+                                           _local(y0 + py, y0 + sy0, y0 + sy1, wfull[1]),
+                                           _local(z0 + pz, z0 + sz0, z0 + sz1, wfull[0]))
                         e = max(e, math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2))
                     err[t, k, j, i] = e
     return out, err
@@ -353,6 +377,17 @@ def _rigid_at(x0, x1, x2, b, wpi, wfull, wlay, widx, wval):
         if _one_hot_bone(widx[e], wval[e]) != b:
             return False
     return True
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _clip_row(lo, hi, slope, offset, inverse):
+    """The part of the row's x range [lo, hi] where a barycentric coordinate ``slope * x + offset``
+    (``inverse`` = 1 / slope, or anything when the slope is 0) is at least ``-_EPS``."""
+    if slope > 0.0:
+        return max(lo, (-_EPS - offset) * inverse), hi
+    if slope < 0.0:
+        return lo, min(hi, (-_EPS - offset) * inverse)
+    return (lo, hi) if offset >= -_EPS else (lo, -1.0)
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -435,30 +470,10 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
             lo = float(xlo)
             hi = float(xhi)
             b4 = 1.0 - b1 - b2 - b3
-            if al0 > 0.0:
-                lo = max(lo, (-_EPS - b1) * r0)
-            elif al0 < 0.0:
-                hi = min(hi, (-_EPS - b1) * r0)
-            elif b1 < -_EPS:
-                hi = -1.0
-            if al1 > 0.0:
-                lo = max(lo, (-_EPS - b2) * r1)
-            elif al1 < 0.0:
-                hi = min(hi, (-_EPS - b2) * r1)
-            elif b2 < -_EPS:
-                hi = -1.0
-            if al2 > 0.0:
-                lo = max(lo, (-_EPS - b3) * r2)
-            elif al2 < 0.0:
-                hi = min(hi, (-_EPS - b3) * r2)
-            elif b3 < -_EPS:
-                hi = -1.0
-            if al3 > 0.0:
-                lo = max(lo, (-_EPS - b4) * r3)
-            elif al3 < 0.0:
-                hi = min(hi, (-_EPS - b4) * r3)
-            elif b4 < -_EPS:
-                hi = -1.0
+            lo, hi = _clip_row(lo, hi, al0, b1, r0)
+            lo, hi = _clip_row(lo, hi, al1, b2, r1)
+            lo, hi = _clip_row(lo, hi, al2, b3, r2)
+            lo, hi = _clip_row(lo, hi, al3, b4, r3)
             if lo <= hi:
                 for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
                     if top <= prio[z, y, x]:
@@ -615,7 +630,8 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                                 cv[dz, dy, dx, c] = images[kz + dz, ky + dy, kx + dx, c]
                                         lo = min(lo, cv[dz, dy, dx, 2])
                                         hi = max(hi, cv[dz, dy, dx, 2])
-                                        p0, p1, p2 = _affine(wtp, gx, gy, gz)
+                                        p0, p1, p2 = _affine(wtp, _outer(gx, wfull[2]), _outer(gy, wfull[1]),
+                                                             _outer(gz, wfull[0]))
                                         cu[dz, dy, dx, 0] = p0
                                         cu[dz, dy, dx, 1] = p1
                                         cu[dz, dy, dx, 2] = p2
