@@ -193,6 +193,20 @@ def _nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti):
     return images, bones
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _meet_bone(b, first, same, ba, bb):
+    """A cell's bones after meeting one-hot bone ``b`` (or -1) at a corner or test voxel: whether
+    all it met so far are one-hot of ``first``, and the first two distinct bones met."""
+    if b != first:
+        same = False
+    if b >= 0:
+        if ba < 0:
+            ba = b
+        elif b != ba and bb < 0:
+            bb = b
+    return same, ba, bb
+
+
 @njit(parallel=True, fastmath=False, cache=True)
 def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
            same_grid):
@@ -228,14 +242,7 @@ def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blen
                         for dx in range(2):
                             for i in range(3):
                                 corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
-                            b = bones[kz + dz, ky + dy, kx + dx]
-                            if b != first:
-                                same = False
-                            if b >= 0:
-                                if ba < 0:
-                                    ba = b
-                                elif b != ba and bb < 0:
-                                    bb = b
+                            same, ba, bb = _meet_bone(bones[kz + dz, ky + dy, kx + dx], first, same, ba, bb)
                 hx, hy, hz = ex // 2, ey // 2, ez // 2
                 tests[0, 0], tests[0, 1], tests[0, 2] = hx, hy, hz
                 tests[1, 0], tests[1, 1], tests[1, 2] = 0, hy, hz
@@ -251,14 +258,7 @@ def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blen
                     r0, r1, r2 = _kuhn(corner, _local(gx, x0, x0 + ex, wfull[2]), _local(gy, y0, y0 + ey, wfull[1]),
                                        _local(gz, z0, z0 + ez, wfull[0]))
                     e = max(e, math.sqrt((a - r0) ** 2 + (b_ - r1) ** 2 + (c - r2) ** 2))
-                    b = _voxel_bone(widx, wval, wlay, gz, gy, gx)
-                    if b != first:
-                        same = False
-                    if b >= 0:
-                        if ba < 0:
-                            ba = b
-                        elif b != ba and bb < 0:
-                            bb = b
+                    same, ba, bb = _meet_bone(_voxel_bone(widx, wval, wlay, gz, gy, gx), first, same, ba, bb)
                 err[kz, ky, kx] = e
                 if same:
                     rigid[kz, ky, kx] = first
