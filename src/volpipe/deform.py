@@ -922,7 +922,7 @@ def _scan_array(
     status = np.zeros(out_grid.shape, np.uint8)
     pre = np.zeros((*out_grid.shape, 3) if want_residual else (1, 1, 1, 3))
     _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
-          rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default), bool(bone_priority), opm, oti,
+          rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default), bool(bone_priority), opm, oti, pout,
           wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance), float(max_residual),
           int(iterations))
     if want_residual:

@@ -53,6 +53,7 @@ from volpipe.preimage import (
     _blend_scratch,
     _eval_blend,
     _in_body,
+    _newton,
     _one_hot_bone,
     _residual_at,
     _sample,
@@ -397,15 +398,16 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
 
     The arguments come in tuples (numba inlines no function of more than some 30 arguments):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval), ``grids`` (rlay, rfull, rpi, opm,
-    oti, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
+    oti, pout, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
     body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
-    tol, max_res, iterations) and ``scratch`` (the blend's)."""
+    tol, max_res, iterations) and ``scratch`` (the blend's, then Newton's start, best point, 15
+    floats and an empty, writable flag array: no tile is ever missing in memory)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
-    rlay, rfull, rpi, opm, oti, wpi, wfull, wlay = grids
+    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay = grids
     fwd, inv, dq = bones
     rigid, bone_a, bone_b, klass, polish = cell
     keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations = options
-    acc, touched, m = scratch
+    acc, touched, m, xs, xb, nscratch, wanted = scratch
     nz, ny, nx = out.shape
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
     d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
@@ -497,6 +499,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                                 snapped = True
                                 break
                     if polish and not snapped:
+                        s0, s1, s2 = w0, w1, w2
                         rn = 0.0
                         for it in range(iterations + 1):
                             f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq,
@@ -509,7 +512,16 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                             w1 += a10 * e0 + a11 * e1 + a12 * e2
                             w2 += a20 * e0 + a21 * e1 + a22 * e2
                         if not rn <= max_res:
-                            continue
+                            # the chord iteration failed (the blend bends too much over the
+                            # tetrahedron): damped Newton from its affine pre-image
+                            y0, y1, y2 = _affine(opm, x, y, z)
+                            xs[0], xs[1], xs[2] = s0, s1, s2
+                            rn, _ = _newton(y0, y1, y2, xs, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
+                                            _EMPTY_U8, wanted, _EMPTY_FIELD, fwd, dq, blend, 0, acc, touched, m,
+                                            nscratch)
+                            if not rn <= max_res:
+                                continue
+                            w0, w1, w2 = xb[0], xb[1], xb[2]
                     if klass == _MIXED and not snapped and rigid < 0:
                         lev = _LEVEL_BODY if _in_body(body, rlay, rfull, rpi, w0, w1, w2) == 1 else _LEVEL_AIR
                     p = 2 * lev + (1 if keeps else 0)
@@ -535,7 +547,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
 
 @njit(parallel=True, fastmath=False, cache=True)
 def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass, rest, body,
-          rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull, wlay, widx, wval, fwd, inv,
+          rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv,
           dq, blend, tol, max_res, iterations):
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
     physical pre-images, when ``keep_pre``), slab by slab of output planes in parallel."""
@@ -570,23 +582,24 @@ def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish
     nslab = (nz + _SLAB - 1) // _SLAB
     for sl in prange(nslab):
         _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
-                   klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull,
-                   wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax)
+                   klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
+                   wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax)
 
 
 @njit(fastmath=False, cache=True)
 def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
-               rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, wtp, wpi, wfull, wlay,
-               widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax):
+               rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
+               wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax):
     """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)),
     in the cells' order."""
     nz = out.shape[0]
     cz, cy, cx = plan.shape
     z_lo = sl * _SLAB
     z_hi = min(z_lo + _SLAB, nz)
-    scratch = _blend_scratch(fwd.shape[0], widx.shape[1])
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+    scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8))
     arrays = (out, status, prio, pre, rest, body, widx, wval)
-    grids = (rlay, rfull, rpi, opm, oti, wpi, wfull, wlay)
+    grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay)
     bones = (fwd, inv, dq)
     options = (keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations)
     v = np.empty((4, 3))
