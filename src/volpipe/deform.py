@@ -907,9 +907,9 @@ def _scan_array(
     rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
     body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
-    images, bones = _scan_nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, code, oti)
-    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq,
-                                                    code, oti, body_flat, rlay, rfull, rpi, bool(same_grid))
+    images, bones = _scan_nodes(step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti)
+    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, code,
+                                                    oti, body_flat, rlay, rfull, rpi, bool(same_grid))
     plan = _cell_plan(err, rigid, klass, step=step, tolerance=tolerance, max_residual=max_residual)
     fine_cells = np.argwhere(plan == _FINE).astype(np.int64)
     fine_slot = np.full(plan.shape, -1, np.int64)

@@ -17,7 +17,9 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
   scan-converted pre-image starts the skinning-aware iteration ``x <- x + A (y - M(x) x)``
   (``A`` the tetrahedron's inverse, a chord Newton method that, unlike the plain fixed point
   ``x <- M(x)^-1 y``, also converges where tissue is stretched), until the residual is below
-  ``tolerance``; a voxel whose residual stays above ``max_residual`` gets no pre-image from it.
+  ``tolerance``; where it ends above ``max_residual``, :mod:`volpipe.preimage`'s damped Newton
+  tries next from the affine pre-image, and a voxel whose residual stays above ``max_residual``
+  gets no pre-image from that tetrahedron.
 * **Fine** cells (error above ``max_residual``) in or at the body: cut into two sub-cells along
   each axis whose corners are mapped exactly (the corners on a face shared with a cell that is
   not cut keep that face's affine map, so that no crack opens there); a sub-cell whose own
@@ -173,7 +175,7 @@ def _tet_corners(t):
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _nodes(step, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti):
+def _nodes(step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
     """Posed output index (x, y, z) and one-hot bone (or -1) of every coarse node; node k of an
     axis sits at voxel ``min(k * step, n - 1)``."""
     cz, cy, cx = _cells_shape(wfull, step)
@@ -209,7 +211,7 @@ def _meet_bone(b, first, same, ba, bb):
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _cells(step, images, bones, wfull, wtp, wpi, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
+def _cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
            same_grid):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
     cell's centre and face centres (output voxels); its rigid bone (corners and test voxels
