@@ -98,6 +98,7 @@ from volpipe.preimage import (
 )
 from volpipe.scan_conversion import _AIR, _FINE, _LINEAR, _POLISH, _SKIP, _scan
 from volpipe.scan_conversion import _cells as _scan_cells
+from volpipe.scan_conversion import _faces as _scan_faces
 from volpipe.scan_conversion import _fine_nodes as _scan_fine_nodes
 from volpipe.scan_conversion import _nodes as _scan_nodes
 from volpipe.scan_conversion import _residuals as _scan_residuals
@@ -908,8 +909,10 @@ def _scan_array(
     body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
     images, bones = _scan_nodes(step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti)
-    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, code,
-                                                    oti, body_flat, rlay, rfull, rpi, bool(same_grid))
+    faces = tuple(a for axis in range(3)
+                  for a in _scan_faces(axis, step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti))
+    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq,
+                                                    code, oti, body_flat, rlay, rfull, rpi, bool(same_grid))
     plan = _cell_plan(err, rigid, klass, step=step, tolerance=tolerance, max_residual=max_residual)
     fine_cells = np.argwhere(plan == _FINE).astype(np.int64)
     fine_slot = np.full(plan.shape, -1, np.int64)
@@ -921,10 +924,14 @@ def _scan_array(
     out = np.full(out_grid.shape, default, np.float32)
     status = np.zeros(out_grid.shape, np.uint8)
     pre = np.zeros((*out_grid.shape, 3) if want_residual else (1, 1, 1, 3))
-    _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
-          rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default), bool(bone_priority), opm, oti, pout,
-          wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance), float(max_residual),
-          int(iterations))
+    previous_chunksize = numba.set_parallel_chunksize(1)  # slabs differ in cost: one at a time
+    try:
+        _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
+              bone_a, bone_b, klass, rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default),
+              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance),
+              float(max_residual), int(iterations))
+    finally:
+        numba.set_parallel_chunksize(previous_chunksize)
     if want_residual:
         residual = _scan_residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, code)
     else:

@@ -581,34 +581,71 @@ def _rescue(y0, y1, y2, best, xs, x, xb, body, rlay, rfull, rpi, pout, iteration
 @njit(fastmath=False, cache=True, inline="always")
 def _sample(rest, rlay, rfull, rpi, x0, x1, x2, nearest, default):
     """Rest value at physical x: (value, inside, miss)."""
-    nz, ny, nx = rfull[0], rfull[1], rfull[2]
     ux, uy, uz = _affine(rpi, x0, x1, x2)
-    if ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > nx - 0.5 or uy > ny - 0.5 or uz > nz - 0.5:
+    inside, ix0, iy0, iz0, fx, fy, fz = _rest_cell(rfull, ux, uy, uz, nearest)
+    if not inside:
         return default, False, False
-    ux = min(max(ux, 0.0), nx - 1.0)
-    uy = min(max(uy, 0.0), ny - 1.0)
-    uz = min(max(uz, 0.0), nz - 1.0)
     if nearest:
-        ix, iy, iz = int(math.floor(ux + 0.5)), int(math.floor(uy + 0.5)), int(math.floor(uz + 0.5))
-        ok, ex, ey, ez, _, _, _ = _cell_elements(rlay, iz, iy, ix, iz, iy, ix)
+        ok, ex, ey, ez, _, _, _ = _cell_elements(rlay, iz0, iy0, ix0, iz0, iy0, ix0)
         if not ok:
             return default, True, True
         return rest[ez + ey + ex], True, False
-    ix0 = min(int(math.floor(ux)), max(nx - 2, 0))
-    iy0 = min(int(math.floor(uy)), max(ny - 2, 0))
-    iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
-    fx, fy, fz = ux - ix0, uy - iy0, uz - iz0
+    nz, ny, nx = rfull[0], rfull[1], rfull[2]
     ok, ix0, iy0, iz0, ix1, iy1, iz1 = _cell_elements(rlay, iz0, iy0, ix0, min(iz0 + 1, nz - 1),
                                                       min(iy0 + 1, ny - 1), min(ix0 + 1, nx - 1))
     if not ok:
         return default, True, True
-    c00 = rest[iz0 + iy0 + ix0] * (1.0 - fx) + rest[iz0 + iy0 + ix1] * fx
-    c01 = rest[iz0 + iy1 + ix0] * (1.0 - fx) + rest[iz0 + iy1 + ix1] * fx
-    c10 = rest[iz1 + iy0 + ix0] * (1.0 - fx) + rest[iz1 + iy0 + ix1] * fx
-    c11 = rest[iz1 + iy1 + ix0] * (1.0 - fx) + rest[iz1 + iy1 + ix1] * fx
+    return _trilinear(rest, iz0, iy0, ix0, iz1, iy1, ix1, fx, fy, fz), True, False
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _sample_dense(rest, rfull, ux, uy, uz, nearest, default):
+    """Value of the whole rest grid (C order, flat) at continuous index (x, y, z): (value, inside).
+
+    :func:`_sample` for a rest array held whole, whose element offsets are products, not table
+    look-ups (a third faster in the scan conversion's inner loop)."""
+    inside, ix0, iy0, iz0, fx, fy, fz = _rest_cell(rfull, ux, uy, uz, nearest)
+    if not inside:
+        return default, False
+    ny, nx = rfull[1], rfull[2]
+    ez, ey = iz0 * ny * nx, iy0 * nx
+    if nearest:
+        return rest[ez + ey + ix0], True
+    sz = ny * nx if iz0 + 1 < rfull[0] else 0
+    sy = nx if iy0 + 1 < ny else 0
+    return _trilinear(rest, ez, ey, ix0, ez + sz, ey + sy, ix0 + (1 if ix0 + 1 < nx else 0), fx, fy, fz), True
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _rest_cell(rfull, ux, uy, uz, nearest):
+    """The rest voxel at continuous index (x, y, z): (whether it lies in the grid, within half a
+    voxel; the nearest voxel's index (x, y, z) when ``nearest``, else the trilinear cell's first
+    corner and the fractions)."""
+    nz, ny, nx = rfull[0], rfull[1], rfull[2]
+    if ux < -0.5 or uy < -0.5 or uz < -0.5 or ux > nx - 0.5 or uy > ny - 0.5 or uz > nz - 0.5:
+        return False, 0, 0, 0, 0.0, 0.0, 0.0
+    ux = min(max(ux, 0.0), nx - 1.0)
+    uy = min(max(uy, 0.0), ny - 1.0)
+    uz = min(max(uz, 0.0), nz - 1.0)
+    if nearest:
+        return True, int(math.floor(ux + 0.5)), int(math.floor(uy + 0.5)), int(math.floor(uz + 0.5)), 0.0, 0.0, 0.0
+    ix0 = min(int(math.floor(ux)), max(nx - 2, 0))
+    iy0 = min(int(math.floor(uy)), max(ny - 2, 0))
+    iz0 = min(int(math.floor(uz)), max(nz - 2, 0))
+    return True, ix0, iy0, iz0, ux - ix0, uy - iy0, uz - iz0
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _trilinear(rest, ez0, ey0, ex0, ez1, ey1, ex1, fx, fy, fz):
+    """Trilinear interpolation of flat ``rest`` between the elements ``ez + ey + ex`` of a cell's
+    corners, at fractions (fx, fy, fz)."""
+    c00 = rest[ez0 + ey0 + ex0] * (1.0 - fx) + rest[ez0 + ey0 + ex1] * fx
+    c01 = rest[ez0 + ey1 + ex0] * (1.0 - fx) + rest[ez0 + ey1 + ex1] * fx
+    c10 = rest[ez1 + ey0 + ex0] * (1.0 - fx) + rest[ez1 + ey0 + ex1] * fx
+    c11 = rest[ez1 + ey1 + ex0] * (1.0 - fx) + rest[ez1 + ey1 + ex1] * fx
     c0 = c00 * (1.0 - fy) + c01 * fy
     c1 = c10 * (1.0 - fy) + c11 * fy
-    return c0 * (1.0 - fz) + c1 * fz, True, False
+    return c0 * (1.0 - fz) + c1 * fz
 
 
 @njit(fastmath=False, cache=True, inline="always")

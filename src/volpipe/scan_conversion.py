@@ -58,7 +58,7 @@ from volpipe.preimage import (
     _newton,
     _one_hot_bone,
     _residual_at,
-    _sample,
+    _sample_dense,
     _weight_cell,
 )
 
@@ -68,8 +68,9 @@ _AIR, _BODY, _MIXED = 0, 1, 2
 _LINEAR, _POLISH, _FINE, _SKIP = 0, 1, 2, 3
 # priority levels (x 2, + 1 for a tetrahedron that keeps its orientation)
 _LEVEL_AIR, _LEVEL_BODY, _LEVEL_BONE = 1, 2, 3
-_SLAB = 8  # output planes per parallel task
+_SLAB = 16  # output planes per parallel task
 _EPS = 1e-7  # barycentric slack: a voxel on a shared face belongs to both tetrahedra
+_ROW_SLACK = 1e-3  # output voxels: rows just outside a tetrahedron's section are still tried
 _EMPTY_U8 = np.zeros(0, np.uint8)
 _EMPTY_FIELD = np.zeros((0, 12), np.float32)
 
@@ -210,13 +211,57 @@ def _meet_bone(b, first, same, ba, bb):
     return same, ba, bb
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _test_voxel(k, normal, step, n):
+    """Along one axis of ``n`` voxels, where the test voxel of a face of cell ``k`` stands: at
+    node k (voxel ``min(k * step, n - 1)``) along the face's normal, else halfway along the cell."""
+    if normal:
+        return min(k * step, n - 1)
+    return k * step + (min(k * step + step, n - 1) - k * step) // 2
+
+
 @njit(parallel=True, fastmath=False, cache=True)
-def _cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
+def _faces(axis, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
+    """Posed output index (x, y, z) and one-hot bone (or -1) of the test voxel of every cell face
+    normal to ``axis`` (0: z, 1: y, 2: x; face k of that axis at node k, centred on the cell
+    along the other two): each face is the test of both cells that share it."""
+    cz, cy, cx = _cells_shape(wfull, step)
+    fz, fy, fx = cz + (axis == 0), cy + (axis == 1), cx + (axis == 2)
+    images = np.empty((fz, fy, fx, 3))
+    bones = np.empty((fz, fy, fx), np.int16)
+    for kz in prange(fz):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        gz = _test_voxel(kz, axis == 0, step, wfull[0])
+        for ky in range(fy):
+            gy = _test_voxel(ky, axis == 1, step, wfull[1])
+            for kx in range(fx):
+                gx = _test_voxel(kx, axis == 2, step, wfull[2])
+                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                images[kz, ky, kx, 0] = a
+                images[kz, ky, kx, 1] = b
+                images[kz, ky, kx, 2] = c
+                bones[kz, ky, kx] = _voxel_bone(widx, wval, wlay, gz, gy, gx)
+    return images, bones
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _test_gap(corner, a, b, c, gx, gy, gz, x0, y0, z0, ex, ey, ez, wfull):
+    """The gap between test voxel (gz, gy, gx)'s posed index (a, b, c) and the cell's
+    piecewise-affine map there (the cell spans voxels [x0, x0 + ex] and so on)."""
+    r0, r1, r2 = _kuhn(corner, _local(gx, x0, x0 + ex, wfull[2]), _local(gy, y0, y0 + ey, wfull[1]),
+                       _local(gz, z0, z0 + ez, wfull[0]))
+    return math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2)
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
            same_grid):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
-    cell's centre and face centres (output voxels); its rigid bone (corners and test voxels
-    one-hot of one bone) or -1; up to two one-hot bones met there (or -1); and its class of the
-    body mask (:data:`_BODY` for every cell without one)."""
+    cell's centre and face centres (output voxels; ``faces``: :func:`_faces`'s images and bones
+    along z, y and x); its rigid bone (corners and test voxels one-hot of one bone) or -1; up to
+    two one-hot bones met there (or -1); and its class of the body mask (:data:`_BODY` for every
+    cell without one)."""
+    zim, zbo, yim, ybo, xim, xbo = faces
     cz, cy, cx = _cells_shape(wfull, step)
     err = np.zeros((cz, cy, cx), np.float32)
     rigid = np.full((cz, cy, cx), -1, np.int16)
@@ -227,7 +272,6 @@ def _cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, blend, ot
     for kz in prange(cz):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         corner = np.empty((2, 2, 2, 3))
-        tests = np.empty((7, 3), np.int64)
         z0 = kz * step
         ez = min(z0 + step, wfull[0] - 1) - z0
         for ky in range(cy):
@@ -246,22 +290,23 @@ def _cells(step, images, bones, wfull, wtp, wlay, widx, wval, fwd, dq, blend, ot
                             for i in range(3):
                                 corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
                             same, ba, bb = _meet_bone(bones[kz + dz, ky + dy, kx + dx], first, same, ba, bb)
-                hx, hy, hz = ex // 2, ey // 2, ez // 2
-                tests[0, 0], tests[0, 1], tests[0, 2] = hx, hy, hz
-                tests[1, 0], tests[1, 1], tests[1, 2] = 0, hy, hz
-                tests[2, 0], tests[2, 1], tests[2, 2] = ex, hy, hz
-                tests[3, 0], tests[3, 1], tests[3, 2] = hx, 0, hz
-                tests[4, 0], tests[4, 1], tests[4, 2] = hx, ey, hz
-                tests[5, 0], tests[5, 1], tests[5, 2] = hx, hy, 0
-                tests[6, 0], tests[6, 1], tests[6, 2] = hx, hy, ez
-                e = 0.0
-                for p in range(7):
-                    gx, gy, gz = x0 + tests[p, 0], y0 + tests[p, 1], z0 + tests[p, 2]
-                    a, b_, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
-                    r0, r1, r2 = _kuhn(corner, _local(gx, x0, x0 + ex, wfull[2]), _local(gy, y0, y0 + ey, wfull[1]),
-                                       _local(gz, z0, z0 + ez, wfull[0]))
-                    e = max(e, math.sqrt((a - r0) ** 2 + (b_ - r1) ** 2 + (c - r2) ** 2))
-                    same, ba, bb = _meet_bone(_voxel_bone(widx, wval, wlay, gz, gy, gx), first, same, ba, bb)
+                hx, hy, hz = x0 + ex // 2, y0 + ey // 2, z0 + ez // 2
+                # the centre, then the faces at x0, x0 + ex, y0, y0 + ey, z0, z0 + ez
+                a, b_, c = _forward_voxel(hx, hy, hz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+                e = _test_gap(corner, a, b_, c, hx, hy, hz, x0, y0, z0, ex, ey, ez, wfull)
+                same, ba, bb = _meet_bone(_voxel_bone(widx, wval, wlay, hz, hy, hx), first, same, ba, bb)
+                for d in range(2):
+                    e = max(e, _test_gap(corner, xim[kz, ky, kx + d, 0], xim[kz, ky, kx + d, 1], xim[kz, ky, kx + d, 2],
+                                         x0 + d * ex, hy, hz, x0, y0, z0, ex, ey, ez, wfull))
+                    same, ba, bb = _meet_bone(xbo[kz, ky, kx + d], first, same, ba, bb)
+                for d in range(2):
+                    e = max(e, _test_gap(corner, yim[kz, ky + d, kx, 0], yim[kz, ky + d, kx, 1], yim[kz, ky + d, kx, 2],
+                                         hx, y0 + d * ey, hz, x0, y0, z0, ex, ey, ez, wfull))
+                    same, ba, bb = _meet_bone(ybo[kz, ky + d, kx], first, same, ba, bb)
+                for d in range(2):
+                    e = max(e, _test_gap(corner, zim[kz + d, ky, kx, 0], zim[kz + d, ky, kx, 1], zim[kz + d, ky, kx, 2],
+                                         hx, hy, z0 + d * ez, x0, y0, z0, ex, ey, ez, wfull))
+                    same, ba, bb = _meet_bone(zbo[kz + d, ky, kx], first, same, ba, bb)
                 err[kz, ky, kx] = e
                 if same:
                     rigid[kz, ky, kx] = first
@@ -383,6 +428,28 @@ def _rigid_at(x0, x1, x2, b, wpi, wfull, wlay, widx, wval):
 
 
 @njit(fastmath=False, cache=True, inline="always")
+def _section_rows(v, z, lo, hi):
+    """The y range (lowest, highest) of the section of the tetrahedron with output-index corners
+    ``v`` (4, 3) by the plane at ``z``, moved into the tetrahedron's z range [lo, hi]: the rows of a
+    plane that can hold its voxels (the barycentric coordinates decide which do)."""
+    zc = min(max(float(z), lo), hi)
+    ya = np.inf
+    yb = -np.inf
+    for i in range(3):
+        for j in range(i + 1, 4):
+            zi, zj = v[i, 2], v[j, 2]
+            if min(zi, zj) <= zc <= max(zi, zj):
+                if zi == zj:
+                    ya = min(ya, min(v[i, 1], v[j, 1]))
+                    yb = max(yb, max(v[i, 1], v[j, 1]))
+                else:
+                    yy = v[i, 1] + (zc - zi) / (zj - zi) * (v[j, 1] - v[i, 1])
+                    ya = min(ya, yy)
+                    yb = max(yb, yy)
+    return ya, yb
+
+
+@njit(fastmath=False, cache=True, inline="always")
 def _clip_row(lo, hi, slope, offset, inverse):
     """The part of the row's x range [lo, hi] where a barycentric coordinate ``slope * x + offset``
     (``inverse`` = 1 / slope, or anything when the slope is 0) is at least ``-_EPS``."""
@@ -460,9 +527,16 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     else:
         level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
     top = 2 * (_LEVEL_BONE if snap else level) + 1
+    # the rest grid's continuous index along a row: its value at x = 0, plus (q0, q1, q2) per voxel
+    q0 = rpi[0, 0] * a00 + rpi[0, 1] * a10 + rpi[0, 2] * a20
+    q1 = rpi[1, 0] * a00 + rpi[1, 1] * a10 + rpi[1, 2] * a20
+    q2 = rpi[2, 0] * a00 + rpi[2, 1] * a10 + rpi[2, 2] * a20
     for z in range(zlo, zhi + 1):
+        ya, yb = _section_rows(v, z, lo2, hi2)
+        zylo = max(int(math.ceil(ya - _ROW_SLACK)), ylo)
+        zyhi = min(int(math.floor(yb + _ROW_SLACK)), yhi)
         pz = z - v[0, 2]
-        py = ylo - v[0, 1]
+        py = zylo - v[0, 1]
         px0 = -v[0, 0]
         b1 = i01 * py + i02 * pz + i00 * px0
         b2 = i11 * py + i12 * pz + i10 * px0
@@ -470,7 +544,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
         c0 = u[0, 0] + a00 * px0 + a01 * py + a02 * pz
         c1 = u[0, 1] + a10 * px0 + a11 * py + a12 * pz
         c2 = u[0, 2] + a20 * px0 + a21 * py + a22 * pz
-        for y in range(ylo, yhi + 1):
+        for y in range(zylo, zyhi + 1):
             lo = float(xlo)
             hi = float(xhi)
             b4 = 1.0 - b1 - b2 - b3
@@ -479,6 +553,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
             lo, hi = _clip_row(lo, hi, al2, b3, r2)
             lo, hi = _clip_row(lo, hi, al3, b4, r3)
             if lo <= hi:
+                e0, e1, e2 = _affine(rpi, c0, c1, c2)
                 for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
                     if top <= prio[z, y, x]:
                         continue
@@ -506,13 +581,13 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                         for it in range(iterations + 1):
                             f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq,
                                                         blend, acc, touched, m)
-                            e0, e1, e2 = x - f0, y - f1, z - f2
-                            rn = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                            g0, g1, g2 = x - f0, y - f1, z - f2
+                            rn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
                             if rn <= tol or it == iterations:
                                 break
-                            w0 += a00 * e0 + a01 * e1 + a02 * e2
-                            w1 += a10 * e0 + a11 * e1 + a12 * e2
-                            w2 += a20 * e0 + a21 * e1 + a22 * e2
+                            w0 += a00 * g0 + a01 * g1 + a02 * g2
+                            w1 += a10 * g0 + a11 * g1 + a12 * g2
+                            w2 += a20 * g0 + a21 * g1 + a22 * g2
                         if not rn <= max_res:
                             # the chord iteration failed (the blend bends too much over the
                             # tetrahedron): damped Newton from its affine pre-image
@@ -529,7 +604,11 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                     p = 2 * lev + (1 if keeps else 0)
                     if p <= prio[z, y, x]:
                         continue
-                    val, inside, _ = _sample(rest, rlay, rfull, rpi, w0, w1, w2, nearest, default)
+                    if polish or snapped:
+                        ux, uy, uz = _affine(rpi, w0, w1, w2)
+                    else:
+                        ux, uy, uz = e0 + q0 * x, e1 + q1 * x, e2 + q2 * x
+                    val, inside = _sample_dense(rest, rfull, ux, uy, uz, nearest, default)
                     if not inside:
                         continue
                     prio[z, y, x] = p
