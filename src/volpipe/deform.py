@@ -98,9 +98,8 @@ from volpipe.preimage import (
 )
 from volpipe.scan_conversion import _AIR, _FINE, _LINEAR, _POLISH, _SKIP, _scan
 from volpipe.scan_conversion import _cells as _scan_cells
-from volpipe.scan_conversion import _faces as _scan_faces
 from volpipe.scan_conversion import _fine_nodes as _scan_fine_nodes
-from volpipe.scan_conversion import _nodes as _scan_nodes
+from volpipe.scan_conversion import _lattice as _scan_lattice
 from volpipe.scan_conversion import _residuals as _scan_residuals
 from volpipe.spatial import index_to_physical_matrix
 
@@ -908,9 +907,10 @@ def _scan_array(
     rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
     body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
-    images, bones = _scan_nodes(step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti)
-    faces = tuple(a for axis in range(3)
-                  for a in _scan_faces(axis, step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti))
+    blended = (step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti)
+    images, bones = _scan_lattice((True, True, True), *blended)  # the cells' corners
+    faces = tuple(a for normal in ((True, False, False), (False, True, False), (False, False, True))
+                  for a in _scan_lattice(normal, *blended))  # the test voxels of their faces
     err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq,
                                                     code, oti, body_flat, rlay, rfull, rpi, bool(same_grid))
     plan = _cell_plan(err, rigid, klass, step=step, tolerance=tolerance, max_residual=max_residual)

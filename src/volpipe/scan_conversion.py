@@ -175,28 +175,6 @@ def _tet_corners(t):
             1, 1, 1)
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _nodes(step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
-    """Posed output index (x, y, z) and one-hot bone (or -1) of every coarse node; node k of an
-    axis sits at voxel ``min(k * step, n - 1)``."""
-    cz, cy, cx = _cells_shape(wfull, step)
-    images = np.empty((cz + 1, cy + 1, cx + 1, 3))
-    bones = np.empty((cz + 1, cy + 1, cx + 1), np.int16)
-    for kz in prange(cz + 1):
-        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        gz = min(kz * step, wfull[0] - 1)
-        for ky in range(cy + 1):
-            gy = min(ky * step, wfull[1] - 1)
-            for kx in range(cx + 1):
-                gx = min(kx * step, wfull[2] - 1)
-                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
-                images[kz, ky, kx, 0] = a
-                images[kz, ky, kx, 1] = b
-                images[kz, ky, kx, 2] = c
-                bones[kz, ky, kx] = _voxel_bone(widx, wval, wlay, gz, gy, gx)
-    return images, bones
-
-
 @njit(fastmath=False, cache=True, inline="always")
 def _meet_bone(b, first, same, ba, bb):
     """A cell's bones after meeting one-hot bone ``b`` (or -1) at a corner or test voxel: whether
@@ -212,30 +190,31 @@ def _meet_bone(b, first, same, ba, bb):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _test_voxel(k, normal, step, n):
-    """Along one axis of ``n`` voxels, where the test voxel of a face of cell ``k`` stands: at
-    node k (voxel ``min(k * step, n - 1)``) along the face's normal, else halfway along the cell."""
-    if normal:
+def _lattice_voxel(k, on_node, step, n):
+    """Along one axis of ``n`` voxels: node k (voxel ``min(k * step, n - 1)``) when ``on_node``,
+    else the middle voxel of cell k."""
+    if on_node:
         return min(k * step, n - 1)
     return k * step + (min(k * step + step, n - 1) - k * step) // 2
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _faces(axis, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
-    """Posed output index (x, y, z) and one-hot bone (or -1) of the test voxel of every cell face
-    normal to ``axis`` (0: z, 1: y, 2: x; face k of that axis at node k, centred on the cell
-    along the other two): each face is the test of both cells that share it."""
+def _lattice(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
+    """Posed output index (x, y, z) and one-hot bone (or -1) of a lattice of weight voxels, each
+    mapped by its own blend: along axis z, y, x (``on_node``: three flags) the coarse nodes, or
+    the middles of the cells.  All three on nodes: the cells' corners; one: the test voxels of
+    the faces normal to that axis, each the test of both cells that share it."""
     cz, cy, cx = _cells_shape(wfull, step)
-    fz, fy, fx = cz + (axis == 0), cy + (axis == 1), cx + (axis == 2)
+    fz, fy, fx = cz + on_node[0], cy + on_node[1], cx + on_node[2]
     images = np.empty((fz, fy, fx, 3))
     bones = np.empty((fz, fy, fx), np.int16)
     for kz in prange(fz):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        gz = _test_voxel(kz, axis == 0, step, wfull[0])
+        gz = _lattice_voxel(kz, on_node[0], step, wfull[0])
         for ky in range(fy):
-            gy = _test_voxel(ky, axis == 1, step, wfull[1])
+            gy = _lattice_voxel(ky, on_node[1], step, wfull[1])
             for kx in range(fx):
-                gx = _test_voxel(kx, axis == 2, step, wfull[2])
+                gx = _lattice_voxel(kx, on_node[2], step, wfull[2])
                 a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
                 images[kz, ky, kx, 0] = a
                 images[kz, ky, kx, 1] = b
@@ -257,8 +236,8 @@ def _test_gap(corner, a, b, c, gx, gy, gz, x0, y0, z0, ex, ey, ez, wfull):
 def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
            same_grid):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
-    cell's centre and face centres (output voxels; ``faces``: :func:`_faces`'s images and bones
-    along z, y and x); its rigid bone (corners and test voxels one-hot of one bone) or -1; up to
+    cell's centre and face centres (output voxels; ``faces``: :func:`_lattice`'s images and bones
+    of the faces normal to z, y and x); its rigid bone (corners and test voxels one-hot of one bone) or -1; up to
     two one-hot bones met there (or -1); and its class of the body mask (:data:`_BODY` for every
     cell without one)."""
     zim, zbo, yim, ybo, xim, xbo = faces
