@@ -757,6 +757,29 @@ def test_tissue_stretched_beyond_the_fixed_points_reach_has_pre_images(tmp_path)
 
 
 # ----------------------------------------------------------------------------- scan conversion
+def test_dense_sampling_is_the_layout_sampling_of_a_whole_array():
+    """The scan conversion's sampler of a rest array held whole (products for the element
+    offsets) gives exactly the layout-table sampler's values, trilinear values that agree with
+    scipy's inside the grid (clamped within the outer half voxel), and the default outside."""
+    rng = np.random.default_rng(5)
+    shape = (5, 6, 7)  # z, y, x
+    rest = rng.random(shape).astype(np.float32)
+    flat, full = rest.reshape(-1), np.asarray(shape, np.int64)
+    layout, identity = deform._dense_layout(shape), np.eye(4)[:3].copy()  # physical = index
+    for nearest in (False, True):
+        for x, y, z in rng.uniform(-1.0, 7.5, size=(300, 3)):
+            value, inside, _ = preimage._sample(flat, layout, full, identity, x, y, z, nearest, -5.0)
+            dense, dense_inside = preimage._sample_dense(flat, full, x, y, z, nearest, -5.0)
+            assert (dense, dense_inside) == (value, inside)
+            expected_inside = all(-0.5 <= c <= n - 0.5 for c, n in zip((x, y, z), shape[::-1], strict=True))
+            assert dense_inside == expected_inside
+            if not expected_inside:
+                assert dense == -5.0
+            elif not nearest:
+                at = [[min(max(c, 0.0), n - 1.0)] for c, n in zip((z, y, x), shape, strict=True)]
+                assert dense == pytest.approx(ndi.map_coordinates(rest.astype(np.float64), at, order=1)[0], abs=1e-6)
+
+
 def test_kuhn_interpolation_is_affine_per_tetrahedron_and_agrees_across_a_shared_face():
     """The piecewise-affine map of a cell reproduces an affine map exactly and takes its corners'
     values at the corners; on a face shared by two cells both give the same value (no crack)."""
