@@ -401,6 +401,29 @@ def test_chunked_tasks_list_every_chunk_once_in_a_compact_order():
         assert np.median(np.abs(np.diff(rank, axis=axis))) <= 4
 
 
+def test_chunked_runs_open_their_stores_once_and_forget_them(scene, stores, tmp_path, monkeypatch):
+    """A run's tasks share the stores' opened groups (made once per process and run), which the
+    run drops at its end; an object of another run is not served; only the latest runs are kept."""
+    import zarr
+
+    opened = []
+    real_open = zarr.open_group
+    monkeypatch.setattr(zarr, "open_group", lambda *a, **k: opened.append(k.get("store")) or real_open(*a, **k))
+    rest_p, w_p = stores
+    deform.deform_chunked(rest_p, w_p, scene.flex(40.0), tmp_path / "out.zarr", chunks=16)
+    # the run checks the input stores and creates the output; its tasks then open each once
+    assert sorted(map(str, opened)) == sorted([str(rest_p), str(w_p)] * 2 + [opened[2]] * 2)
+    assert not deform._OPENED._runs  # forgotten at the run's end
+    made = []
+    objects = deform._RunObjects(keep=2)
+    for run in ("a", "a", "b", "c", "a"):
+        objects.get(run, "x", lambda run=run: made.append(run) or run)
+    assert made == ["a", "b", "c", "a"]  # "a" made once for its first two tasks, again after two newer runs
+    assert list(objects._runs) == ["c", "a"]
+    objects.forget("a")
+    assert list(objects._runs) == ["c"]
+
+
 class _CountingArray:
     """A store array that counts the tiles read from it."""
 

@@ -584,6 +584,7 @@ def deform_chunked(
                 client.compute(counts, sync=True)
         finally:
             _TILES.forget(params["run"])
+            _OPENED.forget(params["run"])
         _write_ome_attrs(group, out_geom, name="deformed")
         _write_ome_attrs(labels["valid"], out_geom, name="valid", label=True)
         labels.attrs["ome"] = {"version": "0.5", "labels": ["valid"]}
@@ -1411,6 +1412,40 @@ class _TilePool:
 _TILES = _TilePool(_TILE_POOL_BYTES)
 
 
+class _RunObjects:
+    """Objects that the tasks of a chunked run share in one process, made once: the stores'
+    opened groups and arrays (opening a zarr store reads its metadata, which took about a tenth
+    of a task's time).  Entries of the ``keep`` latest runs are kept (a distributed worker is not
+    told when a run ends); :meth:`forget` drops a run's."""
+
+    def __init__(self, keep: int) -> None:
+        import threading
+
+        self.keep = int(keep)
+        self._runs: dict[str, dict[str, Any]] = {}  # oldest run first
+        self._lock = threading.Lock()
+
+    def get(self, run: str, key: str, make: Any) -> Any:
+        """Run ``run``'s object ``key``, made by ``make()`` the first time (once: the tasks that
+        want it meanwhile wait for it)."""
+        with self._lock:
+            objects = self._runs.get(run)
+            if objects is None:
+                objects = self._runs[run] = {}
+                while len(self._runs) > self.keep:
+                    del self._runs[next(iter(self._runs))]
+            if key not in objects:
+                objects[key] = make()
+            return objects[key]
+
+    def forget(self, run: str) -> None:
+        with self._lock:
+            self._runs.pop(run, None)
+
+
+_OPENED = _RunObjects(keep=2)
+
+
 def _tile_keys(tiles: np.ndarray) -> list[tuple[int, int, int]]:
     """The distinct tiles of ``tiles`` (zyx tile indices, (N, 3)) as keys, in their order."""
     return list(dict.fromkeys(tuple(int(v) for v in t) for t in tiles))
@@ -1491,15 +1526,18 @@ def _deform_and_store(chunk_index: np.ndarray, *, params: dict[str, Any], out_pa
     voxels, shape (1,)."""
     import zarr
 
-    group = zarr.open_group(store=out_path, mode="r+")
-    image = group["0"]
+    def arrays() -> tuple[Any, Any]:
+        group = zarr.open_group(store=out_path, mode="r+")
+        return group["0"], group["labels/valid/0"]
+
+    image, valid_array = _OPENED.get(params["run"], out_path, arrays)
     start = tuple(int(c) * chunks for c in chunk_index[0])
     stop = tuple(min(a + chunks, n) for a, n in zip(start, image.shape, strict=True))
     out = _deform_block(params, start, stop)
     where = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
     valid = np.isfinite(out)
     image[where] = np.where(valid, out, np.float32(params["default"]))
-    group["labels/valid/0"][where] = valid.astype(np.uint8)
+    valid_array[where] = valid.astype(np.uint8)
     return np.full(1, int(np.count_nonzero(valid)), np.int64)
 
 
@@ -1545,6 +1583,11 @@ class _BlockContext:
 
     @classmethod
     def open(cls, params: dict[str, Any]) -> _BlockContext:
+        """The run's context, opened once per process and run (:data:`_OPENED`)."""
+        return _OPENED.get(params["run"], "context", lambda: cls._open(params))
+
+    @classmethod
+    def _open(cls, params: dict[str, Any]) -> _BlockContext:
         import zarr
 
         rest_grid, w_grid = _grid_from_geometry(params["rest_geom"]), _grid_from_geometry(params["w_geom"])
