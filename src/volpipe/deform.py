@@ -1569,9 +1569,9 @@ def _deform_block(params: dict[str, Any], start: tuple[int, int, int], stop: tup
 @dataclass(frozen=True)
 class _BlockContext:
     """What every region of a chunked block reads: the run's parameters, grids and the stores'
-    arrays (opened once per block: opening a zarr array reads its metadata, which costs more than
-    decoding a tile), the tiles' source for the pool and the rest image's array when it does not
-    share the weights' grid."""
+    arrays (opened once per process and run, :data:`_OPENED`: opening a zarr array reads its
+    metadata, which costs more than decoding a tile), the tiles' source for the pool and the rest
+    image's array when it does not share the weights' grid."""
 
     params: dict[str, Any]
     out_grid: _Grid

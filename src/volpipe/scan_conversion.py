@@ -237,9 +237,9 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
            same_grid):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
     cell's centre and face centres (output voxels; ``faces``: :func:`_lattice`'s images and bones
-    of the faces normal to z, y and x); its rigid bone (corners and test voxels one-hot of one bone) or -1; up to
-    two one-hot bones met there (or -1); and its class of the body mask (:data:`_BODY` for every
-    cell without one)."""
+    of the faces normal to z, y and x); its rigid bone (corners and test voxels one-hot of one
+    bone) or -1; up to two one-hot bones met there (or -1); and its class of the body mask
+    (:data:`_BODY` for every cell without one)."""
     zim, zbo, yim, ybo, xim, xbo = faces
     cz, cy, cx = _cells_shape(wfull, step)
     err = np.zeros((cz, cy, cx), np.float32)
