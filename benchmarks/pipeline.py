@@ -3,8 +3,16 @@
 Reads ``<results>/<subject>/`` (written by ``volpipe run``) and its ``phantom/truth/`` folder and
 prints: segmentation Dice per bone, registration error over each bone's voxels (mean / max, in
 voxels), joint-centre errors (hinges: perpendicular to the axis), the weight store's bounds, the
-reposed-vs-scan figures of the volume SSD and of the piecewise-rigid baseline, and the wall time
-of every rule from Snakemake's benchmark files.  Usage::
+reposed-vs-scan figures of the volume SSD and of the piecewise-rigid baseline, the bone Dice
+budget of every pose, and the wall time of every rule from Snakemake's benchmark files.
+
+The budget says where the reposed bone Dice is lost.  Each bone's mask is moved rigidly by its
+4 x 4 transform onto the pose's grid (trilinear, kept at 0.5 and above: the binary form of the
+label vote of ``deform_labels``) and compared with the pose's true labels: the true base labels
+by the true transforms (the ceiling that the voxel grid itself sets: a voxelised shape moved and
+voxelised again), the true base labels by the registered transforms (what registration loses),
+the segmented labels by the registered transforms (segmentation and registration, no blend);
+beside them the volume SSD's figure from ``reposed/<pose>.json``.  Usage::
 
     python benchmarks/pipeline.py results/phantom
 """
@@ -79,6 +87,22 @@ def main() -> None:
                   f"body_dice {f['body_dice']:.3f}  bone_dice_mean {f.get('bone_dice_mean', float('nan')):.3f}  "
                   f"skin_distance {f['skin_distance_mm']:.2f} mm  near-joint ncc {f.get('ncc_near_joints', float('nan')):.3f}")
 
+    segmented = sitk.ReadImage(str(res / "segmentation/labels.nii.gz"))
+    for figure_file in sorted((res / "reposed").glob("*.json")):
+        rec = json.loads(figure_file.read_text())
+        pose = rec["pose"]
+        target = sitk.ReadImage(str(truth / f"labels-{pose}.nii.gz"))
+        registered = json.loads((res / "registration" / f"{pose}.json").read_text())["bones"]
+        rows = {
+            "voxel ceiling (true labels, true transforms)": (true_base, truth_tx[pose]),
+            "registration (true labels, registered)": (true_base, {b: r["matrix"] for b, r in registered.items()}),
+            "segmentation + registration (rigid)": (segmented, {b: r["matrix"] for b, r in registered.items()}),
+        }
+        parts = [f"{name} {np.mean([_moved_dice(labels, v['label'], tx[b], target) for b, v in bones.items()]):.3f}"
+                 for name, (labels, tx) in rows.items()]
+        print(f"bone Dice budget {pose}: " + ", ".join(parts)
+              + f", volume SSD {rec['ssd'].get('bone_dice_mean', float('nan')):.3f}")
+
     bench = res.parent / "benchmarks" / res.name
     total = 0.0
     for tsv in sorted(bench.glob("*.tsv")):
@@ -87,6 +111,20 @@ def main() -> None:
         total += float(row["s"])
         print(f"  time {tsv.stem:28s} {float(row['s']):7.1f} s  (max RSS {row['max_rss']} MB)")
     print(f"sum of rule wall times: {total:.0f} s")
+
+
+def _moved_dice(labels: sitk.Image, value: int, matrix: list, target: sitk.Image) -> float:
+    """Dice of label ``value`` of ``labels`` moved by the base-to-pose ``matrix`` (4 x 4, LPS mm)
+    onto ``target``'s grid (trilinear, kept at 0.5 and above) against the same label there."""
+    m = np.asarray(matrix, dtype=float)
+    inverse = np.linalg.inv(m)  # resampling maps the pose's points back to the base
+    tx = sitk.AffineTransform(3)
+    tx.SetMatrix(inverse[:3, :3].ravel().tolist())
+    tx.SetTranslation(inverse[:3, 3].tolist())
+    mask = sitk.Cast(sitk.BinaryThreshold(labels, value, value, 1, 0), sitk.sitkFloat32)
+    moved = sitk.GetArrayFromImage(sitk.Resample(mask, target, tx, sitk.sitkLinear, 0.0)) >= 0.5
+    true = sitk.GetArrayFromImage(target) == value
+    return float(2 * np.sum(moved & true) / max(moved.sum() + true.sum(), 1))
 
 
 if __name__ == "__main__":
