@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import SimpleITK as sitk
-from scenes import along_axis, smoothstep_weights
+from scenes import along_axis, on_grid, smoothstep_weights
 
 from volpipe import deform, preimage
 from volpipe.io import InputError, image_geometry
@@ -889,3 +889,63 @@ def test_cut_cells_meet_whole_cells_without_cracks(monkeypatch):
     assert np.nanmax(res.residual_vox[valid]) <= 0.5
     away = inside & (np.abs(np.abs(s) - ramp_end) > max(scene.grid.GetSpacing()))  # from the ramp's kinks
     np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[away], s[away], atol=0.02)
+
+
+def _truncated_chain(k: int) -> tuple[sitk.Image, VoxelWeights, sitk.Image, dict[str, np.ndarray]]:
+    """Four bones (a chain of three along the grid's x axis and one beside it) in a body of
+    flesh 3 mm around them, in air; weights a softmax of the distance to each bone (3 mm) kept
+    to the top ``k`` bones (one-hot within 1.5 mm of a bone), so that bones enter and leave the
+    kept ones all through the air; the chain and the side bone flexed by tens of degrees."""
+    grid = _grid(size=(48, 40, 24), spacing=(1.0, 0.9, 1.1), origin=(5.0, -3.0, 2.0), angle=0.3)
+    pts, center, ax, _ = along_axis(grid, 0)
+    frame = np.array(grid.GetDirection()).reshape(3, 3)
+    length = 12.0
+    starts = [center - 1.5 * length * ax, center - 0.5 * length * ax, center + 0.5 * length * ax,
+              center - 0.5 * length * ax + 12.0 * frame[:, 1]]
+    dist = []
+    for a in starts:
+        t = np.clip((pts - a) @ ax / length, 0.0, 1.0)
+        dist.append(np.linalg.norm(pts - (a + t[..., None] * length * ax), axis=-1))
+    dist = np.stack(dist, -1)
+    order = np.argsort(dist, axis=-1, kind="stable")[..., :k]
+    near = np.take_along_axis(dist, order, -1)
+    w = np.exp(-(near - near[..., :1]) / 3.0)
+    w /= w.sum(-1, keepdims=True)
+    w[near[..., 0] < 1.5] = np.eye(k)[0]
+    weights = VoxelWeights(order.astype(np.uint8), w.astype(np.float32), ["a", "b", "c", "d"],
+                           image_geometry(grid), method="test")
+    inside = (dist.min(-1) < 3.0).astype(np.uint8)
+    texture = 100 + 20 * np.sin(0.4 * pts[..., 0]) * np.cos(0.3 * pts[..., 1])
+    rest = on_grid(np.where(inside > 0, texture, 0.0).astype(np.float32), grid)
+    flex = frame[:, 2]
+    b = rigid_matrix(rotation_matrix(flex, np.radians(40.0)), np.zeros(3), center=starts[1])
+    transforms = {"a": np.eye(4), "b": b,
+                  "c": b @ rigid_matrix(rotation_matrix(flex, np.radians(50.0)), np.zeros(3), center=starts[2]),
+                  "d": rigid_matrix(rotation_matrix(frame[:, 1], np.radians(25.0)), np.zeros(3), center=starts[3])}
+    return rest, weights, on_grid(inside, grid), transforms
+
+
+def test_scan_gives_no_pre_image_beyond_the_residual_bound_where_truncated_weights_bend(monkeypatch):
+    """Weights kept to the top 2 of 4 bones: where a bone enters or leaves the kept ones, the blend
+    bends within a voxel, between an air cell's test voxels.  Such cells are polished voxel by
+    voxel, so every output voxel with a pre-image is within max_residual of its pre-image's
+    blend; kept linear (as a cell's test voxels alone would have them), some are not."""
+    rest, weights, body, transforms = _truncated_chain(2)
+    plans = []
+    real = deform._cell_plan
+    monkeypatch.setattr(deform, "_cell_plan", lambda *a, **k: plans.append((a, real(*a, **k))) or plans[-1][1])
+    res = deform.deform_volume(rest, weights, transforms, body=body, return_residual=True)
+    (err, _, klass, changes), plan = plans[-1]
+    from volpipe.scan_conversion import _AIR, _POLISH
+
+    # air cells whose test voxels alone would keep them linear are polished
+    assert np.any((klass == _AIR) & changes & (err <= deform._SCAN_AIR_KEPT * 0.5) & (plan == _POLISH))
+    valid = sitk.GetArrayFromImage(res.valid) == 1
+    assert valid.mean() > 0.4
+    assert np.nanmax(res.residual_vox[valid]) <= 0.5
+    # the same cells kept linear
+    monkeypatch.setattr(deform, "_cell_plan", lambda err, rigid, klass, changes, **k:
+                        real(err, rigid, klass, np.zeros_like(changes), **k))
+    linear = deform.deform_volume(rest, weights, transforms, body=body, return_residual=True)
+    kept = sitk.GetArrayFromImage(linear.valid) == 1
+    assert np.nanmax(linear.residual_vox[kept]) > 1.0

@@ -136,9 +136,10 @@ _MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswit
 _PIECEWISE_OPTIONS = dict(blend="linear", iterations=2, tolerance=1e-6, weight_interpolation="nearest", segment=64,
                           coarse=0, want_residual=False, method="fixed-point")
 # the scan conversion's cell plans (volpipe.scan_conversion): a cell whose affine error is below
-# this factor times the tolerance is kept linear; one wholly in the air whose error is above this
-# factor times max_residual gives no pre-image
-_SCAN_LINEAR, _SCAN_AIR = 3.0, 0.8
+# _SCAN_LINEAR times the tolerance is kept linear; one wholly in the air is kept linear below
+# _SCAN_AIR_KEPT times max_residual, polished up to _SCAN_AIR times max_residual and gives no
+# pre-image above
+_SCAN_LINEAR, _SCAN_AIR_KEPT, _SCAN_AIR = 3.0, 0.5, 0.8
 _SCAN_SPLIT = 2  # a fine cell is cut into this many sub-cells along each axis
 
 
@@ -912,16 +913,17 @@ def _scan_array(
     images, bones = _scan_lattice((True, True, True), *blended)  # the cells' corners
     faces = tuple(a for normal in ((True, False, False), (False, True, False), (False, False, True))
                   for a in _scan_lattice(normal, *blended))  # the test voxels of their faces
-    err, rigid, bone_a, bone_b, klass = _scan_cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq,
-                                                    code, oti, body_flat, rlay, rfull, rpi, bool(same_grid))
-    plan = _cell_plan(err, rigid, klass, step=step, tolerance=tolerance, max_residual=max_residual)
+    err, rigid, bone_a, bone_b, klass, changes = _scan_cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval,
+                                                             fwd, dq, code, oti, body_flat, rlay, rfull, rpi,
+                                                             bool(same_grid))
+    plan = _cell_plan(err, rigid, klass, changes, step=step, tolerance=tolerance, max_residual=max_residual)
     fine_cells = np.argwhere(plan == _FINE).astype(np.int64)
     fine_slot = np.full(plan.shape, -1, np.int64)
     fine_slot[plan == _FINE] = np.arange(len(fine_cells))
     fine_step = max(step // _SCAN_SPLIT, 1)
-    fine, fine_err = _scan_fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq,
-                                      code, oti)
-    fine_polish = fine_err > _SCAN_LINEAR * tolerance
+    fine, fine_err, fine_changes = _scan_fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx,
+                                                    wval, fwd, dq, code, oti)
+    fine_polish = (fine_err > _SCAN_LINEAR * tolerance) | fine_changes
     out = np.full(out_grid.shape, default, np.float32)
     status = np.zeros(out_grid.shape, np.uint8)
     pre = np.zeros((*out_grid.shape, 3) if want_residual else (1, 1, 1, 3))
@@ -930,7 +932,7 @@ def _scan_array(
         _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
               bone_a, bone_b, klass, rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default),
               bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance),
-              float(max_residual), int(iterations))
+              _SCAN_AIR * float(max_residual), float(max_residual), int(iterations))
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
     if want_residual:
@@ -940,16 +942,19 @@ def _scan_array(
     return out, status, residual
 
 
-def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, *, step: int, tolerance: float,
-               max_residual: float) -> np.ndarray:
-    """The scan conversion's plan of every cell from its affine error (output voxels), rigid bone
-    and body class (see :mod:`volpipe.scan_conversion`)."""
+def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, support_changes: np.ndarray, *, step: int,
+               tolerance: float, max_residual: float) -> np.ndarray:
+    """The scan conversion's plan of every cell from its affine error (output voxels), rigid bone,
+    body class and whether its weights' support changes (see :mod:`volpipe.scan_conversion`)."""
     plan = np.full(err.shape, _LINEAR, np.uint8)
     curved = (err > _SCAN_LINEAR * tolerance) & (rigid < 0)
     air = klass == _AIR
     plan[curved & ~air] = _POLISH
     if step > 1:  # cut in sub-cells, which are polished where they still bend
         plan[curved & ~air & (err > max_residual)] = _FINE
+    # in the air the affine pre-images are kept only with a margin for the error between the test
+    # voxels, and where the weights hold the same bones throughout (else they bend in between)
+    plan[air & ((err > _SCAN_AIR_KEPT * max_residual) | support_changes) & (rigid < 0)] = _POLISH
     plan[air & (err > _SCAN_AIR * max_residual) & (rigid < 0)] = _SKIP
     return plan
 

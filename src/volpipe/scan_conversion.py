@@ -17,16 +17,21 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
   scan-converted pre-image starts the skinning-aware iteration ``x <- x + A (y - M(x) x)``
   (``A`` the tetrahedron's inverse, a chord Newton method that, unlike the plain fixed point
   ``x <- M(x)^-1 y``, also converges where tissue is stretched), until the residual is below
-  ``tolerance``; where it ends above ``max_residual``, :mod:`volpipe.preimage`'s damped Newton
-  tries next from the affine pre-image, and a voxel whose residual stays above ``max_residual``
-  gets no pre-image from that tetrahedron.
+  ``tolerance`` (in the air: ``0.8 * max_residual``); where it ends above ``max_residual``,
+  :mod:`volpipe.preimage`'s damped Newton tries next from the affine pre-image, and a voxel
+  whose residual stays above ``max_residual`` gets no pre-image from that tetrahedron.
 * **Fine** cells (error above ``max_residual``) in or at the body: cut into two sub-cells along
   each axis whose corners are mapped exactly (the corners on a face shared with a cell that is
   not cut keep that face's affine map, so that no crack opens there); a sub-cell whose own
-  error is above ``3 * tolerance`` is polished.
-* Cells wholly in the **air** (with a body mask) whose error is below ``0.8 * max_residual``
-  are kept linear; the others give no pre-image (air holds no anatomy; the SSD's valid mask
-  says so).  (The factors are :mod:`volpipe.deform`'s ``_SCAN_LINEAR``, ``_SCAN_AIR`` and
+  error is above ``3 * tolerance``, or whose weights do not hold the same bones throughout
+  (see below), is polished.
+* Cells wholly in the **air** (with a body mask) whose error is below ``0.5 * max_residual``
+  are kept linear (the interpolation error between the test voxels can reach about 1.6 times
+  the largest found at them); those up to ``0.8 * max_residual`` are polished, as are those
+  whose weights do not hold the same bones throughout (weights kept to the top k bones: a bone
+  that enters or leaves them bends the blend within a voxel, between the test voxels);
+  the others give no pre-image (air holds no anatomy; the SSD's valid mask says so).  (The
+  factors are :mod:`volpipe.deform`'s ``_SCAN_LINEAR``, ``_SCAN_AIR_KEPT``, ``_SCAN_AIR`` and
   ``_SCAN_SPLIT``.)
 
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
@@ -232,14 +237,51 @@ def _test_gap(corner, a, b, c, gx, gy, gz, x0, y0, z0, ex, ey, ez, wfull):
     return math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2)
 
 
+@njit(fastmath=False, cache=True, inline="always")
+def _support_bits(widx, wval, wlay, z0, nz, y0, ny, x0, nx):
+    """Per weight voxel of the box of ``nz`` x ``ny`` x ``nx`` voxels from (z0, y0, x0): the bones
+    with a non-zero weight as bits (bone index modulo 64)."""
+    bits = np.zeros((nz, ny, nx), np.uint64)
+    for a in range(nz):
+        for b in range(ny):
+            row = wlay.z[z0 + a] + wlay.y[y0 + b]
+            for c in range(nx):
+                e = row + wlay.x[x0 + c]
+                v = np.uint64(0)
+                for s in range(widx.shape[1]):
+                    v |= np.uint64(wval[e, s] > 0.0) << np.uint64(widx[e, s] & 63)
+                bits[a, b, c] = v
+    return bits
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _support_changes(bits, z0, y0, x0, ez, ey, ex):
+    """Whether the bones with a non-zero weight (``bits``: :func:`_support_bits`) differ among the
+    voxels [z0, z0 + ez] x [y0, y0 + ey] x [x0, x0 + ex] of the bits' box.
+
+    Where the weights are kept to the top k bones, a bone that enters or leaves them bends the
+    blend within a voxel, which a cell's test voxels may not see (often in a band a voxel or two
+    wide, where three bones weigh about the same).  A change between two bones whose indices are
+    64 apart goes unseen."""
+    union = np.uint64(0)
+    common = ~np.uint64(0)
+    for a in range(z0, z0 + ez + 1):
+        for b in range(y0, y0 + ey + 1):
+            for c in range(x0, x0 + ex + 1):
+                union |= bits[a, b, c]
+                common &= bits[a, b, c]
+    return union != common
+
+
 @njit(parallel=True, fastmath=False, cache=True)
 def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
            same_grid):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
     cell's centre and face centres (output voxels; ``faces``: :func:`_lattice`'s images and bones
     of the faces normal to z, y and x); its rigid bone (corners and test voxels one-hot of one
-    bone) or -1; up to two one-hot bones met there (or -1); and its class of the body mask
-    (:data:`_BODY` for every cell without one)."""
+    bone) or -1; up to two one-hot bones met there (or -1); its class of the body mask
+    (:data:`_BODY` for every cell without one); and, for a cell wholly in the air, whether the
+    bones with a non-zero weight change within it (:func:`_support_changes`)."""
     zim, zbo, yim, ybo, xim, xbo = faces
     cz, cy, cx = _cells_shape(wfull, step)
     err = np.zeros((cz, cy, cx), np.float32)
@@ -247,12 +289,15 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
     bone_a = np.full((cz, cy, cx), -1, np.int16)
     bone_b = np.full((cz, cy, cx), -1, np.int16)
     klass = np.full((cz, cy, cx), _BODY, np.uint8)
+    changes = np.zeros((cz, cy, cx), np.bool_)
     with_body = body.shape[0] > 0
     for kz in prange(cz):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         corner = np.empty((2, 2, 2, 3))
         z0 = kz * step
         ez = min(z0 + step, wfull[0] - 1) - z0
+        # the bones of the weights of the planes of this row of cells (air is known with a body mask)
+        bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, 0, wfull[1], 0, wfull[2])
         for ky in range(cy):
             y0 = ky * step
             ey = min(y0 + step, wfull[1] - 1) - y0
@@ -306,7 +351,9 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
                                     inside += _in_body(body, rlay, rfull, rpi, p0, p1, p2) == 1
                             total += ex + 1
                     klass[kz, ky, kx] = _AIR if inside == 0 else (_BODY if inside == total else _MIXED)
-    return err, rigid, bone_a, bone_b, klass
+                    if inside == 0 and not same:
+                        changes[kz, ky, kx] = _support_changes(bits, 0, y0, x0, ez, ey, ex)
+    return err, rigid, bone_a, bone_b, klass, changes
 
 
 @njit(parallel=True, fastmath=False, cache=True)
@@ -315,11 +362,13 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
     cell (``fine_cells``: (F, 3) zyx; sub-cell corner i of an axis at voxel offset
     ``min(i * fine_step, edge)``): mapped exactly, except on a face, edge or corner shared with a
     cell that is not fine, where they keep that cell's piecewise-affine map (so that no crack
-    opens between the two); and each sub-cell's affine error (F, n, n, n)."""
+    opens between the two); each sub-cell's affine error (F, n, n, n); and whether the bones with
+    a non-zero weight change within it (:func:`_support_changes`; F, n, n, n)."""
     cz, cy, cx = plan.shape
     n = -(-step // fine_step)
     out = np.zeros((max(fine_cells.shape[0], 1), n + 1, n + 1, n + 1, 3))
     err = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.float32)
+    changes = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.bool_)
     for t in prange(fine_cells.shape[0]):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         corner = np.empty((2, 2, 2, 3))
@@ -333,6 +382,7 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
                 for dx in range(2):
                     for i in range(3):
                         corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
+        bits = _support_bits(widx, wval, wlay, z0, ez + 1, y0, ey + 1, x0, ex + 1)
         for k in range(-(-ez // fine_step) + 1):
             oz_ = min(k * fine_step, ez)
             for j in range(-(-ey // fine_step) + 1):
@@ -381,7 +431,8 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
                                            _local(z0 + pz, z0 + sz0, z0 + sz1, wfull[0]))
                         e = max(e, math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2))
                     err[t, k, j, i] = e
-    return out, err
+                    changes[t, k, j, i] = _support_changes(bits, sz0, sy0, sx0, sz1 - sz0, sy1 - sy0, sx1 - sx0)
+    return out, err, changes
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -448,13 +499,13 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval), ``grids`` (rlay, rfull, rpi, opm,
     oti, pout, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
     body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
-    tol, max_res, iterations) and ``scratch`` (the blend's, then Newton's start, best point, 15
+    tol, air_tol, max_res, iterations) and ``scratch`` (the blend's, then Newton's start, best point, 15
     floats and an empty, writable flag array: no tile is ever missing in memory)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
     rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay = grids
     fwd, inv, dq = bones
     rigid, bone_a, bone_b, klass, polish = cell
-    keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations = options
+    keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations = options
     acc, touched, m, xs, xb, nscratch, wanted = scratch
     nz, ny, nx = out.shape
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
@@ -506,6 +557,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     else:
         level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
     top = 2 * (_LEVEL_BONE if snap else level) + 1
+    stop = air_tol if klass == _AIR else tol  # the polish's target: air holds no anatomy
     # the rest grid's continuous index along a row: its value at x = 0, plus (q0, q1, q2) per voxel
     q0 = rpi[0, 0] * a00 + rpi[0, 1] * a10 + rpi[0, 2] * a20
     q1 = rpi[1, 0] * a00 + rpi[1, 1] * a10 + rpi[1, 2] * a20
@@ -562,7 +614,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                                                         blend, acc, touched, m)
                             g0, g1, g2 = x - f0, y - f1, z - f2
                             rn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-                            if rn <= tol or it == iterations:
+                            if rn <= stop or it == iterations:
                                 break
                             w0 += a00 * g0 + a01 * g1 + a02 * g2
                             w1 += a10 * g0 + a11 * g1 + a12 * g2
@@ -608,7 +660,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
 @njit(parallel=True, fastmath=False, cache=True)
 def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass, rest, body,
           rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv,
-          dq, blend, tol, max_res, iterations):
+          dq, blend, tol, air_tol, max_res, iterations):
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
     physical pre-images, when ``keep_pre``), slab by slab of output planes in parallel."""
     nz = out.shape[0]
@@ -643,13 +695,13 @@ def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish
     for sl in prange(nslab):
         _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
-                   wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax)
+                   wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax)
 
 
 @njit(fastmath=False, cache=True)
 def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
                rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
-               wlay, widx, wval, fwd, inv, dq, blend, tol, max_res, iterations, prio, zmin, zmax):
+               wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax):
     """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)),
     in the cells' order."""
     nz = out.shape[0]
@@ -661,7 +713,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
     arrays = (out, status, prio, pre, rest, body, widx, wval)
     grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay)
     bones = (fwd, inv, dq)
-    options = (keep_pre, nearest, default, bone_priority, blend, tol, max_res, iterations)
+    options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations)
     v = np.empty((4, 3))
     u = np.empty((4, 3))
     cv = np.empty((2, 2, 2, 3))
