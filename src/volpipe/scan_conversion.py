@@ -296,7 +296,8 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
         corner = np.empty((2, 2, 2, 3))
         z0 = kz * step
         ez = min(z0 + step, wfull[0] - 1) - z0
-        # the bones of the weights of the planes of this row of cells (air is known with a body mask)
+        # the bones weighted at each voxel of this plane of cells (only air cells, known with a
+        # body mask, are checked)
         bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, 0, wfull[1], 0, wfull[2])
         for ky in range(cy):
             y0 = ky * step
@@ -499,8 +500,9 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval), ``grids`` (rlay, rfull, rpi, opm,
     oti, pout, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
     body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
-    tol, air_tol, max_res, iterations) and ``scratch`` (the blend's, then Newton's start, best point, 15
-    floats and an empty, writable flag array: no tile is ever missing in memory)."""
+    tol, air_tol (the polish's target in the air), max_res, iterations) and ``scratch`` (the
+    blend's, then Newton's start, best point, 15 floats and an empty, writable flag array: no tile
+    is ever missing in memory)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
     rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay = grids
     fwd, inv, dq = bones
