@@ -28,7 +28,8 @@ import numpy as np
 import SimpleITK as sitk
 import zarr
 
-from volpipe.spatial import apply_matrix, voxel_points
+from volpipe import evaluate
+from volpipe.spatial import apply_matrix, sitk_from_matrix, voxel_points
 
 
 def main() -> None:
@@ -43,10 +44,9 @@ def main() -> None:
     seg = sitk.GetArrayFromImage(sitk.ReadImage(str(res / "segmentation/labels.nii.gz")))
     voxel = float(np.mean(true_base.GetSpacing()))
 
-    dice = {b: 2 * np.sum((seg == v["label"]) & (tb == v["label"]))
-            / max(np.sum(seg == v["label"]) + np.sum(tb == v["label"]), 1) for b, v in bones.items()}
-    worst = min(dice, key=dice.get)
-    print(f"segmentation Dice: min {dice[worst]:.3f} ({worst}), mean {np.mean(list(dice.values())):.3f}")
+    seg_dice = {b: evaluate.dice(seg == v["label"], tb == v["label"]) for b, v in bones.items()}
+    worst = min(seg_dice, key=seg_dice.get)
+    print(f"segmentation Dice: min {seg_dice[worst]:.3f} ({worst}), mean {np.mean(list(seg_dice.values())):.3f}")
 
     truth_tx = json.loads((truth / "transforms.json").read_text())["poses"]
     worst_mean = worst_max = 0.0
@@ -92,11 +92,12 @@ def main() -> None:
         rec = json.loads(figure_file.read_text())
         pose = rec["pose"]
         target = sitk.ReadImage(str(truth / f"labels-{pose}.nii.gz"))
-        registered = json.loads((res / "registration" / f"{pose}.json").read_text())["bones"]
+        registered = {b: r["matrix"] for b, r in
+                      json.loads((res / "registration" / f"{pose}.json").read_text())["bones"].items()}
         rows = {
             "voxel ceiling (true labels, true transforms)": (true_base, truth_tx[pose]),
-            "registration (true labels, registered)": (true_base, {b: r["matrix"] for b, r in registered.items()}),
-            "segmentation + registration (rigid)": (segmented, {b: r["matrix"] for b, r in registered.items()}),
+            "registration (true labels, registered)": (true_base, registered),
+            "segmentation + registration (rigid)": (segmented, registered),
         }
         parts = [f"{name} {np.mean([_moved_dice(labels, v['label'], tx[b], target) for b, v in bones.items()]):.3f}"
                  for name, (labels, tx) in rows.items()]
@@ -116,15 +117,11 @@ def main() -> None:
 def _moved_dice(labels: sitk.Image, value: int, matrix: list, target: sitk.Image) -> float:
     """Dice of label ``value`` of ``labels`` moved by the base-to-pose ``matrix`` (4 x 4, LPS mm)
     onto ``target``'s grid (trilinear, kept at 0.5 and above) against the same label there."""
-    m = np.asarray(matrix, dtype=float)
-    inverse = np.linalg.inv(m)  # resampling maps the pose's points back to the base
-    tx = sitk.AffineTransform(3)
-    tx.SetMatrix(inverse[:3, :3].ravel().tolist())
-    tx.SetTranslation(inverse[:3, 3].tolist())
+    # resampling maps the pose's points back to the base
+    tx = sitk_from_matrix(np.linalg.inv(np.asarray(matrix, dtype=float)))
     mask = sitk.Cast(sitk.BinaryThreshold(labels, value, value, 1, 0), sitk.sitkFloat32)
     moved = sitk.GetArrayFromImage(sitk.Resample(mask, target, tx, sitk.sitkLinear, 0.0)) >= 0.5
-    true = sitk.GetArrayFromImage(target) == value
-    return float(2 * np.sum(moved & true) / max(moved.sum() + true.sum(), 1))
+    return evaluate.dice(moved, sitk.GetArrayFromImage(target) == value)
 
 
 if __name__ == "__main__":
