@@ -308,13 +308,14 @@ def run_chunked(args) -> None:
     with tempfile.TemporaryDirectory() as warm:
         deform.deform_chunked(deform.write_volume_zarr(small, Path(warm) / "r.zarr", chunks=16),
                               write_weights(vws, Path(warm) / "w.zarr", chunks=16), tws, Path(warm) / "o.zarr",
-                              chunks=16)
+                              chunks=16, blend=args.blend, method=args.method)
     t = time.perf_counter()
-    deform.deform_chunked(rest_p, w_p, transforms, out_p, chunks=c, body=not args.no_body)
+    deform.deform_chunked(rest_p, w_p, transforms, out_p, chunks=c, body=not args.no_body, blend=args.blend,
+                          method=args.method)
     t_ssd = time.perf_counter() - t
     valid = zarr.open_group(store=str(out_p), mode="r")["labels/valid/0"]
     frac = float(np.mean([np.mean(valid[z0:z0 + c]) for z0 in range(0, nz, c)]))
-    print(f"chunked ssd: {t_ssd:.1f} s, valid fraction {frac:.4f}")
+    print(f"chunked ssd ({args.blend}, {args.method}): {t_ssd:.1f} s, valid fraction {frac:.4f}")
     print(f"ssd: {nvox / t_ssd / 1e6:.1f} Mvox/s, sitk_resample: n/a Mvox/s, ratio: n/a")
 
 
@@ -323,7 +324,7 @@ def main(argv=None) -> int:
     ap.add_argument("--shape", type=int, nargs=3, default=[255, 255, 100], metavar=("X", "Y", "Z"))
     ap.add_argument("--blend", choices=deform.BLENDS, default="linear")
     ap.add_argument("--method", choices=deform.METHODS, default="scan",
-                    help="in memory: deform_volume's method (the chunked path always runs fixed-point)")
+                    help="how the pre-images are found (deform_volume's and deform_chunked's method)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--chunked", action="store_true", help="use the zarr/dask path (default above 64 Mvox)")
     ap.add_argument("--chunks", type=int, default=64)

@@ -302,7 +302,7 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
     mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend, segment=16, method="fixed-point")
     out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, blend=blend,
-                                nifti=tmp_path / "out.nii.gz")
+                                nifti=tmp_path / "out.nii.gz", method="fixed-point")
     img = deform.read_volume_zarr(out)
     valid = deform.read_volume_zarr(out, array="labels/valid/0")
     np.testing.assert_array_equal(sitk.GetArrayFromImage(valid), sitk.GetArrayFromImage(mem.valid))
@@ -312,11 +312,61 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
     assert np.allclose(nii.GetDirection(), scene.rest.GetDirection(), atol=1e-6)
 
 
+@pytest.mark.parametrize("blend", deform.BLENDS)
+def test_chunked_scan_conversion_equals_in_memory(scene, tmp_path, blend, monkeypatch):
+    # each block scan converts only the weight tiles that can reach it (with their neighbours):
+    # a tile its bound missed would leave voxels without a pre-image (or with another one, in a
+    # fold); the block computes in the whole grids' indices, so the result is the in-memory one
+    # bit for bit
+    rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=8)
+    weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=8)
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend)
+    reads = []
+    real = deform._scan_tiles
+    monkeypatch.setattr(deform, "_scan_tiles",
+                        lambda c, a, b, need, loaded, r: reads.append(int(loaded.sum())) or real(c, a, b, need, loaded, r))
+    out = deform.deform_chunked(rest, weights, tr, tmp_path / "out.zarr", chunks=8, blend=blend)
+    tiles = np.prod([-(-n // 8) for n in scene.rest.GetSize()])
+    assert 0 < len(reads) <= tiles
+    if blend == "linear":  # (dual quaternions' bound has a wide margin: every block reads all here)
+        assert min(reads) < tiles  # blocks ran on part of the grid
+    valid = sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0"))
+    np.testing.assert_array_equal(valid, sitk.GetArrayFromImage(mem.valid))
+    assert 0.3 < valid.mean() < 1.0
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                                  sitk.GetArrayFromImage(mem.image))  # the same arithmetic, block by block
+
+
+def test_chunked_scan_conversion_with_a_body_and_a_small_pool_equals_in_memory(tmp_path, monkeypatch):
+    # the fold (body priority, air cells) block by block; with a pool of 20 tiles the blocks that
+    # need more are halved across their rows
+    fold = FoldScene()
+    rest = deform.write_volume_zarr(fold.rest, tmp_path / "rest.zarr", chunks=8, body=fold.body)
+    weights = write_weights(fold.weights, tmp_path / "weights.zarr", chunks=8)
+    mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body)
+    regions = []
+    real = deform._scan_region
+    tile_bytes = 8 ** 3 * (4 * 2 + 2 + 1 + 4 + 1)  # weights and indices of 2 bones, one-hot, rest, body
+    monkeypatch.setattr(deform, "_TILES", deform._TilePool(20 * tile_bytes))
+    monkeypatch.setattr(deform, "_scan_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
+    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=8)
+    blocks = np.prod([-(-n // 8) for n in fold.rest.GetSize()])
+    assert len(regions) > blocks  # some blocks were halved
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                  sitk.GetArrayFromImage(mem.valid))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                                  sitk.GetArrayFromImage(mem.image))  # the same arithmetic, block by block
+    where, expected = fold.folded_body()
+    np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out))[where], expected[where],
+                               atol=1e-3)
+
+
 def test_chunked_output_equals_in_memory_when_every_voxel_is_solved(scene, stores, tmp_path):
     # coarse=1: the kernel reads per-voxel blend matrices, which the tile pool builds with each tile
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
     mem = deform.deform_volume(scene.rest, scene.weights, tr, segment=16, coarse=1, method="fixed-point")
-    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, coarse=1)
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, coarse=1, method="fixed-point")
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
@@ -333,7 +383,7 @@ def test_chunked_blocks_split_under_a_memory_budget_equal_in_memory(scene, store
     real = deform._deform_region
     monkeypatch.setattr(deform, "_TILES", deform._TilePool(0))
     monkeypatch.setattr(deform, "_deform_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
-    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, method="fixed-point")
     blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
     assert len(regions) > 4 * blocks
     assert any(b[0] - a[0] <= 4 and b[1] - a[1] <= 4 for a, b in regions)  # down to one cell row
@@ -364,7 +414,7 @@ def test_chunked_blocks_read_the_tiles_their_misses_name(scene, stores, tmp_path
     monkeypatch.setattr(deform, "_block_tiles", own_tile)
     monkeypatch.setattr(deform, "_MAX_GROW", 1)
     monkeypatch.setattr(deform, "_deform_tiles", lambda c, a, b, t, r: counts.append(len(t)) or real(c, a, b, t, r))
-    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16)
+    out = deform.deform_chunked(*stores, tr, tmp_path / "out.zarr", chunks=16, method="fixed-point")
     blocks = np.prod([-(-n // 16) for n in scene.rest.GetSize()])
     assert len(counts) > blocks and max(counts) > 1  # blocks ran again with the tiles named
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
@@ -701,7 +751,8 @@ def test_body_priority_chunked_equals_in_memory(tmp_path):
     weights = write_weights(fold.weights, tmp_path / "weights.zarr", chunks=16)
     mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body, segment=16,
                                method="fixed-point")
-    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=16)
+    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=16,
+                                method="fixed-point")
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
@@ -711,7 +762,8 @@ def test_body_priority_chunked_equals_in_memory(tmp_path):
     # body=False leaves the store's mask aside: the in-memory result without a body, where the
     # folded voxels take their air pre-image
     bare = deform.deform_volume(fold.rest, fold.weights, fold.transforms, segment=16, method="fixed-point")
-    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "bare.zarr", chunks=16, body=False)
+    out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "bare.zarr", chunks=16, body=False,
+                                method="fixed-point")
     got = sitk.GetArrayFromImage(deform.read_volume_zarr(out))
     np.testing.assert_allclose(got, sitk.GetArrayFromImage(bare.image), atol=1e-5)
     where, expected = fold.folded_body()
@@ -772,7 +824,8 @@ def test_tissue_stretched_beyond_the_fixed_points_reach_has_pre_images(tmp_path)
     rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=16)
     weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=16)
     mem = deform.deform_volume(scene.rest, scene.weights, scene.transforms, segment=16, method="fixed-point")
-    out = deform.deform_chunked(rest, weights, scene.transforms, tmp_path / "out.zarr", chunks=16)
+    out = deform.deform_chunked(rest, weights, scene.transforms, tmp_path / "out.zarr", chunks=16,
+                                method="fixed-point")
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
                                   sitk.GetArrayFromImage(mem.valid))
     np.testing.assert_allclose(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
@@ -792,7 +845,7 @@ def test_dense_sampling_is_the_layout_sampling_of_a_whole_array():
     for nearest in (False, True):
         for x, y, z in rng.uniform(-1.0, 7.5, size=(300, 3)):
             value, inside, _ = preimage._sample(flat, layout, full, identity, x, y, z, nearest, -5.0)
-            dense, dense_inside = preimage._sample_dense(flat, full, x, y, z, nearest, -5.0)
+            dense, dense_inside = preimage._sample_dense(flat, full, layout, x, y, z, nearest, -5.0)
             assert (dense, dense_inside) == (value, inside)
             expected_inside = all(-0.5 <= c <= n - 0.5 for c, n in zip((x, y, z), shape[::-1], strict=True))
             assert dense_inside == expected_inside

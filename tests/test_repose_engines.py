@@ -71,11 +71,15 @@ def test_memory_engine_is_the_default_ignores_a_scheduler_and_equals_chunked(cas
         same, _ = _repose(case, tmp_path / "memory", options={"engine": "memory"}, scheduler="tcp://127.0.0.1:9")
     np.testing.assert_array_equal(same, default)
     assert figures["engine"] == "memory" and figures["method"] == "scan"
-    # the chunked engine with the memory engine's warm-start segment (64) gives the result of its
-    # fixed-point method
+    # the chunked engine gives the memory engine's result by either method (the fixed point with
+    # the memory engine's warm-start segment, 64)
+    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 16})
+    assert chunked_figures["method"] == "scan"
+    np.testing.assert_allclose(chunked, default, atol=1e-4)
+    assert chunked_figures["ssd"] == pytest.approx(figures["ssd"], abs=1e-6)
     fixed, fixed_figures = _repose(case, tmp_path / "fixed", options={"method": "fixed-point"})
-    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 64,
-                                                                           "method": "scan"})
+    chunked, chunked_figures = _repose(case, tmp_path / "chunked_fixed",
+                                       options={"engine": "chunked", "chunks": 64, "method": "fixed-point"})
     assert chunked_figures["method"] == "fixed-point"
     np.testing.assert_allclose(chunked, fixed, atol=1e-4)
     assert chunked_figures["ssd"] == pytest.approx(fixed_figures["ssd"], abs=1e-6)

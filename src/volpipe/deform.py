@@ -23,7 +23,7 @@ blend bends further than ``max_residual`` are cut in two along each axis first. 
 and body priority decide between the pre-images of a fold, as below.  A cell wholly in the air
 (with a body mask) whose blend bends by more than ``0.8 * max_residual`` gives no pre-images.
 
-``method="fixed-point"`` (the chunked path's, :func:`deform_chunked`) solves ``M(x) x = y`` by
+``method="fixed-point"`` solves ``M(x) x = y`` by
 the skinning-aware fixed point ``x <- M(x)^-1 y``.  Solving every voxel is the expensive part,
 so the output grid is covered by coarse cells of ``coarse`` voxels:
 
@@ -59,11 +59,13 @@ and direction).  Output voxels whose best residual exceeds ``max_residual`` voxe
 pre-image lies outside the rest grid, get no pre-image: they are 0 in ``valid`` and hold
 ``default`` in the image.
 
-The fixed point's kernels are numba, in :mod:`volpipe.preimage` (``parallel=True`` over rows in memory; one
-block per dask task, without the GIL, in the chunked path, where :func:`deform_chunked` maps
-:func:`_deform_block` over the output chunks, each block reading only the tiles of the zarr
-stores that can hold its pre-images, through a pool of decoded tiles that the process's blocks
-share).
+The kernels are numba, in :mod:`volpipe.preimage` (the fixed point's) and
+:mod:`volpipe.scan_conversion` (``parallel=True`` in memory; one block per dask task, without the
+GIL, in the chunked path, where :func:`deform_chunked` maps :func:`_deform_block` over the output
+chunks, each block reading only the tiles of the zarr stores that can hold its pre-images, through
+a pool of decoded tiles that the process's blocks share).  Both methods run in both paths: the
+scan conversion of a block converts the cells of the weight tiles whose bones' motions can reach
+it (:func:`_scan_region`).
 """
 
 from __future__ import annotations
@@ -96,10 +98,21 @@ from volpipe.preimage import (
     _run_parallel,
     _run_serial,
 )
-from volpipe.scan_conversion import _AIR, _FINE, _LINEAR, _POLISH, _SKIP, _scan
-from volpipe.scan_conversion import _cells as _scan_cells
-from volpipe.scan_conversion import _fine_nodes as _scan_fine_nodes
-from volpipe.scan_conversion import _lattice as _scan_lattice
+from volpipe.scan_conversion import (
+    _AIR,
+    _FINE,
+    _LINEAR,
+    _POLISH,
+    _SKIP,
+    _cells,
+    _cells_serial,
+    _fine_nodes,
+    _fine_nodes_serial,
+    _lattice,
+    _lattice_serial,
+    _scan,
+    _scan_serial,
+)
 from volpipe.scan_conversion import _residuals as _scan_residuals
 from volpipe.spatial import index_to_physical_matrix
 
@@ -141,6 +154,9 @@ _PIECEWISE_OPTIONS = dict(blend="linear", iterations=2, tolerance=1e-6, weight_i
 # pre-image above
 _SCAN_LINEAR, _SCAN_AIR_KEPT, _SCAN_AIR = 3.0, 0.5, 0.8
 _SCAN_SPLIT = 2  # a fine cell is cut into this many sub-cells along each axis
+# the scan conversion's kernels, serial (one chunked block per dask task) and parallel (in memory)
+_SCAN_KERNELS = {False: (_lattice_serial, _cells_serial, _fine_nodes_serial, _scan_serial),
+                 True: (_lattice, _cells, _fine_nodes, _scan)}
 
 
 @dataclass(frozen=True)
@@ -465,6 +481,7 @@ def deform_chunked(
     pad: int = 4,
     body: bool = True,
     nifti: str | os.PathLike[str] | None = None,
+    method: str = "scan",
 ) -> Path:
     """Deform a zarr rest volume block by block over the output chunks, each block reading only
     the tiles of the stores that it needs (memory bounds: :func:`_deform_block`).
@@ -489,9 +506,11 @@ def deform_chunked(
         A dask distributed client (or its address); the threaded scheduler by default.
     reference : SimpleITK.Image or geometry dict, optional
         Output grid; the rest grid by default.
-    blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse, bone_priority
-        As :func:`deform_volume` (``chunks`` must be a multiple of ``coarse``); with the same
-        options and ``segment=chunks`` the two agree voxel for voxel.
+    blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse, bone_priority, method
+        As :func:`deform_volume` (``chunks`` must be a multiple of ``coarse``).  With the same
+        options the two agree: ``method="scan"`` to float rounding (each block scan converts the
+        cells of the weight grid that can reach it, :func:`_scan_region`), ``"fixed-point"`` voxel
+        for voxel with ``segment=chunks``.
     pad : int
         Voxels added around each block's input region.
     body : bool
@@ -509,6 +528,7 @@ def deform_chunked(
     import zarr
 
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks, coarse)
+    _check_method(method, weight_interpolation)
     rest_p, weights_p = Path(rest_zarr), Path(weights_zarr)
     rest_group = _open_group(rest_p, "rest volume store")
     weights_group = _open_group(weights_p, "weights store")
@@ -536,10 +556,14 @@ def deform_chunked(
     else:
         out_geom = dict(reference) if reference is not None else dict(rest_geom)
     mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
-    lo, hi, olo, ohi, presence = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+    lo, hi, olo, ohi, presence, fallback = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
     out_grid = _grid_from_geometry(out_geom)
+    w_grid = _grid_from_geometry(w_geom)
+    scan = method == "scan" and min(w_grid.shape) >= 2  # a grid one voxel thin has no cells: fixed point
+    reach_lo, reach_hi = (_scan_reach(presence | fallback, mats, w_grid, out_grid, chunks, blend) if scan
+                          else (np.zeros((0, 3)), np.zeros((0, 3))))
     if bone_priority:
-        rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, _grid_from_geometry(w_geom), out_grid)
+        rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
     else:
         rigid_lo, rigid_hi = _empty_boxes(len(bones))
 
@@ -551,6 +575,7 @@ def deform_chunked(
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
         segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=uuid.uuid4().hex,
+        scan=scan, reach_lo=reach_lo, reach_hi=reach_hi, bone_priority=bool(bone_priority),
     )
     out_p = Path(out_zarr)
     with atomic_path(out_p, directory=True) as tmp:
@@ -784,6 +809,14 @@ def _check_options(blend: str, weight_interpolation: str, iterations: int, toler
         raise InputError(f"deform: need 0 < tolerance <= max_residual, got {tolerance!r}, {max_residual!r}")
 
 
+def _check_method(method: str, weight_interpolation: str) -> None:
+    if method not in METHODS:
+        raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
+    if method == "scan" and weight_interpolation != "linear":
+        raise InputError("deform: method 'scan' needs weight_interpolation 'linear' (nearest-voxel weights tear the "
+                         "forward map at every voxel face); use method 'fixed-point'")
+
+
 def _check_weight_arrays(weights: Any) -> tuple[np.ndarray, np.ndarray]:
     idx = np.asarray(weights.indices)
     w = np.asarray(weights.weights)
@@ -822,11 +855,7 @@ def _deform_array(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-memory driver shared by the public functions: (image, status uint8, residual)."""
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
-    if method not in METHODS:
-        raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
-    if method == "scan" and weight_interpolation != "linear":
-        raise InputError("deform: method 'scan' needs weight_interpolation 'linear' (nearest-voxel weights tear the "
-                         "forward map at every voxel face); use method 'fixed-point'")
+    _check_method(method, weight_interpolation)
     idx, w = _check_weight_arrays(weights)
     mats = _bone_matrices(list(weights.bones), transforms, "skinning weights")
     w_grid = _grid_from_geometry(weights.geometry)
@@ -897,49 +926,112 @@ def _scan_array(
     """``method="scan"`` of :func:`_deform_array` (:mod:`volpipe.scan_conversion`)."""
     step = max(int(coarse), 1)
     k = idx.shape[3]
-    widx, wval = idx.reshape(-1, k), w.reshape(-1, k)
-    wlay, rlay = _dense_layout(idx.shape), _dense_layout(rest_arr.shape)
-    wfull, rfull = np.asarray(w_grid.shape, np.int64), np.asarray(rest_grid.shape, np.int64)
-    wtp, wpi = w_grid.to_phys[:3].copy(), w_grid.to_index[:3].copy()
-    rpi = rest_grid.to_index[:3].copy()
+    weights = _ScanWeights(w_grid, _dense_layout(idx.shape), idx.reshape(-1, k), w.reshape(-1, k))
+    same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
+    rest = _ScanRest(rest_grid, np.zeros(3, np.int64), np.ascontiguousarray(rest_arr, dtype=np.float32),
+                     np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1),
+                     bool(same_grid))
+    active = np.ones(_scan_cell_counts(w_grid.shape, step), np.uint8)
+    out, status, pre = _scan_box(weights, rest, mats, out_grid, np.zeros(3, np.int64), active, None,
+                                 out_start=np.zeros(3, np.int64), out_shape=out_grid.shape, parallel=True,
+                                 blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
+                                 default=default, nearest_sample=nearest_sample, step=step,
+                                 want_residual=want_residual, bone_priority=bone_priority)
+    if want_residual:
+        wfull = np.asarray(w_grid.shape, np.int64)
+        residual = _scan_residuals(status, pre, out_grid.to_phys[:3].copy(), np.ascontiguousarray(out_grid.to_index[:3, :3]),
+                                   w_grid.to_index[:3].copy(), wfull, weights.layout, weights.idx, weights.w,
+                                   mats.forward, mats.dual_quat, BLENDS.index(blend))
+    else:
+        residual = np.full(out_grid.shape, np.nan, np.float32)
+    return out, status, residual
+
+
+class _ScanWeights(NamedTuple):
+    """The weights that a scan conversion reads: their grid, the layout of the flat arrays (of the
+    whole grid: global voxel indices) and the flat (N, k) bone indices and weights."""
+
+    grid: _Grid
+    layout: _Layout
+    idx: np.ndarray
+    w: np.ndarray
+
+
+class _ScanRest(NamedTuple):
+    """The rest image that a scan conversion samples: the box of its ``grid`` from voxel ``start``
+    (zyx) held in ``image`` (C order), with the body mask of the box (flat; empty without one), and
+    whether the box is the whole grid and that grid the weights' (the body's voxels are then
+    counted directly)."""
+
+    grid: _Grid
+    start: np.ndarray
+    image: np.ndarray
+    body: np.ndarray
+    same_grid: bool
+
+
+def _scan_cell_counts(shape: tuple[int, ...], step: int) -> tuple[int, int, int]:
+    """Coarse cells of the scan conversion along z, y, x of a weight grid of ``shape``: cell k spans
+    voxels [k * step, min(k * step + step, n - 1)]."""
+    return tuple(max((int(n) - 2) // step + 1, 0) for n in shape[:3])  # type: ignore[return-value]
+
+
+def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_grid: _Grid, c0: np.ndarray,
+              active: np.ndarray, scanned: np.ndarray | None, *, out_start: np.ndarray, out_shape: tuple[int, ...],
+              parallel: bool, blend: str, iterations: int, tolerance: float, max_residual: float, default: float,
+              nearest_sample: bool, step: int, want_residual: bool,
+              bone_priority: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan-convert the cells of a box of the weight grid into the box of ``out_shape`` voxels of
+    the output grid from voxel ``out_start`` (zyx): image, status and (with ``want_residual``) the
+    physical pre-images there.
+
+    The box holds ``active.shape`` cells from cell ``c0`` (zyx); the weights are read only in
+    ``active`` cells (with their far faces), and only the ``scanned`` cells (all active ones when
+    None) are scan converted.  A scanned cell's plan and fine corners depend on its neighbours'
+    plans, so its neighbours must be active for the result to be the whole grid's.  Every index
+    is the whole grids' (only the arrays are boxes), so the arithmetic is the whole grid's too.
+    """
+    wfull = np.asarray(weights.grid.shape, np.int64)
+    wtp, wpi = weights.grid.to_phys[:3].copy(), weights.grid.to_index[:3].copy()
+    wlay, widx, wval = weights.layout, weights.idx, weights.w
+    rlay, rfull = _dense_layout(rest.image.shape, rest.start), np.asarray(rest.grid.shape, np.int64)
+    rpi = rest.grid.to_index[:3].copy()
     opm, oti = out_grid.to_phys[:3].copy(), out_grid.to_index[:3].copy()
     pout = np.ascontiguousarray(out_grid.to_index[:3, :3])
     code = BLENDS.index(blend)
     fwd, inv, dq = mats.forward, mats.inverse, mats.dual_quat
-    rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
-    body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
-    same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
-    blended = (step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti)
-    images, bones = _scan_lattice((True, True, True), *blended)  # the cells' corners
+    lattice, cells, fine_nodes, scan = _SCAN_KERNELS[bool(parallel)]
+    blended = (step, wfull, wtp, wlay, widx, wval, fwd, dq, code, oti, c0, active)
+    images, bones = lattice((True, True, True), *blended)  # the cells' corners
     faces = tuple(a for normal in ((True, False, False), (False, True, False), (False, False, True))
-                  for a in _scan_lattice(normal, *blended))  # the test voxels of their faces
-    err, rigid, bone_a, bone_b, klass, changes = _scan_cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval,
-                                                             fwd, dq, code, oti, body_flat, rlay, rfull, rpi,
-                                                             bool(same_grid))
+                  for a in lattice(normal, *blended))  # the test voxels of their faces
+    err, rigid, bone_a, bone_b, klass, changes = cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd,
+                                                       dq, code, oti, rest.body, rlay, rfull, rpi, rest.same_grid, c0,
+                                                       active)
     plan = _cell_plan(err, rigid, klass, changes, step=step, tolerance=tolerance, max_residual=max_residual)
-    fine_cells = np.argwhere(plan == _FINE).astype(np.int64)
-    fine_slot = np.full(plan.shape, -1, np.int64)
-    fine_slot[plan == _FINE] = np.arange(len(fine_cells))
+    scanned = active != 0 if scanned is None else scanned & (active != 0)
+    fine_cells = np.argwhere((plan == _FINE) & scanned).astype(np.int64)
     fine_step = max(step // _SCAN_SPLIT, 1)
-    fine, fine_err, fine_changes = _scan_fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx,
-                                                    wval, fwd, dq, code, oti)
+    fine, fine_err, fine_changes = fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval,
+                                              fwd, dq, code, oti, c0)
     fine_polish = (fine_err > _SCAN_LINEAR * tolerance) | fine_changes
-    out = np.full(out_grid.shape, default, np.float32)
-    status = np.zeros(out_grid.shape, np.uint8)
-    pre = np.zeros((*out_grid.shape, 3) if want_residual else (1, 1, 1, 3))
-    previous_chunksize = numba.set_parallel_chunksize(1)  # slabs differ in cost: one at a time
+    plan[~scanned] = _SKIP  # after the fine corners, which look at the neighbours' plans
+    fine_slot = np.full(plan.shape, -1, np.int64)
+    fine_slot[tuple(fine_cells.T)] = np.arange(len(fine_cells))
+    out = np.full(out_shape, default, np.float32)
+    status = np.zeros(out_shape, np.uint8)
+    pre = np.zeros((*out_shape, 3) if want_residual else (1, 1, 1, 3))
+    previous_chunksize = numba.set_parallel_chunksize(1) if parallel else None  # slabs differ in cost
     try:
-        _scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
-              bone_a, bone_b, klass, rest_flat, body_flat, rlay, rfull, rpi, bool(nearest_sample), float(default),
-              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code, float(tolerance),
-              _SCAN_AIR * float(max_residual), float(max_residual), int(iterations))
+        scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
+             bone_a, bone_b, klass, rest.image.reshape(-1), rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
+             bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code,
+             float(tolerance), _SCAN_AIR * float(max_residual), float(max_residual), int(iterations), c0,
+             np.asarray(out_start, np.int64))
     finally:
-        numba.set_parallel_chunksize(previous_chunksize)
-    if want_residual:
-        residual = _scan_residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, code)
-    else:
-        residual = np.full(out_grid.shape, np.nan, np.float32)
-    return out, status, residual
+        if previous_chunksize is not None:
+            numba.set_parallel_chunksize(previous_chunksize)
+    return out, status, pre
 
 
 def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, support_changes: np.ndarray, *, step: int,
@@ -1093,15 +1185,17 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
 
 
 def _influence_boxes_zarr(group: Any, nbones: int, block: int,
-                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                          where: Path) -> tuple[np.ndarray, ...]:
     """:func:`_influence_boxes` of a weights store, tile by tile (memory bounded by one tile of
     ``block`` voxels whatever the volume's size): boxes, the boxes of each bone's one-hot voxels
-    (zyx, inclusive), and the presence map."""
+    (zyx, inclusive), the presence map, and the map of the bones that voxels without any positive
+    weight fall back to (their first bone, whose transform the blend then takes)."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
     lo, hi = _empty_boxes(nbones)
     olo, ohi = _empty_boxes(nbones)
     presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
+    fallback = np.zeros_like(presence)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
             for x0 in range(0, shape[2], block):
@@ -1114,9 +1208,10 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
                 offset = np.array([z0, y0, x0], np.int64)
                 pres = _presence(idx, w, nbones, block)
                 presence[z0 // block, y0 // block, x0 // block] |= pres[0, 0, 0]
+                fallback[z0 // block, y0 // block, x0 // block, np.unique(idx[..., 0][~np.any(w > 0, axis=-1)])] = True
                 _boxes_from_presence(pres, offset, shape, block, lo, hi)
                 _grow_one_hot_boxes(_one_hot_map(idx, w), offset, olo, ohi)
-    return lo, hi, olo, ohi, presence
+    return lo, hi, olo, ohi, presence, fallback
 
 
 # ============================================================================ chunked path
@@ -1566,7 +1661,7 @@ def _deform_block(params: dict[str, Any], start: tuple[int, int, int], stop: tup
     pool's bytes of tiles, whatever the volume.
     """
     context = _BlockContext.open(params)
-    out, status = _deform_region(context, start, stop)
+    out, status = (_scan_region if params["scan"] else _deform_region)(context, start, stop)
     out[status != _VALID] = np.nan
     return out
 
@@ -1600,8 +1695,8 @@ class _BlockContext:
         w_g = zarr.open_group(store=params["weights_path"], mode="r")
         rest, body = rest_g["0"], rest_g["labels/body/0"] if params["body"] else None
         shared = rest_grid.shape == w_grid.shape and bool(np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-6))
-        field = _needs_field(_blend_name(params["blend"]), _WEIGHT_INTERPOLATIONS[params["winterp"]],
-                             params["coarse"])
+        field = not params["scan"] and _needs_field(_blend_name(params["blend"]),
+                                                    _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
         source = _TileSource(w_grid.shape, int(params["segment"]), w_g["indices"], w_g["weights"],
                              rest if shared else None, body if shared else None,
                              params["mats"].forward if field else None)
@@ -1670,6 +1765,142 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
             break
         grow *= 4  # misses that name no tile (the rest box off a shared grid): a wider margin
     return out, status
+
+
+def _scan_reach(bones_at: np.ndarray, mats: _BoneMatrices, w_grid: _Grid, out_grid: _Grid, tile: int,
+                blend: str) -> tuple[np.ndarray, np.ndarray]:
+    """Output-index box (x, y, z; lo and hi, each (TZ, TY, TX, 3)) that the scan conversion's cells of
+    each weight tile can map into (+inf / -inf where none can).
+
+    A cell's posed points are blends of its bones' motions of its rest points: with linear
+    blending in the convex hull of the bones' motions of the cell, hence in the box of the motions
+    of the tile's box (its cells reach the first voxels of the next tiles, and the outermost cells
+    half a voxel beyond the grid's last centres, so ``bones_at`` (TZ, TY, TX, J) of those tiles
+    count too).  Dual quaternions blend along screw arcs, which bulge out of their chords by at
+    most half the chord for turns up to 180 degrees: the box grows by half its diagonal."""
+    nt = bones_at.shape[:3]
+    near = bones_at.copy()
+    for dz in range(2):
+        for dy in range(2):
+            for dx in range(2):
+                near[:nt[0] - dz, :nt[1] - dy, :nt[2] - dx] |= bones_at[dz:, dy:, dx:]
+    n = np.asarray(w_grid.shape)
+    lo = np.full((*nt, 3), np.inf)
+    hi = np.full((*nt, 3), -np.inf)
+    to_out = out_grid.to_index[:3]
+    for t in np.ndindex(*nt):
+        bones = np.flatnonzero(near[t])
+        if not len(bones):
+            continue
+        a = np.asarray(t) * tile - 0.5
+        b = np.minimum((np.asarray(t) + 1) * tile, n - 1) + 0.5
+        corners = np.array([[x, y, z, 1.0] for z in (a[0], b[0]) for y in (a[1], b[1]) for x in (a[2], b[2])])
+        phys = corners @ w_grid.to_phys.T  # (8, 4)
+        posed = np.einsum("jrc,pc->jpr", mats.forward[bones], phys)  # (J, 8, 3)
+        index = posed @ to_out[:, :3].T + to_out[:, 3]
+        lo[t], hi[t] = index.min(axis=(0, 1)), index.max(axis=(0, 1))
+        if blend == "dq":
+            margin = 0.5 * float(np.linalg.norm(hi[t] - lo[t]))
+            lo[t] -= margin
+            hi[t] += margin
+    return lo, hi
+
+
+def _scan_region(context: _BlockContext, start: tuple[int, int, int],
+                 stop: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Image and status of the output voxels [start, stop) of a chunked block by scan conversion.
+
+    The block scan converts the cells of the weight tiles that can reach it (:func:`_scan_reach`),
+    reading those tiles and the tiles around them (a cell's plan and fine corners look at its
+    neighbours', and the polish may step out of the cell), through the tile pool; a block that
+    needs more tiles than the pool holds is halved across its rows, as in :func:`_deform_block`.
+    Every cell that can reach the block is converted with the whole grid's neighbours, so the
+    result is the in-memory one (to the rounding of the block's own grid origin)."""
+    params = context.params
+    shape = tuple(b - a for a, b in zip(start, stop, strict=True))
+    s_xyz = np.asarray(start[::-1], float)
+    e_xyz = np.asarray(stop[::-1], float) - 1.0
+    need = np.all((params["reach_hi"] >= s_xyz - 1.0) & (params["reach_lo"] <= e_xyz + 1.0), axis=-1)
+    out = np.full(shape, np.float32(params["default"]))
+    status = np.zeros(shape, np.uint8)
+    if not need.any():
+        return out, status
+    import scipy.ndimage as ndi
+
+    loaded = ndi.binary_dilation(need, structure=np.ones((3, 3, 3), bool))
+    tiles = np.argwhere(loaded)
+    if len(tiles) > _TILES.capacity(context.source):
+        halves = _split_region(start, stop, params["coarse"])
+        if halves is not None:
+            for lo_, hi_ in halves:
+                part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
+                out[part], status[part] = _scan_region(context, lo_, hi_)
+            return out, status
+    read = _TILES.acquire(params["run"], tiles, context.source)
+    try:
+        return _scan_tiles(context, start, stop, need, loaded, read)
+    finally:
+        _TILES.release(params["run"], tiles)
+
+
+def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int], need: np.ndarray,
+                loaded: np.ndarray, read: _TileArrays) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_scan_region`'s scan conversion once its ``loaded`` tiles (bool per tile) are read:
+    the cells of the ``need`` tiles, with the cells of the loaded ones active around them."""
+    params = context.params
+    tile = context.source.tile
+    w_grid, rest_grid = context.w_grid, context.rest_grid
+    step = max(int(params["coarse"]), 1)
+    per = tile // step  # cells per tile along an axis (chunks are a multiple of coarse)
+    tiles = np.argwhere(loaded)
+    t0, t1 = tiles.min(axis=0), tiles.max(axis=0) + 1
+    counts = np.asarray(_scan_cell_counts(w_grid.shape, step))
+    c0 = t0 * per
+    c1 = np.minimum(t1 * per, counts)
+
+    def cells_of(flags: np.ndarray) -> np.ndarray:
+        box = flags[t0[0]:t1[0], t0[1]:t1[1], t0[2]:t1[2]]
+        for axis in range(3):
+            box = np.repeat(box, per, axis=axis)
+        return box[:c1[0] - c0[0], :c1[1] - c0[1], :c1[2] - c0[2]]
+
+    weights = _ScanWeights(w_grid, read.layout, read.idx, read.w)
+    v0 = t0 * tile
+    v1 = np.minimum(t1 * tile, w_grid.shape)
+    if read.rest is not None:  # the rest image (and body mask) of the loaded tiles, in one box
+        image = _box_of_tiles(read.rest, read.layout, tiles, tile, v0, v1, w_grid.shape)
+        body = (_box_of_tiles(read.body, read.layout, tiles, tile, v0, v1, w_grid.shape) if read.body.size
+                else np.zeros(0, np.uint8))
+        r0 = v0
+    else:  # the rest box under the loaded tiles' box
+        r0, r1 = _rest_region(rest_grid, w_grid, v0, v1, params["pad"])
+        region = tuple(slice(int(a), int(b)) for a, b in zip(r0, r1, strict=True))
+        image = np.ascontiguousarray(context.rest[region], dtype=np.float32)
+        body = (np.ascontiguousarray(context.body[region], dtype=np.uint8) if context.body is not None
+                else np.zeros(0, np.uint8))
+    rest = _ScanRest(rest_grid, np.asarray(r0, np.int64), image, body.reshape(-1), False)
+    shape = tuple(b - a for a, b in zip(start, stop, strict=True))
+    out, status, _ = _scan_box(weights, rest, params["mats"], context.out_grid, c0.astype(np.int64),
+                               cells_of(loaded).astype(np.uint8), cells_of(need), out_start=np.asarray(start, np.int64),
+                               out_shape=shape, parallel=False, blend=_blend_name(params["blend"]), iterations=params["iterations"],
+                               tolerance=params["tolerance"], max_residual=params["max_residual"],
+                               default=params["default"], nearest_sample=False, step=step, want_residual=False,
+                               bone_priority=params["bone_priority"])
+    return out, status
+
+
+def _box_of_tiles(flat: np.ndarray, layout: _Layout, tiles: np.ndarray, tile: int, v0: np.ndarray, v1: np.ndarray,
+                  full: tuple[int, ...]) -> np.ndarray:
+    """The voxels [v0, v1) (zyx) of a tile pool's flat array (C order; zero outside ``tiles``)."""
+    box = np.zeros(tuple(int(n) for n in v1 - v0), flat.dtype)
+    for t in tiles:
+        g0 = t * tile
+        g1 = np.minimum(g0 + tile, full)
+        first = int(layout.z[g0[0]] + layout.y[g0[1]] + layout.x[g0[2]])
+        part = flat[first:first + tile ** 3].reshape((tile,) * 3)
+        box[tuple(slice(int(a - o), int(b - o)) for a, b, o in zip(g0, g1, v0, strict=True))] = \
+            part[tuple(slice(0, int(b - a)) for a, b in zip(g0, g1, strict=True))]
+    return box
 
 
 def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int],

@@ -16,6 +16,8 @@ source file invalidates) survives changes to the Python code around them.
 from __future__ import annotations
 
 import math
+import types
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -599,21 +601,30 @@ def _sample(rest, rlay, rfull, rpi, x0, x1, x2, nearest, default):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _sample_dense(rest, rfull, ux, uy, uz, nearest, default):
-    """Value of the whole rest grid (C order, flat) at continuous index (x, y, z): (value, inside).
+def _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default):
+    """Value of the rest grid (full shape ``rfull``) at continuous index (x, y, z), from a box of it
+    held in C order (flat; the box of ``rlay``, a dense layout: its offset and its tables'
+    lengths): (value, inside), not inside where the voxels needed lie outside the box.
 
-    :func:`_sample` for a rest array held whole, whose element offsets are products, not table
-    look-ups (a third faster in the scan conversion's inner loop)."""
+    :func:`_sample` for a rest array held in one box (the whole grid in memory), whose element
+    offsets are products, not table look-ups (a third faster in the scan conversion's inner
+    loop)."""
     inside, ix0, iy0, iz0, fx, fy, fz = _rest_cell(rfull, ux, uy, uz, nearest)
     if not inside:
         return default, False
-    ny, nx = rfull[1], rfull[2]
-    ez, ey = iz0 * ny * nx, iy0 * nx
+    bz, by, bx = rlay.z.shape[0], rlay.y.shape[0], rlay.x.shape[0]
+    iz0 -= rlay.offset[0]
+    iy0 -= rlay.offset[1]
+    ix0 -= rlay.offset[2]
+    sz = 0 if nearest or iz0 + rlay.offset[0] + 1 >= rfull[0] else 1
+    sy = 0 if nearest or iy0 + rlay.offset[1] + 1 >= rfull[1] else 1
+    sx = 0 if nearest or ix0 + rlay.offset[2] + 1 >= rfull[2] else 1
+    if iz0 < 0 or iy0 < 0 or ix0 < 0 or iz0 + sz >= bz or iy0 + sy >= by or ix0 + sx >= bx:
+        return default, False
+    ez, ey = iz0 * by * bx, iy0 * bx
     if nearest:
         return rest[ez + ey + ix0], True
-    sz = ny * nx if iz0 + 1 < rfull[0] else 0
-    sy = nx if iy0 + 1 < ny else 0
-    return _trilinear(rest, ez, ey, ix0, ez + sz, ey + sy, ix0 + (1 if ix0 + 1 < nx else 0), fx, fy, fz), True
+    return _trilinear(rest, ez, ey, ix0, ez + sz * by * bx, ey + sy * bx, ix0 + sx, fx, fy, fz), True
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -1261,7 +1272,21 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay,
                    rigid_hi, blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, nodes_b, cells, koff, want_residual)
 
-# in memory: rows in parallel threads; in a dask task: one thread, without the GIL (dask's threads
-# run the blocks in parallel)
-_run_parallel = njit(parallel=True, fastmath=False, cache=True)(_run_blocks)
-_run_serial = njit(fastmath=False, cache=True, nogil=True)(_run_blocks)
+def _parallel_and_serial(func: Any) -> tuple[Any, Any]:
+    """``func`` compiled twice: ``parallel=True`` (its ``prange`` loops over numba's threads, in
+    memory) and serial without the GIL (one chunked block per dask task, dask's threads running the
+    blocks in parallel).
+
+    numba's on-disk cache names a function's entries by its qualified name and keys them by its
+    bytecode and signature, not by its options (numba issue 6845): the two variants of one
+    function would load each other's machine code.  The serial one is therefore compiled from a
+    copy of ``func`` under its own name (``<name>_serial``)."""
+    serial = types.FunctionType(func.__code__, func.__globals__, func.__name__ + "_serial", func.__defaults__,
+                                func.__closure__)
+    serial.__qualname__ = func.__qualname__ + "_serial"
+    serial.__doc__ = func.__doc__
+    return (njit(parallel=True, fastmath=False, cache=True)(func),
+            njit(fastmath=False, cache=True, nogil=True)(serial))
+
+
+_run_parallel, _run_serial = _parallel_and_serial(_run_blocks)

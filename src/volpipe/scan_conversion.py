@@ -62,6 +62,7 @@ from volpipe.preimage import (
     _in_body,
     _newton,
     _one_hot_bone,
+    _parallel_and_serial,
     _residual_at,
     _sample_dense,
     _weight_cell,
@@ -137,12 +138,6 @@ def _voxel_bone(widx, wval, wlay, gz, gy, gx):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _cells_shape(wfull, step):
-    """Coarse cells along z, y, x: cell k spans voxels [k * step, min(k * step + step, n - 1)]."""
-    return (wfull[0] - 2) // step + 1, (wfull[1] - 2) // step + 1, (wfull[2] - 2) // step + 1
-
-
-@njit(fastmath=False, cache=True, inline="always")
 def _kuhn(corner, t0, t1, t2):
     """The piecewise-affine (Kuhn) interpolation of corner[dz, dy, dx, :] at local (x, y, z) in
     [0, 1]^3: the tetrahedron is the one whose axis order sorts the local coordinates."""
@@ -203,23 +198,43 @@ def _lattice_voxel(k, on_node, step, n):
     return k * step + (min(k * step + step, n - 1) - k * step) // 2
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _lattice(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
+@njit(fastmath=False, cache=True, inline="always")
+def _near_active(active, kz, ky, kx, on_node):
+    """Whether lattice point (kz, ky, kx) (:func:`_lattice`) belongs to an active cell: a node to
+    any of the cells that share it, a face's test voxel to either cell beside it."""
+    cz, cy, cx = active.shape
+    for dz in range(2 if on_node[0] else 1):
+        for dy in range(2 if on_node[1] else 1):
+            for dx in range(2 if on_node[2] else 1):
+                a, b, c = kz - dz, ky - dy, kx - dx
+                if 0 <= a < cz and 0 <= b < cy and 0 <= c < cx and active[a, b, c]:
+                    return True
+    return False
+
+
+def _lattice_planes(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active):
     """Posed output index (x, y, z) and one-hot bone (or -1) of a lattice of weight voxels, each
     mapped by its own blend: along axis z, y, x (``on_node``: three flags) the coarse nodes, or
     the middles of the cells.  All three on nodes: the cells' corners; one: the test voxels of
-    the faces normal to that axis, each the test of both cells that share it."""
-    cz, cy, cx = _cells_shape(wfull, step)
+    the faces normal to that axis, each the test of both cells that share it.
+
+    The lattice is that of the box of cells ``active.shape`` from cell ``c0`` (zyx); the points
+    of no active cell are not mapped (NaN, bone -1)."""
+    cz, cy, cx = active.shape
     fz, fy, fx = cz + on_node[0], cy + on_node[1], cx + on_node[2]
     images = np.empty((fz, fy, fx, 3))
     bones = np.empty((fz, fy, fx), np.int16)
     for kz in prange(fz):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        gz = _lattice_voxel(kz, on_node[0], step, wfull[0])
+        gz = _lattice_voxel(c0[0] + kz, on_node[0], step, wfull[0])
         for ky in range(fy):
-            gy = _lattice_voxel(ky, on_node[1], step, wfull[1])
+            gy = _lattice_voxel(c0[1] + ky, on_node[1], step, wfull[1])
             for kx in range(fx):
-                gx = _lattice_voxel(kx, on_node[2], step, wfull[2])
+                if not _near_active(active, kz, ky, kx, on_node):
+                    images[kz, ky, kx, 0] = images[kz, ky, kx, 1] = images[kz, ky, kx, 2] = np.nan
+                    bones[kz, ky, kx] = -1
+                    continue
+                gx = _lattice_voxel(c0[2] + kx, on_node[2], step, wfull[2])
                 a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
                 images[kz, ky, kx, 0] = a
                 images[kz, ky, kx, 1] = b
@@ -273,17 +288,22 @@ def _support_changes(bits, z0, y0, x0, ez, ey, ex):
     return union != common
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
-           same_grid):
+def _cell_planes(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull, rpi,
+                 same_grid, c0, active):
     """Per coarse cell: the largest gap between the forward map and the piecewise-affine one at the
     cell's centre and face centres (output voxels; ``faces``: :func:`_lattice`'s images and bones
     of the faces normal to z, y and x); its rigid bone (corners and test voxels one-hot of one
     bone) or -1; up to two one-hot bones met there (or -1); its class of the body mask
     (:data:`_BODY` for every cell without one); and, for a cell wholly in the air, whether the
-    bones with a non-zero weight change within it (:func:`_support_changes`)."""
+    bones with a non-zero weight change within it (:func:`_support_changes`).
+
+    The cells are those of the box ``active.shape`` from cell ``c0`` (zyx), as in
+    :func:`_lattice_planes`; an inactive cell is left as it starts (no error, body class)."""
     zim, zbo, yim, ybo, xim, xbo = faces
-    cz, cy, cx = _cells_shape(wfull, step)
+    cz, cy, cx = active.shape
+    ys, xs = c0[1] * step, c0[2] * step  # the box's first voxels along y and x
+    ye = min((c0[1] + cy) * step, wfull[1] - 1)
+    xe = min((c0[2] + cx) * step, wfull[2] - 1)
     err = np.zeros((cz, cy, cx), np.float32)
     rigid = np.full((cz, cy, cx), -1, np.int16)
     bone_a = np.full((cz, cy, cx), -1, np.int16)
@@ -294,16 +314,18 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
     for kz in prange(cz):
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         corner = np.empty((2, 2, 2, 3))
-        z0 = kz * step
+        z0 = (c0[0] + kz) * step
         ez = min(z0 + step, wfull[0] - 1) - z0
         # the bones weighted at each voxel of this plane of cells (only air cells, known with a
         # body mask, are checked)
-        bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, 0, wfull[1], 0, wfull[2])
+        bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
         for ky in range(cy):
-            y0 = ky * step
+            y0 = (c0[1] + ky) * step
             ey = min(y0 + step, wfull[1] - 1) - y0
             for kx in range(cx):
-                x0 = kx * step
+                if not active[kz, ky, kx]:
+                    continue
+                x0 = (c0[2] + kx) * step
                 ex = min(x0 + step, wfull[2] - 1) - x0
                 first = bones[kz, ky, kx]
                 same = first >= 0
@@ -353,18 +375,18 @@ def _cells(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, bl
                             total += ex + 1
                     klass[kz, ky, kx] = _AIR if inside == 0 else (_BODY if inside == total else _MIXED)
                     if inside == 0 and not same:
-                        changes[kz, ky, kx] = _support_changes(bits, 0, y0, x0, ez, ey, ex)
+                        changes[kz, ky, kx] = _support_changes(bits, 0, y0 - ys, x0 - xs, ez, ey, ex)
     return err, rigid, bone_a, bone_b, klass, changes
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti):
+def _fine_corners(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0):
     """Posed output index of the corners of the sub-cells of ``fine_step`` voxels of each fine
     cell (``fine_cells``: (F, 3) zyx; sub-cell corner i of an axis at voxel offset
     ``min(i * fine_step, edge)``): mapped exactly, except on a face, edge or corner shared with a
     cell that is not fine, where they keep that cell's piecewise-affine map (so that no crack
     opens between the two); each sub-cell's affine error (F, n, n, n); and whether the bones with
-    a non-zero weight change within it (:func:`_support_changes`; F, n, n, n)."""
+    a non-zero weight change within it (:func:`_support_changes`; F, n, n, n).  ``plan`` and
+    ``fine_cells`` are of the box of cells from cell ``c0`` (zyx)."""
     cz, cy, cx = plan.shape
     n = -(-step // fine_step)
     out = np.zeros((max(fine_cells.shape[0], 1), n + 1, n + 1, n + 1, 3))
@@ -374,7 +396,7 @@ def _fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, wid
         acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         corner = np.empty((2, 2, 2, 3))
         kz, ky, kx = fine_cells[t, 0], fine_cells[t, 1], fine_cells[t, 2]
-        z0, y0, x0 = kz * step, ky * step, kx * step
+        z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
         ez = min(z0 + step, wfull[0] - 1) - z0
         ey = min(y0 + step, wfull[1] - 1) - y0
         ex = min(x0 + step, wfull[2] - 1) - x0
@@ -497,19 +519,22 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     corners ``u`` (4, 3)) into the output planes [z_lo, z_hi).
 
     The arguments come in tuples (numba inlines no function of more than some 30 arguments):
-    ``arrays`` (out, status, prio, pre, rest, body, widx, wval), ``grids`` (rlay, rfull, rpi, opm,
-    oti, pout, wpi, wfull, wlay), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
+    ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
+    the output grid from voxel ``ooff``, the rest and body arrays the box of ``rlay``),
+    ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff: output indices are the
+    whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
     body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
     tol, air_tol (the polish's target in the air), max_res, iterations) and ``scratch`` (the
     blend's, then Newton's start, best point, 15 floats and an empty, writable flag array: no tile
     is ever missing in memory)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
-    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay = grids
+    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff = grids
     fwd, inv, dq = bones
     rigid, bone_a, bone_b, klass, polish = cell
     keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations = options
     acc, touched, m, xs, xb, nscratch, wanted = scratch
-    nz, ny, nx = out.shape
+    oz, oy, ox = ooff[0], ooff[1], ooff[2]
+    ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
     d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
     d20, d21, d22 = v[1, 2] - v[0, 2], v[2, 2] - v[0, 2], v[3, 2] - v[0, 2]
@@ -536,12 +561,12 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     hi1 = max(max(v[0, 1], v[1, 1]), max(v[2, 1], v[3, 1]))
     lo2 = min(min(v[0, 2], v[1, 2]), min(v[2, 2], v[3, 2]))
     hi2 = max(max(v[0, 2], v[1, 2]), max(v[2, 2], v[3, 2]))
-    zlo = max(int(math.ceil(lo2 - _EPS)), z_lo, 0)
-    zhi = min(int(math.floor(hi2 + _EPS)), z_hi - 1, nz - 1)
-    ylo = max(int(math.ceil(lo1 - _EPS)), 0)
-    yhi = min(int(math.floor(hi1 + _EPS)), ny - 1)
-    xlo = max(int(math.ceil(lo0 - _EPS)), 0)
-    xhi = min(int(math.floor(hi0 + _EPS)), nx - 1)
+    zlo = max(int(math.ceil(lo2 - _EPS)), z_lo, oz)
+    zhi = min(int(math.floor(hi2 + _EPS)), z_hi - 1, ez_ - 1)
+    ylo = max(int(math.ceil(lo1 - _EPS)), oy)
+    yhi = min(int(math.floor(hi1 + _EPS)), ey_ - 1)
+    xlo = max(int(math.ceil(lo0 - _EPS)), ox)
+    xhi = min(int(math.floor(hi0 + _EPS)), ex_ - 1)
     if zlo > zhi or ylo > yhi or xlo > xhi:
         return
     # barycentric coordinate q along a row: al_q * x + be_q(y, z); the 4th is 1 minus the others
@@ -588,7 +613,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
             if lo <= hi:
                 e0, e1, e2 = _affine(rpi, c0, c1, c2)
                 for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
-                    if top <= prio[z, y, x]:
+                    if top <= prio[z - oz, y - oy, x - ox]:
                         continue
                     w0 = c0 + a00 * x
                     w1 = c1 + a10 * x
@@ -635,22 +660,22 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                     if klass == _MIXED and not snapped and rigid < 0:
                         lev = _LEVEL_BODY if _in_body(body, rlay, rfull, rpi, w0, w1, w2) == 1 else _LEVEL_AIR
                     p = 2 * lev + (1 if keeps else 0)
-                    if p <= prio[z, y, x]:
+                    if p <= prio[z - oz, y - oy, x - ox]:
                         continue
                     if polish or snapped:
                         ux, uy, uz = _affine(rpi, w0, w1, w2)
                     else:
                         ux, uy, uz = e0 + q0 * x, e1 + q1 * x, e2 + q2 * x
-                    val, inside = _sample_dense(rest, rfull, ux, uy, uz, nearest, default)
+                    val, inside = _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default)
                     if not inside:
                         continue
-                    prio[z, y, x] = p
-                    out[z, y, x] = val
-                    status[z, y, x] = 1
+                    prio[z - oz, y - oy, x - ox] = p
+                    out[z - oz, y - oy, x - ox] = val
+                    status[z - oz, y - oy, x - ox] = 1
                     if keep_pre:
-                        pre[z, y, x, 0] = w0
-                        pre[z, y, x, 1] = w1
-                        pre[z, y, x, 2] = w2
+                        pre[z - oz, y - oy, x - ox, 0] = w0
+                        pre[z - oz, y - oy, x - ox, 1] = w1
+                        pre[z - oz, y - oy, x - ox, 2] = w2
             b1 += i01
             b2 += i11
             b3 += i21
@@ -659,12 +684,15 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
             c2 += a21
 
 
-@njit(parallel=True, fastmath=False, cache=True)
-def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass, rest, body,
-          rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv,
-          dq, blend, tol, air_tol, max_res, iterations):
+def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a,
+                bone_b, klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
+                wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, c0, ooff):
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
-    physical pre-images, when ``keep_pre``), slab by slab of output planes in parallel."""
+    physical pre-images, when ``keep_pre``), slab by slab of output planes (in parallel, in
+    :data:`_scan`); the cells (``plan`` and the arrays of :func:`_cell_planes`) are those of the
+    box from cell ``c0`` (zyx), the output arrays the box of the output grid from voxel ``ooff``
+    (zyx), the rest and body arrays the box of ``rlay`` (dense), so that a chunked block computes
+    exactly what the whole grid's scan computes there."""
     nz = out.shape[0]
     cz, cy, cx = plan.shape
     zmin = np.empty((cz, cy, cx), np.int64)
@@ -676,9 +704,10 @@ def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish
                 hi = -np.inf
                 if plan[kz, ky, kx] == _FINE:
                     q = fine_slot[kz, ky, kx]
-                    ez = min(kz * step + step, wfull[0] - 1) - kz * step
-                    ey = min(ky * step + step, wfull[1] - 1) - ky * step
-                    ex = min(kx * step + step, wfull[2] - 1) - kx * step
+                    z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
+                    ez = min(z0 + step, wfull[0] - 1) - z0
+                    ey = min(y0 + step, wfull[1] - 1) - y0
+                    ex = min(x0 + step, wfull[2] - 1) - x0
                     for a in range(-(-ez // fine_step) + 1):
                         for b in range(-(-ey // fine_step) + 1):
                             for c in range(-(-ex // fine_step) + 1):
@@ -697,23 +726,24 @@ def _scan(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish
     for sl in prange(nslab):
         _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
-                   wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax)
+                   wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax,
+                   c0, ooff)
 
 
 @njit(fastmath=False, cache=True)
 def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
                rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
-               wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax):
-    """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)),
-    in the cells' order."""
+               wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax, c0, ooff):
+    """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)
+    of the output box from voxel ``ooff``), in the cells' order."""
     nz = out.shape[0]
     cz, cy, cx = plan.shape
-    z_lo = sl * _SLAB
-    z_hi = min(z_lo + _SLAB, nz)
+    z_lo = ooff[0] + sl * _SLAB
+    z_hi = min(z_lo + _SLAB, ooff[0] + nz)
     acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
     scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8))
     arrays = (out, status, prio, pre, rest, body, widx, wval)
-    grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay)
+    grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff)
     bones = (fwd, inv, dq)
     options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations)
     v = np.empty((4, 3))
@@ -726,7 +756,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                 pl = plan[kz, ky, kx]
                 if pl == _SKIP or zmax[kz, ky, kx] < z_lo or zmin[kz, ky, kx] >= z_hi:
                     continue
-                z0, y0, x0 = kz * step, ky * step, kx * step
+                z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
                 ez = min(z0 + step, wfull[0] - 1) - z0
                 ey = min(y0 + step, wfull[1] - 1) - y0
                 ex = min(x0 + step, wfull[2] - 1) - x0
@@ -776,6 +806,14 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                 _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones,
                                           (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx],
                                            polish), options, scratch)
+
+
+# in memory: planes, cells or slabs in parallel threads; in a chunked block (a dask task): one
+# thread, without the GIL (dask's threads run the blocks in parallel)
+_lattice, _lattice_serial = _parallel_and_serial(_lattice_planes)
+_cells, _cells_serial = _parallel_and_serial(_cell_planes)
+_fine_nodes, _fine_nodes_serial = _parallel_and_serial(_fine_corners)
+_scan, _scan_serial = _parallel_and_serial(_scan_slabs)
 
 
 @njit(parallel=True, fastmath=False, cache=True)

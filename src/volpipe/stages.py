@@ -492,8 +492,8 @@ DEFORM_ENGINES = ("memory", "chunked")
 
 
 def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapping[str, np.ndarray],
-                 reference: Any, *, blend: str, chunks: int, scheduler: str | None, out_image: Path, threads: int,
-                 default: float) -> tuple[Any, Any]:
+                 reference: Any, *, blend: str, method: str, chunks: int, scheduler: str | None, out_image: Path,
+                 threads: int, default: float) -> tuple[Any, Any]:
     """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder beside ``out_image``.
 
     The folder is ``.<out_image name>.chunked-<random>``, removed at the end; one left by a killed
@@ -521,7 +521,7 @@ def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapp
         tmp = Path(tmp_name).resolve()
         rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks, body=body)
         args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
-        options = {"chunks": chunks, "reference": reference, "blend": blend, "default": default}
+        options = {"chunks": chunks, "reference": reference, "blend": blend, "default": default, "method": method}
         if scheduler:
             from distributed import Client
 
@@ -583,10 +583,9 @@ def repose_scan(
         The config's ``deform`` section: ``blend`` (linear | dq), ``method`` (scan | fixed-point:
         how the memory engine finds the pre-images; see :func:`volpipe.deform.deform_volume`),
         ``engine`` (memory | chunked; see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of
-        the chunked engine, which is also its warm-start segment).  The chunked engine runs the
-        fixed-point method, so the two engines agree voxel for voxel with ``method: fixed-point``
-        and ``chunks: 64``, the memory engine's segment; the moved labels follow the image's
-        method.
+        the chunked engine, which is also the fixed point's warm-start segment).  Both engines run
+        either method and agree: the scan to float rounding, the fixed point voxel for voxel with
+        ``chunks: 64``, the memory engine's segment; the moved labels follow the image's method.
     scheduler : str, optional
         Address of a dask distributed scheduler for the chunked engine (the config's
         ``deform/scheduler``); it changes where the blocks run, never the result.
@@ -611,7 +610,7 @@ def repose_scan(
         log.warning("config deform/scheduler %r is ignored: only the chunked engine uses it (engine: %s)",
                     scheduler, engine)
     blend = opts.get("blend", "linear")
-    method = str(opts.get("method", "scan")) if engine == "memory" else "fixed-point"
+    method = str(opts.get("method", "scan"))
     if method not in deform.METHODS:
         raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
     _pin_threads(threads)
@@ -639,7 +638,7 @@ def repose_scan(
         if engine == "memory":
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
                                         body=body, default=background, method=method)
-        image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend,
+        image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend, method=method,
                                     chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
                                     out_image=Path(out_image), threads=threads, default=background)
         return deform.Deformed(image=image, valid=valid)

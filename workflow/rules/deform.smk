@@ -2,16 +2,13 @@
 # the scan of that pose (the direct check of the whole method against a real scan).
 
 
-# The rule's params are the deform options that can change the reposed scan: blend always, the
-# method for the memory engine, engine and chunks for the chunked engine (which always runs the
-# fixed-point method).  The dask scheduler
-# address is left out: it says where the blocks run, not what they compute, so the script reads it
-# from the config and changing it reruns nothing.
-DEFORM_OPTIONS = {"blend": config["deform"]["blend"]}
+# The rule's params are the deform options that can change the reposed scan: blend and method
+# always, engine and chunks for the chunked engine.  The dask scheduler address is left out: it
+# says where the blocks run, not what they compute, so the script reads it from the config and
+# changing it reruns nothing.
+DEFORM_OPTIONS = {"blend": config["deform"]["blend"], "method": config["deform"]["method"]}
 if config["deform"]["engine"] == "chunked":
     DEFORM_OPTIONS.update(engine="chunked", chunks=config["deform"]["chunks"])
-else:
-    DEFORM_OPTIONS.update(method=config["deform"]["method"])
 
 
 rule repose_scan:
