@@ -314,23 +314,21 @@ def test_chunked_output_equals_in_memory(scene, stores, tmp_path, blend):
 
 @pytest.mark.parametrize("blend", deform.BLENDS)
 def test_chunked_scan_conversion_equals_in_memory(scene, tmp_path, blend, monkeypatch):
-    # each block scan converts only the weight tiles that can reach it (with their neighbours):
-    # a tile its bound missed would leave voxels without a pre-image (or with another one, in a
-    # fold); the block computes in the whole grids' indices, so the result is the in-memory one
-    # bit for bit
+    # each block scan converts only the cells that can reach it (with their neighbours): a cell
+    # its bound missed would leave voxels without a pre-image (or with another one, in a fold);
+    # the block computes in the whole grids' indices, so the result is the in-memory one bit for bit
     rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=8)
     weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=8)
     tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
     mem = deform.deform_volume(scene.rest, scene.weights, tr, blend=blend)
     reads = []
     real = deform._scan_tiles
-    monkeypatch.setattr(deform, "_scan_tiles",
-                        lambda c, a, b, need, loaded, r: reads.append(int(loaded.sum())) or real(c, a, b, need, loaded, r))
+    monkeypatch.setattr(deform, "_scan_tiles", lambda *a: reads.append(int(a[5].sum())) or real(*a))  # cells scanned
     out = deform.deform_chunked(rest, weights, tr, tmp_path / "out.zarr", chunks=8, blend=blend)
-    tiles = np.prod([-(-n // 8) for n in scene.rest.GetSize()])
-    assert 0 < len(reads) <= tiles
-    if blend == "linear":  # (dual quaternions' bound has a wide margin: every block reads all here)
-        assert min(reads) < tiles  # blocks ran on part of the grid
+    blocks = np.prod([-(-n // 8) for n in scene.rest.GetSize()])
+    cells = np.prod(deform._scan_cell_counts(scene.rest.GetSize()[::-1], 4))
+    assert 0 < len(reads) <= blocks
+    assert np.mean(reads) < cells / 2  # each block scan converts a part of the grid
     valid = sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0"))
     np.testing.assert_array_equal(valid, sitk.GetArrayFromImage(mem.valid))
     assert 0.3 < valid.mean() < 1.0
@@ -461,8 +459,9 @@ def test_chunked_runs_open_their_stores_once_and_forget_them(scene, stores, tmp_
     monkeypatch.setattr(zarr, "open_group", lambda *a, **k: opened.append(k.get("store")) or real_open(*a, **k))
     rest_p, w_p = stores
     deform.deform_chunked(rest_p, w_p, scene.flex(40.0), tmp_path / "out.zarr", chunks=16)
-    # the run checks the input stores and creates the output; its tasks then open each once
-    assert sorted(map(str, opened)) == sorted([str(rest_p), str(w_p)] * 2 + [opened[2]] * 2)
+    # the run checks the input stores and creates the output; its tasks then open each once (the
+    # weights once more, for the scan conversion's first pass)
+    assert sorted(map(str, opened)) == sorted([str(rest_p), str(w_p)] * 2 + [str(w_p)] + [opened[2]] * 2)
     assert not deform._OPENED._runs  # forgotten at the run's end
     made = []
     objects = deform._RunObjects(keep=2)

@@ -556,12 +556,10 @@ def deform_chunked(
     else:
         out_geom = dict(reference) if reference is not None else dict(rest_geom)
     mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
-    lo, hi, olo, ohi, presence, fallback = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
+    lo, hi, olo, ohi, presence = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
     out_grid = _grid_from_geometry(out_geom)
     w_grid = _grid_from_geometry(w_geom)
     scan = method == "scan" and min(w_grid.shape) >= 2  # a grid one voxel thin has no cells: fixed point
-    reach_lo, reach_hi = (_scan_reach(presence | fallback, mats, w_grid, out_grid, chunks, blend) if scan
-                          else (np.zeros((0, 3)), np.zeros((0, 3))))
     if bone_priority:
         rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
     else:
@@ -575,8 +573,12 @@ def deform_chunked(
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
         segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=uuid.uuid4().hex,
-        scan=scan, reach_lo=reach_lo, reach_hi=reach_hi, bone_priority=bool(bone_priority),
+        scan=scan, bone_priority=bool(bone_priority),
     )
+    if isinstance(scheduler, str):
+        from distributed import Client
+
+        scheduler = Client(scheduler)
     out_p = Path(out_zarr)
     with atomic_path(out_p, directory=True) as tmp:
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
@@ -591,23 +593,16 @@ def deform_chunked(
         # keys), so that the blocks that run close in time read nearly the same tiles and the
         # tile pool serves them (in row order, a block's neighbour in the next row of chunks
         # comes a whole row later, after the tiles they share have left the pool)
-        order = _chunk_order(out_shape, chunks)
-        chunk_index = da.from_array(order, chunks=(1, 3))
-        counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp), chunks=chunks),
-                               chunk_index, drop_axis=1, chunks=((1,) * len(order),), dtype=np.int64,
-                               meta=np.empty((0,), np.int64))
         try:
-            if scheduler is None:
-                import dask
-
-                dask.compute(counts, scheduler="threads")
-            else:
-                client = scheduler
-                if isinstance(scheduler, str):
-                    from distributed import Client
-
-                    client = Client(scheduler)
-                client.compute(counts, sync=True)
+            if scan:  # where each group of cells can map to: a first pass over the weight tiles
+                params.update(zip(("group", "reach_lo", "reach_hi"),
+                                  _scan_reach(params, presence.shape[:3], scheduler), strict=True))
+            order = _chunk_order(out_shape, chunks)
+            chunk_index = da.from_array(order, chunks=(1, 3))
+            counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp), chunks=chunks),
+                                   chunk_index, drop_axis=1, chunks=((1,) * len(order),), dtype=np.int64,
+                                   meta=np.empty((0,), np.int64))
+            _compute([counts], scheduler)
         finally:
             _TILES.forget(params["run"])
             _OPENED.forget(params["run"])
@@ -617,6 +612,16 @@ def deform_chunked(
         if nifti is not None:
             write_image(_image_from_geometry(np.asarray(z_img[...]), out_geom), nifti)
     return out_p
+
+
+def _compute(collections: list[Any], client: Any) -> list[Any]:
+    """The results of dask ``collections`` on dask's threaded scheduler, or on a distributed
+    ``client``."""
+    import dask
+
+    if client is None:
+        return list(dask.compute(*collections, scheduler="threads"))
+    return list(client.compute(collections, sync=True))
 
 
 def write_volume_zarr(
@@ -960,8 +965,8 @@ class _ScanWeights(NamedTuple):
 class _ScanRest(NamedTuple):
     """The rest image that a scan conversion samples: the box of its ``grid`` from voxel ``start``
     (zyx) held in ``image`` (C order), with the body mask of the box (flat; empty without one), and
-    whether the box is the whole grid and that grid the weights' (the body's voxels are then
-    counted directly)."""
+    whether that grid is the weights' (a cell's body voxels are then counted directly: the box
+    must hold the voxels of every active cell)."""
 
     grid: _Grid
     start: np.ndarray
@@ -1185,17 +1190,15 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
 
 
 def _influence_boxes_zarr(group: Any, nbones: int, block: int,
-                          where: Path) -> tuple[np.ndarray, ...]:
+                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_influence_boxes` of a weights store, tile by tile (memory bounded by one tile of
     ``block`` voxels whatever the volume's size): boxes, the boxes of each bone's one-hot voxels
-    (zyx, inclusive), the presence map, and the map of the bones that voxels without any positive
-    weight fall back to (their first bone, whose transform the blend then takes)."""
+    (zyx, inclusive), and the presence map."""
     zi, zw = group["indices"], group["weights"]
     shape = tuple(int(n) for n in zi.shape[:3])
     lo, hi = _empty_boxes(nbones)
     olo, ohi = _empty_boxes(nbones)
     presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
-    fallback = np.zeros_like(presence)
     for z0 in range(0, shape[0], block):
         for y0 in range(0, shape[1], block):
             for x0 in range(0, shape[2], block):
@@ -1208,10 +1211,9 @@ def _influence_boxes_zarr(group: Any, nbones: int, block: int,
                 offset = np.array([z0, y0, x0], np.int64)
                 pres = _presence(idx, w, nbones, block)
                 presence[z0 // block, y0 // block, x0 // block] |= pres[0, 0, 0]
-                fallback[z0 // block, y0 // block, x0 // block, np.unique(idx[..., 0][~np.any(w > 0, axis=-1)])] = True
                 _boxes_from_presence(pres, offset, shape, block, lo, hi)
                 _grow_one_hot_boxes(_one_hot_map(idx, w), offset, olo, ohi)
-    return lo, hi, olo, ohi, presence, fallback
+    return lo, hi, olo, ohi, presence
 
 
 # ============================================================================ chunked path
@@ -1767,42 +1769,93 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
     return out, status
 
 
-def _scan_reach(bones_at: np.ndarray, mats: _BoneMatrices, w_grid: _Grid, out_grid: _Grid, tile: int,
-                blend: str) -> tuple[np.ndarray, np.ndarray]:
-    """Output-index box (x, y, z; lo and hi, each (TZ, TY, TX, 3)) that the scan conversion's cells of
-    each weight tile can map into (+inf / -inf where none can).
+_SCAN_GROUP = 8  # voxels (at most) along each axis of the groups of cells whose reach is known
+_SCAN_MARGIN = 8  # voxels read around a block's cells: how far the polish may step out of a cell
 
-    A cell's posed points are blends of its bones' motions of its rest points: with linear
-    blending in the convex hull of the bones' motions of the cell, hence in the box of the motions
-    of the tile's box (its cells reach the first voxels of the next tiles, and the outermost cells
-    half a voxel beyond the grid's last centres, so ``bones_at`` (TZ, TY, TX, J) of those tiles
-    count too).  Dual quaternions blend along screw arcs, which bulge out of their chords by at
-    most half the chord for turns up to 180 degrees: the box grows by half its diagonal."""
-    nt = bones_at.shape[:3]
-    near = bones_at.copy()
+
+def _scan_group(tile: int, step: int) -> int:
+    """Edge (voxels) of the scan's groups of cells: a multiple of ``step`` dividing the tile, up to
+    ``_SCAN_GROUP`` (or one cell)."""
+    per = tile // step
+    cells = max((c for c in range(1, per + 1) if per % c == 0 and c * step <= _SCAN_GROUP), default=1)
+    return cells * step
+
+
+def _scan_reach(params: dict[str, Any], tiles: tuple[int, ...], scheduler: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """The group edge and, per group of the weight grid's cells, the output-index box (x, y, z; lo
+    and hi, each (GZ, GY, GX, 3); +inf / -inf where none) that its tetrahedra can cover.
+
+    Every corner of the scan's tetrahedra (the cells' corners and the fine cells' sub-cell
+    corners) is a voxel on the lattice of the sub-cells' edge, mapped forward exactly, or an
+    interpolation of such corners: the box of those voxels' images bounds the tetrahedra, for
+    either blend.  One dask task per weight tile maps its own lattice voxels; a group's cells reach
+    the first lattice voxels of the groups after it, whose boxes are joined to its own."""
+    import dask
+
+    step = max(int(params["coarse"]), 1)
+    tile = int(params["segment"])
+    group = _scan_group(tile, step)
+    tasks = [dask.delayed(_tile_reach)(t, params["run"], params["weights_path"], params["w_geom"], params["out_geom"],
+                                       params["mats"], params["blend"], step, tile, group) for t in np.ndindex(*tiles)]
+    n = np.asarray(_grid_from_geometry(params["w_geom"]).shape)
+    groups = tuple(int(g) for g in -(-n // group))
+    lo = np.full((*groups, 3), np.inf)
+    hi = np.full((*groups, 3), -np.inf)
+    for t, (own_lo, own_hi) in zip(np.ndindex(*tiles), _compute(tasks, scheduler), strict=True):
+        where = tuple(slice(a * (tile // group), a * (tile // group) + m) for a, m in zip(t, own_lo.shape[:3],
+                                                                                       strict=True))
+        lo[where], hi[where] = own_lo, own_hi
+    reach_lo, reach_hi = lo.copy(), hi.copy()
     for dz in range(2):
         for dy in range(2):
             for dx in range(2):
-                near[:nt[0] - dz, :nt[1] - dy, :nt[2] - dx] |= bones_at[dz:, dy:, dx:]
+                part = (slice(0, groups[0] - dz), slice(0, groups[1] - dy), slice(0, groups[2] - dx))
+                after = (slice(dz, None), slice(dy, None), slice(dx, None))
+                reach_lo[part] = np.minimum(reach_lo[part], lo[after])
+                reach_hi[part] = np.maximum(reach_hi[part], hi[after])
+    return group, reach_lo, reach_hi
+
+
+def _tile_reach(t: tuple[int, ...], run: str, weights_path: str, w_geom: Mapping[str, Any],
+                out_geom: Mapping[str, Any], mats: _BoneMatrices, blend: int, step: int, tile: int,
+                group: int) -> tuple[np.ndarray, np.ndarray]:
+    """One task of :func:`_scan_reach` (of run ``run``): the output-index boxes (lo, hi; (g, g, g, 3),
+    x y z) of the lattice voxels that each group of weight tile ``t`` (zyx) holds, mapped forward
+    exactly."""
+    import zarr
+
+    fine = max(step // _SCAN_SPLIT, 1)
+    w_grid, out_grid = _grid_from_geometry(w_geom), _grid_from_geometry(out_geom)
     n = np.asarray(w_grid.shape)
-    lo = np.full((*nt, 3), np.inf)
-    hi = np.full((*nt, 3), -np.inf)
-    to_out = out_grid.to_index[:3]
-    for t in np.ndindex(*nt):
-        bones = np.flatnonzero(near[t])
-        if not len(bones):
-            continue
-        a = np.asarray(t) * tile - 0.5
-        b = np.minimum((np.asarray(t) + 1) * tile, n - 1) + 0.5
-        corners = np.array([[x, y, z, 1.0] for z in (a[0], b[0]) for y in (a[1], b[1]) for x in (a[2], b[2])])
-        phys = corners @ w_grid.to_phys.T  # (8, 4)
-        posed = np.einsum("jrc,pc->jpr", mats.forward[bones], phys)  # (J, 8, 3)
-        index = posed @ to_out[:, :3].T + to_out[:, 3]
-        lo[t], hi[t] = index.min(axis=(0, 1)), index.max(axis=(0, 1))
-        if blend == "dq":
-            margin = 0.5 * float(np.linalg.norm(hi[t] - lo[t]))
-            lo[t] -= margin
-            hi[t] += margin
+    a = np.asarray(t) * tile
+    b = np.minimum(a + tile, n)
+    store = _OPENED.get(run, "reach weights", lambda: zarr.open_group(store=weights_path, mode="r"))
+    box = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=True))
+    pad = [(0, fine)] * 3 + [(0, 0)]  # the lattice call maps one node past the tile: edge values, dropped
+    idx = np.pad(np.asarray(store["indices"][box], np.uint8), pad, mode="edge")
+    w = np.pad(np.asarray(store["weights"][box], np.float32), pad, mode="edge")
+    k = idx.shape[3]
+    # tables over the whole grid into the tile's padded array (only the tile's voxels are read)
+    full = [np.arange(int(m), dtype=np.int64) - int(o) for m, o in zip(n, a, strict=True)]
+    layout = _Layout(np.zeros(3, np.int64), full[0] * (idx.shape[1] * idx.shape[2]), full[1] * idx.shape[2], full[2])
+    # the lattice voxels min(j * fine, n - 1) in [a, b): j from first to last
+    first = -(-a // fine)
+    last = np.where(b >= n, -(-(n - 1) // fine), -(-b // fine) - 1)
+    count = np.maximum(last - first, 1)
+    images, _ = _lattice_serial((True, True, True), fine, n.astype(np.int64), w_grid.to_phys[:3].copy(), layout,
+                                np.ascontiguousarray(idx.reshape(-1, k)), np.ascontiguousarray(w.reshape(-1, k)),
+                                mats.forward, mats.dual_quat, int(blend), out_grid.to_index[:3].copy(),
+                                first.astype(np.int64), np.ones(tuple(int(c) for c in count), np.uint8))
+    keep = tuple(slice(0, int(m) + 1) for m in last - first)
+    images = images[keep]
+    voxel = [np.minimum(np.arange(f, f + m.stop) * fine, int(e) - 1) for f, m, e in zip(first, keep, n, strict=True)]
+    # each group's box: the lattice voxels of a group are a run along each axis
+    gid = [(v - a0) // group for v, a0 in zip(voxel, a, strict=True)]
+    starts = [np.flatnonzero(np.r_[True, np.diff(g) > 0]) for g in gid]
+    lo, hi = images, images
+    for axis in range(3):
+        lo = np.minimum.reduceat(lo, starts[axis], axis=axis)
+        hi = np.maximum.reduceat(hi, starts[axis], axis=axis)
     return lo, hi
 
 
@@ -1810,12 +1863,12 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
                  stop: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Image and status of the output voxels [start, stop) of a chunked block by scan conversion.
 
-    The block scan converts the cells of the weight tiles that can reach it (:func:`_scan_reach`),
-    reading those tiles and the tiles around them (a cell's plan and fine corners look at its
-    neighbours', and the polish may step out of the cell), through the tile pool; a block that
-    needs more tiles than the pool holds is halved across its rows, as in :func:`_deform_block`.
-    Every cell that can reach the block is converted with the whole grid's neighbours, so the
-    result is the in-memory one (to the rounding of the block's own grid origin)."""
+    The block scan converts the cells of the groups that can reach it (:func:`_scan_reach`), with
+    the cells around them (a cell's plan and fine corners look at its neighbours'), reading the
+    weight tiles within ``_SCAN_MARGIN`` voxels of those cells (the polish may step out of a cell)
+    through the tile pool; a block that needs more tiles than the pool holds is halved across its
+    rows, as in :func:`_deform_block`.  Every index is the whole grids', so the result is the
+    in-memory one bit for bit (but where a polish steps further out of its cell)."""
     params = context.params
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     s_xyz = np.asarray(start[::-1], float)
@@ -1827,8 +1880,31 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
         return out, status
     import scipy.ndimage as ndi
 
-    loaded = ndi.binary_dilation(need, structure=np.ones((3, 3, 3), bool))
-    tiles = np.argwhere(loaded)
+    step = max(int(params["coarse"]), 1)
+    w_grid = context.w_grid
+    counts = np.asarray(_scan_cell_counts(w_grid.shape, step))
+    per_group = params["group"] // step
+    groups = np.argwhere(need)
+    g0, g1 = groups.min(axis=0), groups.max(axis=0) + 1
+    c0 = np.maximum(g0 * per_group - 1, 0)  # one cell around the groups' cells
+    c1 = np.minimum(g1 * per_group + 1, counts)
+    scanned = need[g0[0]:g1[0], g0[1]:g1[1], g0[2]:g1[2]]
+    for axis in range(3):
+        scanned = np.repeat(scanned, per_group, axis=axis)
+    scanned = np.pad(scanned, [(int(g * per_group - c), 1) for g, c in zip(g0, c0, strict=True)])
+    scanned = scanned[:c1[0] - c0[0], :c1[1] - c0[1], :c1[2] - c0[2]]
+    active = ndi.binary_dilation(scanned, structure=np.ones((3, 3, 3), bool))
+    # the tiles within the margin of the active cells (each cell with its far corner)
+    tile = context.source.tile
+    n = np.asarray(w_grid.shape)
+    r = -(-_SCAN_MARGIN // step) + 1
+    near = np.argwhere(ndi.binary_dilation(np.pad(active, r), structure=np.ones((3, 3, 3), bool), iterations=r))
+    near = near + c0 - r
+    near = near[np.all((near >= 0) & (near < counts), axis=1)]
+    tiles_at = np.zeros(tuple(-(-n // tile)), bool)
+    for corner in (near * step, near * step + step):
+        tiles_at[tuple((np.minimum(corner, n - 1) // tile).T)] = True
+    tiles = np.argwhere(tiles_at)
     if len(tiles) > _TILES.capacity(context.source):
         halves = _split_region(start, stop, params["coarse"])
         if halves is not None:
@@ -1838,53 +1914,42 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
             return out, status
     read = _TILES.acquire(params["run"], tiles, context.source)
     try:
-        return _scan_tiles(context, start, stop, need, loaded, read)
+        rest_box = (near.min(axis=0) * step, np.minimum(near.max(axis=0) * step + step + 1, n))
+        return _scan_tiles(context, start, stop, c0, active, scanned, tiles, rest_box, read)
     finally:
         _TILES.release(params["run"], tiles)
 
 
-def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int], need: np.ndarray,
-                loaded: np.ndarray, read: _TileArrays) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_scan_region`'s scan conversion once its ``loaded`` tiles (bool per tile) are read:
-    the cells of the ``need`` tiles, with the cells of the loaded ones active around them."""
+def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int], c0: np.ndarray,
+                active: np.ndarray, scanned: np.ndarray, tiles: np.ndarray, rest_box: tuple[np.ndarray, np.ndarray],
+                read: _TileArrays) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_scan_region`'s scan conversion of the ``scanned`` cells of the box of cells from
+    ``c0`` (zyx; ``active`` around them) once the ``tiles`` are read; ``rest_box`` (voxel start
+    and stop of the weight grid) is the part of the rest image that it holds."""
     params = context.params
-    tile = context.source.tile
     w_grid, rest_grid = context.w_grid, context.rest_grid
-    step = max(int(params["coarse"]), 1)
-    per = tile // step  # cells per tile along an axis (chunks are a multiple of coarse)
-    tiles = np.argwhere(loaded)
-    t0, t1 = tiles.min(axis=0), tiles.max(axis=0) + 1
-    counts = np.asarray(_scan_cell_counts(w_grid.shape, step))
-    c0 = t0 * per
-    c1 = np.minimum(t1 * per, counts)
-
-    def cells_of(flags: np.ndarray) -> np.ndarray:
-        box = flags[t0[0]:t1[0], t0[1]:t1[1], t0[2]:t1[2]]
-        for axis in range(3):
-            box = np.repeat(box, per, axis=axis)
-        return box[:c1[0] - c0[0], :c1[1] - c0[1], :c1[2] - c0[2]]
-
     weights = _ScanWeights(w_grid, read.layout, read.idx, read.w)
-    v0 = t0 * tile
-    v1 = np.minimum(t1 * tile, w_grid.shape)
-    if read.rest is not None:  # the rest image (and body mask) of the loaded tiles, in one box
+    v0, v1 = rest_box
+    if read.rest is not None:  # the rest image (and body mask) there, from the tiles
+        tile = context.source.tile
         image = _box_of_tiles(read.rest, read.layout, tiles, tile, v0, v1, w_grid.shape)
         body = (_box_of_tiles(read.body, read.layout, tiles, tile, v0, v1, w_grid.shape) if read.body.size
                 else np.zeros(0, np.uint8))
         r0 = v0
-    else:  # the rest box under the loaded tiles' box
+    else:  # the rest box under it
         r0, r1 = _rest_region(rest_grid, w_grid, v0, v1, params["pad"])
         region = tuple(slice(int(a), int(b)) for a, b in zip(r0, r1, strict=True))
         image = np.ascontiguousarray(context.rest[region], dtype=np.float32)
         body = (np.ascontiguousarray(context.body[region], dtype=np.uint8) if context.body is not None
                 else np.zeros(0, np.uint8))
-    rest = _ScanRest(rest_grid, np.asarray(r0, np.int64), image, body.reshape(-1), False)
+    rest = _ScanRest(rest_grid, np.asarray(r0, np.int64), image, body.reshape(-1), read.rest is not None)
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     out, status, _ = _scan_box(weights, rest, params["mats"], context.out_grid, c0.astype(np.int64),
-                               cells_of(loaded).astype(np.uint8), cells_of(need), out_start=np.asarray(start, np.int64),
-                               out_shape=shape, parallel=False, blend=_blend_name(params["blend"]), iterations=params["iterations"],
-                               tolerance=params["tolerance"], max_residual=params["max_residual"],
-                               default=params["default"], nearest_sample=False, step=step, want_residual=False,
+                               active.astype(np.uint8), scanned, out_start=np.asarray(start, np.int64),
+                               out_shape=shape, parallel=False, blend=_blend_name(params["blend"]),
+                               iterations=params["iterations"], tolerance=params["tolerance"],
+                               max_residual=params["max_residual"], default=params["default"], nearest_sample=False,
+                               step=max(int(params["coarse"]), 1), want_residual=False,
                                bone_priority=params["bone_priority"])
     return out, status
 
@@ -1895,11 +1960,14 @@ def _box_of_tiles(flat: np.ndarray, layout: _Layout, tiles: np.ndarray, tile: in
     box = np.zeros(tuple(int(n) for n in v1 - v0), flat.dtype)
     for t in tiles:
         g0 = t * tile
-        g1 = np.minimum(g0 + tile, full)
+        a = np.maximum(g0, v0)
+        b = np.minimum(np.minimum(g0 + tile, full), v1)
+        if np.any(b <= a):
+            continue
         first = int(layout.z[g0[0]] + layout.y[g0[1]] + layout.x[g0[2]])
         part = flat[first:first + tile ** 3].reshape((tile,) * 3)
-        box[tuple(slice(int(a - o), int(b - o)) for a, b, o in zip(g0, g1, v0, strict=True))] = \
-            part[tuple(slice(0, int(b - a)) for a, b in zip(g0, g1, strict=True))]
+        box[tuple(slice(int(x - o), int(y - o)) for x, y, o in zip(a, b, v0, strict=True))] = \
+            part[tuple(slice(int(x - o), int(y - o)) for x, y, o in zip(a, b, g0, strict=True))]
     return box
 
 

@@ -364,10 +364,10 @@ def _cell_planes(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, 
                     total = 0
                     for gz in range(z0, z0 + ez + 1):
                         for gy in range(y0, y0 + ey + 1):
-                            if same_grid:  # the rest grid's C order
-                                row = (gz * rfull[1] + gy) * rfull[2]
+                            if same_grid:  # the weights' voxels, in the rest box of rlay
+                                row = rlay.z[gz - rlay.offset[0]] + rlay.y[gy - rlay.offset[1]]
                                 for gx in range(x0, x0 + ex + 1):
-                                    inside += body[row + gx] != 0
+                                    inside += body[row + rlay.x[gx - rlay.offset[2]]] != 0
                             else:
                                 for gx in range(x0, x0 + ex + 1):
                                     p0, p1, p2 = _affine(wtp, gx, gy, gz)
