@@ -64,8 +64,8 @@ The kernels are numba, in :mod:`volpipe.preimage` (the fixed point's) and
 GIL, in the chunked path, where :func:`deform_chunked` maps :func:`_deform_block` over the output
 chunks, each block reading only the tiles of the zarr stores that can hold its pre-images, through
 a pool of decoded tiles that the process's blocks share).  Both methods run in both paths: the
-scan conversion of a block converts the cells of the weight tiles whose bones' motions can reach
-it (:func:`_scan_region`).
+scan conversion of a block converts the cells whose forward images can reach it, known from a
+first pass over the weight tiles (:func:`_scan_reach`, :func:`_scan_region`).
 """
 
 from __future__ import annotations
@@ -1868,7 +1868,9 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
     weight tiles within ``_SCAN_MARGIN`` voxels of those cells (the polish may step out of a cell)
     through the tile pool; a block that needs more tiles than the pool holds is halved across its
     rows, as in :func:`_deform_block`.  Every index is the whole grids', so the result is the
-    in-memory one bit for bit (but where a polish steps further out of its cell)."""
+    in-memory one bit for bit (but where a polish, or a bone's rigid pre-image in a fold, lies
+    further than the margin from its cell: it then reads weights that are not there, or no rest
+    value, and the voxel may take another pre-image or none)."""
     params = context.params
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     s_xyz = np.asarray(start[::-1], float)
