@@ -336,6 +336,21 @@ def test_chunked_scan_conversion_equals_in_memory(scene, tmp_path, blend, monkey
                                   sitk.GetArrayFromImage(mem.image))  # the same arithmetic, block by block
 
 
+def test_chunked_scan_conversion_off_a_shared_grid_equals_in_memory(scene, tmp_path):
+    # weights on a coarser grid than the rest image: each block reads the rest box under its cells
+    coarse = Scene(_grid(size=(20, 18, 16), spacing=(1.3, 1.0, 1.6)))
+    rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=8)
+    weights = write_weights(coarse.weights, tmp_path / "weights.zarr", chunks=8)
+    tr = coarse.flex(30.0)
+    mem = deform.deform_volume(scene.rest, coarse.weights, tr)
+    out = deform.deform_chunked(rest, weights, tr, tmp_path / "out.zarr", chunks=8)
+    valid = sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0"))
+    np.testing.assert_array_equal(valid, sitk.GetArrayFromImage(mem.valid))
+    assert 0.3 < valid.mean() < 1.0
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                                  sitk.GetArrayFromImage(mem.image))
+
+
 def test_chunked_scan_conversion_with_a_body_and_a_small_pool_equals_in_memory(tmp_path, monkeypatch):
     # the fold (body priority, air cells) block by block; with a pool of 20 tiles the blocks that
     # need more are halved across their rows

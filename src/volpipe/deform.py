@@ -933,9 +933,9 @@ def _scan_array(
     k = idx.shape[3]
     weights = _ScanWeights(w_grid, _dense_layout(idx.shape), idx.reshape(-1, k), w.reshape(-1, k))
     same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
-    rest = _ScanRest(rest_grid, np.zeros(3, np.int64), np.ascontiguousarray(rest_arr, dtype=np.float32),
+    rest = _ScanRest(rest_grid, _dense_layout(rest_arr.shape), np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1),
                      np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1),
-                     bool(same_grid))
+                     bool(same_grid), True)
     active = np.ones(_scan_cell_counts(w_grid.shape, step), np.uint8)
     out, status, pre = _scan_box(weights, rest, mats, out_grid, np.zeros(3, np.int64), active, None,
                                  out_start=np.zeros(3, np.int64), out_shape=out_grid.shape, parallel=True,
@@ -963,16 +963,18 @@ class _ScanWeights(NamedTuple):
 
 
 class _ScanRest(NamedTuple):
-    """The rest image that a scan conversion samples: the box of its ``grid`` from voxel ``start``
-    (zyx) held in ``image`` (C order), with the body mask of the box (flat; empty without one), and
-    whether that grid is the weights' (a cell's body voxels are then counted directly: the box
-    must hold the voxels of every active cell)."""
+    """The rest image that a scan conversion samples: the region of ``layout`` of its ``grid`` held
+    in ``image`` (flat), with the body mask there (flat; empty without one), whether that grid is
+    the weights' (a cell's body voxels are then counted directly: the region must hold the voxels
+    of every active cell) and whether the layout is a box in C order (:func:`_dense_layout`, read
+    with products rather than table look-ups)."""
 
     grid: _Grid
-    start: np.ndarray
+    layout: _Layout
     image: np.ndarray
     body: np.ndarray
     same_grid: bool
+    dense: bool
 
 
 def _scan_cell_counts(shape: tuple[int, ...], step: int) -> tuple[int, int, int]:
@@ -999,7 +1001,7 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
     wfull = np.asarray(weights.grid.shape, np.int64)
     wtp, wpi = weights.grid.to_phys[:3].copy(), weights.grid.to_index[:3].copy()
     wlay, widx, wval = weights.layout, weights.idx, weights.w
-    rlay, rfull = _dense_layout(rest.image.shape, rest.start), np.asarray(rest.grid.shape, np.int64)
+    rlay, rfull = rest.layout, np.asarray(rest.grid.shape, np.int64)
     rpi = rest.grid.to_index[:3].copy()
     opm, oti = out_grid.to_phys[:3].copy(), out_grid.to_index[:3].copy()
     pout = np.ascontiguousarray(out_grid.to_index[:3, :3])
@@ -1029,10 +1031,10 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
     previous_chunksize = numba.set_parallel_chunksize(1) if parallel else None  # slabs differ in cost
     try:
         scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
-             bone_a, bone_b, klass, rest.image.reshape(-1), rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
+             bone_a, bone_b, klass, rest.image, rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code,
              float(tolerance), _SCAN_AIR * float(max_residual), float(max_residual), int(iterations), c0,
-             np.asarray(out_start, np.int64))
+             np.asarray(out_start, np.int64), bool(rest.dense))
     finally:
         if previous_chunksize is not None:
             numba.set_parallel_chunksize(previous_chunksize)
@@ -1917,34 +1919,30 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
     read = _TILES.acquire(params["run"], tiles, context.source)
     try:
         rest_box = (near.min(axis=0) * step, np.minimum(near.max(axis=0) * step + step + 1, n))
-        return _scan_tiles(context, start, stop, c0, active, scanned, tiles, rest_box, read)
+        return _scan_tiles(context, start, stop, c0, active, scanned, rest_box, read)
     finally:
         _TILES.release(params["run"], tiles)
 
 
 def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int], c0: np.ndarray,
-                active: np.ndarray, scanned: np.ndarray, tiles: np.ndarray, rest_box: tuple[np.ndarray, np.ndarray],
+                active: np.ndarray, scanned: np.ndarray, rest_box: tuple[np.ndarray, np.ndarray],
                 read: _TileArrays) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_scan_region`'s scan conversion of the ``scanned`` cells of the box of cells from
-    ``c0`` (zyx; ``active`` around them) once the ``tiles`` are read; ``rest_box`` (voxel start
-    and stop of the weight grid) is the part of the rest image that it holds."""
+    ``c0`` (zyx; ``active`` around them) once their tiles are read (``read``): the weights, and the rest
+    image and body mask on a shared grid, where they lie in the tile pool; off a shared grid the
+    rest box under ``rest_box`` (voxel start and stop of the weight grid) is read."""
     params = context.params
     w_grid, rest_grid = context.w_grid, context.rest_grid
     weights = _ScanWeights(w_grid, read.layout, read.idx, read.w)
-    v0, v1 = rest_box
-    if read.rest is not None:  # the rest image (and body mask) there, from the tiles
-        tile = context.source.tile
-        image = _box_of_tiles(read.rest, read.layout, tiles, tile, v0, v1, w_grid.shape)
-        body = (_box_of_tiles(read.body, read.layout, tiles, tile, v0, v1, w_grid.shape) if read.body.size
-                else np.zeros(0, np.uint8))
-        r0 = v0
-    else:  # the rest box under it
-        r0, r1 = _rest_region(rest_grid, w_grid, v0, v1, params["pad"])
+    if read.rest is not None:  # the rest image (and body mask) of the tiles, where they lie in the pool
+        rest = _ScanRest(rest_grid, read.layout, read.rest, read.body, True, False)
+    else:  # the rest box under the cells' box
+        r0, r1 = _rest_region(rest_grid, w_grid, rest_box[0], rest_box[1], params["pad"])
         region = tuple(slice(int(a), int(b)) for a, b in zip(r0, r1, strict=True))
         image = np.ascontiguousarray(context.rest[region], dtype=np.float32)
-        body = (np.ascontiguousarray(context.body[region], dtype=np.uint8) if context.body is not None
+        body = (np.ascontiguousarray(context.body[region], dtype=np.uint8).reshape(-1) if context.body is not None
                 else np.zeros(0, np.uint8))
-    rest = _ScanRest(rest_grid, np.asarray(r0, np.int64), image, body.reshape(-1), read.rest is not None)
+        rest = _ScanRest(rest_grid, _dense_layout(image.shape, r0), image.reshape(-1), body, False, True)
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     out, status, _ = _scan_box(weights, rest, params["mats"], context.out_grid, c0.astype(np.int64),
                                active.astype(np.uint8), scanned, out_start=np.asarray(start, np.int64),
@@ -1954,23 +1952,6 @@ def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple
                                step=max(int(params["coarse"]), 1), want_residual=False,
                                bone_priority=params["bone_priority"])
     return out, status
-
-
-def _box_of_tiles(flat: np.ndarray, layout: _Layout, tiles: np.ndarray, tile: int, v0: np.ndarray, v1: np.ndarray,
-                  full: tuple[int, ...]) -> np.ndarray:
-    """The voxels [v0, v1) (zyx) of a tile pool's flat array (C order; zero outside ``tiles``)."""
-    box = np.zeros(tuple(int(n) for n in v1 - v0), flat.dtype)
-    for t in tiles:
-        g0 = t * tile
-        a = np.maximum(g0, v0)
-        b = np.minimum(np.minimum(g0 + tile, full), v1)
-        if np.any(b <= a):
-            continue
-        first = int(layout.z[g0[0]] + layout.y[g0[1]] + layout.x[g0[2]])
-        part = flat[first:first + tile ** 3].reshape((tile,) * 3)
-        box[tuple(slice(int(x - o), int(y - o)) for x, y, o in zip(a, b, v0, strict=True))] = \
-            part[tuple(slice(int(x - o), int(y - o)) for x, y, o in zip(a, b, g0, strict=True))]
-    return box
 
 
 def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple[int, int, int],

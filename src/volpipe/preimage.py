@@ -584,6 +584,13 @@ def _rescue(y0, y1, y2, best, xs, x, xb, body, rlay, rfull, rpi, pout, iteration
 def _sample(rest, rlay, rfull, rpi, x0, x1, x2, nearest, default):
     """Rest value at physical x: (value, inside, miss)."""
     ux, uy, uz = _affine(rpi, x0, x1, x2)
+    return _sample_index(rest, rlay, rfull, ux, uy, uz, nearest, default)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _sample_index(rest, rlay, rfull, ux, uy, uz, nearest, default):
+    """Rest value at continuous index (x, y, z), through ``rlay``'s tables: (value, inside, miss:
+    the voxels needed lie outside the layout's region)."""
     inside, ix0, iy0, iz0, fx, fy, fz = _rest_cell(rfull, ux, uy, uz, nearest)
     if not inside:
         return default, False, False

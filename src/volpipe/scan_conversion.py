@@ -65,6 +65,7 @@ from volpipe.preimage import (
     _parallel_and_serial,
     _residual_at,
     _sample_dense,
+    _sample_index,
     _weight_cell,
 )
 
@@ -520,18 +521,19 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
 
     The arguments come in tuples (numba inlines no function of more than some 30 arguments):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
-    the output grid from voxel ``ooff``, the rest and body arrays the box of ``rlay``),
+    the output grid from voxel ``ooff``, the rest and body arrays the region of ``rlay``),
     ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff: output indices are the
-    whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone, two bones met,
-    body class, whether to polish), ``options`` (keep_pre, nearest, default, bone_priority, blend,
-    tol, air_tol (the polish's target in the air), max_res, iterations) and ``scratch`` (the
+    whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone,
+    two bones met, body class, whether to polish), ``options`` (keep_pre, nearest, default,
+    bone_priority, blend, tol, air_tol (the polish's target in the air), max_res, iterations,
+    dense: whether ``rlay`` is a box in C order) and ``scratch`` (the
     blend's, then Newton's start, best point, 15 floats and an empty, writable flag array: no tile
     is ever missing in memory)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
     rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff = grids
     fwd, inv, dq = bones
     rigid, bone_a, bone_b, klass, polish = cell
-    keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations = options
+    keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense = options
     acc, touched, m, xs, xb, nscratch, wanted = scratch
     oz, oy, ox = ooff[0], ooff[1], ooff[2]
     ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
@@ -666,7 +668,11 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                         ux, uy, uz = _affine(rpi, w0, w1, w2)
                     else:
                         ux, uy, uz = e0 + q0 * x, e1 + q1 * x, e2 + q2 * x
-                    val, inside = _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default)
+                    if dense:  # a box in C order: products for the element offsets
+                        val, inside = _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default)
+                    else:  # through the tables of a tiled layout
+                        val, inside, miss = _sample_index(rest, rlay, rfull, ux, uy, uz, nearest, default)
+                        inside = inside and not miss
                     if not inside:
                         continue
                     prio[z - oz, y - oy, x - ox] = p
@@ -686,13 +692,14 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
 
 def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a,
                 bone_b, klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
-                wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, c0, ooff):
+                wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, c0, ooff, dense):
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
     physical pre-images, when ``keep_pre``), slab by slab of output planes (in parallel, in
     :data:`_scan`); the cells (``plan`` and the arrays of :func:`_cell_planes`) are those of the
     box from cell ``c0`` (zyx), the output arrays the box of the output grid from voxel ``ooff``
-    (zyx), the rest and body arrays the box of ``rlay`` (dense), so that a chunked block computes
-    exactly what the whole grid's scan computes there."""
+    (zyx), the rest and body arrays the region of ``rlay`` (a box in C order when ``dense``, else
+    any layout, e.g. the tile pool's), so that a chunked block computes exactly what the whole
+    grid's scan computes there."""
     nz = out.shape[0]
     cz, cy, cx = plan.shape
     zmin = np.empty((cz, cy, cx), np.int64)
@@ -727,13 +734,14 @@ def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_
         _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
                    wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax,
-                   c0, ooff)
+                   c0, ooff, dense)
 
 
 @njit(fastmath=False, cache=True)
 def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
                rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
-               wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax, c0, ooff):
+               wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax, c0, ooff,
+               dense):
     """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)
     of the output box from voxel ``ooff``), in the cells' order."""
     nz = out.shape[0]
@@ -745,7 +753,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
     arrays = (out, status, prio, pre, rest, body, widx, wval)
     grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff)
     bones = (fwd, inv, dq)
-    options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations)
+    options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense)
     v = np.empty((4, 3))
     u = np.empty((4, 3))
     cv = np.empty((2, 2, 2, 3))
