@@ -1723,6 +1723,15 @@ def _split_region(start: tuple[int, int, int], stop: tuple[int, int, int],
     return None
 
 
+def _fill_halves(out: np.ndarray, status: np.ndarray, start: tuple[int, int, int], halves: Any,
+                 region: Any) -> None:
+    """Fill ``out`` and ``status`` (the region from voxel ``start``) with ``region(lo, hi)`` of each
+    of its ``halves`` (:func:`_split_region`), one after the other."""
+    for lo_, hi_ in halves:
+        part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
+        out[part], status[part] = region(lo_, hi_)
+
+
 def _deform_region(context: _BlockContext, start: tuple[int, int, int],
                    stop: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Image and status of the output voxels [start, stop) of a chunked block (see
@@ -1749,9 +1758,7 @@ def _deform_region(context: _BlockContext, start: tuple[int, int, int],
         if not len(tiles) or halves is not None:
             out = np.full(shape, np.float32(params["default"]))
             status = np.zeros(shape, np.uint8)  # no bone can reach the region: no pre-image
-            for lo_, hi_ in halves or ():
-                part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
-                out[part], status[part] = _deform_region(context, lo_, hi_)
+            _fill_halves(out, status, start, halves or (), lambda lo_, hi_: _deform_region(context, lo_, hi_))
             break
         read = _TILES.acquire(params["run"], tiles, context.source)
         try:
@@ -1912,9 +1919,7 @@ def _scan_region(context: _BlockContext, start: tuple[int, int, int],
     if len(tiles) > _TILES.capacity(context.source):
         halves = _split_region(start, stop, params["coarse"])
         if halves is not None:
-            for lo_, hi_ in halves:
-                part = tuple(slice(a - s0, b - s0) for a, b, s0 in zip(lo_, hi_, start, strict=True))
-                out[part], status[part] = _scan_region(context, lo_, hi_)
+            _fill_halves(out, status, start, halves, lambda lo_, hi_: _scan_region(context, lo_, hi_))
             return out, status
     read = _TILES.acquire(params["run"], tiles, context.source)
     try:
