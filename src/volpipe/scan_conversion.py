@@ -226,22 +226,30 @@ def _lattice_planes(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend,
     images = np.empty((fz, fy, fx, 3))
     bones = np.empty((fz, fy, fx), np.int16)
     for kz in prange(fz):
-        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        gz = _lattice_voxel(c0[0] + kz, on_node[0], step, wfull[0])
-        for ky in range(fy):
-            gy = _lattice_voxel(c0[1] + ky, on_node[1], step, wfull[1])
-            for kx in range(fx):
-                if not _near_active(active, kz, ky, kx, on_node):
-                    images[kz, ky, kx, 0] = images[kz, ky, kx, 1] = images[kz, ky, kx, 2] = np.nan
-                    bones[kz, ky, kx] = -1
-                    continue
-                gx = _lattice_voxel(c0[2] + kx, on_node[2], step, wfull[2])
-                a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
-                images[kz, ky, kx, 0] = a
-                images[kz, ky, kx, 1] = b
-                images[kz, ky, kx, 2] = c
-                bones[kz, ky, kx] = _voxel_bone(widx, wval, wlay, gz, gy, gx)
+        _lattice_plane(kz, on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active, images, bones)
     return images, bones
+
+
+@njit(fastmath=False, cache=True)
+def _lattice_plane(kz, on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active, images, bones):
+    """Plane ``kz`` of :func:`_lattice_planes` (a function of its own, which the parallel and
+    serial kernels share: it compiles once)."""
+    fy, fx = images.shape[1], images.shape[2]
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+    gz = _lattice_voxel(c0[0] + kz, on_node[0], step, wfull[0])
+    for ky in range(fy):
+        gy = _lattice_voxel(c0[1] + ky, on_node[1], step, wfull[1])
+        for kx in range(fx):
+            if not _near_active(active, kz, ky, kx, on_node):
+                images[kz, ky, kx, 0] = images[kz, ky, kx, 1] = images[kz, ky, kx, 2] = np.nan
+                bones[kz, ky, kx] = -1
+                continue
+            gx = _lattice_voxel(c0[2] + kx, on_node[2], step, wfull[2])
+            a, b, c = _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+            images[kz, ky, kx, 0] = a
+            images[kz, ky, kx, 1] = b
+            images[kz, ky, kx, 2] = c
+            bones[kz, ky, kx] = _voxel_bone(widx, wval, wlay, gz, gy, gx)
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -300,84 +308,94 @@ def _cell_planes(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, 
 
     The cells are those of the box ``active.shape`` from cell ``c0`` (zyx), as in
     :func:`_lattice_planes`; an inactive cell is left as it starts (no error, body class)."""
-    zim, zbo, yim, ybo, xim, xbo = faces
     cz, cy, cx = active.shape
-    ys, xs = c0[1] * step, c0[2] * step  # the box's first voxels along y and x
-    ye = min((c0[1] + cy) * step, wfull[1] - 1)
-    xe = min((c0[2] + cx) * step, wfull[2] - 1)
     err = np.zeros((cz, cy, cx), np.float32)
     rigid = np.full((cz, cy, cx), -1, np.int16)
     bone_a = np.full((cz, cy, cx), -1, np.int16)
     bone_b = np.full((cz, cy, cx), -1, np.int16)
     klass = np.full((cz, cy, cx), _BODY, np.uint8)
     changes = np.zeros((cz, cy, cx), np.bool_)
-    with_body = body.shape[0] > 0
     for kz in prange(cz):
-        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        corner = np.empty((2, 2, 2, 3))
-        z0 = (c0[0] + kz) * step
-        ez = min(z0 + step, wfull[0] - 1) - z0
-        # the bones weighted at each voxel of this plane of cells (only air cells, known with a
-        # body mask, are checked)
-        bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
-        for ky in range(cy):
-            y0 = (c0[1] + ky) * step
-            ey = min(y0 + step, wfull[1] - 1) - y0
-            for kx in range(cx):
-                if not active[kz, ky, kx]:
-                    continue
-                x0 = (c0[2] + kx) * step
-                ex = min(x0 + step, wfull[2] - 1) - x0
-                first = bones[kz, ky, kx]
-                same = first >= 0
-                ba = first
-                bb = -1
-                for dz in range(2):
-                    for dy in range(2):
-                        for dx in range(2):
-                            for i in range(3):
-                                corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
-                            same, ba, bb = _meet_bone(bones[kz + dz, ky + dy, kx + dx], first, same, ba, bb)
-                hx, hy, hz = x0 + ex // 2, y0 + ey // 2, z0 + ez // 2
-                # the centre, then the faces at x0, x0 + ex, y0, y0 + ey, z0, z0 + ez
-                a, b_, c = _forward_voxel(hx, hy, hz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
-                e = _test_gap(corner, a, b_, c, hx, hy, hz, x0, y0, z0, ex, ey, ez, wfull)
-                same, ba, bb = _meet_bone(_voxel_bone(widx, wval, wlay, hz, hy, hx), first, same, ba, bb)
-                for d in range(2):
-                    e = max(e, _test_gap(corner, xim[kz, ky, kx + d, 0], xim[kz, ky, kx + d, 1], xim[kz, ky, kx + d, 2],
-                                         x0 + d * ex, hy, hz, x0, y0, z0, ex, ey, ez, wfull))
-                    same, ba, bb = _meet_bone(xbo[kz, ky, kx + d], first, same, ba, bb)
-                for d in range(2):
-                    e = max(e, _test_gap(corner, yim[kz, ky + d, kx, 0], yim[kz, ky + d, kx, 1], yim[kz, ky + d, kx, 2],
-                                         hx, y0 + d * ey, hz, x0, y0, z0, ex, ey, ez, wfull))
-                    same, ba, bb = _meet_bone(ybo[kz, ky + d, kx], first, same, ba, bb)
-                for d in range(2):
-                    e = max(e, _test_gap(corner, zim[kz + d, ky, kx, 0], zim[kz + d, ky, kx, 1], zim[kz + d, ky, kx, 2],
-                                         hx, hy, z0 + d * ez, x0, y0, z0, ex, ey, ez, wfull))
-                    same, ba, bb = _meet_bone(zbo[kz + d, ky, kx], first, same, ba, bb)
-                err[kz, ky, kx] = e
-                if same:
-                    rigid[kz, ky, kx] = first
-                bone_a[kz, ky, kx] = ba
-                bone_b[kz, ky, kx] = bb
-                if with_body:
-                    inside = 0
-                    total = 0
-                    for gz in range(z0, z0 + ez + 1):
-                        for gy in range(y0, y0 + ey + 1):
-                            if same_grid:  # the weights' voxels, in the rest box of rlay
-                                row = rlay.z[gz - rlay.offset[0]] + rlay.y[gy - rlay.offset[1]]
-                                for gx in range(x0, x0 + ex + 1):
-                                    inside += body[row + rlay.x[gx - rlay.offset[2]]] != 0
-                            else:
-                                for gx in range(x0, x0 + ex + 1):
-                                    p0, p1, p2 = _affine(wtp, gx, gy, gz)
-                                    inside += _in_body(body, rlay, rfull, rpi, p0, p1, p2) == 1
-                            total += ex + 1
-                    klass[kz, ky, kx] = _AIR if inside == 0 else (_BODY if inside == total else _MIXED)
-                    if inside == 0 and not same:
-                        changes[kz, ky, kx] = _support_changes(bits, 0, y0 - ys, x0 - xs, ez, ey, ex)
+        _cell_plane(kz, step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull,
+                    rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes)
     return err, rigid, bone_a, bone_b, klass, changes
+
+
+@njit(fastmath=False, cache=True)
+def _cell_plane(kz, step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull,
+                rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes):
+    """Plane ``kz`` of :func:`_cell_planes` (a function of its own, which the parallel and serial
+    kernels share: it compiles once)."""
+    zim, zbo, yim, ybo, xim, xbo = faces
+    cy, cx = active.shape[1], active.shape[2]
+    ys, xs = c0[1] * step, c0[2] * step  # the box's first voxels along y and x
+    ye = min((c0[1] + cy) * step, wfull[1] - 1)
+    xe = min((c0[2] + cx) * step, wfull[2] - 1)
+    with_body = body.shape[0] > 0
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+    corner = np.empty((2, 2, 2, 3))
+    z0 = (c0[0] + kz) * step
+    ez = min(z0 + step, wfull[0] - 1) - z0
+    # the bones weighted at each voxel of this plane of cells (only air cells, known with a
+    # body mask, are checked)
+    bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
+    for ky in range(cy):
+        y0 = (c0[1] + ky) * step
+        ey = min(y0 + step, wfull[1] - 1) - y0
+        for kx in range(cx):
+            if not active[kz, ky, kx]:
+                continue
+            x0 = (c0[2] + kx) * step
+            ex = min(x0 + step, wfull[2] - 1) - x0
+            first = bones[kz, ky, kx]
+            same = first >= 0
+            ba = first
+            bb = -1
+            for dz in range(2):
+                for dy in range(2):
+                    for dx in range(2):
+                        for i in range(3):
+                            corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
+                        same, ba, bb = _meet_bone(bones[kz + dz, ky + dy, kx + dx], first, same, ba, bb)
+            hx, hy, hz = x0 + ex // 2, y0 + ey // 2, z0 + ez // 2
+            # the centre, then the faces at x0, x0 + ex, y0, y0 + ey, z0, z0 + ez
+            a, b_, c = _forward_voxel(hx, hy, hz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+            e = _test_gap(corner, a, b_, c, hx, hy, hz, x0, y0, z0, ex, ey, ez, wfull)
+            same, ba, bb = _meet_bone(_voxel_bone(widx, wval, wlay, hz, hy, hx), first, same, ba, bb)
+            for d in range(2):
+                e = max(e, _test_gap(corner, xim[kz, ky, kx + d, 0], xim[kz, ky, kx + d, 1], xim[kz, ky, kx + d, 2],
+                                     x0 + d * ex, hy, hz, x0, y0, z0, ex, ey, ez, wfull))
+                same, ba, bb = _meet_bone(xbo[kz, ky, kx + d], first, same, ba, bb)
+            for d in range(2):
+                e = max(e, _test_gap(corner, yim[kz, ky + d, kx, 0], yim[kz, ky + d, kx, 1], yim[kz, ky + d, kx, 2],
+                                     hx, y0 + d * ey, hz, x0, y0, z0, ex, ey, ez, wfull))
+                same, ba, bb = _meet_bone(ybo[kz, ky + d, kx], first, same, ba, bb)
+            for d in range(2):
+                e = max(e, _test_gap(corner, zim[kz + d, ky, kx, 0], zim[kz + d, ky, kx, 1], zim[kz + d, ky, kx, 2],
+                                     hx, hy, z0 + d * ez, x0, y0, z0, ex, ey, ez, wfull))
+                same, ba, bb = _meet_bone(zbo[kz + d, ky, kx], first, same, ba, bb)
+            err[kz, ky, kx] = e
+            if same:
+                rigid[kz, ky, kx] = first
+            bone_a[kz, ky, kx] = ba
+            bone_b[kz, ky, kx] = bb
+            if with_body:
+                inside = 0
+                total = 0
+                for gz in range(z0, z0 + ez + 1):
+                    for gy in range(y0, y0 + ey + 1):
+                        if same_grid:  # the weights' voxels, in the rest box of rlay
+                            row = rlay.z[gz - rlay.offset[0]] + rlay.y[gy - rlay.offset[1]]
+                            for gx in range(x0, x0 + ex + 1):
+                                inside += body[row + rlay.x[gx - rlay.offset[2]]] != 0
+                        else:
+                            for gx in range(x0, x0 + ex + 1):
+                                p0, p1, p2 = _affine(wtp, gx, gy, gz)
+                                inside += _in_body(body, rlay, rfull, rpi, p0, p1, p2) == 1
+                        total += ex + 1
+                klass[kz, ky, kx] = _AIR if inside == 0 else (_BODY if inside == total else _MIXED)
+                if inside == 0 and not same:
+                    changes[kz, ky, kx] = _support_changes(bits, 0, y0 - ys, x0 - xs, ez, ey, ex)
 
 
 def _fine_corners(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0):
@@ -388,75 +406,84 @@ def _fine_corners(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, w
     opens between the two); each sub-cell's affine error (F, n, n, n); and whether the bones with
     a non-zero weight change within it (:func:`_support_changes`; F, n, n, n).  ``plan`` and
     ``fine_cells`` are of the box of cells from cell ``c0`` (zyx)."""
-    cz, cy, cx = plan.shape
     n = -(-step // fine_step)
     out = np.zeros((max(fine_cells.shape[0], 1), n + 1, n + 1, n + 1, 3))
     err = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.float32)
     changes = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.bool_)
     for t in prange(fine_cells.shape[0]):
-        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-        corner = np.empty((2, 2, 2, 3))
-        kz, ky, kx = fine_cells[t, 0], fine_cells[t, 1], fine_cells[t, 2]
-        z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
-        ez = min(z0 + step, wfull[0] - 1) - z0
-        ey = min(y0 + step, wfull[1] - 1) - y0
-        ex = min(x0 + step, wfull[2] - 1) - x0
-        for dz in range(2):
-            for dy in range(2):
-                for dx in range(2):
-                    for i in range(3):
-                        corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
-        bits = _support_bits(widx, wval, wlay, z0, ez + 1, y0, ey + 1, x0, ex + 1)
-        for k in range(-(-ez // fine_step) + 1):
-            oz_ = min(k * fine_step, ez)
-            for j in range(-(-ey // fine_step) + 1):
-                oy_ = min(j * fine_step, ey)
-                for i in range(-(-ex // fine_step) + 1):
-                    ox_ = min(i * fine_step, ex)
-                    shared = False
-                    for oz in range(-1 if oz_ == 0 else 0, (1 if oz_ == ez else 0) + 1):
-                        for oy in range(-1 if oy_ == 0 else 0, (1 if oy_ == ey else 0) + 1):
-                            for ox in range(-1 if ox_ == 0 else 0, (1 if ox_ == ex else 0) + 1):
-                                nz_, ny_, nx_ = kz + oz, ky + oy, kx + ox
-                                if (0 <= nz_ < cz and 0 <= ny_ < cy and 0 <= nx_ < cx
-                                        and plan[nz_, ny_, nx_] != _FINE):
-                                    shared = True
-                    if shared:
-                        a, b, c = _kuhn(corner, _local(x0 + ox_, x0, x0 + ex, wfull[2]),
-                                        _local(y0 + oy_, y0, y0 + ey, wfull[1]), _local(z0 + oz_, z0, z0 + ez, wfull[0]))
-                    else:
-                        a, b, c = _forward_voxel(x0 + ox_, y0 + oy_, z0 + oz_, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
-                                                 blend, acc, touched, m)
-                    out[t, k, j, i, 0] = a
-                    out[t, k, j, i, 1] = b
-                    out[t, k, j, i, 2] = c
-        # each sub-cell's affine error at its centre and face centres, as _cells measures a cell's
-        for k in range(-(-ez // fine_step)):
-            sz0, sz1 = k * fine_step, min((k + 1) * fine_step, ez)
-            for j in range(-(-ey // fine_step)):
-                sy0, sy1 = j * fine_step, min((j + 1) * fine_step, ey)
-                for i in range(-(-ex // fine_step)):
-                    sx0, sx1 = i * fine_step, min((i + 1) * fine_step, ex)
-                    for dz in range(2):
-                        for dy in range(2):
-                            for dx in range(2):
-                                for c in range(3):
-                                    corner[dz, dy, dx, c] = out[t, k + dz, j + dy, i + dx, c]
-                    hx, hy, hz = (sx0 + sx1) // 2, (sy0 + sy1) // 2, (sz0 + sz1) // 2
-                    e = 0.0
-                    for p in range(7):
-                        px = sx0 if p == 1 else (sx1 if p == 2 else hx)
-                        py = sy0 if p == 3 else (sy1 if p == 4 else hy)
-                        pz = sz0 if p == 5 else (sz1 if p == 6 else hz)
-                        a, b, c = _forward_voxel(x0 + px, y0 + py, z0 + pz, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
-                                                 blend, acc, touched, m)
-                        r0, r1, r2 = _kuhn(corner, _local(x0 + px, x0 + sx0, x0 + sx1, wfull[2]),
-                                           _local(y0 + py, y0 + sy0, y0 + sy1, wfull[1]),
-                                           _local(z0 + pz, z0 + sz0, z0 + sz1, wfull[0]))
-                        e = max(e, math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2))
-                    err[t, k, j, i] = e
-                    changes[t, k, j, i] = _support_changes(bits, sz0, sy0, sx0, sz1 - sz0, sy1 - sy0, sx1 - sx0)
+        _fine_cell(t, step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, out,
+                   err, changes)
     return out, err, changes
+
+
+@njit(fastmath=False, cache=True)
+def _fine_cell(t, step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0,
+               out, err, changes):
+    """Fine cell ``t`` of :func:`_fine_corners` (a function of its own, which the parallel and serial
+    kernels share: it compiles once)."""
+    cz, cy, cx = plan.shape
+    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+    corner = np.empty((2, 2, 2, 3))
+    kz, ky, kx = fine_cells[t, 0], fine_cells[t, 1], fine_cells[t, 2]
+    z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
+    ez = min(z0 + step, wfull[0] - 1) - z0
+    ey = min(y0 + step, wfull[1] - 1) - y0
+    ex = min(x0 + step, wfull[2] - 1) - x0
+    for dz in range(2):
+        for dy in range(2):
+            for dx in range(2):
+                for i in range(3):
+                    corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
+    bits = _support_bits(widx, wval, wlay, z0, ez + 1, y0, ey + 1, x0, ex + 1)
+    for k in range(-(-ez // fine_step) + 1):
+        oz_ = min(k * fine_step, ez)
+        for j in range(-(-ey // fine_step) + 1):
+            oy_ = min(j * fine_step, ey)
+            for i in range(-(-ex // fine_step) + 1):
+                ox_ = min(i * fine_step, ex)
+                shared = False
+                for oz in range(-1 if oz_ == 0 else 0, (1 if oz_ == ez else 0) + 1):
+                    for oy in range(-1 if oy_ == 0 else 0, (1 if oy_ == ey else 0) + 1):
+                        for ox in range(-1 if ox_ == 0 else 0, (1 if ox_ == ex else 0) + 1):
+                            nz_, ny_, nx_ = kz + oz, ky + oy, kx + ox
+                            if (0 <= nz_ < cz and 0 <= ny_ < cy and 0 <= nx_ < cx
+                                    and plan[nz_, ny_, nx_] != _FINE):
+                                shared = True
+                if shared:
+                    a, b, c = _kuhn(corner, _local(x0 + ox_, x0, x0 + ex, wfull[2]),
+                                    _local(y0 + oy_, y0, y0 + ey, wfull[1]), _local(z0 + oz_, z0, z0 + ez, wfull[0]))
+                else:
+                    a, b, c = _forward_voxel(x0 + ox_, y0 + oy_, z0 + oz_, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
+                                             blend, acc, touched, m)
+                out[t, k, j, i, 0] = a
+                out[t, k, j, i, 1] = b
+                out[t, k, j, i, 2] = c
+    # each sub-cell's affine error at its centre and face centres, as _cells measures a cell's
+    for k in range(-(-ez // fine_step)):
+        sz0, sz1 = k * fine_step, min((k + 1) * fine_step, ez)
+        for j in range(-(-ey // fine_step)):
+            sy0, sy1 = j * fine_step, min((j + 1) * fine_step, ey)
+            for i in range(-(-ex // fine_step)):
+                sx0, sx1 = i * fine_step, min((i + 1) * fine_step, ex)
+                for dz in range(2):
+                    for dy in range(2):
+                        for dx in range(2):
+                            for c in range(3):
+                                corner[dz, dy, dx, c] = out[t, k + dz, j + dy, i + dx, c]
+                hx, hy, hz = (sx0 + sx1) // 2, (sy0 + sy1) // 2, (sz0 + sz1) // 2
+                e = 0.0
+                for p in range(7):
+                    px = sx0 if p == 1 else (sx1 if p == 2 else hx)
+                    py = sy0 if p == 3 else (sy1 if p == 4 else hy)
+                    pz = sz0 if p == 5 else (sz1 if p == 6 else hz)
+                    a, b, c = _forward_voxel(x0 + px, y0 + py, z0 + pz, oti, wtp, wfull, wlay, widx, wval, fwd, dq,
+                                             blend, acc, touched, m)
+                    r0, r1, r2 = _kuhn(corner, _local(x0 + px, x0 + sx0, x0 + sx1, wfull[2]),
+                                       _local(y0 + py, y0 + sy0, y0 + sy1, wfull[1]),
+                                       _local(z0 + pz, z0 + sz0, z0 + sz1, wfull[0]))
+                    e = max(e, math.sqrt((a - r0) ** 2 + (b - r1) ** 2 + (c - r2) ** 2))
+                err[t, k, j, i] = e
+                changes[t, k, j, i] = _support_changes(bits, sz0, sy0, sx0, sz1 - sz0, sy1 - sy0, sx1 - sx0)
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -479,6 +506,56 @@ def _rigid_at(x0, x1, x2, b, wpi, wfull, wlay, widx, wval):
         if _one_hot_bone(widx[e], wval[e]) != b:
             return False
     return True
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull, wlay, widx, wval):
+    """Where output voxel (x, y, z) (whose scan-converted pre-image is physical w) has a rigid
+    pre-image ``T_b^-1 y`` of bone ``bone_a`` or ``bone_b``: the one-hot bone b of the weight voxel
+    nearest w, when ``T_b^-1 y`` lies in a trilinear cell of b's one-hot voxels.  Returns
+    (whether one was found, its physical point)."""
+    near = _nearest_bone(w0, w1, w2, wpi, wfull, wlay, widx, wval)
+    if near >= 0:
+        y0, y1, y2 = _affine(opm, x, y, z)
+        for which in range(2):
+            b = bone_a if which == 0 else bone_b
+            if b != near:
+                continue
+            s0, s1, s2 = _affine(inv[b], y0, y1, y2)
+            if _rigid_at(s0, s1, s2, b, wpi, wfull, wlay, widx, wval):
+                return True, s0, s1, s2
+    return False, w0, w1, w2
+
+
+@njit(fastmath=False, cache=True, _nrt=False)
+def _polish(x, y, z, w0, w1, w2, chord, stop, max_res, tol, iterations, opm, oti, pout, wpi, wfull, wlay, widx, wval,
+            fwd, dq, blend, acc, touched, m, xs, xb, wanted, nscratch):
+    """The pre-image of output voxel (x, y, z) from its scan-converted (affine) one, physical w:
+    the chord iteration ``w <- w + A (y - M(w) w)`` (``chord``: A, the tetrahedron's inverse, row
+    by row) until the residual (output voxels) is at most ``stop``; where it ends above
+    ``max_res``, damped Newton (:func:`volpipe.preimage._newton`, to ``tol``) from the affine
+    pre-image.  Returns (whether the residual is at most ``max_res``, the physical point)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = chord
+    s0, s1, s2 = w0, w1, w2
+    rn = 0.0
+    for it in range(iterations + 1):
+        f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m)
+        g0, g1, g2 = x - f0, y - f1, z - f2
+        rn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        if rn <= stop or it == iterations:
+            break
+        w0 += a00 * g0 + a01 * g1 + a02 * g2
+        w1 += a10 * g0 + a11 * g1 + a12 * g2
+        w2 += a20 * g0 + a21 * g1 + a22 * g2
+    if rn <= max_res:
+        return True, w0, w1, w2
+    # the chord iteration failed (the blend bends too much over the tetrahedron): damped Newton
+    # from the affine pre-image
+    y0, y1, y2 = _affine(opm, x, y, z)
+    xs[0], xs[1], xs[2] = s0, s1, s2
+    rn, _ = _newton(y0, y1, y2, xs, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval, _EMPTY_U8, wanted,
+                    _EMPTY_FIELD, fwd, dq, blend, 0, acc, touched, m, nscratch)
+    return rn <= max_res, xb[0], xb[1], xb[2]
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -587,6 +664,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
         level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
     top = 2 * (_LEVEL_BONE if snap else level) + 1
     stop = air_tol if klass == _AIR else tol  # the polish's target: air holds no anatomy
+    chord = (a00, a01, a02, a10, a11, a12, a20, a21, a22)
     # a tetrahedron whose pre-images are the affine ones, of one priority (no polish, no bone to
     # snap to, no body mask to look up), sampled from a box in C order, without the pre-images kept
     plain = not polish and not snap and klass != _MIXED and dense and not keep_pre
@@ -638,43 +716,18 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                     w2 = c2 + a20 * x
                     lev = level
                     snapped = False
-                    near = _nearest_bone(w0, w1, w2, wpi, wfull, wlay, widx, wval) if snap else -1
-                    if near >= 0:
-                        y0, y1, y2 = _affine(opm, x, y, z)
-                        for which in range(2):
-                            b = bone_a if which == 0 else bone_b
-                            if b != near:
-                                continue
-                            s0, s1, s2 = _affine(inv[b], y0, y1, y2)
-                            if _rigid_at(s0, s1, s2, b, wpi, wfull, wlay, widx, wval):
-                                w0, w1, w2 = s0, s1, s2
-                                lev = _LEVEL_BONE
-                                snapped = True
-                                break
+                    if snap:
+                        snapped, s0, s1, s2 = _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull,
+                                                            wlay, widx, wval)
+                        if snapped:
+                            w0, w1, w2 = s0, s1, s2
+                            lev = _LEVEL_BONE
                     if polish and not snapped:
-                        s0, s1, s2 = w0, w1, w2
-                        rn = 0.0
-                        for it in range(iterations + 1):
-                            f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq,
-                                                        blend, acc, touched, m)
-                            g0, g1, g2 = x - f0, y - f1, z - f2
-                            rn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-                            if rn <= stop or it == iterations:
-                                break
-                            w0 += a00 * g0 + a01 * g1 + a02 * g2
-                            w1 += a10 * g0 + a11 * g1 + a12 * g2
-                            w2 += a20 * g0 + a21 * g1 + a22 * g2
-                        if not rn <= max_res:
-                            # the chord iteration failed (the blend bends too much over the
-                            # tetrahedron): damped Newton from its affine pre-image
-                            y0, y1, y2 = _affine(opm, x, y, z)
-                            xs[0], xs[1], xs[2] = s0, s1, s2
-                            rn, _ = _newton(y0, y1, y2, xs, xb, pout, iterations, tol, wpi, wfull, wlay, widx, wval,
-                                            _EMPTY_U8, wanted, _EMPTY_FIELD, fwd, dq, blend, 0, acc, touched, m,
-                                            nscratch)
-                            if not rn <= max_res:
-                                continue
-                            w0, w1, w2 = xb[0], xb[1], xb[2]
+                        found, w0, w1, w2 = _polish(x, y, z, w0, w1, w2, chord, stop, max_res, tol, iterations, opm, oti,
+                                                    pout, wpi, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m,
+                                                    xs, xb, wanted, nscratch)
+                        if not found:
+                            continue
                     if klass == _MIXED and not snapped and rigid < 0:
                         lev = _LEVEL_BODY if _in_body(body, rlay, rfull, rpi, w0, w1, w2) == 1 else _LEVEL_AIR
                     p = 2 * lev + (1 if keeps else 0)
