@@ -111,7 +111,7 @@ def _local(g, lo, hi, n):
     return (_outer(g, n) - a) / (_outer(hi, n) - a)
 
 
-@njit(fastmath=False, cache=True, inline="always")
+@njit(fastmath=False, cache=True, _nrt=False)
 def _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
     """Output-grid continuous index (x, y, z) of weight voxel (gz, gy, gx) (where it stands: see
     :func:`_outer`) under its own blend."""
