@@ -1267,14 +1267,16 @@ def _run_blocks(out, status, residual, ooff, ofull, opm, pout, rest, body, rlay,
     if step > 1:
         seg_nodes = max(seg // step, 1)
         for task in prange(nodes_s.shape[0] * nodes_s.shape[1]):
-            _node_row(task, nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay, rfull,
-                      rpi, widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile,
-                      blend, winterp, iterations, tol, max_res)
+            # np.int64: the parallel kernel types a prange index as uint64, and the callee would be
+            # compiled once more for it
+            _node_row(np.int64(task), nodes_x, nodes_s, nodes_b, koff, step, seg_nodes, ofull, opm, pout, body, rlay,
+                      rfull, rpi, widx, wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence,
+                      ptile, blend, winterp, iterations, tol, max_res)
         for task in prange(cells.shape[0] * cells.shape[1]):
-            _cell_row(task, cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval,
-                      onehot, field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
+            _cell_row(np.int64(task), cells, nodes_x, nodes_s, koff, step, ofull, opm, pout, widx, wval, onehot,
+                      field, wlay, wfull, wpi, ptile, fwd, dq, blend, winterp, tol)
     for task in prange(out.shape[0] * out.shape[1]):
-        _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx,
+        _voxel_row(np.int64(task), out, status, residual, ooff, ofull, opm, pout, rest, body, rlay, rfull, rpi, widx,
                    wval, onehot, wanted, field, wlay, wfull, wpi, fwd, inv, dq, lo, hi, presence, ptile, rigid_lo,
                    rigid_hi, blend, winterp, nearest, iterations, tol, max_res, default, seg, step, nodes_x,
                    nodes_s, nodes_b, cells, koff, want_residual)
@@ -1287,7 +1289,11 @@ def _parallel_and_serial(func: Any) -> tuple[Any, Any]:
     numba's on-disk cache names a function's entries by its qualified name and keys them by its
     bytecode and signature, not by its options (numba issue 6845): the two variants of one
     function would load each other's machine code.  The serial one is therefore compiled from a
-    copy of ``func`` under its own name (``<name>_serial``)."""
+    copy of ``func`` under its own name (``<name>_serial``).
+
+    ``func``'s ``prange`` loops should call their bodies, functions of their own, with the index
+    cast to ``np.int64``: the parallel variant types a ``prange`` index as ``uint64``, and a body
+    called with it would be compiled a second time, for that variant alone."""
     serial = types.FunctionType(func.__code__, func.__globals__, func.__name__ + "_serial", func.__defaults__,
                                 func.__closure__)
     serial.__qualname__ = func.__qualname__ + "_serial"

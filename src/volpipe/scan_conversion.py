@@ -226,7 +226,10 @@ def _lattice_planes(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend,
     images = np.empty((fz, fy, fx, 3))
     bones = np.empty((fz, fy, fx), np.int16)
     for kz in prange(fz):
-        _lattice_plane(kz, on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active, images, bones)
+        # np.int64: the parallel kernel types a prange index as uint64, and the callee would be
+        # compiled once more for it
+        _lattice_plane(np.int64(kz), on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active,
+                       images, bones)
     return images, bones
 
 
@@ -316,8 +319,8 @@ def _cell_planes(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, 
     klass = np.full((cz, cy, cx), _BODY, np.uint8)
     changes = np.zeros((cz, cy, cx), np.bool_)
     for kz in prange(cz):
-        _cell_plane(kz, step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull,
-                    rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes)
+        _cell_plane(np.int64(kz), step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body,
+                    rlay, rfull, rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes)
     return err, rigid, bone_a, bone_b, klass, changes
 
 
@@ -411,8 +414,8 @@ def _fine_corners(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, w
     err = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.float32)
     changes = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.bool_)
     for t in prange(fine_cells.shape[0]):
-        _fine_cell(t, step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, out,
-                   err, changes)
+        _fine_cell(np.int64(t), step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend,
+                   oti, c0, out, err, changes)
     return out, err, changes
 
 
@@ -800,7 +803,7 @@ def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_
     prio = np.full(out.shape, -1, np.int8)
     nslab = (nz + _SLAB - 1) // _SLAB
     for sl in prange(nslab):
-        _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
+        _scan_slab(np.int64(sl), out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
                    wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax,
                    c0, ooff, dense)
