@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -360,7 +361,7 @@ def test_chunked_scan_conversion_with_a_body_and_a_small_pool_equals_in_memory(t
     mem = deform.deform_volume(fold.rest, fold.weights, fold.transforms, body=fold.body)
     regions = []
     real = deform._scan_region
-    tile_bytes = 8 ** 3 * (4 * 2 + 2 + 1 + 4 + 1)  # weights and indices of 2 bones, one-hot, rest, body
+    tile_bytes = 8 ** 3 * (4 * 2 + 2 + 4 + 1)  # weights and indices of 2 bones, rest, body (no one-hot codes)
     monkeypatch.setattr(deform, "_TILES", deform._TilePool(20 * tile_bytes))
     monkeypatch.setattr(deform, "_scan_region", lambda c, a, b: regions.append((a, b)) or real(c, a, b))
     out = deform.deform_chunked(rest, weights, fold.transforms, tmp_path / "out.zarr", chunks=8)
@@ -475,8 +476,10 @@ def test_chunked_runs_open_their_stores_once_and_forget_them(scene, stores, tmp_
     rest_p, w_p = stores
     deform.deform_chunked(rest_p, w_p, scene.flex(40.0), tmp_path / "out.zarr", chunks=16)
     # the run checks the input stores and creates the output; its tasks then open each once (the
-    # weights once more, for the scan conversion's first pass)
-    assert sorted(map(str, opened)) == sorted([str(rest_p), str(w_p)] * 2 + [str(w_p)] + [opened[2]] * 2)
+    # weights once more, for the first pass over their tiles)
+    output = [str(p) for p in opened if str(p) not in (str(rest_p), str(w_p))]
+    assert len(output) == 2 and output[0] == output[1]  # made, then opened once by the tasks
+    assert sorted(str(p) for p in opened if str(p) not in output) == sorted([str(rest_p), str(w_p)] * 2 + [str(w_p)])
     assert not deform._OPENED._runs  # forgotten at the run's end
     made = []
     objects = deform._RunObjects(keep=2)
@@ -536,6 +539,27 @@ def test_tile_pool_views_hold_the_stores_tiles_and_only_the_blocks_own():
     assert np.count_nonzero(other.onehot) == tile**3
     assert read.idx is other.idx  # one pool, nothing copied but the one-hot codes
     assert len(source.indices.reads) == 5 and pool.held == 5 * source.tile_bytes
+
+
+def test_tile_pool_without_one_hot_codes_holds_the_same_tiles_and_no_codes():
+    # the scan conversion reads no one-hot codes: its tiles neither make nor hold them
+    source, idx, w, image = _pool_source()
+    bare = dataclasses.replace(source, one_hot=False)
+    tile = bare.tile
+    assert source.tile_bytes - bare.tile_bytes == tile**3
+    assert len(bare.decode((1, 2, 3))) == len(source.decode((1, 2, 3))) - 1
+    pool = deform._TilePool(100 * bare.tile_bytes)
+    tiles = np.array([[0, 0, 0], [2, 1, 3]])
+    read = pool.acquire("run", tiles, bare)
+    assert read.onehot.size == 0 and pool.held == len(tiles) * bare.tile_bytes
+    lay = read.layout
+    for t in tiles:
+        z, y, x = np.meshgrid(*(np.arange(a * tile, (a + 1) * tile) for a in t), indexing="ij")
+        elements = lay.z[z] + lay.y[y] + lay.x[x]
+        where = tuple(slice(int(a) * tile, (int(a) + 1) * tile) for a in t)
+        np.testing.assert_array_equal(read.idx[elements], idx[where])
+        np.testing.assert_array_equal(read.w[elements], w[where])
+        np.testing.assert_array_equal(read.rest[elements], image[where])
 
 
 def test_tile_pool_decodes_a_tile_once_and_evicts_the_least_recent_unpinned_tiles():
@@ -678,6 +702,22 @@ def test_chunked_bad_stores(scene, stores, tmp_path):
         deform.deform_chunked(stores[1] / "indices", stores[1], scene.flex(1.0), tmp_path / "o.zarr")
     with pytest.raises(InputError, match="rest volume store.*no image array '0'"):
         deform.deform_chunked(stores[1], stores[1], scene.flex(1.0), tmp_path / "o.zarr")
+
+
+@pytest.mark.parametrize("method", ["scan", "fixed-point"])
+def test_chunked_bone_index_out_of_range_names_the_store_and_writes_nothing(scene, stores, tmp_path, method):
+    import shutil
+
+    import zarr
+
+    bad = tmp_path / "weights.zarr"
+    shutil.copytree(stores[1], bad)
+    indices = zarr.open_group(store=str(bad), mode="r+")["indices"]
+    indices[20, 3, 5, 0] = len(scene.weights.bones)  # one voxel names a bone the store does not have
+    out = tmp_path / "o.zarr"
+    with pytest.raises(InputError, match=r"weights store .*weights\.zarr: bone index 2 out of range for 2 bones"):
+        deform.deform_chunked(stores[0], bad, scene.flex(30.0), out, chunks=16, method=method)
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["weights.zarr"]
 
 
 def test_bone_priority_gives_posed_bone_voxels_their_bone(scene):

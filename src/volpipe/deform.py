@@ -65,7 +65,8 @@ GIL, in the chunked path, where :func:`deform_chunked` maps :func:`_deform_block
 chunks, each block reading only the tiles of the zarr stores that can hold its pre-images, through
 a pool of decoded tiles that the process's blocks share).  Both methods run in both paths: the
 scan conversion of a block converts the cells whose forward images can reach it, known from a
-first pass over the weight tiles (:func:`_scan_reach`, :func:`_scan_region`).
+first pass over the weight tiles (:func:`_survey_weights`, which also finds where each bone has
+weight, for either method; :func:`_scan_reach`, :func:`_scan_region`).
 """
 
 from __future__ import annotations
@@ -556,10 +557,19 @@ def deform_chunked(
     else:
         out_geom = dict(reference) if reference is not None else dict(rest_geom)
     mats = _bone_matrices(bones, transforms, f"weights store {weights_p}")
-    lo, hi, olo, ohi, presence = _influence_boxes_zarr(weights_group, len(bones), chunks, weights_p)
     out_grid = _grid_from_geometry(out_geom)
     w_grid = _grid_from_geometry(w_geom)
     scan = method == "scan" and min(w_grid.shape) >= 2  # a grid one voxel thin has no cells: fixed point
+    run = uuid.uuid4().hex
+    if isinstance(scheduler, str):
+        from distributed import Client
+
+        scheduler = Client(scheduler)
+    # one pass over the weight tiles: where each bone has weight, its one-hot voxels and, for the
+    # scan conversion, where each group of cells can map to
+    survey = _WeightSurvey(run=run, weights_path=str(weights_p), nbones=len(bones), tile=int(chunks),
+                           reach=(w_geom, out_geom, mats, BLENDS.index(blend), int(coarse)) if scan else None)
+    lo, hi, olo, ohi, presence, reach = _survey_weights(survey, w_grid.shape, scheduler)
     if bone_priority:
         rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
     else:
@@ -572,13 +582,11 @@ def deform_chunked(
         blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
-        segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=uuid.uuid4().hex,
+        segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=run,
         scan=scan, bone_priority=bool(bone_priority),
     )
-    if isinstance(scheduler, str):
-        from distributed import Client
-
-        scheduler = Client(scheduler)
+    if reach is not None:
+        params.update(zip(("group", "reach_lo", "reach_hi"), reach, strict=True))
     out_p = Path(out_zarr)
     with atomic_path(out_p, directory=True) as tmp:
         group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
@@ -594,9 +602,6 @@ def deform_chunked(
         # tile pool serves them (in row order, a block's neighbour in the next row of chunks
         # comes a whole row later, after the tiles they share have left the pool)
         try:
-            if scan:  # where each group of cells can map to: a first pass over the weight tiles
-                params.update(zip(("group", "reach_lo", "reach_hi"),
-                                  _scan_reach(params, presence.shape[:3], scheduler), strict=True))
             order = _chunk_order(out_shape, chunks)
             chunk_index = da.from_array(order, chunks=(1, 3))
             counts = da.map_blocks(partial(_deform_and_store, params=params, out_path=str(tmp), chunks=chunks),
@@ -1191,31 +1196,68 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
     return lo, hi, presence
 
 
-def _influence_boxes_zarr(group: Any, nbones: int, block: int,
-                          where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_influence_boxes` of a weights store, tile by tile (memory bounded by one tile of
-    ``block`` voxels whatever the volume's size): boxes, the boxes of each bone's one-hot voxels
-    (zyx, inclusive), and the presence map."""
-    zi, zw = group["indices"], group["weights"]
-    shape = tuple(int(n) for n in zi.shape[:3])
-    lo, hi = _empty_boxes(nbones)
-    olo, ohi = _empty_boxes(nbones)
-    presence = np.zeros((*(-(-n // block) for n in shape), nbones), np.bool_)
-    for z0 in range(0, shape[0], block):
-        for y0 in range(0, shape[1], block):
-            for x0 in range(0, shape[2], block):
-                where_ = (slice(z0, z0 + block), slice(y0, y0 + block), slice(x0, x0 + block))
-                idx = np.asarray(zi[where_])
-                if idx.size and int(idx.max()) >= nbones:
-                    raise InputError(f"weights store {where}: bone index {int(idx.max())} out of range "
-                                     f"for {nbones} bones")
-                w = np.asarray(zw[where_], dtype=np.float32)
-                offset = np.array([z0, y0, x0], np.int64)
-                pres = _presence(idx, w, nbones, block)
-                presence[z0 // block, y0 // block, x0 // block] |= pres[0, 0, 0]
-                _boxes_from_presence(pres, offset, shape, block, lo, hi)
-                _grow_one_hot_boxes(_one_hot_map(idx, w), offset, olo, ohi)
-    return lo, hi, olo, ohi, presence
+class _WeightSurvey(NamedTuple):
+    """What :func:`_survey_weights` needs of a chunked run (``run``, its token): the weight store,
+    its bone count, the tile edge (voxels) and, for the scan conversion, what the reach of the
+    cells takes (weight and output geometries, bone matrices, blend code and coarse step), else
+    None."""
+
+    run: str
+    weights_path: str
+    nbones: int
+    tile: int
+    reach: tuple[Mapping[str, Any], Mapping[str, Any], _BoneMatrices, int, int] | None
+
+
+def _survey_weights(survey: _WeightSurvey, shape: tuple[int, int, int], scheduler: Any) -> tuple[Any, ...]:
+    """One pass over the tiles of a weights store (a dask task each, :func:`_survey_tile`: memory
+    bounded by a few tiles, whatever the volume): the per-bone boxes (xyz voxel indices, inclusive)
+    of the tiles where it has weight, the boxes of its one-hot voxels (zyx, inclusive), the
+    presence map ((TZ, TY, TX, J) bool) and, with ``survey.reach``, :func:`_scan_reach` of its
+    tiles' results (else None)."""
+    import dask
+
+    tile = survey.tile
+    tiles = tuple(-(-int(n) // tile) for n in shape)
+    results = _compute([dask.delayed(_survey_tile)(t, survey) for t in np.ndindex(*tiles)], scheduler)
+    lo, hi = _empty_boxes(survey.nbones)
+    olo, ohi = _empty_boxes(survey.nbones)
+    presence = np.zeros((*tiles, survey.nbones), np.bool_)
+    for t, (pres, tile_lo, tile_hi, _) in zip(np.ndindex(*tiles), results, strict=True):
+        presence[t] = pres
+        np.minimum(olo, tile_lo, out=olo)
+        np.maximum(ohi, tile_hi, out=ohi)
+    _boxes_from_presence(presence, np.zeros(3, np.int64), shape, tile, lo, hi)
+    reach = None
+    if survey.reach is not None:
+        reach = _scan_reach([r[3] for r in results], tiles, shape, tile, survey.reach[4])
+    return lo, hi, olo, ohi, presence, reach
+
+
+def _survey_tile(t: tuple[int, ...], survey: _WeightSurvey) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+    """One task of :func:`_survey_weights`: weight tile ``t`` (zyx) read once, its bone indices
+    checked; whether each bone has weight in it ((J,) bool), the boxes of each bone's one-hot
+    voxels there (zyx, (J, 3) lo and hi) and, with ``survey.reach``, :func:`_tile_reach`."""
+    import zarr
+
+    store = _OPENED.get(survey.run, "survey weights", lambda: zarr.open_group(store=survey.weights_path, mode="r"))
+    n = np.asarray(store["indices"].shape[:3])
+    a = np.asarray(t) * survey.tile
+    b = np.minimum(a + survey.tile, n)
+    box = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=True))
+    idx = np.asarray(store["indices"][box], np.uint8)
+    if idx.size and int(idx.max()) >= survey.nbones:
+        raise InputError(f"weights store {survey.weights_path}: bone index {int(idx.max())} out of range for "
+                         f"{survey.nbones} bones (in the tile of voxels {a.tolist()} to {(b - 1).tolist()}, zyx)")
+    w = np.asarray(store["weights"][box], np.float32)
+    presence = _presence(idx, w, survey.nbones, survey.tile)[0, 0, 0]
+    lo, hi = _empty_boxes(survey.nbones)
+    _grow_one_hot_boxes(_one_hot_map(idx, w), a.astype(np.int64), lo, hi)
+    reach = None
+    if survey.reach is not None:
+        w_geom, out_geom, mats, blend, step = survey.reach
+        reach = _tile_reach(idx, w, a, w_geom, out_geom, mats, blend, step, survey.tile)
+    return presence, lo, hi, reach
 
 
 # ============================================================================ chunked path
@@ -1292,7 +1334,9 @@ class _TileSource:
     """What the tiles of a chunked run are decoded from: the weight store's opened arrays on a
     grid of ``shape`` voxels (zyx) in tiles of ``tile`` voxels, with the rest image's and the body
     mask's (``rest``, ``body``) when they share that grid, and the bones' base -> pose matrices
-    (``forward``) when the kernel reads a per-voxel blend field (:func:`_needs_field`)."""
+    (``forward``) when the kernel reads a per-voxel blend field (:func:`_needs_field`);
+    ``one_hot``: whether the tiles carry one-hot codes (the fixed point's kernel reads them, the
+    scan conversion does not)."""
 
     shape: tuple[int, int, int]
     tile: int
@@ -1301,6 +1345,7 @@ class _TileSource:
     rest: Any = None
     body: Any = None
     forward: np.ndarray | None = None
+    one_hot: bool = True
 
     @property
     def k(self) -> int:
@@ -1310,21 +1355,22 @@ class _TileSource:
     def tile_bytes(self) -> int:
         """Bytes of one tile in the pool: weights, indices, one-hot codes, then the rest image,
         body mask and blend field that it carries."""
-        per_voxel = 4 * self.k + self.k + 1
+        per_voxel = 4 * self.k + self.k + (1 if self.one_hot else 0)
         per_voxel += 4 if self.rest is not None else 0
         per_voxel += 1 if self.rest is not None and self.body is not None else 0
         per_voxel += 4 * 12 if self.forward is not None else 0
         return self.tile ** 3 * per_voxel
 
     def decode(self, key: tuple[int, int, int]) -> tuple[np.ndarray, ...]:
-        """Tile ``key`` (zyx tile index): indices, weights, one-hot codes, then the rest image and
-        body mask (on a shared grid) and the blend field (with ``forward``), each (*tile box, ...)."""
+        """Tile ``key`` (zyx tile index): indices, weights, one-hot codes (with ``one_hot``), then
+        the rest image and body mask (on a shared grid) and the blend field (with ``forward``),
+        each (*tile box, ...)."""
         g0 = np.asarray(key) * self.tile
         g1 = np.minimum(g0 + self.tile, self.shape)
         src = tuple(slice(int(a), int(b)) for a, b in zip(g0, g1, strict=True))
         ti = np.asarray(self.indices[src], dtype=np.uint8)
         tw = np.asarray(self.weights[src], dtype=np.float32)
-        arrays = [ti, tw, _one_hot_map(ti, tw)]
+        arrays = [ti, tw] + ([_one_hot_map(ti, tw)] if self.one_hot else [])
         if self.rest is not None:
             arrays.append(np.asarray(self.rest[src], dtype=np.float32))
             if self.body is not None:
@@ -1343,7 +1389,7 @@ class _TileArrays:
     layout: _Layout  # of the whole weight grid (the rest grid too when shared)
     idx: np.ndarray  # (N, k) uint8 bone indices
     w: np.ndarray  # (N, k) float32 weights
-    onehot: np.ndarray  # (N,) uint8 one-hot codes of the block's tiles, _NOT_LOADED elsewhere
+    onehot: np.ndarray  # (N,) uint8 one-hot codes of the block's tiles, _NOT_LOADED elsewhere (else empty)
     rest: np.ndarray | None  # (N,) float32 rest image on a shared grid, else None
     body: np.ndarray  # (N,) uint8 body mask on a shared grid with a body mask, else empty
     field: np.ndarray  # (N, 12) float32 blend matrices when the kernel reads them, else (0, 12)
@@ -1357,7 +1403,8 @@ class _TileArrays:
 class _TilePool:
     """Decoded tiles of one chunked run's stores, shared by the blocks that this process runs,
     in flat tile-major arrays over the whole weight grid (:func:`_tiled_layout`), so that a tile
-    has one place and blocks read it there, copying nothing but its one-hot codes.
+    has one place and blocks read it there, copying nothing but its one-hot codes (the fixed
+    point's; the scan conversion's tiles have none).
 
     The arrays are anonymous memory that becomes resident only where tiles are written
     (:func:`_lazy_zeros`).  The pool holds at most ``limit`` bytes of tiles: a block pins its tiles
@@ -1441,6 +1488,8 @@ class _TilePool:
                 self._unpin(keys)
         if missing:
             raise RuntimeError(f"tiles {missing} of the weight store failed to decode in another block")
+        if not arrays.onehot.size:  # a source without one-hot codes
+            return arrays
         onehot = _lazy_zeros(arrays.onehot.shape, np.uint8)  # _NOT_LOADED but for the block's tiles
         for key in keys:
             part = self._part(key)
@@ -1507,7 +1556,7 @@ class _TilePool:
         shared = source.rest is not None
         self._arrays = _TileArrays(
             layout, _lazy_zeros((n, source.k), np.uint8), _lazy_zeros((n, source.k), np.float32),
-            _lazy_zeros((n,), np.uint8), _lazy_zeros((n,), np.float32) if shared else None,
+            _lazy_zeros((n if source.one_hot else 0,), np.uint8), _lazy_zeros((n,), np.float32) if shared else None,
             _lazy_zeros((n if shared and source.body is not None else 0,), np.uint8),
             _lazy_zeros((n if source.forward is not None else 0, 12), np.float32),
         )
@@ -1703,7 +1752,7 @@ class _BlockContext:
                                                     _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
         source = _TileSource(w_grid.shape, int(params["segment"]), w_g["indices"], w_g["weights"],
                              rest if shared else None, body if shared else None,
-                             params["mats"].forward if field else None)
+                             params["mats"].forward if field else None, one_hot=not params["scan"])
         return cls(params, _grid_from_geometry(params["out_geom"]), rest_grid, w_grid, source,
                    None if shared else rest, None if shared else body)
 
@@ -1790,27 +1839,24 @@ def _scan_group(tile: int, step: int) -> int:
     return cells * step
 
 
-def _scan_reach(params: dict[str, Any], tiles: tuple[int, ...], scheduler: Any) -> tuple[int, np.ndarray, np.ndarray]:
+def _scan_reach(own: list[tuple[np.ndarray, np.ndarray]], tiles: tuple[int, ...], shape: tuple[int, ...],
+                tile: int, step: int) -> tuple[int, np.ndarray, np.ndarray]:
     """The group edge and, per group of the weight grid's cells, the output-index box (x, y, z; lo
-    and hi, each (GZ, GY, GX, 3); +inf / -inf where none) that its tetrahedra can cover.
+    and hi, each (GZ, GY, GX, 3); +inf / -inf where none) that its tetrahedra can cover, from the
+    boxes of the lattice voxels of each weight tile's groups (``own``, :func:`_tile_reach` of the
+    tiles in C order).
 
     Every corner of the scan's tetrahedra (the cells' corners and the fine cells' sub-cell
     corners) is a voxel on the lattice of the sub-cells' edge, mapped forward exactly, or an
     interpolation of such corners: the box of those voxels' images bounds the tetrahedra, for
-    either blend.  One dask task per weight tile maps its own lattice voxels; a group's cells reach
-    the first lattice voxels of the groups after it, whose boxes are joined to its own."""
-    import dask
-
-    step = max(int(params["coarse"]), 1)
-    tile = int(params["segment"])
+    either blend.  A group's cells reach the first lattice voxels of the groups after it, whose
+    boxes are joined to its own."""
+    step = max(int(step), 1)
     group = _scan_group(tile, step)
-    tasks = [dask.delayed(_tile_reach)(t, params["run"], params["weights_path"], params["w_geom"], params["out_geom"],
-                                       params["mats"], params["blend"], step, tile, group) for t in np.ndindex(*tiles)]
-    n = np.asarray(_grid_from_geometry(params["w_geom"]).shape)
-    groups = tuple(int(g) for g in -(-n // group))
+    groups = tuple(int(g) for g in -(-np.asarray(shape) // group))
     lo = np.full((*groups, 3), np.inf)
     hi = np.full((*groups, 3), -np.inf)
-    for t, (own_lo, own_hi) in zip(np.ndindex(*tiles), _compute(tasks, scheduler), strict=True):
+    for t, (own_lo, own_hi) in zip(np.ndindex(*tiles), own, strict=True):
         where = tuple(slice(a * (tile // group), a * (tile // group) + m) for a, m in zip(t, own_lo.shape[:3],
                                                                                        strict=True))
         lo[where], hi[where] = own_lo, own_hi
@@ -1825,24 +1871,20 @@ def _scan_reach(params: dict[str, Any], tiles: tuple[int, ...], scheduler: Any) 
     return group, reach_lo, reach_hi
 
 
-def _tile_reach(t: tuple[int, ...], run: str, weights_path: str, w_geom: Mapping[str, Any],
-                out_geom: Mapping[str, Any], mats: _BoneMatrices, blend: int, step: int, tile: int,
-                group: int) -> tuple[np.ndarray, np.ndarray]:
-    """One task of :func:`_scan_reach` (of run ``run``): the output-index boxes (lo, hi; (g, g, g, 3),
-    x y z) of the lattice voxels that each group of weight tile ``t`` (zyx) holds, mapped forward
-    exactly."""
-    import zarr
-
+def _tile_reach(idx: np.ndarray, w: np.ndarray, a: np.ndarray, w_geom: Mapping[str, Any], out_geom: Mapping[str, Any],
+                mats: _BoneMatrices, blend: int, step: int, tile: int) -> tuple[np.ndarray, np.ndarray]:
+    """The output-index boxes (lo, hi; (g, g, g, 3), x y z) of the lattice voxels that each group
+    (:func:`_scan_group`) of the weight tile from voxel ``a`` (zyx; its indices ``idx`` and weights
+    ``w``) holds, mapped forward exactly."""
+    step = max(int(step), 1)
+    group = _scan_group(tile, step)
     fine = max(step // _SCAN_SPLIT, 1)
     w_grid, out_grid = _grid_from_geometry(w_geom), _grid_from_geometry(out_geom)
     n = np.asarray(w_grid.shape)
-    a = np.asarray(t) * tile
     b = np.minimum(a + tile, n)
-    store = _OPENED.get(run, "reach weights", lambda: zarr.open_group(store=weights_path, mode="r"))
-    box = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=True))
     pad = [(0, fine)] * 3 + [(0, 0)]  # the lattice call maps one node past the tile: edge values, dropped
-    idx = np.pad(np.asarray(store["indices"][box], np.uint8), pad, mode="edge")
-    w = np.pad(np.asarray(store["weights"][box], np.float32), pad, mode="edge")
+    idx = np.pad(idx, pad, mode="edge")
+    w = np.pad(w, pad, mode="edge")
     k = idx.shape[3]
     # tables over the whole grid into the tile's padded array (only the tile's voxels are read)
     full = [np.arange(int(m), dtype=np.int64) - int(o) for m, o in zip(n, a, strict=True)]
