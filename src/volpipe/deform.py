@@ -1353,8 +1353,8 @@ class _TileSource:
 
     @property
     def tile_bytes(self) -> int:
-        """Bytes of one tile in the pool: weights, indices, one-hot codes, then the rest image,
-        body mask and blend field that it carries."""
+        """Bytes of one tile in the pool: weights, indices, one-hot codes (with ``one_hot``), then
+        the rest image, body mask and blend field that it carries."""
         per_voxel = 4 * self.k + self.k + (1 if self.one_hot else 0)
         per_voxel += 4 if self.rest is not None else 0
         per_voxel += 1 if self.rest is not None and self.body is not None else 0
