@@ -715,7 +715,8 @@ def test_chunked_bone_index_out_of_range_names_the_store_and_writes_nothing(scen
     indices = zarr.open_group(store=str(bad), mode="r+")["indices"]
     indices[20, 3, 5, 0] = len(scene.weights.bones)  # one voxel names a bone the store does not have
     out = tmp_path / "o.zarr"
-    with pytest.raises(InputError, match=r"weights store .*weights\.zarr: bone index 2 out of range for 2 bones"):
+    with pytest.raises(InputError, match=r"weights store .*weights\.zarr: bone index 2 out of range for 2 bones "
+                                         r"\(in the tile of voxels \[16, 0, 0\] to \[21, 15, 15\], zyx\)"):
         deform.deform_chunked(stores[0], bad, scene.flex(30.0), out, chunks=16, method=method)
     assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["weights.zarr"]
 
