@@ -65,8 +65,8 @@ GIL, in the chunked path, where :func:`deform_chunked` maps :func:`_deform_block
 chunks, each block reading only the tiles of the zarr stores that can hold its pre-images, through
 a pool of decoded tiles that the process's blocks share).  Both methods run in both paths: the
 scan conversion of a block converts the cells whose forward images can reach it, known from a
-first pass over the weight tiles (:func:`_survey_weights`, which also finds where each bone has
-weight, for either method; :func:`_scan_reach`, :func:`_scan_region`).
+first pass over the weight tiles (:func:`_survey_weights`, which for the fixed point finds where
+each bone has weight instead; :func:`_scan_reach`, :func:`_scan_region`).
 """
 
 from __future__ import annotations
@@ -565,26 +565,27 @@ def deform_chunked(
         from distributed import Client
 
         scheduler = Client(scheduler)
-    # one pass over the weight tiles: where each bone has weight, its one-hot voxels and, for the
-    # scan conversion, where each group of cells can map to
+    # one pass over the weight tiles: for the fixed point, where each bone has weight and its one-hot
+    # voxels; for the scan conversion, where each group of cells can map to
     survey = _WeightSurvey(run=run, weights_path=str(weights_p), nbones=len(bones), tile=int(chunks),
+                           influence=not scan,
                            reach=(w_geom, out_geom, mats, BLENDS.index(blend), int(coarse)) if scan else None)
-    lo, hi, olo, ohi, presence, reach = _survey_weights(survey, w_grid.shape, scheduler)
-    if bone_priority:
-        rigid_lo, rigid_hi = _rigid_boxes(olo, ohi, mats, w_grid, out_grid)
-    else:
-        rigid_lo, rigid_hi = _empty_boxes(len(bones))
+    influence, reach = _survey_weights(survey, w_grid.shape, scheduler)
 
     out_shape = tuple(int(n) for n in out_geom["size"][::-1])
     params = dict(
         rest_path=str(rest_p), weights_path=str(weights_p), rest_geom=rest_geom, w_geom=w_geom,
-        out_geom=out_geom, mats=mats, lo=lo, hi=hi, presence=presence, rigid_lo=rigid_lo, rigid_hi=rigid_hi,
-        blend=BLENDS.index(blend),
+        out_geom=out_geom, mats=mats, blend=BLENDS.index(blend),
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
         segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=run,
         scan=scan, bone_priority=bool(bone_priority),
     )
+    if influence is not None:  # the fixed point's tiles of a block and its bones' rigid candidates
+        lo, hi, olo, ohi, presence = influence
+        rigid_lo, rigid_hi = (_rigid_boxes(olo, ohi, mats, w_grid, out_grid) if bone_priority
+                              else _empty_boxes(len(bones)))
+        params.update(lo=lo, hi=hi, presence=presence, rigid_lo=rigid_lo, rigid_hi=rigid_hi)
     if reach is not None:
         params.update(zip(("group", "reach_lo", "reach_hi"), reach, strict=True))
     out_p = Path(out_zarr)
@@ -1198,7 +1199,8 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
 
 class _WeightSurvey(NamedTuple):
     """What :func:`_survey_weights` needs of a chunked run (``run``, its token): the weight store,
-    its bone count, the tile edge (voxels) and, for the scan conversion, what the reach of the
+    its bone count, the tile edge (voxels), whether to find where each bone has weight
+    (``influence``: the fixed point reads it) and, for the scan conversion, what the reach of the
     cells takes (weight and output geometries, bone matrices, blend code and coarse step), else
     None."""
 
@@ -1206,38 +1208,43 @@ class _WeightSurvey(NamedTuple):
     weights_path: str
     nbones: int
     tile: int
+    influence: bool
     reach: tuple[Mapping[str, Any], Mapping[str, Any], _BoneMatrices, int, int] | None
 
 
-def _survey_weights(survey: _WeightSurvey, shape: tuple[int, int, int], scheduler: Any) -> tuple[Any, ...]:
+def _survey_weights(survey: _WeightSurvey, shape: tuple[int, int, int], scheduler: Any) -> tuple[Any, Any]:
     """One pass over the tiles of a weights store (a dask task each, :func:`_survey_tile`: memory
-    bounded by a few tiles, whatever the volume): the per-bone boxes (xyz voxel indices, inclusive)
-    of the tiles where it has weight, the boxes of its one-hot voxels (zyx, inclusive), the
-    presence map ((TZ, TY, TX, J) bool) and, with ``survey.reach``, :func:`_scan_reach` of its
-    tiles' results (else None)."""
+    bounded by a few tiles, whatever the volume): with ``survey.influence``, the per-bone boxes
+    (xyz voxel indices, inclusive) of the tiles where it has weight, the boxes of its one-hot
+    voxels (zyx, inclusive) and the presence map ((TZ, TY, TX, J) bool), else None; with
+    ``survey.reach``, :func:`_scan_reach` of its tiles' results, else None."""
     import dask
 
     tile = survey.tile
     tiles = tuple(-(-int(n) // tile) for n in shape)
     results = _compute([dask.delayed(_survey_tile)(t, survey) for t in np.ndindex(*tiles)], scheduler)
-    lo, hi = _empty_boxes(survey.nbones)
-    olo, ohi = _empty_boxes(survey.nbones)
-    presence = np.zeros((*tiles, survey.nbones), np.bool_)
-    for t, (pres, tile_lo, tile_hi, _) in zip(np.ndindex(*tiles), results, strict=True):
-        presence[t] = pres
-        np.minimum(olo, tile_lo, out=olo)
-        np.maximum(ohi, tile_hi, out=ohi)
-    _boxes_from_presence(presence, np.zeros(3, np.int64), shape, tile, lo, hi)
+    influence = None
+    if survey.influence:
+        lo, hi = _empty_boxes(survey.nbones)
+        olo, ohi = _empty_boxes(survey.nbones)
+        presence = np.zeros((*tiles, survey.nbones), np.bool_)
+        for t, (pres, tile_lo, tile_hi, _) in zip(np.ndindex(*tiles), results, strict=True):
+            presence[t] = pres
+            np.minimum(olo, tile_lo, out=olo)
+            np.maximum(ohi, tile_hi, out=ohi)
+        _boxes_from_presence(presence, np.zeros(3, np.int64), shape, tile, lo, hi)
+        influence = (lo, hi, olo, ohi, presence)
     reach = None
     if survey.reach is not None:
         reach = _scan_reach([r[3] for r in results], tiles, shape, tile, survey.reach[4])
-    return lo, hi, olo, ohi, presence, reach
+    return influence, reach
 
 
-def _survey_tile(t: tuple[int, ...], survey: _WeightSurvey) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+def _survey_tile(t: tuple[int, ...], survey: _WeightSurvey) -> tuple[Any, Any, Any, Any]:
     """One task of :func:`_survey_weights`: weight tile ``t`` (zyx) read once, its bone indices
-    checked; whether each bone has weight in it ((J,) bool), the boxes of each bone's one-hot
-    voxels there (zyx, (J, 3) lo and hi) and, with ``survey.reach``, :func:`_tile_reach`."""
+    checked; with ``survey.influence``, whether each bone has weight in it ((J,) bool) and the
+    boxes of each bone's one-hot voxels there (zyx, (J, 3) lo and hi), else None each; with
+    ``survey.reach``, :func:`_tile_reach`, else None."""
     import zarr
 
     store = _OPENED.get(survey.run, "survey weights", lambda: zarr.open_group(store=survey.weights_path, mode="r"))
@@ -1250,9 +1257,11 @@ def _survey_tile(t: tuple[int, ...], survey: _WeightSurvey) -> tuple[np.ndarray,
         raise InputError(f"weights store {survey.weights_path}: bone index {int(idx.max())} out of range for "
                          f"{survey.nbones} bones (in the tile of voxels {a.tolist()} to {(b - 1).tolist()}, zyx)")
     w = np.asarray(store["weights"][box], np.float32)
-    presence = _presence(idx, w, survey.nbones, survey.tile)[0, 0, 0]
-    lo, hi = _empty_boxes(survey.nbones)
-    _grow_one_hot_boxes(_one_hot_map(idx, w), a.astype(np.int64), lo, hi)
+    presence = lo = hi = None
+    if survey.influence:
+        presence = _presence(idx, w, survey.nbones, survey.tile)[0, 0, 0]
+        lo, hi = _empty_boxes(survey.nbones)
+        _grow_one_hot_boxes(_one_hot_map(idx, w), a.astype(np.int64), lo, hi)
     reach = None
     if survey.reach is not None:
         w_geom, out_geom, mats, blend, step = survey.reach
