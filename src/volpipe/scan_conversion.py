@@ -668,10 +668,6 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     top = 2 * (_LEVEL_BONE if snap else level) + 1
     stop = air_tol if klass == _AIR else tol  # the polish's target: air holds no anatomy
     chord = (a00, a01, a02, a10, a11, a12, a20, a21, a22)
-    # a tetrahedron whose pre-images are the affine ones, of one priority (no polish, no bone to
-    # snap to, no body mask to look up), sampled from a box in C order, without the pre-images kept
-    plain = not polish and not snap and klass != _MIXED and dense and not keep_pre
-    plain_p = 2 * level + (1 if keeps else 0)
     # the rest grid's continuous index along a row: its value at x = 0, plus (q0, q1, q2) per voxel
     q0 = rpi[0, 0] * a00 + rpi[0, 1] * a10 + rpi[0, 2] * a20
     q1 = rpi[1, 0] * a00 + rpi[1, 1] * a10 + rpi[1, 2] * a20
@@ -697,19 +693,7 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
             lo, hi = _clip_row(lo, hi, al1, b2, r1)
             lo, hi = _clip_row(lo, hi, al2, b3, r2)
             lo, hi = _clip_row(lo, hi, al3, b4, r3)
-            if lo <= hi and plain:
-                # the affine pre-images, kept as they are: a tight loop
-                e0, e1, e2 = _affine(rpi, c0, c1, c2)
-                for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
-                    if plain_p <= prio[z - oz, y - oy, x - ox]:
-                        continue
-                    val, inside = _sample_dense(rest, rfull, rlay, e0 + q0 * x, e1 + q1 * x, e2 + q2 * x, nearest,
-                                                default)
-                    if inside:
-                        prio[z - oz, y - oy, x - ox] = plain_p
-                        out[z - oz, y - oy, x - ox] = val
-                        status[z - oz, y - oy, x - ox] = 1
-            elif lo <= hi:
+            if lo <= hi:
                 e0, e1, e2 = _affine(rpi, c0, c1, c2)
                 for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
                     if top <= prio[z - oz, y - oy, x - ox]:
