@@ -703,11 +703,10 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                     w2 = c2 + a20 * x
                     lev = level
                     snapped = False
-                    if snap:
-                        snapped, s0, s1, s2 = _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull,
+                    if snap:  # the bone's rigid pre-image, or w unchanged
+                        snapped, w0, w1, w2 = _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull,
                                                             wlay, widx, wval)
                         if snapped:
-                            w0, w1, w2 = s0, s1, s2
                             lev = _LEVEL_BONE
                     if polish and not snapped:
                         found, w0, w1, w2 = _polish(x, y, z, w0, w1, w2, chord, stop, max_res, tol, iterations, opm, oti,
