@@ -999,6 +999,62 @@ def test_cut_cells_meet_whole_cells_without_cracks(monkeypatch):
     np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[away], s[away], atol=0.02)
 
 
+def _polish_arrays(grid: sitk.Image, w_bone1: np.ndarray, transforms: list[np.ndarray]) -> tuple:
+    """The arrays that :func:`volpipe.scan_conversion._polish` reads after its tolerances (opm to
+    nscratch), for the output grid equal to the weight grid ``grid``, two bones and bone 1's
+    weight ``w_bone1`` (zyx) at each voxel."""
+    g = deform._grid_of(grid)
+    idx = np.zeros((*w_bone1.shape, 2), np.uint8)
+    idx[..., 1] = 1
+    w = np.stack([1.0 - w_bone1, w_bone1], -1).astype(np.float32)
+    mats = deform._bone_matrices(["a", "b"], {"a": transforms[0], "b": transforms[1]}, "test")
+    acc, touched, m = preimage._blend_scratch(2, 2)
+    return (g.to_phys[:3].copy(), g.to_index[:3].copy(), np.ascontiguousarray(g.to_index[:3, :3]), g.to_index[:3].copy(),
+            np.asarray(g.shape, np.int64), deform._dense_layout(g.shape), idx.reshape(-1, 2), w.reshape(-1, 2),
+            mats.forward, mats.dual_quat, deform.BLENDS.index("linear"), acc, touched, m, np.empty(3), np.empty(3),
+            np.zeros(0, np.uint8), np.empty(15))
+
+
+def test_polish_falls_back_to_newton_where_the_chord_iteration_cycles():
+    """Tissue stretched 2.5 times along a weight ramp, and a tetrahedron's chord (its affine
+    inverse) that does not know it (that of an unstretched tetrahedron): from the first bone's
+    rigid pre-image the chord iteration jumps between two points and never comes near, so only
+    the damped Newton fallback can give the pre-image, which is known in closed form."""
+    from volpipe import scan_conversion
+
+    grid = _grid(size=(16, 6, 6))
+    ramp_lo, ramp_len, shift = 3.0, 6.0, 9.0  # voxels along the grid's x axis
+    xs = np.arange(16, dtype=float)
+    w_bone1 = np.broadcast_to(np.clip((xs - ramp_lo) / ramp_len, 0.0, 1.0), (6, 6, 16))
+    to_phys = deform._grid_of(grid).to_phys
+    move = np.eye(4)
+    move[:3, 3] = to_phys[:3, 0] * shift  # bone b: `shift` voxels along x
+    arrays = _polish_arrays(grid, w_bone1, [np.eye(4), move])
+    target = (8.0, 2.0, 3.0)  # output voxel (x, y, z); its pre-image has x + shift * w(x) = 8
+    exact_x = (target[0] + shift * ramp_lo / ramp_len) / (1.0 + shift / ramp_len)
+    exact = to_phys[:3] @ np.array([exact_x, target[1], target[2], 1.0])
+    start = to_phys[:3] @ np.array([*target, 1.0])  # bone a's (the identity's) rigid pre-image
+    unstretched = tuple(to_phys[:3, :3].ravel())  # output index offset -> rest offset in mm
+    iterations, tol, max_res = 12, 0.05, 0.5
+
+    # the chord iteration alone ends far from the pre-image
+    oti, blend_arrays = arrays[1], arrays[3:14]  # wpi to m
+    w = start.copy()
+    for _ in range(iterations):
+        f = np.array(scan_conversion._forward_point(*w, oti, *blend_arrays))
+        w = w + to_phys[:3, :3] @ (np.array(target) - f)
+    assert np.linalg.norm(np.array(target) - f) > 2.0
+
+    found, *point = scan_conversion._polish(*target, *start, unstretched, tol, max_res, tol, iterations, *arrays)
+    assert found
+    np.testing.assert_allclose(point, exact, atol=tol * min(grid.GetSpacing()))
+    # the tetrahedron's true chord converges by itself, to the same point
+    stretched = tuple((to_phys[:3, :3] @ np.diag([1.0 / (1.0 + shift / ramp_len), 1.0, 1.0])).ravel())
+    found, *point = scan_conversion._polish(*target, *start, stretched, tol, max_res, tol, iterations, *arrays)
+    assert found
+    np.testing.assert_allclose(point, exact, atol=tol * min(grid.GetSpacing()))
+
+
 def _truncated_chain(k: int) -> tuple[sitk.Image, VoxelWeights, sitk.Image, dict[str, np.ndarray]]:
     """Four bones (a chain of three along the grid's x axis and one beside it) in a body of
     flesh 3 mm around them, in air; weights a softmax of the distance to each bone (3 mm) kept
