@@ -114,12 +114,12 @@ properties:
         type: string
         enum: [scan, fixed-point]
         default: scan
-        description: "how the memory engine (and the animations) find the pre-images: scan (scan conversion of the forward-mapped rest grid, polished by the chord iteration where the blend bends; the fast default) or fixed-point (the fixed point over coarse output cells, which the chunked engine always runs, voxel for voxel the same as chunked with chunks 64)"
+        description: "how the volume SSD (either engine, and the animations) finds the pre-images: scan (scan conversion of the forward-mapped rest grid, polished by the chord iteration where the blend bends; the fast default) or fixed-point (the fixed point over coarse output cells)"
       engine:
         type: string
         enum: [memory, chunked]
         default: memory
-        description: "repose_scan's volume SSD: memory (deform_volume, numba in memory) or chunked (deform_chunked: zarr in, dask blocks of chunks^3 output voxels, by the fixed-point method; the same result as memory with method fixed-point and chunks 64)"
+        description: "repose_scan's volume SSD: memory (deform_volume, numba in memory) or chunked (deform_chunked: zarr in, dask blocks of chunks^3 output voxels, by either method; the memory engine's result, with method fixed-point when chunks is 64, its warm-start segment)"
       chunks:
         type: integer
         minimum: 8
