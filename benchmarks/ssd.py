@@ -262,7 +262,7 @@ def run_chunked(args) -> None:
     size = tuple(args.shape)
     nx, ny, nz = size
     nvox = int(np.prod(size))
-    c = args.chunks
+    c, tile = deform.chunk_edges(args.method, chunks=args.chunks)  # output chunks; the stores' chunks
     geom, skel, seg_a, seg_b, r_bone, r_flesh, lam, transforms = hand_setup(size, args.flex_scale)
     m = index_to_physical(geom)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="ssd-bench-"))
@@ -270,16 +270,16 @@ def run_chunked(args) -> None:
     t0 = time.perf_counter()
     if not (rest_p.exists() and w_p.exists()):
         rg = zarr.open_group(store=str(rest_p), mode="w", zarr_format=3)
-        zr = rg.create_array("0", shape=(nz, ny, nx), dtype=np.float32, chunks=(c, c, c), fill_value=0)
+        zr = rg.create_array("0", shape=(nz, ny, nx), dtype=np.float32, chunks=(tile,) * 3, fill_value=0)
         wg = zarr.open_group(store=str(w_p), mode="w", zarr_format=3)
-        zi = wg.create_array("indices", shape=(nz, ny, nx, 4), dtype=np.uint8, chunks=(c, c, c, 4), fill_value=0,
+        zi = wg.create_array("indices", shape=(nz, ny, nx, 4), dtype=np.uint8, chunks=(tile,) * 3 + (4,), fill_value=0,
                              compressors=weight_store_compressors("indices"))  # as the weights stage writes them
-        zw = wg.create_array("weights", shape=(nz, ny, nx, 4), dtype=np.float32, chunks=(c, c, c, 4), fill_value=0,
+        zw = wg.create_array("weights", shape=(nz, ny, nx, 4), dtype=np.float32, chunks=(tile,) * 3 + (4,), fill_value=0,
                              compressors=weight_store_compressors("weights"))
-        for z0 in range(0, nz, c):
-            for y0 in range(0, ny, c):
-                for x0 in range(0, nx, c):
-                    bz, by, bx = min(c, nz - z0), min(c, ny - y0), min(c, nx - x0)
+        for z0 in range(0, nz, tile):
+            for y0 in range(0, ny, tile):
+                for x0 in range(0, nx, tile):
+                    bz, by, bx = min(tile, nz - z0), min(tile, ny - y0), min(tile, nx - x0)
                     img, idx, wts = _hand_block(z0, y0, x0, bz, by, bx, m, seg_a, seg_b, r_bone, r_flesh,
                                                 lam, 4, args.seed)
                     zr[z0:z0 + bz, y0:y0 + by, x0:x0 + bx] = img
@@ -292,10 +292,10 @@ def run_chunked(args) -> None:
     if not args.no_body and "labels/body/0" not in rg:  # the body mask, as the workflow writes it
         labels = rg.require_group("labels")
         body_group = labels.create_group("body")
-        zb = body_group.create_array("0", shape=(nz, ny, nx), dtype=np.uint8, chunks=(c, c, c), fill_value=0)
-        for z0 in range(0, nz, c):
-            for y0 in range(0, ny, c):
-                zb[z0:z0 + c, y0:y0 + c] = (np.asarray(rg["0"][z0:z0 + c, y0:y0 + c]) > 50).astype(np.uint8)
+        zb = body_group.create_array("0", shape=(nz, ny, nx), dtype=np.uint8, chunks=(tile,) * 3, fill_value=0)
+        for z0 in range(0, nz, tile):
+            for y0 in range(0, ny, tile):
+                zb[z0:z0 + tile, y0:y0 + tile] = (np.asarray(rg["0"][z0:z0 + tile, y0:y0 + tile]) > 50).astype(np.uint8)
         deform._write_ome_attrs(body_group, geom, name="body", label=True)
         labels.attrs["ome"] = {"version": "0.5", "labels": ["body"]}
     print(f"synthetic stores {size} in {work} ready in {time.perf_counter() - t0:.1f} s; "
@@ -327,7 +327,9 @@ def main(argv=None) -> int:
                     help="how the pre-images are found (deform_volume's and deform_chunked's method)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--chunked", action="store_true", help="use the zarr/dask path (default above 64 Mvox)")
-    ap.add_argument("--chunks", type=int, default=64)
+    ap.add_argument("--chunks", type=int, default=None,
+                    help="output chunk edge of the chunked path (default: the method's, deform.chunk_edges: 128 for "
+                         "scan, 64 for fixed-point); the stores are chunked at its tile edge")
     ap.add_argument("--workdir", default=None, help="folder for the chunked stores (kept)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--flex-scale", type=float, default=1.0,

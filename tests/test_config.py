@@ -13,7 +13,7 @@ def test_defaults_filled():
     assert cfg["subjects"]["p"]["phantom"] == {"preset": "small", "seed": 0, "poses": 5, "voxel_scale": 1,
                                                  "snr": 20, "bias": 0.15}
     assert phantom_defaults() == cfg["subjects"]["p"]["phantom"]
-    assert cfg["deform"] == {"blend": "linear", "method": "scan", "engine": "memory", "chunks": 64}  # no scheduler
+    assert cfg["deform"] == {"blend": "linear", "method": "scan", "engine": "memory"}  # no scheduler; chunks: per method
     assert cfg["weights"]["method"] == "harmonic"
     assert cfg["registration"]["seed"] == 20070101
 

@@ -337,6 +337,48 @@ def test_chunked_scan_conversion_equals_in_memory(scene, tmp_path, blend, monkey
                                   sitk.GetArrayFromImage(mem.image))  # the same arithmetic, block by block
 
 
+def test_chunk_edges_per_method():
+    # the scan's blocks default to 128 voxels and read tiles of at most 64, a multiple of coarse;
+    # the fixed point's tiles are its chunks, which are its warm-start segments
+    assert deform.chunk_edges() == (128, 64)
+    assert deform.chunk_edges("fixed-point") == (64, 64)
+    assert deform.chunk_edges("fixed-point", chunks=128) == (128, 128)
+    assert deform.chunk_edges(chunks=32) == (32, 32)
+    assert deform.chunk_edges(chunks=96, coarse=6) == (96, 60)
+    assert deform.chunk_edges(chunks=256, coarse=0) == (256, 64)
+    with pytest.raises(InputError, match="multiple of coarse=4"):
+        deform.chunk_edges(chunks=30)
+    with pytest.raises(InputError, match="positive integer"):
+        deform.chunk_edges(chunks=0)
+    with pytest.raises(InputError, match="method must be one of"):
+        deform.chunk_edges("newton")
+
+
+def test_chunked_scan_conversion_in_tiles_smaller_than_its_chunks_equals_in_memory(scene, tmp_path, monkeypatch):
+    # blocks of 16 voxels reading tiles of 8 (as the default blocks of 128 read tiles of 64): the
+    # same cells, read from more tiles, so the in-memory result bit for bit; without chunks the
+    # output store has the method's default chunks
+    monkeypatch.setattr(deform, "_SCAN_TILE", 8)
+    assert deform.chunk_edges(chunks=16) == (16, 8)
+    rest = deform.write_volume_zarr(scene.rest, tmp_path / "rest.zarr", chunks=8)
+    weights = write_weights(scene.weights, tmp_path / "weights.zarr", chunks=8)
+    tr = scene.flex(35.0, shift=(0.3, 0.2, -0.1))
+    mem = deform.deform_volume(scene.rest, scene.weights, tr)
+    tiles = []
+    real = deform._TILES.acquire
+    monkeypatch.setattr(deform._TILES, "acquire", lambda run, t, source: tiles.append(source.tile) or real(run, t, source))
+    import zarr
+
+    for chunks in (16, None):
+        out = deform.deform_chunked(rest, weights, tr, tmp_path / f"out{chunks}.zarr", chunks=chunks)
+        assert zarr.open_group(store=str(out), mode="r")["0"].chunks == (chunks or 128,) * 3
+        np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out, array="labels/valid/0")),
+                                      sitk.GetArrayFromImage(mem.valid))
+        np.testing.assert_array_equal(sitk.GetArrayFromImage(deform.read_volume_zarr(out)),
+                                      sitk.GetArrayFromImage(mem.image))
+    assert tiles and set(tiles) == {8}
+
+
 def test_chunked_scan_conversion_off_a_shared_grid_equals_in_memory(scene, tmp_path):
     # weights on a coarser grid than the rest image: each block reads the rest box under its cells
     coarse = Scene(_grid(size=(20, 18, 16), spacing=(1.3, 1.0, 1.6)))

@@ -124,8 +124,7 @@ properties:
         type: integer
         minimum: 8
         multipleOf: 4
-        default: 64
-        description: edge (voxels) of the chunked engine's blocks; ignored by the memory engine
+        description: "edge (voxels) of the chunked engine's blocks (its output chunks); by default 128 with method scan (the ring of cells that each block converts again is a smaller share of a larger block) and 64 with method fixed-point (its warm-start segment, the memory engine's); ignored by the memory engine"
       scheduler:
         type: string
         minLength: 1

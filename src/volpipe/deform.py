@@ -131,6 +131,7 @@ __all__ = [
     "piecewise_rigid_labels",
     "write_volume_zarr",
     "read_volume_zarr",
+    "chunk_edges",
 ]
 
 BLENDS = ("linear", "dq")
@@ -143,6 +144,14 @@ _MAX_PASSES = 8  # passes of a chunked block that read the tiles its misses aske
 # bytes of decoded tiles that the chunked blocks of one process share (_TilePool; a 64-voxel tile
 # with 4 weights, the rest image and a body mask is 6.5 MiB)
 _TILE_POOL_BYTES = 1024 * 2**20
+# the chunked engine's output chunks (its dask blocks) by default, per method: the scan converts
+# the ring of cells around a block again in each block, a smaller share of a larger block
+# (1024 x 1024 x 512: 199 s and a 1.75 GB peak at 128 against 264 s and 1.68 GB at 64); the
+# fixed point's chunks are also its warm-start segments, the memory engine's at 64
+_DEFAULT_CHUNKS = {"scan": 128, "fixed-point": 64}
+# edge (voxels, at most) of the scan's weight tiles, whatever the chunks: the pool (1 GiB) holds
+# 157 tiles of 64 (6.5 MiB each) but only 19 of 128, too few for blocks of 128 within 2 GB
+_SCAN_TILE = 64
 # mmap's MAP_NORESERVE (Python exposes it from 3.13 on; Linux's value before that)
 _MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswith("linux") else 0)
 # the piecewise-rigid baseline (piecewise_rigid and piecewise_rigid_labels): the hard weights read at
@@ -468,7 +477,7 @@ def deform_chunked(
     transforms: Mapping[str, np.ndarray],
     out_zarr: str | os.PathLike[str],
     *,
-    chunks: int = 64,
+    chunks: int | None = None,
     scheduler: Any = None,
     reference: Mapping[str, Any] | sitk.Image | None = None,
     blend: str = "linear",
@@ -500,9 +509,11 @@ def deform_chunked(
     out_zarr : path-like
         Destination OME-Zarr 0.5 store: image ``0`` (float32) and label image ``labels/valid``
         (uint8); written under a temporary name and renamed.
-    chunks : int
-        Edge of the output chunks, which are also the dask tasks' blocks and the warm-start
-        segments.
+    chunks : int, optional
+        Edge of the output chunks, which are also the dask tasks' blocks (and the fixed point's
+        warm-start segments); by default 128 for ``method="scan"`` and 64 for the fixed point
+        (:func:`chunk_edges`, which also gives the edge of the tiles that the blocks read the
+        input stores in: stores chunked at that edge read fastest).
     scheduler : distributed.Client or str, optional
         A dask distributed client (or its address); the threaded scheduler by default.
     reference : SimpleITK.Image or geometry dict, optional
@@ -528,8 +539,9 @@ def deform_chunked(
     import dask.array as da
     import zarr
 
-    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks, coarse)
     _check_method(method, weight_interpolation)
+    chunks, tile = chunk_edges(method, chunks=chunks, coarse=coarse)
+    _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, chunks, coarse)
     rest_p, weights_p = Path(rest_zarr), Path(weights_zarr)
     rest_group = _open_group(rest_p, "rest volume store")
     weights_group = _open_group(weights_p, "weights store")
@@ -560,6 +572,8 @@ def deform_chunked(
     out_grid = _grid_from_geometry(out_geom)
     w_grid = _grid_from_geometry(w_geom)
     scan = method == "scan" and min(w_grid.shape) >= 2  # a grid one voxel thin has no cells: fixed point
+    if not scan:
+        tile = chunks  # the fixed point's tiles are its segments
     run = uuid.uuid4().hex
     if isinstance(scheduler, str):
         from distributed import Client
@@ -567,7 +581,7 @@ def deform_chunked(
         scheduler = Client(scheduler)
     # one pass over the weight tiles: for the fixed point, where each bone has weight and its one-hot
     # voxels; for the scan conversion, where each group of cells can map to
-    survey = _WeightSurvey(run=run, weights_path=str(weights_p), nbones=len(bones), tile=int(chunks),
+    survey = _WeightSurvey(run=run, weights_path=str(weights_p), nbones=len(bones), tile=tile,
                            influence=not scan,
                            reach=(w_geom, out_geom, mats, BLENDS.index(blend), int(coarse)) if scan else None)
     influence, reach = _survey_weights(survey, w_grid.shape, scheduler)
@@ -579,7 +593,7 @@ def deform_chunked(
         winterp=_WEIGHT_INTERPOLATIONS.index(weight_interpolation), iterations=int(iterations),
         tolerance=float(tolerance), max_residual=float(max_residual), default=float(default),
         segment=int(chunks), pad=int(pad), coarse=int(coarse), body=has_body, run=run,
-        scan=scan, bone_priority=bool(bone_priority),
+        scan=scan, bone_priority=bool(bone_priority), tile=tile,
     )
     if influence is not None:  # the fixed point's tiles of a block and its bones' rigid candidates
         lo, hi, olo, ohi, presence = influence
@@ -618,6 +632,32 @@ def deform_chunked(
         if nifti is not None:
             write_image(_image_from_geometry(np.asarray(z_img[...]), out_geom), nifti)
     return out_p
+
+
+def chunk_edges(method: str = "scan", *, chunks: int | None = None, coarse: int = 4) -> tuple[int, int]:
+    """The edges (voxels) of :func:`deform_chunked`'s output chunks and of the tiles in which its
+    blocks read the input stores, for ``method`` and the given ``chunks`` (None: the method's
+    default, 128 for the scan conversion, 64 for the fixed point).
+
+    The scan's tiles are at most 64 voxels, a multiple of ``coarse`` (its cells must not straddle
+    them), whatever the chunks; the fixed point's are its chunks.  Input stores (the rest volume
+    of :func:`write_volume_zarr`, ``weights.zarr``) chunked at the tile edge are read without
+    decoding more than each tile.
+
+    Raises
+    ------
+    InputError
+        For an unknown method, or chunks that are not a positive multiple of ``coarse``.
+    """
+    if method not in METHODS:
+        raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
+    if chunks is None:
+        chunks = _DEFAULT_CHUNKS[method]
+    _check_steps(chunks, coarse)
+    if method != "scan":
+        return chunks, chunks
+    step = max(coarse, 1)
+    return chunks, max(min(chunks, _SCAN_TILE) // step * step, step)
 
 
 def _compute(collections: list[Any], client: Any) -> list[Any]:
@@ -801,12 +841,18 @@ def _quaternion(r: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def _check_options(blend: str, weight_interpolation: str, iterations: int, tolerance: float,
-                   max_residual: float, segment: int, coarse: int) -> None:
+def _check_steps(segment: int, coarse: int) -> None:
     if isinstance(coarse, bool) or not isinstance(coarse, int) or coarse < 0:
         raise InputError(f"deform: coarse must be a non-negative integer, got {coarse!r}")
+    if isinstance(segment, bool) or not isinstance(segment, int) or segment < 1:
+        raise InputError(f"deform: segment/chunks must be a positive integer, got {segment!r}")
     if coarse > 1 and segment % coarse:
         raise InputError(f"deform: the chunk/segment length {segment} must be a multiple of coarse={coarse}")
+
+
+def _check_options(blend: str, weight_interpolation: str, iterations: int, tolerance: float,
+                   max_residual: float, segment: int, coarse: int) -> None:
+    _check_steps(segment, coarse)
     if blend not in BLENDS:
         raise InputError(f"deform: blend must be one of {list(BLENDS)}, got {blend!r}")
     if weight_interpolation not in _WEIGHT_INTERPOLATIONS:
@@ -814,8 +860,6 @@ def _check_options(blend: str, weight_interpolation: str, iterations: int, toler
                          f"got {weight_interpolation!r}")
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise InputError(f"deform: iterations must be a positive integer, got {iterations!r}")
-    if isinstance(segment, bool) or not isinstance(segment, int) or segment < 1:
-        raise InputError(f"deform: segment/chunks must be a positive integer, got {segment!r}")
     if not (tolerance > 0 and max_residual >= tolerance):
         raise InputError(f"deform: need 0 < tolerance <= max_residual, got {tolerance!r}, {max_residual!r}")
 
@@ -1759,7 +1803,7 @@ class _BlockContext:
         shared = rest_grid.shape == w_grid.shape and bool(np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-6))
         field = not params["scan"] and _needs_field(_blend_name(params["blend"]),
                                                     _WEIGHT_INTERPOLATIONS[params["winterp"]], params["coarse"])
-        source = _TileSource(w_grid.shape, int(params["segment"]), w_g["indices"], w_g["weights"],
+        source = _TileSource(w_grid.shape, int(params["tile"]), w_g["indices"], w_g["weights"],
                              rest if shared else None, body if shared else None,
                              params["mats"].forward if field else None, one_hot=not params["scan"])
         return cls(params, _grid_from_geometry(params["out_geom"]), rest_grid, w_grid, source,

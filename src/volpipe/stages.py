@@ -492,14 +492,15 @@ DEFORM_ENGINES = ("memory", "chunked")
 
 
 def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapping[str, np.ndarray],
-                 reference: Any, *, blend: str, method: str, chunks: int, scheduler: str | None, out_image: Path,
+                 reference: Any, *, blend: str, method: str, chunks: int | None, scheduler: str | None, out_image: Path,
                  threads: int, default: float) -> tuple[Any, Any]:
     """The volume SSD by :func:`volpipe.deform.deform_chunked`, in a temporary folder beside ``out_image``.
 
     The folder is ``.<out_image name>.chunked-<random>``, removed at the end; one left by a killed
     run of the same output (Snakemake runs one job per output at a time) is removed first.
-    The base scan (with its ``body`` mask as label image) goes to an OME-Zarr store there;
-    ``weights`` is the rule's ``weights.zarr``.
+    The base scan (with its ``body`` mask as label image) goes to an OME-Zarr store there, chunked
+    at the edge of the tiles that the blocks read (:func:`volpipe.deform.chunk_edges`; ``chunks``
+    None: the method's default); ``weights`` is the rule's ``weights.zarr``.
     Without ``scheduler`` dask's threaded scheduler runs the blocks on ``threads`` threads; with
     it, the workers of the dask distributed scheduler at that address do (they must see
     ``work_dir`` and ``weights`` at the same paths).  Returns the reposed image and valid mask.
@@ -519,7 +520,8 @@ def _ssd_chunked(base_image: Any, body: Any, weights: PathLike, transforms: Mapp
         shutil.rmtree(stale, ignore_errors=True)
     with tempfile.TemporaryDirectory(prefix=prefix, dir=work_dir) as tmp_name:
         tmp = Path(tmp_name).resolve()
-        rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=chunks, body=body)
+        chunks, tile = deform.chunk_edges(method, chunks=chunks)
+        rest = deform.write_volume_zarr(base_image, tmp / "rest.zarr", chunks=tile, body=body)
         args = (rest, Path(weights).resolve(), transforms, tmp / "reposed.zarr")
         options = {"chunks": chunks, "reference": reference, "blend": blend, "default": default, "method": method}
         if scheduler:
@@ -581,9 +583,10 @@ def repose_scan(
         True label map of the pose (phantoms), for bone Dice.
     options : mapping, optional
         The config's ``deform`` section: ``blend`` (linear | dq), ``method`` (scan | fixed-point:
-        how the memory engine finds the pre-images; see :func:`volpipe.deform.deform_volume`),
+        how either engine finds the pre-images; see :func:`volpipe.deform.deform_volume`),
         ``engine`` (memory | chunked; see :data:`DEFORM_ENGINES`) and ``chunks`` (block edge of
-        the chunked engine, which is also the fixed point's warm-start segment).  Both engines run
+        the chunked engine, by default 128 for the scan and 64 for the fixed point, whose
+        warm-start segment it also is).  Both engines run
         either method and agree: the scan to float rounding, the fixed point voxel for voxel with
         ``chunks: 64``, the memory engine's segment; the moved labels follow the image's method.
     scheduler : str, optional
@@ -639,7 +642,7 @@ def repose_scan(
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
                                         body=body, default=background, method=method)
         image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend, method=method,
-                                    chunks=int(opts.get("chunks", 64)), scheduler=scheduler,
+                                    chunks=opts.get("chunks"), scheduler=scheduler,
                                     out_image=Path(out_image), threads=threads, default=background)
         return deform.Deformed(image=image, valid=valid)
 

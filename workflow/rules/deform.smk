@@ -8,7 +8,7 @@
 # changing it reruns nothing.
 DEFORM_OPTIONS = {"blend": config["deform"]["blend"], "method": config["deform"]["method"]}
 if config["deform"]["engine"] == "chunked":
-    DEFORM_OPTIONS.update(engine="chunked", chunks=config["deform"]["chunks"])
+    DEFORM_OPTIONS.update(engine="chunked", chunks=config["deform"].get("chunks"))  # None: the method's default
 
 
 rule repose_scan:
