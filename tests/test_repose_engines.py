@@ -71,9 +71,9 @@ def test_memory_engine_is_the_default_ignores_a_scheduler_and_equals_chunked(cas
         same, _ = _repose(case, tmp_path / "memory", options={"engine": "memory"}, scheduler="tcp://127.0.0.1:9")
     np.testing.assert_array_equal(same, default)
     assert figures["engine"] == "memory" and figures["method"] == "scan"
-    # the chunked engine gives the memory engine's result by either method (the fixed point with
-    # the memory engine's warm-start segment, 64)
-    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked", "chunks": 16})
+    # the chunked engine gives the memory engine's result by either method (the scan in its
+    # default blocks, the fixed point with the memory engine's warm-start segment, 64)
+    chunked, chunked_figures = _repose(case, tmp_path / "chunked", options={"engine": "chunked"})
     assert chunked_figures["method"] == "scan"
     np.testing.assert_allclose(chunked, default, atol=1e-4)
     assert chunked_figures["ssd"] == pytest.approx(figures["ssd"], abs=1e-6)
