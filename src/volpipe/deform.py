@@ -146,7 +146,7 @@ _MAX_PASSES = 8  # passes of a chunked block that read the tiles its misses aske
 _TILE_POOL_BYTES = 1024 * 2**20
 # the chunked engine's output chunks (its dask blocks) by default, per method: the scan converts
 # the ring of cells around a block again in each block, a smaller share of a larger block
-# (1024 x 1024 x 512: 199 s and a 1.75 GB peak at 128 against 264 s and 1.68 GB at 64); the
+# (1024 x 1024 x 512: 197 s and a 1.78 GB peak at 128 against 264 s and 1.68 GB at 64); the
 # fixed point's chunks are also its warm-start segments, the memory engine's at 64
 _DEFAULT_CHUNKS = {"scan": 128, "fixed-point": 64}
 # edge (voxels, at most) of the scan's weight tiles, whatever the chunks: the pool (1 GiB) holds
