@@ -341,7 +341,12 @@ def main(argv=None) -> int:
     sitk.ProcessObject_SetGlobalDefaultNumberOfThreads(args.threads)
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     if args.chunked or np.prod(args.shape) > 64 * 2**20:
-        run_chunked(args)
+        import dask
+
+        # dask's threaded scheduler would run as many blocks at once as the machine has cores: as
+        # many as --threads, as the workflow's rule does with its threads
+        with dask.config.set(num_workers=args.threads):
+            run_chunked(args)
     else:
         run_in_memory(args)
     return 0

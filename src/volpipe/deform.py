@@ -515,7 +515,11 @@ def deform_chunked(
         (:func:`chunk_edges`, which also gives the edge of the tiles that the blocks read the
         input stores in: stores chunked at that edge read fastest).
     scheduler : distributed.Client or str, optional
-        A dask distributed client (or its address); the threaded scheduler by default.
+        A dask distributed client (or its address); the threaded scheduler by default, with
+        dask's ``num_workers`` threads (by default one per core).  Each thread holds one block
+        at a time beside the process's tile pool (1 GiB), so the memory grows with the threads,
+        not with the volume (1024 x 1024 x 512 in blocks of 128: a 1.78 GB peak on 2 threads,
+        1.93 GB on 4).
     reference : SimpleITK.Image or geometry dict, optional
         Output grid; the rest grid by default.
     blend, iterations, tolerance, max_residual, default, weight_interpolation, coarse, bone_priority, method
