@@ -586,7 +586,6 @@ def deform_chunked(
     # one pass over the weight tiles: for the fixed point, where each bone has weight and its one-hot
     # voxels; for the scan conversion, where each group of cells can map to
     survey = _WeightSurvey(run=run, weights_path=str(weights_p), nbones=len(bones), tile=tile,
-                           influence=not scan,
                            reach=(w_geom, out_geom, mats, BLENDS.index(blend), int(coarse)) if scan else None)
     influence, reach = _survey_weights(survey, w_grid.shape, scheduler)
 
@@ -653,8 +652,7 @@ def chunk_edges(method: str = "scan", *, chunks: int | None = None, coarse: int 
     InputError
         For an unknown method, or chunks that are not a positive multiple of ``coarse``.
     """
-    if method not in METHODS:
-        raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
+    _check_method(method)
     if chunks is None:
         chunks = _DEFAULT_CHUNKS[method]
     _check_steps(chunks, coarse)
@@ -868,7 +866,7 @@ def _check_options(blend: str, weight_interpolation: str, iterations: int, toler
         raise InputError(f"deform: need 0 < tolerance <= max_residual, got {tolerance!r}, {max_residual!r}")
 
 
-def _check_method(method: str, weight_interpolation: str) -> None:
+def _check_method(method: str, weight_interpolation: str = "linear") -> None:
     if method not in METHODS:
         raise InputError(f"deform: method must be one of {list(METHODS)}, got {method!r}")
     if method == "scan" and weight_interpolation != "linear":
@@ -1247,17 +1245,20 @@ def _influence_boxes(idx: np.ndarray, w: np.ndarray, nbones: int,
 
 class _WeightSurvey(NamedTuple):
     """What :func:`_survey_weights` needs of a chunked run (``run``, its token): the weight store,
-    its bone count, the tile edge (voxels), whether to find where each bone has weight
-    (``influence``: the fixed point reads it) and, for the scan conversion, what the reach of the
+    its bone count, the tile edge (voxels) and, for the scan conversion, what the reach of the
     cells takes (weight and output geometries, bone matrices, blend code and coarse step), else
-    None."""
+    None (the fixed point: then where each bone has weight, which it reads, see ``influence``)."""
 
     run: str
     weights_path: str
     nbones: int
     tile: int
-    influence: bool
     reach: tuple[Mapping[str, Any], Mapping[str, Any], _BoneMatrices, int, int] | None
+
+    @property
+    def influence(self) -> bool:
+        """Whether to find where each bone has weight: for the fixed point, which has no reach."""
+        return self.reach is None
 
 
 def _survey_weights(survey: _WeightSurvey, shape: tuple[int, int, int], scheduler: Any) -> tuple[Any, Any]:
