@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 from scenes import along_axis, on_grid, smoothstep_weights
+from workflow_runs import copy_workflow, phantom_config, snakemake_in
 
 from volpipe.io import SPACE, image_geometry, write_image, write_json
 from volpipe.spatial import (
@@ -72,6 +73,18 @@ def kill_while_writing(cmd: Sequence[str], *, cwd: Path, folder: Path, pattern: 
 def kill_run() -> Callable[..., list[Path]]:
     """:func:`kill_while_writing`, for tests that interrupt a run."""
     return kill_while_writing
+
+
+@pytest.fixture(scope="session")
+def completed_run(tmp_path_factory) -> dict[str, Path]:
+    """One complete run of the workflow (from a copy of its code, :func:`workflow_runs.copy_workflow`)
+    on the small phantom (:func:`workflow_runs.phantom_config`): its folder, config and Snakefile.
+    Shared by the session's end-to-end tests, which compare other runs with it."""
+    tmp_path = tmp_path_factory.mktemp("e2e")
+    run = {"dir": tmp_path, "config": phantom_config(tmp_path), "snakefile": copy_workflow(tmp_path / "code")}
+    out = snakemake_in(run, "--configfile", str(run["config"]), "--cores", "2")
+    assert out.returncode == 0, (out.stdout + out.stderr)[-5000:]
+    return run
 
 
 # ----------------------------------------------------------------------------- a two-bone subject

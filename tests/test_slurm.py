@@ -8,8 +8,8 @@ that cannot work (not root, no apt-get, packages unavailable, a daemon that does
 node not idle within the timeout) every test here is skipped, and the reason says why.
 
 Tests: a tiny two-rule-per-sample workflow through Slurm (results, one Slurm job per group,
-accounting), then the real workflow on the small phantom through Slurm and locally, whose
-results must agree.
+accounting), then the real workflow on the small phantom through Slurm, whose results must agree
+with the session's local run of the same config (``conftest``'s ``completed_run``).
 """
 
 from __future__ import annotations
@@ -26,13 +26,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
-import yaml
+from workflow_runs import ROOT, phantom_config
 
 from volpipe.weights import dense_weights, read_weights
 
 pytestmark = pytest.mark.slurm
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "tests" / "slurm"
 PROFILE = ROOT / "profiles" / "slurm"
 START_TIMEOUT_S = 900  # apt-get install on a fresh machine included
@@ -184,15 +183,6 @@ def test_tiny_workflow_runs_through_slurm_one_job_per_group(slurm, tmp_path):
 
 
 # ------------------------------------------------------------------------ the real workflow
-def _phantom_config(directory: Path) -> Path:
-    directory.mkdir(parents=True, exist_ok=True)
-    cfg = {"results": str(directory / "results"), "subjects": {"phantom": {"phantom": {}}},
-           "animations": {"fist": str(ROOT / "config/animations/fist.yaml")}}
-    path = directory / "config.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
 # Keys whose values measure the run (wall time), not its results.
 _TIMING_KEYS = frozenset({"seconds"})
 # Files whose content depends on where and when the run happened, not on the results
@@ -264,19 +254,12 @@ def _assert_same_results(a: Path, b: Path) -> list[str]:
 
 
 @pytest.mark.e2e
-def test_workflow_through_slurm_equals_a_local_run(slurm, tmp_path):
-    local_cfg = _phantom_config(tmp_path / "local")
-    slurm_cfg = _phantom_config(tmp_path / "slurm")
-    snakefile = ROOT / "Snakefile"
-
+def test_workflow_through_slurm_equals_a_local_run(slurm, completed_run, tmp_path):
+    """The phantom's workflow through Slurm gives the results of the session's local run
+    (``completed_run``, the same config but for its results folder)."""
+    slurm_cfg = phantom_config(tmp_path / "slurm")
     t0 = time.monotonic()
-    local = _snakemake(snakefile, tmp_path / "local", "--configfile", str(local_cfg),
-                       "--cores", "2", timeout=RUN_TIMEOUT_S)
-    t_local = time.monotonic() - t0
-    assert local.returncode == 0, (local.stdout + local.stderr)[-5000:]
-
-    t0 = time.monotonic()
-    remote = _snakemake(snakefile, tmp_path / "slurm", "--configfile", str(slurm_cfg),
+    remote = _snakemake(ROOT / "Snakefile", tmp_path / "slurm", "--configfile", str(slurm_cfg),
                         "--profile", str(PROFILE), *FAST_POLL, env=slurm, timeout=RUN_TIMEOUT_S)
     t_slurm = time.monotonic() - t0
     log = remote.stdout + remote.stderr
@@ -288,7 +271,7 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, tmp_path):
     assert any("group_subject" in line for line in submitted), submitted
     assert len(submitted) == 2, submitted
 
-    compared = _assert_same_results(tmp_path / "local" / "results", tmp_path / "slurm" / "results")
+    compared = _assert_same_results(completed_run["dir"] / "results", tmp_path / "slurm" / "results")
     for required in ("skeleton.json", "segmentation/labels.nii.gz", "weights.zarr",
                      "bones/bones.json", "registration/pose1.json", "reposed/pose1.json"):
         assert f"phantom/{required}" in compared, required
@@ -298,4 +281,4 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, tmp_path):
     for line in submitted:
         job = line.split("SLURM jobid")[1].split()[0]
         assert states.get(job) == "COMPLETED", (line, states.get(job))
-    print(f"phantom workflow: local {t_local:.0f} s, through Slurm {t_slurm:.0f} s")
+    print(f"phantom workflow through Slurm: {t_slurm:.0f} s")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 import yaml
+from workflow_runs import phantom_config, snakemake_in
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,18 +20,8 @@ def _snakemake(*args, cwd=ROOT, check=False):
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=check, timeout=1800)
 
 
-def _config(tmp_path, **extra):
-    cfg = {"results": str(tmp_path / "results"), "subjects": {"phantom": {"phantom": {}}},
-           "animations": {"fist": str(ROOT / "tests/configs/fist-short.yaml")},
-           "render": {"size": [96, 96]}}
-    cfg.update(extra)
-    path = tmp_path / "config.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
 def test_dry_run_plans_every_stage(tmp_path):
-    cfg = _config(tmp_path)
+    cfg = phantom_config(tmp_path)
     out = _snakemake("--configfile", str(cfg), "--dry-run", "--cores", "1")
     assert out.returncode == 0, out.stdout + out.stderr
     text = out.stdout + out.stderr
@@ -65,30 +56,10 @@ def test_a_users_config_replaces_the_built_in_one(tmp_path):
     ],
 )
 def test_malformed_config_stops_with_a_clear_message(tmp_path, extra, message):
-    cfg = _config(tmp_path, **extra)
+    cfg = phantom_config(tmp_path, **extra)
     out = _snakemake("--configfile", str(cfg), "--dry-run", "--cores", "1")
     assert out.returncode != 0
     assert message in out.stdout + out.stderr
-
-
-def _copy_workflow(dest: Path) -> Path:
-    """A copy of the workflow's code (Snakefile, rules, scripts, profile) to edit in tests."""
-    import shutil
-
-    dest.mkdir(parents=True, exist_ok=True)
-    shutil.copy(ROOT / "Snakefile", dest / "Snakefile")
-    for folder in ("workflow", "profiles", "config"):
-        shutil.copytree(ROOT / folder, dest / folder, symlinks=True)
-    schema = dest / "workflow/schemas/config.schema.yaml"
-    schema.unlink()
-    shutil.copy(ROOT / "src/volpipe/config.schema.yaml", schema)
-    return dest / "Snakefile"
-
-
-def _snakemake_copy(run, *args):
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(run["snakefile"]),
-           "--directory", str(run["dir"]), *args]
-    return subprocess.run(cmd, cwd=run["dir"], capture_output=True, text=True, timeout=1800)
 
 
 def _planned(out) -> dict[str, int]:
@@ -105,16 +76,6 @@ def _planned(out) -> dict[str, int]:
             break
         counts[parts[0]] = int(parts[1])
     return counts
-
-
-@pytest.fixture(scope="module")
-def completed_run(tmp_path_factory):
-    """One complete run of the workflow (from a copy of its code) on the small phantom."""
-    tmp_path = tmp_path_factory.mktemp("e2e")
-    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": _copy_workflow(tmp_path / "code")}
-    out = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2")
-    assert out.returncode == 0, (out.stdout + out.stderr)[-5000:]
-    return run
 
 
 @pytest.mark.e2e
@@ -196,7 +157,7 @@ def test_end_to_end_on_the_small_phantom(completed_run):
         assert err < 1.5, (j["name"], err)
 
     # a second run has nothing to do
-    again = _snakemake_copy(completed_run, "--configfile", str(cfg), "--cores", "2", "--dry-run")
+    again = snakemake_in(completed_run, "--configfile", str(cfg), "--cores", "2", "--dry-run")
     assert again.returncode == 0
     assert "Nothing to be done" in again.stdout + again.stderr
 
@@ -214,18 +175,18 @@ def test_rerun_policy(completed_run):
         path.write_text(yaml.safe_dump(data))
         return str(path)
 
-    render = _planned(_snakemake_copy(completed_run, "--configfile", changed("render.yaml", "render", {"size": [64, 64]}),
+    render = _planned(snakemake_in(completed_run, "--configfile", changed("render.yaml", "render", {"size": [64, 64]}),
                                       "--dry-run", "--cores", "1"))
     # provenance.json records the resolved config, so it is rewritten on any config change
     assert set(render) == {"render_animation", "plot_animation", "write_provenance", "all"}, render
-    reg = _planned(_snakemake_copy(completed_run, "--configfile",
+    reg = _planned(snakemake_in(completed_run, "--configfile",
                                    changed("registration.yaml", "registration", {"dilate_mm": 2.0}),
                                    "--dry-run", "--cores", "1"))
     assert {"register_pose", "fit_joints", "compute_weights", "repose_scan", "render_animation"} <= set(reg)
     assert "segment_bones" not in reg and "make_phantom_phantom" not in reg
     script = completed_run["snakefile"].parent / "workflow/scripts/compute_weights.py"
     script.write_text(script.read_text() + "# an edited comment\n")
-    assert _planned(_snakemake_copy(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1")) == {}
+    assert _planned(snakemake_in(completed_run, "--configfile", cfg, "--dry-run", "--cores", "1")) == {}
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
@@ -242,8 +203,8 @@ def _tree_digest(root: Path) -> dict[str, str]:
 @pytest.mark.e2e
 def test_two_runs_from_scratch_give_identical_bytes(completed_run, tmp_path):
     """NIfTI, JSON, PNG, PLY and zarr chunks: the same bytes from a second run from scratch."""
-    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": completed_run["snakefile"]}
-    out = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2")
+    run = {"dir": tmp_path, "config": phantom_config(tmp_path), "snakefile": completed_run["snakefile"]}
+    out = snakemake_in(run, "--configfile", str(run["config"]), "--cores", "2")
     assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
     first = _tree_digest(completed_run["dir"] / "results")
     second = _tree_digest(tmp_path / "results")
@@ -260,7 +221,7 @@ def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path, kill_r
     and rerunning the documented command gives the uninterrupted result."""
     import shutil
 
-    run = {"dir": tmp_path, "config": _config(tmp_path), "snakefile": completed_run["snakefile"]}
+    run = {"dir": tmp_path, "config": phantom_config(tmp_path), "snakefile": completed_run["snakefile"]}
     shutil.copytree(completed_run["dir"] / "results", tmp_path / "results")
     shutil.rmtree(tmp_path / "results/.snakemake", ignore_errors=True)
     reference = _tree_digest(completed_run["dir"] / "results/phantom/weights.zarr")
@@ -271,8 +232,8 @@ def test_killed_while_writing_weights_then_rerun(completed_run, tmp_path, kill_r
     assert kill_run(cmd, cwd=tmp_path, folder=res, pattern=".weights.partial-*"), \
         "the weights store was never being written"
     # what is at the final name is either absent or the old complete store, never a partial one
-    _snakemake_copy(run, "--configfile", str(run["config"]), "--unlock")  # = volpipe run --resume
-    again = _snakemake_copy(run, "--configfile", str(run["config"]), "--cores", "2", "--until",
+    snakemake_in(run, "--configfile", str(run["config"]), "--unlock")  # = volpipe run --resume
+    again = snakemake_in(run, "--configfile", str(run["config"]), "--cores", "2", "--until",
                             "compute_weights")
     assert again.returncode == 0, (again.stdout + again.stderr)[-3000:]
     assert _tree_digest(res / "weights.zarr") == reference
@@ -297,11 +258,11 @@ def test_chunked_engine_on_a_dask_cluster_through_the_workflow(completed_run, tm
 
     # dry-runs against the completed run (its metadata records the params)
     done = Path(base["results"])
-    moved = _planned(_snakemake_copy(completed_run, "--configfile",
+    moved = _planned(snakemake_in(completed_run, "--configfile",
                                      config("sched.yaml", done, scheduler="tcp://127.0.0.1:1"),
                                      "--dry-run", "--cores", "1"))
     assert set(moved) <= {"write_provenance", "all"}, moved
-    chunked = _planned(_snakemake_copy(completed_run, "--configfile", config("chunked.yaml", done, engine="chunked"),
+    chunked = _planned(snakemake_in(completed_run, "--configfile", config("chunked.yaml", done, engine="chunked"),
                                        "--dry-run", "--cores", "1"))
     assert {"repose_scan", "plot_reposed"} <= set(chunked), chunked
     assert not {"render_animation", "compute_weights", "register_pose"} & set(chunked), chunked
@@ -314,7 +275,7 @@ def test_chunked_engine_on_a_dask_cluster_through_the_workflow(completed_run, tm
                       dashboard_address=None) as cluster:
         cfg = config("cluster.yaml", tmp_path / "results", engine="chunked", chunks=32,
                      scheduler=cluster.scheduler_address)
-        out = _snakemake_copy(run, "--configfile", cfg, "--cores", "2", "--forcerun", "repose_scan",
+        out = snakemake_in(run, "--configfile", cfg, "--cores", "2", "--forcerun", "repose_scan",
                               "--allowed-rules", "repose_scan", target)
         ran = cluster.scheduler.transition_counter
     assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
