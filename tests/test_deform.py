@@ -220,6 +220,28 @@ def test_labels_follow_the_same_mapping(scene):
     assert set(np.unique(got).tolist()) <= {0, 1, 2}
 
 
+def test_scan_moves_labels_in_one_pass_with_the_pre_images_of_its_samples(scene):
+    """The scan conversion keeps the pre-images that its samples used and votes the labels from
+    them in one pass; moving the rest index coordinates as volumes (three passes, as the fixed
+    point does) finds the same pre-images, so the same labels."""
+    tr = scene.flex(30.0)
+    grid = deform._grid_of(scene.labels)
+    options = dict(blend="linear", iterations=12, tolerance=0.05, max_residual=0.5, segment=64, coarse=4,
+                   bone_priority=True, body=None, method="scan", default=0.0, weight_interpolation="linear",
+                   want_residual=False)
+
+    def three_passes(values, nearest, want_pre):
+        image, status, _, _ = deform._deform_array(values, grid, scene.weights, tr, grid, nearest_sample=nearest,
+                                                   **options)
+        return image, status, None
+
+    arr = sitk.GetArrayViewFromImage(scene.labels)
+    expected = sitk.GetArrayFromImage(deform._move_labels(scene.labels, arr, three_passes, None, "linear"))
+    got = sitk.GetArrayFromImage(deform.deform_labels(scene.labels, scene.weights, tr, method="scan"))
+    assert {1, 2} <= set(np.unique(got).tolist())
+    np.testing.assert_array_equal(got, expected)
+
+
 @pytest.mark.parametrize(("interpolation", "reference"), [("linear", sitk.sitkLabelLinear),
                                                          ("nearest", sitk.sitkNearestNeighbor)])
 def test_labels_moved_rigidly_match_simpleitk(scene, interpolation, reference):

@@ -276,7 +276,7 @@ def deform_volume(
     """
     out = reference if reference is not None else rest
     rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
-    image, status, residual = _deform_array(
+    image, status, residual, _ = _deform_array(
         rest_arr, _grid_of(rest), weights, transforms, _grid_of(out),
         blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
         default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
@@ -331,12 +331,12 @@ def deform_labels(
                    segment=segment, coarse=coarse, bone_priority=bone_priority, body=_body_array(body, labels),
                    method=method)
 
-    def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
-        image, status, _ = _deform_array(
+    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        image, status, _, pre = _deform_array(
             values, _grid_of(labels), weights, transforms, _grid_of(reference if reference is not None else labels),
             default=0.0, weight_interpolation="linear", nearest_sample=nearest, want_residual=False,
-            **options)
-        return image, status
+            want_pre=want_pre, **options)
+        return image, status, pre
 
     return _move_labels(labels, arr, move, reference, interpolation)
 
@@ -358,11 +358,11 @@ def piecewise_rigid_labels(
     arr = _check_labels(labels)
     hard = _hard_assignment(labels_or_weights, labels, bone_labels)
 
-    def move(values: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
-        image, status, _ = _deform_array(
+    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        image, status, _, pre = _deform_array(
             values, _grid_of(labels), hard, transforms, _grid_of(reference if reference is not None else labels),
-            max_residual=0.5, default=0.0, nearest_sample=nearest, **_PIECEWISE_OPTIONS)
-        return image, status
+            max_residual=0.5, default=0.0, nearest_sample=nearest, want_pre=want_pre, **_PIECEWISE_OPTIONS)
+        return image, status, pre
 
     return _move_labels(labels, arr, move, reference, interpolation)
 
@@ -388,39 +388,48 @@ def _body_array(body: sitk.Image | None, rest: sitk.Image) -> np.ndarray | None:
 def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk.Image | None,
                  interpolation: str) -> sitk.Image:
     """Labels on the output grid: nearest rest voxel, or the trilinear-weight vote of the 8 rest
-    voxels around each pre-image (read back by moving the rest index coordinates, which
-    trilinear sampling reproduces exactly)."""
+    voxels around each pre-image.
+
+    ``move(values, nearest, want_pre)`` deforms a rest array: (image, status, pre-images).  The
+    pre-images (physical, (Z, Y, X, 3)) come from the scan conversion, which keeps them in the
+    one pass that it makes; the fixed point keeps none (None), and the pre-images are then read
+    back by moving the rest index coordinates (three passes), which trilinear sampling
+    reproduces exactly."""
     out = reference if reference is not None else labels
     if interpolation not in ("linear", "nearest"):
         raise InputError(f"deform_labels: interpolation must be 'linear' or 'nearest', got {interpolation!r}")
     if interpolation == "nearest":
-        image, _ = move(arr.astype(np.float32), True)
+        image, _, _ = move(arr.astype(np.float32), True, False)
         return _image_like(image.astype(arr.dtype), out)
-    index = np.meshgrid(*[np.arange(n, dtype=np.float32) for n in arr.shape], indexing="ij")  # z, y, x
-    pre = []
-    status = None
-    for coordinate in index:
-        moved, status = move(coordinate, False)
-        pre.append(moved)
+    index = [np.broadcast_to(np.arange(n, dtype=np.float32).reshape([-1 if a == k else 1 for a in range(3)]), arr.shape)
+             for k, n in enumerate(arr.shape)]  # z, y, x: views, made whole only when moved
+    moved, status, pre = move(index[0], False, True)
     valid = status == _VALID
-    u = np.stack([p[valid] for p in pre]).astype(np.float64)  # (3, N) z, y, x
+    if pre is not None:  # the rest grid's continuous index (x, y, z) of the physical pre-images
+        to_index = _grid_of(labels).to_index
+        u = np.ascontiguousarray((pre[valid] @ to_index[:3, :3].T + to_index[:3, 3]).T[::-1])  # (3, N) z, y, x
+    else:
+        coordinates = [moved, *(move(coordinate, False, False)[0] for coordinate in index[1:])]
+        u = np.stack([c[valid] for c in coordinates]).astype(np.float64)  # (3, N) z, y, x
     shape = np.asarray(arr.shape)[:, None]
     u = np.clip(u, 0.0, shape - 1.0)
     i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(shape - 2, 0))
     f = u - i0
-    corner_labels = np.empty((8, u.shape[1]), arr.dtype)
-    corner_weights = np.empty((8, u.shape[1]))
-    for c in range(8):
-        d = np.array([(c >> 2) & 1, (c >> 1) & 1, c & 1])[:, None]
-        j = np.minimum(i0 + d, shape - 1)
-        corner_labels[c] = arr[j[0], j[1], j[2]]
-        corner_weights[c] = np.prod(np.where(d == 1, f, 1.0 - f), axis=0)
-    score = np.zeros((8, u.shape[1]))
-    for c in range(8):
-        score[c] = np.sum(corner_weights * (corner_labels == corner_labels[c]), axis=0)
-    best = np.argmax(score, axis=0)
+    offsets = [np.array([(c >> 2) & 1, (c >> 1) & 1, c & 1])[:, None] for c in range(8)]  # z, y, x
+    # flat indices of the 8 corners (an axis of one voxel has no second corner: its step is 0)
+    steps = np.where(shape[:, 0] > 1, np.array([arr.shape[1] * arr.shape[2], arr.shape[2], 1]), 0)
+    first = steps @ i0
+    flat = np.ascontiguousarray(arr).reshape(-1)
+    corner_labels = np.stack([flat[first + int(steps @ d[:, 0])] for d in offsets])
+    voted = corner_labels[0].copy()
+    mixed = np.flatnonzero((corner_labels != corner_labels[0]).any(axis=0))  # the vote is needed only there
+    if mixed.size:
+        fm, cm = f[:, mixed], corner_labels[:, mixed]
+        corner_weights = np.stack([np.prod(np.where(d == 1, fm, 1.0 - fm), axis=0) for d in offsets])
+        score = np.stack([np.sum(corner_weights * (cm == cm[c]), axis=0) for c in range(8)])
+        voted[mixed] = cm[np.argmax(score, axis=0), np.arange(mixed.size)]
     result = np.zeros(valid.shape, arr.dtype)
-    result[valid] = corner_labels[best, np.arange(u.shape[1])]
+    result[valid] = voted
     return _image_like(result, out)
 
 
@@ -465,7 +474,7 @@ def piecewise_rigid(
     hard = _hard_assignment(labels_or_weights, rest, bone_labels)
     out = reference if reference is not None else rest
     rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
-    image, status, _ = _deform_array(
+    image, status, _, _ = _deform_array(
         rest_arr, _grid_of(rest), hard, transforms, _grid_of(out), max_residual=max_residual,
         default=default, nearest_sample=bool(nearest_sample), **_PIECEWISE_OPTIONS)
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
@@ -909,8 +918,12 @@ def _deform_array(
     bone_priority: bool = False,
     body: np.ndarray | None = None,
     method: str = "scan",
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """In-memory driver shared by the public functions: (image, status uint8, residual)."""
+    want_pre: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """In-memory driver shared by the public functions: (image, status uint8, residual, pre-images).
+
+    With ``want_pre`` the scan conversion also returns every output voxel's physical pre-image
+    ((Z, Y, X, 3), meaningful where the status is valid); the fixed point gives None."""
     _check_options(blend, weight_interpolation, iterations, tolerance, max_residual, segment, coarse)
     _check_method(method, weight_interpolation)
     idx, w = _check_weight_arrays(weights)
@@ -920,7 +933,7 @@ def _deform_array(
         return _scan_array(rest_arr, rest_grid, idx, w, mats, w_grid, out_grid, blend=blend, iterations=iterations,
                            tolerance=tolerance, max_residual=max_residual, default=default,
                            nearest_sample=nearest_sample, coarse=coarse, want_residual=want_residual,
-                           bone_priority=bone_priority, body=body)
+                           bone_priority=bone_priority, body=body, want_pre=want_pre)
     onehot = _one_hot_map(idx, w)
     k = idx.shape[3]
     field = (_matrix_field(idx, w, mats.forward).reshape(-1, 12) if _needs_field(blend, weight_interpolation, coarse)
@@ -957,7 +970,7 @@ def _deform_array(
         )
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
-    return out, status, residual
+    return out, status, residual, None
 
 
 def _scan_array(
@@ -979,7 +992,8 @@ def _scan_array(
     want_residual: bool,
     bone_priority: bool,
     body: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    want_pre: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """``method="scan"`` of :func:`_deform_array` (:mod:`volpipe.scan_conversion`)."""
     step = max(int(coarse), 1)
     k = idx.shape[3]
@@ -993,7 +1007,7 @@ def _scan_array(
                                  out_start=np.zeros(3, np.int64), out_shape=out_grid.shape, parallel=True,
                                  blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
                                  default=default, nearest_sample=nearest_sample, step=step,
-                                 want_residual=want_residual, bone_priority=bone_priority)
+                                 keep_pre=want_residual or want_pre, bone_priority=bone_priority)
     if want_residual:
         wfull = np.asarray(w_grid.shape, np.int64)
         residual = _scan_residuals(status, pre, out_grid.to_phys[:3].copy(), np.ascontiguousarray(out_grid.to_index[:3, :3]),
@@ -1001,7 +1015,7 @@ def _scan_array(
                                    mats.forward, mats.dual_quat, BLENDS.index(blend))
     else:
         residual = np.full(out_grid.shape, np.nan, np.float32)
-    return out, status, residual
+    return out, status, residual, pre if want_pre else None
 
 
 class _ScanWeights(NamedTuple):
@@ -1038,10 +1052,10 @@ def _scan_cell_counts(shape: tuple[int, ...], step: int) -> tuple[int, int, int]
 def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_grid: _Grid, c0: np.ndarray,
               active: np.ndarray, scanned: np.ndarray | None, *, out_start: np.ndarray, out_shape: tuple[int, ...],
               parallel: bool, blend: str, iterations: int, tolerance: float, max_residual: float, default: float,
-              nearest_sample: bool, step: int, want_residual: bool,
+              nearest_sample: bool, step: int, keep_pre: bool,
               bone_priority: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan-convert the cells of a box of the weight grid into the box of ``out_shape`` voxels of
-    the output grid from voxel ``out_start`` (zyx): image, status and (with ``want_residual``) the
+    the output grid from voxel ``out_start`` (zyx): image, status and (with ``keep_pre``) the
     physical pre-images there.
 
     The box holds ``active.shape`` cells from cell ``c0`` (zyx); the weights are read only in
@@ -1079,10 +1093,10 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
     fine_slot[tuple(fine_cells.T)] = np.arange(len(fine_cells))
     out = np.full(out_shape, default, np.float32)
     status = np.zeros(out_shape, np.uint8)
-    pre = np.zeros((*out_shape, 3) if want_residual else (1, 1, 1, 3))
+    pre = np.zeros((*out_shape, 3) if keep_pre else (1, 1, 1, 3))
     previous_chunksize = numba.set_parallel_chunksize(1) if parallel else None  # slabs differ in cost
     try:
-        scan(out, status, pre, bool(want_residual), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
+        scan(out, status, pre, bool(keep_pre), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
              bone_a, bone_b, klass, rest.image, rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code,
              float(tolerance), _SCAN_AIR * float(max_residual), float(max_residual), int(iterations), c0,
@@ -2054,7 +2068,7 @@ def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple
                                out_shape=shape, parallel=False, blend=_blend_name(params["blend"]),
                                iterations=params["iterations"], tolerance=params["tolerance"],
                                max_residual=params["max_residual"], default=params["default"], nearest_sample=False,
-                               step=max(int(params["coarse"]), 1), want_residual=False,
+                               step=max(int(params["coarse"]), 1), keep_pre=False,
                                bone_priority=params["bone_priority"])
     return out, status
 
