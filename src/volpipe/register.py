@@ -87,11 +87,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _OPTIMIZERS = ("lbfgs2", "gradient")
-# metric samples, as a fraction of the moving image's voxels, from which SimpleITK's gradient
-# filters (the gradient of every voxel, once per level) beat gradients at the samples (measured:
-# a phalanx of 1 000 voxels registers 2.5 times faster without them, a femur of 73 000 in a knee
-# of 1 M voxels 1.2 times faster with them)
-_GRADIENT_FILTER_SAMPLES = 0.01
 
 
 @dataclass(frozen=True)
@@ -350,12 +345,6 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
     reg.SetNumberOfThreads(int(threads) if threads else sitk.ProcessObject.GetGlobalDefaultNumberOfThreads())
     reg.SetMetricAsMeanSquares()
     reg.SetMetricFixedMask(mask_img)
-    # a small bone's few samples take their image gradients at the points themselves: the gradient
-    # filters compute them over the whole moving image at every level of every run, which costs
-    # more than the iterations where the samples are under 1 % of the moving image's voxels
-    filters = float(mask.sum()) * min(float(sampling), 1.0) >= _GRADIENT_FILTER_SAMPLES * pose.GetNumberOfPixels()
-    reg.SetMetricUseMovingImageGradientFilter(filters)
-    reg.SetMetricUseFixedImageGradientFilter(filters)
     if sampling < 1.0:
         reg.SetMetricSamplingStrategy(reg.RANDOM)
         reg.SetMetricSamplingPercentage(float(sampling), int(seed))
