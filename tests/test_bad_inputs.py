@@ -11,23 +11,20 @@ from __future__ import annotations
 import gzip
 import hashlib
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
 import yaml
+from workflow_runs import snakemake
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _snakemake(workdir: Path, config: Path, *targets: str, extra: tuple[str, ...] = ()):
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"),
-           "--directory", str(workdir), "--configfile", str(config), "--cores", "2",
-           "--keep-going", *extra, *targets]
-    return subprocess.run(cmd, cwd=workdir, capture_output=True, text=True, timeout=900)
+    return snakemake(ROOT / "Snakefile", workdir, "--configfile", str(config), "--cores", "2", "--keep-going",
+                     *extra, *targets, timeout=900)
 
 
 def _digest(path: Path) -> str:

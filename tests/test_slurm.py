@@ -19,14 +19,13 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from workflow_runs import ROOT, phantom_config
+from workflow_runs import ROOT, phantom_config, snakemake
 
 from volpipe.weights import dense_weights, read_weights
 
@@ -76,14 +75,6 @@ def slurm(tmp_path_factory) -> dict[str, str]:
         yield env
     finally:
         subprocess.run(stop, timeout=120)
-
-
-def _snakemake(snakefile: Path, workdir: Path, *args: str, env: dict[str, str] | None = None,
-               timeout: float = 1800) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(snakefile),
-           "--directory", str(workdir), *args]
-    return subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def _sacct_states(env: dict[str, str]) -> dict[str, str]:
@@ -151,7 +142,7 @@ def test_stop_script_is_harmless_on_a_folder_it_did_not_start(tmp_path):
 def test_tiny_workflow_runs_through_slurm_one_job_per_group(slurm, tmp_path):
     samples = ["a", "b"]  # the Snakefile's default
     t0 = time.monotonic()
-    out = _snakemake(SCRIPTS / "Snakefile", tmp_path, "--profile", str(PROFILE), *FAST_POLL,
+    out = snakemake(SCRIPTS / "Snakefile", tmp_path, "--profile", str(PROFILE), *FAST_POLL,
                      "--group-components", "sample=1",
                      env=slurm, timeout=900)
     log = out.stdout + out.stderr
@@ -259,7 +250,7 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, completed_run, tmp_pat
     (``completed_run``, the same config but for its results folder)."""
     slurm_cfg = phantom_config(tmp_path / "slurm")
     t0 = time.monotonic()
-    remote = _snakemake(ROOT / "Snakefile", tmp_path / "slurm", "--configfile", str(slurm_cfg),
+    remote = snakemake(ROOT / "Snakefile", tmp_path / "slurm", "--configfile", str(slurm_cfg),
                         "--profile", str(PROFILE), *FAST_POLL, env=slurm, timeout=RUN_TIMEOUT_S)
     t_slurm = time.monotonic() - t0
     log = remote.stdout + remote.stderr

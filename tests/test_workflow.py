@@ -1,7 +1,6 @@
 """The Snakemake workflow: lint, DAG dry-runs, clear errors for bad configs, and one real run."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -9,15 +8,13 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 import yaml
-from workflow_runs import phantom_config, snakemake_in
+from workflow_runs import phantom_config, snakemake, snakemake_in
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _snakemake(*args, cwd=ROOT, check=False):
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"),
-           "--directory", str(cwd), *args]
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=check, timeout=1800)
+def _snakemake(*args, cwd=ROOT):
+    return snakemake(ROOT / "Snakefile", cwd, *args)
 
 
 def test_dry_run_plans_every_stage(tmp_path):

@@ -40,8 +40,14 @@ def copy_workflow(dest: Path) -> Path:
     return dest / "Snakefile"
 
 
+def snakemake(snakefile: Path, workdir: Path, *args: str, env: dict[str, str] | None = None,
+              timeout: float = 1800) -> subprocess.CompletedProcess:
+    """Snakemake (this interpreter's) with ``snakefile`` in the folder ``workdir``, its output
+    captured."""
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(snakefile), "--directory", str(workdir), *args]
+    return subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True, timeout=timeout)
+
+
 def snakemake_in(run: dict[str, Path], *args: str) -> subprocess.CompletedProcess:
     """Snakemake with ``run["snakefile"]`` in the folder ``run["dir"]``."""
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(run["snakefile"]),
-           "--directory", str(run["dir"]), *args]
-    return subprocess.run(cmd, cwd=run["dir"], capture_output=True, text=True, timeout=1800)
+    return snakemake(run["snakefile"], run["dir"], *args)
