@@ -165,6 +165,25 @@ def test_coarse_cells_agree_with_the_voxel_by_voxel_solve(scene, method):
     assert np.nanmax(fast.residual_vox[vc]) <= 0.5
 
 
+@pytest.mark.parametrize("method", deform.METHODS)
+def test_one_compile_of_the_kernels_serves_writable_and_read_only_rest_images(scene, method):
+    """A float32 image reaches the kernels as a read-only view of SimpleITK's buffer, a float64
+    one as a writable copy, a label map's coordinates as broadcast views: numba types each
+    kind of array apart, so each would compile the whole kernel again (30 to 40 s) unless they
+    all reach it as one kind."""
+    from volpipe import scan_conversion
+
+    kernel = {"scan": scan_conversion._scan, "fixed-point": preimage._run_parallel}[method]
+    tr = scene.flex(20.0)
+    first = deform.deform_volume(scene.rest, scene.weights, tr, method=method)
+    compiled = len(kernel.signatures)
+    assert compiled >= 1
+    as_float64 = deform.deform_volume(sitk.Cast(scene.rest, sitk.sitkFloat64), scene.weights, tr, method=method)
+    deform.deform_labels(scene.labels, scene.weights, tr, method=method)
+    assert len(kernel.signatures) == compiled
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(as_float64.image), sitk.GetArrayFromImage(first.image))
+
+
 def test_voxels_without_pre_image_are_masked(scene):
     shift = 2.7 * scene.grid.GetSpacing()[0] * scene.axis  # 2.7 voxels along the grid's x axis
     t = rigid_matrix(np.eye(3), shift)

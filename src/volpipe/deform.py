@@ -800,7 +800,7 @@ class _Layout(NamedTuple):
 def _dense_layout(shape: tuple[int, ...], offset: Any = (0, 0, 0)) -> _Layout:
     """C order over a region of ``shape`` (zyx) starting at ``offset``."""
     nz, ny, nx = (int(n) for n in shape[:3])
-    return _Layout(np.asarray(offset, np.int64), np.arange(nz, dtype=np.int64) * (ny * nx),
+    return _Layout(np.array(offset, np.int64), np.arange(nz, dtype=np.int64) * (ny * nx),
                    np.arange(ny, dtype=np.int64) * nx, np.arange(nx, dtype=np.int64))
 
 
@@ -815,7 +815,7 @@ def _tiled_layout(extent: tuple[int, int, int], tile: int, offset: Any) -> _Layo
         i = np.arange(n, dtype=np.int64)
         return (i // tile) * tile_stride + (i % tile) * inner_stride
 
-    return _Layout(np.asarray(offset, np.int64), axis(extent[0], nt[1] * nt[2] * cube, tile * tile),
+    return _Layout(np.array(offset, np.int64), axis(extent[0], nt[1] * nt[2] * cube, tile * tile),
                    axis(extent[1], nt[2] * cube, tile), axis(extent[2], cube, 1))
 
 
@@ -950,7 +950,7 @@ def _deform_array(
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
     zero3 = np.zeros(3, np.int64)
-    rest_flat = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
+    rest_flat = _rest_values(rest_arr)
     body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     nodes_x, nodes_s, cells, koff = _coarse_arrays((0, 0, 0), out_grid.shape, out_grid.shape, coarse)
     # dynamic scheduling: the cost of a row differs a lot (bone, blended tissue, no pre-image)
@@ -971,6 +971,16 @@ def _deform_array(
     finally:
         numba.set_parallel_chunksize(previous_chunksize)
     return out, status, residual, None
+
+
+def _rest_values(rest_arr: np.ndarray) -> np.ndarray:
+    """The rest image's values for the in-memory kernels: float32, flat, C order, and always a
+    read-only view, so that numba compiles the kernels once whether the caller's array is
+    writable (a copy) or not (a view of a SimpleITK image, a broadcast coordinate); each kind
+    of array is a compile of its own, 30 to 40 s for each kernel."""
+    values = np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1).view()
+    values.flags.writeable = False
+    return values
 
 
 def _scan_array(
@@ -999,7 +1009,7 @@ def _scan_array(
     k = idx.shape[3]
     weights = _ScanWeights(w_grid, _dense_layout(idx.shape), idx.reshape(-1, k), w.reshape(-1, k))
     same_grid = rest_arr.shape[:3] == idx.shape[:3] and np.allclose(rest_grid.to_phys, w_grid.to_phys, atol=1e-9)
-    rest = _ScanRest(rest_grid, _dense_layout(rest_arr.shape), np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1),
+    rest = _ScanRest(rest_grid, _dense_layout(rest_arr.shape), _rest_values(rest_arr),
                      np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1),
                      bool(same_grid), True)
     active = np.ones(_scan_cell_counts(w_grid.shape, step), np.uint8)
@@ -1083,7 +1093,8 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
                                                        active)
     plan = _cell_plan(err, rigid, klass, changes, step=step, tolerance=tolerance, max_residual=max_residual)
     scanned = active != 0 if scanned is None else scanned & (active != 0)
-    fine_cells = np.argwhere((plan == _FINE) & scanned).astype(np.int64)
+    # C order whatever the count (argwhere's own is Fortran order): one numba compile, not two
+    fine_cells = np.ascontiguousarray(np.argwhere((plan == _FINE) & scanned), dtype=np.int64)
     fine_step = max(step // _SCAN_SPLIT, 1)
     fine, fine_err, fine_changes = fine_nodes(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval,
                                               fwd, dq, code, oti, c0)
