@@ -5,6 +5,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CORES  ?= 2
+# make test's pytest-xdist worker processes
+WORKERS ?= 2
 
 .PHONY: demo test lint dry-run report clean
 
@@ -26,7 +28,7 @@ dry-run: $(STAMP)
 	$(BIN)/volpipe run --dry-run --cores 1
 
 test: lint dry-run
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup
 
 report: $(STAMP)
 	$(BIN)/volpipe report

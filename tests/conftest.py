@@ -24,6 +24,19 @@ from volpipe.spatial import (
 )
 from volpipe.weights import write_weights
 
+# modules whose tests share one worker under pytest-xdist: those that compare runs with the
+# session's phantom run (completed_run), which each worker would otherwise make again
+_SHARED_WORKER = {"test_workflow": "phantom-run", "test_slurm": "phantom-run"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """With pytest-xdist (``make test`` runs ``pytest -n 2 --dist loadgroup``): the tests of a
+    module go to one worker, so that its module fixtures (a segmented batch, a registered pose,
+    a Slurm cluster) are made once, and the modules of :data:`_SHARED_WORKER` share one."""
+    for item in items:
+        module = item.module.__name__ if item.module is not None else item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(_SHARED_WORKER.get(module, module)))
+
 
 def kill_while_writing(cmd: Sequence[str], *, cwd: Path, folder: Path, pattern: str,
                        timeout: float = 600.0) -> list[Path]:
