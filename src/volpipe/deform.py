@@ -950,7 +950,7 @@ def _deform_array(
     status = np.empty(out_grid.shape, np.uint8)
     residual = np.empty(out_grid.shape, np.float32)
     zero3 = np.zeros(3, np.int64)
-    rest_flat = _rest_values(rest_arr)
+    rest_flat = _read_only(_rest_values(rest_arr))
     body_flat = np.zeros(0, np.uint8) if body is None else np.ascontiguousarray(body, dtype=np.uint8).reshape(-1)
     nodes_x, nodes_s, cells, koff = _coarse_arrays((0, 0, 0), out_grid.shape, out_grid.shape, coarse)
     # dynamic scheduling: the cost of a row differs a lot (bone, blended tissue, no pre-image)
@@ -974,16 +974,16 @@ def _deform_array(
 
 
 def _rest_values(rest_arr: np.ndarray) -> np.ndarray:
-    """The rest image's values for the in-memory kernels: float32, flat, C order and read-only
-    (:func:`_read_only`)."""
-    return _read_only(np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1))
+    """The rest image's values for the in-memory kernels: float32, flat, C order."""
+    return np.ascontiguousarray(rest_arr, dtype=np.float32).reshape(-1)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
-    """A read-only view of ``array``, as the kernels get every rest image, in memory and in the
-    chunked blocks: numba types a writable array (a copy, the tile pool) and a read-only one (a
-    view of a SimpleITK image, a broadcast coordinate) apart, and would compile the kernel, and
-    every function that it calls, once for each (30 to 40 s a kernel)."""
+    """A read-only view of ``array``, as every call of a kernel (:func:`_scan_box`,
+    :func:`_deform_array`, :func:`_deform_tiles`) passes the rest image: numba types a writable
+    array (a copy, the tile pool) and a read-only one (a view of a SimpleITK image) apart, and
+    would compile the kernel, and every function that it calls, once for each (30 to 40 s a
+    kernel)."""
     view = array.view()
     view.flags.writeable = False
     return view
@@ -1114,7 +1114,7 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
     previous_chunksize = numba.set_parallel_chunksize(1) if parallel else None  # slabs differ in cost
     try:
         scan(out, status, pre, bool(keep_pre), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
-             bone_a, bone_b, klass, rest.image, rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
+             bone_a, bone_b, klass, _read_only(rest.image), rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code,
              float(tolerance), _SCAN_AIR * float(max_residual), float(max_residual), int(iterations), c0,
              np.asarray(out_start, np.int64), bool(rest.dense))
@@ -2071,14 +2071,14 @@ def _scan_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tuple
     w_grid, rest_grid = context.w_grid, context.rest_grid
     weights = _ScanWeights(w_grid, read.layout, read.idx, read.w)
     if read.rest is not None:  # the rest image (and body mask) of the tiles, where they lie in the pool
-        rest = _ScanRest(rest_grid, read.layout, _read_only(read.rest), read.body, True, False)
+        rest = _ScanRest(rest_grid, read.layout, read.rest, read.body, True, False)
     else:  # the rest box under the cells' box
         r0, r1 = _rest_region(rest_grid, w_grid, rest_box[0], rest_box[1], params["pad"])
         region = tuple(slice(int(a), int(b)) for a, b in zip(r0, r1, strict=True))
         image = np.ascontiguousarray(context.rest[region], dtype=np.float32)
         body = (np.ascontiguousarray(context.body[region], dtype=np.uint8).reshape(-1) if context.body is not None
                 else np.zeros(0, np.uint8))
-        rest = _ScanRest(rest_grid, _dense_layout(image.shape, r0), _read_only(image.reshape(-1)), body, False, True)
+        rest = _ScanRest(rest_grid, _dense_layout(image.shape, r0), image.reshape(-1), body, False, True)
     shape = tuple(b - a for a, b in zip(start, stop, strict=True))
     out, status, _ = _scan_box(weights, rest, params["mats"], context.out_grid, c0.astype(np.int64),
                                active.astype(np.uint8), scanned, out_start=np.asarray(start, np.int64),
@@ -2102,14 +2102,14 @@ def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tup
     out = np.full(shape, np.float32(params["default"]))
     status = np.zeros(shape, np.uint8)
     if read.rest is not None:  # the rest image read tile by tile with the weights
-        rest, body, rlay = _read_only(read.rest), read.body, read.layout
+        rest, body, rlay = read.rest, read.body, read.layout
     else:  # the rest box under the block's tiles' bounding box
         w_start = tiles.min(axis=0) * context.source.tile
         w_stop = np.minimum((tiles.max(axis=0) + 1) * context.source.tile, w_grid.shape)
         rs, re_ = _rest_region(rest_grid, w_grid, w_start, w_stop, params["pad"])
         region = tuple(slice(int(a), int(b)) for a, b in zip(rs, re_, strict=True))
         rest_box = np.ascontiguousarray(context.rest[region], dtype=np.float32)
-        rest, rlay = _read_only(rest_box.reshape(-1)), _dense_layout(rest_box.shape, rs)
+        rest, rlay = rest_box.reshape(-1), _dense_layout(rest_box.shape, rs)
         body = (np.ascontiguousarray(context.body[region], dtype=np.uint8).reshape(-1)
                 if context.body is not None else np.zeros(0, np.uint8))
     nodes_x, nodes_s, cells, koff = _coarse_arrays(start, stop, out_grid.shape, params["coarse"])
@@ -2119,7 +2119,7 @@ def _deform_tiles(context: _BlockContext, start: tuple[int, int, int], stop: tup
     _run_serial(
         out, status, residual, np.asarray(start, np.int64),
         np.asarray(out_grid.shape, np.int64), out_grid.to_phys[:3].copy(),
-        np.ascontiguousarray(out_grid.to_index[:3, :3]), rest, body, rlay,
+        np.ascontiguousarray(out_grid.to_index[:3, :3]), _read_only(rest), body, rlay,
         np.asarray(rest_grid.shape, np.int64), rest_grid.to_index[:3].copy(), read.idx, read.w, read.onehot,
         wanted, read.field, read.layout, np.asarray(w_grid.shape, np.int64), w_grid.to_index[:3].copy(),
         mats.forward, mats.inverse, mats.dual_quat, params["lo"], params["hi"], params["presence"],
