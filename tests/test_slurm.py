@@ -143,8 +143,8 @@ def test_tiny_workflow_runs_through_slurm_one_job_per_group(slurm, tmp_path):
     samples = ["a", "b"]  # the Snakefile's default
     t0 = time.monotonic()
     out = snakemake(SCRIPTS / "Snakefile", tmp_path, "--profile", str(PROFILE), *FAST_POLL,
-                     "--group-components", "sample=1",
-                     env=slurm, timeout=900)
+                    "--group-components", "sample=1",
+                    env=slurm, timeout=900)
     log = out.stdout + out.stderr
     assert out.returncode == 0, log[-5000:]
     assert "SLURM jobid" in log, "nothing was submitted to Slurm"
@@ -251,7 +251,7 @@ def test_workflow_through_slurm_equals_a_local_run(slurm, completed_run, tmp_pat
     slurm_cfg = phantom_config(tmp_path / "slurm")
     t0 = time.monotonic()
     remote = snakemake(ROOT / "Snakefile", tmp_path / "slurm", "--configfile", str(slurm_cfg),
-                        "--profile", str(PROFILE), *FAST_POLL, env=slurm, timeout=RUN_TIMEOUT_S)
+                       "--profile", str(PROFILE), *FAST_POLL, env=slurm, timeout=RUN_TIMEOUT_S)
     t_slurm = time.monotonic() - t0
     log = remote.stdout + remote.stderr
     (tmp_path / "slurm" / "snakemake-slurm.log").write_text(log)
