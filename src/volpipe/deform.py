@@ -154,10 +154,11 @@ _DEFAULT_CHUNKS = {"scan": 128, "fixed-point": 64}
 _SCAN_TILE = 64
 # mmap's MAP_NORESERVE (Python exposes it from 3.13 on; Linux's value before that)
 _MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform.startswith("linux") else 0)
-# the piecewise-rigid baseline (piecewise_rigid and piecewise_rigid_labels): the hard weights read at
-# the nearest voxel, no blending, every voxel solved from its bones' starts (no coarse nodes)
-_PIECEWISE_OPTIONS = dict(blend="linear", iterations=2, tolerance=1e-6, weight_interpolation="nearest", segment=64,
-                          coarse=0, want_residual=False, method="fixed-point")
+# the piecewise-rigid baseline (piecewise_rigid and piecewise_rigid_labels): rest voxels (of the hard
+# assignment's grid) this far beyond a bone's own are where its candidate pre-images are tried
+_RIGID_REACH = 4
+# output voxels per slab of the baseline's candidates (bounds their arrays, about 100 bytes a voxel)
+_RIGID_SLAB_VOXELS = 1 << 20
 # the scan conversion's cell plans (volpipe.scan_conversion): a cell whose affine error is below
 # _SCAN_LINEAR times the tolerance is kept linear; one wholly in the air is kept linear below
 # _SCAN_AIR_KEPT times max_residual, polished up to _SCAN_AIR times max_residual and gives no
@@ -357,11 +358,11 @@ def piecewise_rigid_labels(
     """
     arr = _check_labels(labels)
     hard = _hard_assignment(labels_or_weights, labels, bone_labels)
+    pre, found = _rigid_preimages(hard, transforms, _grid_of(reference if reference is not None else labels),
+                                  max_residual=0.5)
 
     def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        image, status, _, pre = _deform_array(
-            values, _grid_of(labels), hard, transforms, _grid_of(reference if reference is not None else labels),
-            max_residual=0.5, default=0.0, nearest_sample=nearest, want_pre=want_pre, **_PIECEWISE_OPTIONS)
+        image, status = _sample_at(values, _grid_of(labels), pre, found, nearest=nearest, default=0.0)
         return image, status, pre
 
     return _move_labels(labels, arr, move, reference, interpolation)
@@ -468,16 +469,133 @@ def piecewise_rigid(
     Returns
     -------
     Deformed
-        Where two bones' material lands on the same output voxel, the first pre-image found
-        wins; output voxels reached by no bone are invalid.
+        Every output voxel y takes the candidate pre-image ``T_j^-1 y`` of each bone j whose
+        residual ``|T_h x - y|`` (output voxels; h the bone of the rest voxel nearest x, so 0
+        where x is bone j's own material) is the smallest, the first bone (in the weights' or
+        ``bone_labels``' order) on a tie, as where two bones' material lands on the same voxel;
+        output voxels whose best residual is above ``max_residual`` are invalid (the tears).
+        A bone's candidate is tried only where it falls within ``_RIGID_REACH`` rest voxels of
+        the box of the bone's own voxels.  Vectorised numpy: no compiled kernel.
     """
     hard = _hard_assignment(labels_or_weights, rest, bone_labels)
     out = reference if reference is not None else rest
-    rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
-    image, status, _, _ = _deform_array(
-        rest_arr, _grid_of(rest), hard, transforms, _grid_of(out), max_residual=max_residual,
-        default=default, nearest_sample=bool(nearest_sample), **_PIECEWISE_OPTIONS)
+    _check_max_residual(max_residual)
+    pre, found = _rigid_preimages(hard, transforms, _grid_of(out), max_residual=float(max_residual))
+    image, status = _sample_at(sitk.GetArrayViewFromImage(rest), _grid_of(rest), pre, found,
+                               nearest=bool(nearest_sample), default=float(default))
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
+
+
+def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray], out_grid: _Grid, *,
+                     max_residual: float) -> tuple[np.ndarray, np.ndarray]:
+    """The piecewise-rigid baseline's physical pre-image of every output voxel ((Z, Y, X, 3)) and
+    whether it has one ((Z, Y, X) bool): see :func:`piecewise_rigid`."""
+    mats = _bone_matrices(hard.bones, transforms, "the piecewise-rigid baseline")
+    w_grid = _grid_from_geometry(hard.geometry)
+    bone = hard.bone
+    n_w = np.asarray(bone.shape[::-1], np.float64)  # x, y, z
+    forward = [np.vstack([f, [0.0, 0.0, 0.0, 1.0]]) for f in mats.forward]
+    best = np.full(out_grid.shape, np.inf)
+    pre_w = np.zeros((*out_grid.shape, 3))  # weight continuous index (x, y, z) of the best candidate
+    for j in range(len(hard.bones)):
+        reach = _bone_reach(bone == j, n_w)
+        if reach is None:
+            continue
+        lo, hi = reach
+        box = _landing_box(lo, hi, (out_grid.to_index @ forward[j] @ w_grid.to_phys)[:3], out_grid.shape)
+        if box is None:
+            continue
+        # output index (x, y, z, 1) -> weight index of bone j's candidate T_j^-1 y
+        to_w = (w_grid.to_index @ np.vstack([mats.inverse[j], [0.0, 0.0, 0.0, 1.0]]) @ out_grid.to_phys)[:3]
+        # weight index (x, y, z, 1) -> T_h x - T_j x in output voxels, per bone h
+        drift = np.stack([out_grid.to_index[:3, :3] @ (f - forward[j])[:3] @ w_grid.to_phys for f in forward])
+        (z0, y0, x0), (z1, y1, x1) = box
+        planes = max(1, _RIGID_SLAB_VOXELS // ((y1 - y0) * (x1 - x0)))
+        ys, xs = np.arange(y0, y1, dtype=np.float64), np.arange(x0, x1, dtype=np.float64)
+        for za in range(z0, z1, planes):
+            zb = min(z1, za + planes)
+            zs = np.arange(za, zb, dtype=np.float64)
+            u = [to_w[k, 0] * xs[None, None, :] + to_w[k, 1] * ys[None, :, None] + to_w[k, 2] * zs[:, None, None]
+                 + to_w[k, 3] for k in range(3)]  # weight index x, y, z of the candidates
+            tried = best[za:zb, y0:y1, x0:x1] > 0.0  # an exact pre-image of an earlier bone stays
+            for k in range(3):
+                tried &= (u[k] >= lo[k]) & (u[k] <= hi[k])
+            zi, yi, xi = np.nonzero(tried)
+            if not len(zi):
+                continue
+            uc = np.stack([a[tried] for a in u], axis=-1)  # (M, 3)
+            near = np.clip(np.floor(uc + 0.5), 0, n_w - 1).astype(np.int64)
+            h = bone[near[:, 2], near[:, 1], near[:, 0]]
+            res = np.zeros(len(h))
+            other = np.flatnonzero(h != j)
+            if len(other):
+                d = drift[h[other]]
+                gap = np.einsum("mij,mj->mi", d[..., :3], uc[other]) + d[..., 3]
+                res[other] = np.sqrt(np.sum(gap * gap, axis=-1))
+            zi, yi, xi = zi + za, yi + y0, xi + x0
+            better = res < best[zi, yi, xi]  # strictly: the first bone wins a tie
+            zi, yi, xi = zi[better], yi[better], xi[better]
+            best[zi, yi, xi] = res[better]
+            pre_w[zi, yi, xi] = uc[better]
+    found = best <= max_residual
+    return pre_w @ w_grid.to_phys[:3, :3].T + w_grid.to_phys[:3, 3], found
+
+
+def _bone_reach(own: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The rest-index box (lo, hi: x, y, z, continuous) where a bone's candidate pre-images are
+    tried: the box of its own voxels (``own``), :data:`_RIGID_REACH` voxels wider, within half a
+    voxel of the grid (``n_w``: its size x, y, z); None for a bone without voxels."""
+    axes = [np.flatnonzero(own.any(axis=tuple(a for a in range(3) if a != k))) for k in (2, 1, 0)]
+    if any(len(a) == 0 for a in axes):
+        return None
+    lo = np.maximum(np.array([a[0] for a in axes], np.float64) - _RIGID_REACH - 0.5, -0.5)
+    hi = np.minimum(np.array([a[-1] for a in axes], np.float64) + _RIGID_REACH + 0.5, n_w - 0.5)
+    return lo, hi
+
+
+def _landing_box(lo: np.ndarray, hi: np.ndarray, to_out: np.ndarray, out_shape: tuple[int, int, int]
+                 ) -> tuple[tuple[int, int, int], tuple[int, int, int]] | None:
+    """Output-index box ((z0, y0, x0), (z1, y1, x1), end exclusive) that holds where the rest-index
+    box [lo, hi] (x, y, z) lands under ``to_out`` (rest index (x, y, z, 1) -> output index), or
+    None when it lands outside the output grid."""
+    corners = np.array([[(hi if c & 1 << k else lo)[k] for k in range(3)] + [1.0] for c in range(8)])
+    landed = corners @ to_out.T  # (8, 3) output index x, y, z
+    start = np.maximum(np.floor(landed.min(axis=0)).astype(np.int64), 0)[::-1]
+    stop = np.minimum(np.ceil(landed.max(axis=0)).astype(np.int64) + 1, np.asarray(out_shape[::-1]))[::-1]
+    if np.any(stop <= start):
+        return None
+    return tuple(int(v) for v in start), tuple(int(v) for v in stop)  # type: ignore[return-value]
+
+
+def _sample_at(values: np.ndarray, grid: _Grid, pre: np.ndarray, found: np.ndarray, *, nearest: bool,
+               default: float) -> tuple[np.ndarray, np.ndarray]:
+    """``values`` (an array on ``grid``) at physical points ``pre`` ((Z, Y, X, 3)) where ``found``:
+    trilinear (or the nearest voxel), as the kernels sample (within half a voxel of the grid,
+    clamped to its outermost voxels); (image float32, status uint8), ``default`` and 0 elsewhere."""
+    import scipy.ndimage as ndi
+
+    u = (pre[found] @ grid.to_index[:3, :3].T + grid.to_index[:3, 3])[:, ::-1].T  # (3, N) z, y, x
+    shape = np.asarray(values.shape, np.float64)[:, None]
+    inside = np.all((u >= -0.5) & (u <= shape - 0.5), axis=0)
+    u = np.clip(u[:, inside], 0.0, shape - 1.0)
+    data = np.asarray(values, dtype=np.float32)
+    if nearest:
+        got = data[tuple(np.floor(u + 0.5).astype(np.int64))]
+    else:
+        got = ndi.map_coordinates(data, u, order=1, mode="nearest", prefilter=False, output=np.float32)
+    where = np.flatnonzero(found)[inside]
+    image = np.full(found.size, default, np.float32)
+    image[where] = got
+    status = np.zeros(found.size, np.uint8)
+    status[where] = _VALID
+    return image.reshape(found.shape), status.reshape(found.shape)
+
+
+def _check_max_residual(max_residual: float) -> None:
+    if isinstance(max_residual, bool) or not isinstance(max_residual, (int, float)) or not max_residual > 0 \
+            or not math.isfinite(max_residual):
+        raise InputError(f"piecewise_rigid: max_residual must be a positive number of output voxels, "
+                         f"got {max_residual!r}")
 
 
 def deform_chunked(
@@ -1211,8 +1329,9 @@ def _image_from_geometry(array: np.ndarray, geom: Mapping[str, Any]) -> sitk.Ima
     return img
 
 
-def _hard_assignment(labels_or_weights: Any, rest: sitk.Image, bone_labels: Mapping[str, int] | None) -> Any:
-    """One-hot weights (K=1) of the nearest bone (label map) or the largest weight (weights)."""
+def _hard_assignment(labels_or_weights: Any, rest: sitk.Image,
+                     bone_labels: Mapping[str, int] | None) -> _HardAssignment:
+    """Every rest voxel's bone: the nearest bone (label map) or the largest weight's (weights)."""
     if isinstance(labels_or_weights, sitk.Image):
         if bone_labels is None:
             raise InputError("piecewise_rigid: a label map needs 'bone_labels' (label value per bone name)")
@@ -1235,18 +1354,15 @@ def _hard_assignment(labels_or_weights: Any, rest: sitk.Image, bone_labels: Mapp
         bones = list(labels_or_weights.bones)
         nearest = np.take_along_axis(idx, np.argmax(w, axis=-1)[..., None], axis=-1)[..., 0]
         geometry = labels_or_weights.geometry
-    return _HardWeights(
-        indices=nearest.astype(np.uint8)[..., None],
-        weights=np.ones((*nearest.shape, 1), np.float32),
-        bones=bones,
-        geometry=geometry,
-    )
+    return _HardAssignment(bone=nearest.astype(np.int64), bones=bones, geometry=geometry)
 
 
 @dataclass(frozen=True)
-class _HardWeights:
-    indices: np.ndarray
-    weights: np.ndarray
+class _HardAssignment:
+    """The piecewise-rigid baseline's bone (index into ``bones``) of every rest voxel, on the grid
+    of ``geometry``."""
+
+    bone: np.ndarray
     bones: list[str]
     geometry: dict
 
