@@ -305,12 +305,13 @@ def test_piecewise_rigid_baseline(scene):
         deform.piecewise_rigid(scene.rest, scene.labels, tr)
 
 
-def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, mats: list[np.ndarray], out: sitk.Image,
-                       max_residual: float, reach: int) -> tuple[np.ndarray, np.ndarray]:
+def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, mats: list[np.ndarray],
+                       out: sitk.Image, max_residual: float, reach: int) -> tuple[np.ndarray, np.ndarray]:
     """The piecewise-rigid baseline voxel by voxel: every bone's candidate T_j^-1 y that falls
-    within ``reach`` voxels of the box of the bone's voxels, its residual |T_h x - y| in output
-    voxels (h: the bone of the rest voxel nearest x), the smallest (the first bone on a tie) kept
-    up to max_residual; trilinear sampling (clamped) at it."""
+    within ``reach`` voxels of the box of the bone's voxels; ranked by (0: a bone voxel of its
+    own bone, 1: soft tissue of its own bone (h, the bone of the rest voxel nearest x, is j),
+    2: another's), then by the residual |T_h x - y| in output voxels, the first bone on a tie,
+    kept up to max_residual; trilinear sampling (clamped) at it."""
     arr = sitk.GetArrayFromImage(rest).astype(np.float64)
     n = np.array(rest.GetSize(), float)
     out_to_index = np.linalg.inv(np.array(out.GetDirection()).reshape(3, 3) * np.array(out.GetSpacing()))
@@ -318,7 +319,7 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, mats: list[np.ndarray
     valid = np.zeros(image.shape, np.uint8)
     for z, y, x in np.ndindex(*image.shape):
         yp = np.array(out.TransformContinuousIndexToPhysicalPoint((float(x), float(y), float(z))))
-        best, where = np.inf, None
+        best, where = (3, np.inf), None
         for j, t in enumerate(mats):
             xp = invert_rigid(t)[:3, :3] @ yp + invert_rigid(t)[:3, 3]
             u = np.array(rest.TransformPhysicalPointToContinuousIndex(tuple(xp)))
@@ -328,29 +329,40 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, mats: list[np.ndarray
                 continue
             i = np.clip(np.floor(u + 0.5), 0, n - 1).astype(int)
             h = bone[i[2], i[1], i[0]]
-            r = 0.0 if h == j else float(np.linalg.norm(out_to_index @ (mats[h][:3, :3] @ xp + mats[h][:3, 3] - yp)))
-            if r < best:
-                best, where = r, np.clip(u, 0, n - 1)
-        if where is not None and best <= max_residual:
+            if h == j:
+                key = (0 if solid[i[2], i[1], i[0]] else 1, 0.0)
+            else:
+                key = (2, float(np.linalg.norm(out_to_index @ (mats[h][:3, :3] @ xp + mats[h][:3, 3] - yp))))
+            if key < best:
+                best, where = key, np.clip(u, 0, n - 1)
+        if where is not None and best[1] <= max_residual:
             valid[z, y, x] = 1
             image[z, y, x] = ndi.map_coordinates(arr, where[::-1, None], order=1, mode="nearest")[0]
     return image, valid
 
 
-def test_piecewise_rigid_baseline_is_the_smallest_residual_candidate(monkeypatch):
-    """Three bones on an oblique, anisotropic grid, flexed at two joints and shifted, onto another
-    grid: every output voxel matches the voxel-by-voxel definition (folds, tears and approximate
-    pre-images included), with the default reach and with a reach of one voxel."""
+def test_piecewise_rigid_baseline_keeps_bone_in_folds_and_the_smallest_residual_elsewhere(monkeypatch):
+    """Three bones on an oblique, anisotropic grid, with soft tissue blended across the two
+    joints, flexed there and shifted, onto another grid: every output voxel matches the
+    voxel-by-voxel definition (folds, tears and approximate pre-images included), with the
+    default reach and with a reach of one voxel."""
     grid = _grid(size=(12, 9, 7))
     out = _grid(size=(13, 10, 8), spacing=(0.8, 0.75, 1.1), origin=(11.0, -6.5, 4.5), angle=0.2)
     pts = grid_points(grid)
     s = pts @ np.array(grid.GetDirection()).reshape(3, 3)[:, 0]
     s = s - s.mean()
-    bone = np.digitize(s, [-2.0, 2.5])  # 0, 1, 2 along the grid's x axis
+    # bone 0 below s = -2 mm, 1 up to 2.5 mm, 2 beyond, blended linearly within 1.5 mm of each cut
+    lower = np.where(s < 0.25, 0, 1)  # the lower of the two bones weighted at a voxel
+    w_next = np.clip(np.where(lower == 0, (s + 3.5) / 3.0, (s - 1.0) / 3.0), 0.0, 1.0)  # the upper one's weight
+    idx = np.stack([lower, lower + 1], axis=-1)
+    w = np.stack([1 - w_next, w_next], axis=-1).astype(np.float32)
+    first = np.argmax(w, axis=-1)[..., None]
+    bone = np.take_along_axis(idx, first, axis=-1)[..., 0]
+    solid = np.take_along_axis(w, first, axis=-1)[..., 0] >= 1.0
+    assert 0.2 < solid.mean() < 0.9 and set(np.unique(bone)) == {0, 1, 2}
+    weights = VoxelWeights(idx.astype(np.uint8), w, ["a", "b", "c"], image_geometry(grid), method="test")
     rest = sitk.GetImageFromArray(_texture(pts))
     rest.CopyInformation(grid)
-    labels = sitk.GetImageFromArray((bone + 1).astype(np.uint16))
-    labels.CopyInformation(grid)
     c = pts.reshape(-1, 3).mean(axis=0)
     normal = np.array(grid.GetDirection()).reshape(3, 3)[:, 2]
     mats = [np.eye(4), rigid_matrix(rotation_matrix(normal, 0.5), c - rotation_matrix(normal, 0.5) @ c),
@@ -358,15 +370,14 @@ def test_piecewise_rigid_baseline_is_the_smallest_residual_candidate(monkeypatch
     tr = dict(zip("abc", mats, strict=True))
     for reach, max_residual in ((deform._RIGID_REACH, 0.5), (deform._RIGID_REACH, 1.5), (1, 1.5)):
         monkeypatch.setattr(deform, "_RIGID_REACH", reach)
-        res = deform.piecewise_rigid(rest, labels, tr, reference=out, bone_labels={"a": 1, "b": 2, "c": 3},
-                                     max_residual=max_residual)
-        expected, valid = _piecewise_by_hand(rest, bone, mats, out, max_residual, reach)
+        res = deform.piecewise_rigid(rest, weights, tr, reference=out, max_residual=max_residual)
+        expected, valid = _piecewise_by_hand(rest, bone, solid, mats, out, max_residual, reach)
         got_valid = sitk.GetArrayFromImage(res.valid)
         assert 0.2 < valid.mean() < 1.0  # some voxels are torn, most are not
         np.testing.assert_array_equal(got_valid, valid)
         np.testing.assert_allclose(sitk.GetArrayFromImage(res.image)[valid == 1], expected[valid == 1], atol=1e-3)
     with pytest.raises(InputError, match="max_residual"):
-        deform.piecewise_rigid(rest, labels, tr, bone_labels={"a": 1, "b": 2, "c": 3}, max_residual=0.0)
+        deform.piecewise_rigid(rest, weights, tr, max_residual=0.0)
 
 
 def test_bad_inputs_raise_clear_errors(scene):

@@ -91,6 +91,7 @@ import SimpleITK as sitk
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, write_image
 from volpipe.preimage import (
     _MISS,
+    _ONE_HOT_EPS,
     _VALID,
     _grow_one_hot_boxes,
     _matrix_field,
@@ -469,13 +470,16 @@ def piecewise_rigid(
     Returns
     -------
     Deformed
-        Every output voxel y takes the candidate pre-image ``T_j^-1 y`` of each bone j whose
-        residual ``|T_h x - y|`` (output voxels; h the bone of the rest voxel nearest x, so 0
-        where x is bone j's own material) is the smallest, the first bone (in the weights' or
-        ``bone_labels``' order) on a tie, as where two bones' material lands on the same voxel;
-        output voxels whose best residual is above ``max_residual`` are invalid (the tears).
-        A bone's candidate is tried only where it falls within ``_RIGID_REACH`` rest voxels of
-        the box of the bone's own voxels.  Vectorised numpy: no compiled kernel.
+        Every output voxel y takes one of the candidate pre-images ``x = T_j^-1 y`` of the
+        bones j.  Bone j's own material (h, the bone of the rest voxel nearest x, is j) comes
+        first; where two bones' material lands on the same voxel (a fold), bone voxels (one-hot
+        weights, or the voxels of the label map) win over soft tissue (bone is solid, as in the
+        volume SSD's bone priority), and then the first bone, in the weights' or
+        ``bone_labels``' order.  Elsewhere the candidate of the smallest residual ``|T_h x - y|``
+        (output voxels) is taken if it is at most ``max_residual``; output voxels without one are
+        invalid (the tears).  A bone's candidate is tried only where it falls within
+        ``_RIGID_REACH`` rest voxels of the box of the bone's own voxels.  Vectorised numpy: no
+        compiled kernel.
     """
     hard = _hard_assignment(labels_or_weights, rest, bone_labels)
     out = reference if reference is not None else rest
@@ -492,9 +496,12 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
     whether it has one ((Z, Y, X) bool): see :func:`piecewise_rigid`."""
     mats = _bone_matrices(hard.bones, transforms, "the piecewise-rigid baseline")
     w_grid = _grid_from_geometry(hard.geometry)
-    bone = hard.bone
+    bone, solid = hard.bone, hard.solid
     n_w = np.asarray(bone.shape[::-1], np.float64)  # x, y, z
     forward = [np.vstack([f, [0.0, 0.0, 0.0, 1.0]]) for f in mats.forward]
+    # the best candidate so far: its rank (0: a bone voxel of its own bone, 1: soft tissue of its
+    # own bone, 2: another bone's material, 3: none) and residual
+    rank = np.full(out_grid.shape, 3, np.int8)
     best = np.full(out_grid.shape, np.inf)
     pre_w = np.zeros((*out_grid.shape, 3))  # weight continuous index (x, y, z) of the best candidate
     for j in range(len(hard.bones)):
@@ -517,7 +524,7 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
             zs = np.arange(za, zb, dtype=np.float64)
             u = [to_w[k, 0] * xs[None, None, :] + to_w[k, 1] * ys[None, :, None] + to_w[k, 2] * zs[:, None, None]
                  + to_w[k, 3] for k in range(3)]  # weight index x, y, z of the candidates
-            tried = best[za:zb, y0:y1, x0:x1] > 0.0  # an exact pre-image of an earlier bone stays
+            tried = rank[za:zb, y0:y1, x0:x1] > 0  # an earlier bone's bone voxel stays
             for k in range(3):
                 tried &= (u[k] >= lo[k]) & (u[k] <= hi[k])
             zi, yi, xi = np.nonzero(tried)
@@ -526,6 +533,8 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
             uc = np.stack([a[tried] for a in u], axis=-1)  # (M, 3)
             near = np.clip(np.floor(uc + 0.5), 0, n_w - 1).astype(np.int64)
             h = bone[near[:, 2], near[:, 1], near[:, 0]]
+            own = np.where(solid[near[:, 2], near[:, 1], near[:, 0]], 0, 1).astype(np.int8)
+            own[h != j] = 2
             res = np.zeros(len(h))
             other = np.flatnonzero(h != j)
             if len(other):
@@ -533,8 +542,10 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
                 gap = np.einsum("mij,mj->mi", d[..., :3], uc[other]) + d[..., 3]
                 res[other] = np.sqrt(np.sum(gap * gap, axis=-1))
             zi, yi, xi = zi + za, yi + y0, xi + x0
-            better = res < best[zi, yi, xi]  # strictly: the first bone wins a tie
+            was = rank[zi, yi, xi]
+            better = (own < was) | ((own == was) & (res < best[zi, yi, xi]))  # strictly: the first bone wins a tie
             zi, yi, xi = zi[better], yi[better], xi[better]
+            rank[zi, yi, xi] = own[better]
             best[zi, yi, xi] = res[better]
             pre_w[zi, yi, xi] = uc[better]
     found = best <= max_residual
@@ -1331,7 +1342,8 @@ def _image_from_geometry(array: np.ndarray, geom: Mapping[str, Any]) -> sitk.Ima
 
 def _hard_assignment(labels_or_weights: Any, rest: sitk.Image,
                      bone_labels: Mapping[str, int] | None) -> _HardAssignment:
-    """Every rest voxel's bone: the nearest bone (label map) or the largest weight's (weights)."""
+    """Every rest voxel's bone, the nearest bone (label map) or the largest weight's (weights), and
+    whether it is bone."""
     if isinstance(labels_or_weights, sitk.Image):
         if bone_labels is None:
             raise InputError("piecewise_rigid: a label map needs 'bone_labels' (label value per bone name)")
@@ -1348,21 +1360,26 @@ def _hard_assignment(labels_or_weights: Any, rest: sitk.Image,
         spacing = labels_or_weights.GetSpacing()[::-1]
         _, near = ndi.distance_transform_edt(bone_of < 0, sampling=spacing, return_indices=True)
         nearest = bone_of[tuple(near)]
+        solid = bone_of >= 0
         geometry = image_geometry(labels_or_weights)
     else:
         idx, w = _check_weight_arrays(labels_or_weights)
         bones = list(labels_or_weights.bones)
-        nearest = np.take_along_axis(idx, np.argmax(w, axis=-1)[..., None], axis=-1)[..., 0]
+        first = np.argmax(w, axis=-1)[..., None]
+        nearest = np.take_along_axis(idx, first, axis=-1)[..., 0]
+        top = np.take_along_axis(w, first, axis=-1)[..., 0]
+        solid = (top >= 1.0 - _ONE_HOT_EPS) & (w.sum(axis=-1) - top <= _ONE_HOT_EPS)  # one-hot
         geometry = labels_or_weights.geometry
-    return _HardAssignment(bone=nearest.astype(np.int64), bones=bones, geometry=geometry)
+    return _HardAssignment(bone=nearest.astype(np.int64), solid=solid, bones=bones, geometry=geometry)
 
 
 @dataclass(frozen=True)
 class _HardAssignment:
     """The piecewise-rigid baseline's bone (index into ``bones``) of every rest voxel, on the grid
-    of ``geometry``."""
+    of ``geometry``, and whether it is bone (one-hot weights, or a voxel of the label map)."""
 
     bone: np.ndarray
+    solid: np.ndarray
     bones: list[str]
     geometry: dict
 
