@@ -305,13 +305,13 @@ def test_piecewise_rigid_baseline(scene):
         deform.piecewise_rigid(scene.rest, scene.labels, tr)
 
 
-def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, mats: list[np.ndarray],
+def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, body: np.ndarray, mats: list[np.ndarray],
                        out: sitk.Image, max_residual: float, reach: int) -> tuple[np.ndarray, np.ndarray]:
     """The piecewise-rigid baseline voxel by voxel: every bone's candidate T_j^-1 y that falls
     within ``reach`` voxels of the box of the bone's voxels; ranked by (0: a bone voxel of its
-    own bone, 1: soft tissue of its own bone (h, the bone of the rest voxel nearest x, is j),
-    2: another's), then by the residual |T_h x - y| in output voxels, the first bone on a tie,
-    kept up to max_residual; trilinear sampling (clamped) at it."""
+    own bone, 1: soft tissue of its own bone (h, the bone of the rest voxel nearest x, is j) in
+    the body, 2: in the air, 3: another's), then by the residual |T_h x - y| in output voxels,
+    the first bone on a tie, kept up to max_residual; trilinear sampling (clamped) at it."""
     arr = sitk.GetArrayFromImage(rest).astype(np.float64)
     n = np.array(rest.GetSize(), float)
     out_to_index = np.linalg.inv(np.array(out.GetDirection()).reshape(3, 3) * np.array(out.GetSpacing()))
@@ -319,7 +319,7 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, ma
     valid = np.zeros(image.shape, np.uint8)
     for z, y, x in np.ndindex(*image.shape):
         yp = np.array(out.TransformContinuousIndexToPhysicalPoint((float(x), float(y), float(z))))
-        best, where = (3, np.inf), None
+        best, where = (4, np.inf), None
         for j, t in enumerate(mats):
             xp = invert_rigid(t)[:3, :3] @ yp + invert_rigid(t)[:3, 3]
             u = np.array(rest.TransformPhysicalPointToContinuousIndex(tuple(xp)))
@@ -330,9 +330,9 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, ma
             i = np.clip(np.floor(u + 0.5), 0, n - 1).astype(int)
             h = bone[i[2], i[1], i[0]]
             if h == j:
-                key = (0 if solid[i[2], i[1], i[0]] else 1, 0.0)
+                key = (0 if solid[i[2], i[1], i[0]] else (1 if body[i[2], i[1], i[0]] else 2), 0.0)
             else:
-                key = (2, float(np.linalg.norm(out_to_index @ (mats[h][:3, :3] @ xp + mats[h][:3, 3] - yp))))
+                key = (3, float(np.linalg.norm(out_to_index @ (mats[h][:3, :3] @ xp + mats[h][:3, 3] - yp))))
             if key < best:
                 best, where = key, np.clip(u, 0, n - 1)
         if where is not None and best[1] <= max_residual:
@@ -343,9 +343,9 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, ma
 
 def test_piecewise_rigid_baseline_keeps_bone_in_folds_and_the_smallest_residual_elsewhere(monkeypatch):
     """Three bones on an oblique, anisotropic grid, with soft tissue blended across the two
-    joints, flexed there and shifted, onto another grid: every output voxel matches the
-    voxel-by-voxel definition (folds, tears and approximate pre-images included), with the
-    default reach and with a reach of one voxel."""
+    joints and air around it, flexed there and shifted, onto another grid: every output voxel
+    matches the voxel-by-voxel definition (folds, tears and approximate pre-images included),
+    with and without the body mask, with the default reach and with a reach of one voxel."""
     grid = _grid(size=(12, 9, 7))
     out = _grid(size=(13, 10, 8), spacing=(0.8, 0.75, 1.1), origin=(11.0, -6.5, 4.5), angle=0.2)
     pts = grid_points(grid)
@@ -363,15 +363,23 @@ def test_piecewise_rigid_baseline_keeps_bone_in_folds_and_the_smallest_residual_
     weights = VoxelWeights(idx.astype(np.uint8), w, ["a", "b", "c"], image_geometry(grid), method="test")
     rest = sitk.GetImageFromArray(_texture(pts))
     rest.CopyInformation(grid)
+    t = pts @ np.array(grid.GetDirection()).reshape(3, 3)[:, 1]
+    body = np.abs(t - t.mean()) < 2.0  # a slab of tissue, air on both sides
+    assert 0.3 < body.mean() < 0.9
+    body_image = sitk.GetImageFromArray(body.astype(np.uint8))
+    body_image.CopyInformation(grid)
     c = pts.reshape(-1, 3).mean(axis=0)
     normal = np.array(grid.GetDirection()).reshape(3, 3)[:, 2]
     mats = [np.eye(4), rigid_matrix(rotation_matrix(normal, 0.5), c - rotation_matrix(normal, 0.5) @ c),
             rigid_matrix(rotation_matrix(normal, -0.4), c - rotation_matrix(normal, -0.4) @ c + [0.4, -0.3, 0.2])]
     tr = dict(zip("abc", mats, strict=True))
-    for reach, max_residual in ((deform._RIGID_REACH, 0.5), (deform._RIGID_REACH, 1.5), (1, 1.5)):
+    for reach, max_residual, mask in ((deform._RIGID_REACH, 0.5, True), (deform._RIGID_REACH, 1.5, False),
+                                      (1, 1.5, True)):
         monkeypatch.setattr(deform, "_RIGID_REACH", reach)
-        res = deform.piecewise_rigid(rest, weights, tr, reference=out, max_residual=max_residual)
-        expected, valid = _piecewise_by_hand(rest, bone, solid, mats, out, max_residual, reach)
+        res = deform.piecewise_rigid(rest, weights, tr, reference=out, max_residual=max_residual,
+                                     body=body_image if mask else None)
+        expected, valid = _piecewise_by_hand(rest, bone, solid, body if mask else np.ones_like(body), mats, out,
+                                             max_residual, reach)
         got_valid = sitk.GetArrayFromImage(res.valid)
         assert 0.2 < valid.mean() < 1.0  # some voxels are torn, most are not
         np.testing.assert_array_equal(got_valid, valid)

@@ -351,16 +351,18 @@ def piecewise_rigid_labels(
     reference: sitk.Image | None = None,
     bone_labels: Mapping[str, int] | None = None,
     interpolation: str = "linear",
+    body: sitk.Image | None = None,
 ) -> sitk.Image:
     """Move a label map with the piecewise-rigid baseline (:func:`piecewise_rigid`).
 
     ``interpolation`` as :func:`deform_labels`, so that the baseline and the SSD are compared
-    with the same label resampling.
+    with the same label resampling; ``body`` as :func:`piecewise_rigid` (the same ``body`` gives
+    the volume's pre-images).
     """
     arr = _check_labels(labels)
     hard = _hard_assignment(labels_or_weights, labels, bone_labels)
     pre, found = _rigid_preimages(hard, transforms, _grid_of(reference if reference is not None else labels),
-                                  max_residual=0.5)
+                                  max_residual=0.5, body=_body_array(body, labels), body_grid=_grid_of(labels))
 
     def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         image, status = _sample_at(values, _grid_of(labels), pre, found, nearest=nearest, default=0.0)
@@ -445,6 +447,7 @@ def piecewise_rigid(
     max_residual: float = 0.5,
     default: float = 0.0,
     nearest_sample: bool = False,
+    body: sitk.Image | None = None,
 ) -> Deformed:
     """Baseline without blending: every rest voxel follows its nearest bone rigidly.
 
@@ -466,6 +469,10 @@ def piecewise_rigid(
         As :func:`deform_volume`.
     nearest_sample : bool
         Sample the rest volume at the nearest voxel (for label maps) instead of trilinearly.
+    body : SimpleITK.Image, optional
+        Body mask of the rest volume (non-zero inside the skin; on the rest grid), as
+        :func:`deform_volume`'s: where two bones' soft tissue lands on the same output voxel,
+        tissue wins over air.
 
     Returns
     -------
@@ -474,8 +481,8 @@ def piecewise_rigid(
         bones j.  Bone j's own material (h, the bone of the rest voxel nearest x, is j) comes
         first; where two bones' material lands on the same voxel (a fold), bone voxels (one-hot
         weights, or the voxels of the label map) win over soft tissue (bone is solid, as in the
-        volume SSD's bone priority), and then the first bone, in the weights' or
-        ``bone_labels``' order.  Elsewhere the candidate of the smallest residual ``|T_h x - y|``
+        volume SSD's bone priority), tissue over air (with ``body``, as the SSD's body
+        priority), and then the first bone, in the weights' or ``bone_labels``' order.  Elsewhere the candidate of the smallest residual ``|T_h x - y|``
         (output voxels) is taken if it is at most ``max_residual``; output voxels without one are
         invalid (the tears).  A bone's candidate is tried only where it falls within
         ``_RIGID_REACH`` rest voxels of the box of the bone's own voxels.  Vectorised numpy: no
@@ -484,24 +491,30 @@ def piecewise_rigid(
     hard = _hard_assignment(labels_or_weights, rest, bone_labels)
     out = reference if reference is not None else rest
     _check_max_residual(max_residual)
-    pre, found = _rigid_preimages(hard, transforms, _grid_of(out), max_residual=float(max_residual))
+    pre, found = _rigid_preimages(hard, transforms, _grid_of(out), max_residual=float(max_residual),
+                                  body=_body_array(body, rest), body_grid=_grid_of(rest))
     image, status = _sample_at(sitk.GetArrayViewFromImage(rest), _grid_of(rest), pre, found,
                                nearest=bool(nearest_sample), default=float(default))
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
 
 
 def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray], out_grid: _Grid, *,
-                     max_residual: float) -> tuple[np.ndarray, np.ndarray]:
+                     max_residual: float, body: np.ndarray | None, body_grid: _Grid
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """The piecewise-rigid baseline's physical pre-image of every output voxel ((Z, Y, X, 3)) and
-    whether it has one ((Z, Y, X) bool): see :func:`piecewise_rigid`."""
+    whether it has one ((Z, Y, X) bool): see :func:`piecewise_rigid` (``body``: the body mask on
+    ``body_grid``, read at the voxel nearest a candidate, or None)."""
     mats = _bone_matrices(hard.bones, transforms, "the piecewise-rigid baseline")
     w_grid = _grid_from_geometry(hard.geometry)
     bone, solid = hard.bone, hard.solid
     n_w = np.asarray(bone.shape[::-1], np.float64)  # x, y, z
     forward = [np.vstack([f, [0.0, 0.0, 0.0, 1.0]]) for f in mats.forward]
-    # the best candidate so far: its rank (0: a bone voxel of its own bone, 1: soft tissue of its
-    # own bone, 2: another bone's material, 3: none) and residual
-    rank = np.full(out_grid.shape, 3, np.int8)
+    # weight index (x, y, z, 1) -> the body mask's index
+    to_body = body_grid.to_index @ w_grid.to_phys
+    n_b = np.asarray(body_grid.shape[::-1], np.float64)
+    # the best candidate so far: its rank (0: a bone voxel of its own bone, 1: its own soft tissue
+    # in the body, 2: in the air, 3: another bone's material, 4: none) and residual
+    rank = np.full(out_grid.shape, 4, np.int8)
     best = np.full(out_grid.shape, np.inf)
     pre_w = np.zeros((*out_grid.shape, 3))  # weight continuous index (x, y, z) of the best candidate
     for j in range(len(hard.bones)):
@@ -534,7 +547,13 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
             near = np.clip(np.floor(uc + 0.5), 0, n_w - 1).astype(np.int64)
             h = bone[near[:, 2], near[:, 1], near[:, 0]]
             own = np.where(solid[near[:, 2], near[:, 1], near[:, 0]], 0, 1).astype(np.int8)
-            own[h != j] = 2
+            if body is not None:
+                ub = uc @ to_body[:3, :3].T + to_body[:3, 3]
+                kept = np.all((ub >= -0.5) & (ub <= n_b - 0.5), axis=1)
+                nb = np.clip(np.floor(ub + 0.5), 0, n_b - 1).astype(np.int64)
+                in_body = kept & (body[nb[:, 2], nb[:, 1], nb[:, 0]] != 0)
+                own[(own == 1) & ~in_body] = 2
+            own[h != j] = 3
             res = np.zeros(len(h))
             other = np.flatnonzero(h != j)
             if len(other):

@@ -650,7 +650,7 @@ def repose_scan(
     for name, run in (
         ("ssd", ssd),
         ("piecewise_rigid", lambda: deform.piecewise_rigid(base_image, voxel_weights, transforms,
-                                                            reference=scan_image, default=background)),
+                                                            reference=scan_image, default=background, body=body)),
     ):
         start = time.perf_counter()
         result = run()
@@ -660,7 +660,7 @@ def repose_scan(
                                                 blend=blend, body=body, method=method)
         else:
             moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
-                                                         reference=scan_image)
+                                                         reference=scan_image, body=body)
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=moved_labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
