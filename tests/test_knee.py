@@ -107,7 +107,7 @@ def test_the_reposed_knee_has_no_holes_and_beats_the_piecewise_rigid_baseline(kn
     transforms = {name: r.matrix for name, r in knee["results"].items()}
     ssd = deform.deform_volume(base, voxel_weights, transforms, reference=pose, body=body, return_residual=True,
                                default=background)
-    rigid = deform.piecewise_rigid(base, voxel_weights, transforms, reference=pose, default=background)
+    rigid = deform.piecewise_rigid(base, voxel_weights, transforms, reference=pose, default=background, body=body)
     # holes: voxels of the posed body (2 voxels in from its skin) that were solved but left
     # without a pre-image; the field of view's edge, whose tissue lay outside the base scan,
     # is not solved at all (no residual)
