@@ -482,11 +482,11 @@ def piecewise_rigid(
         first; where two bones' material lands on the same voxel (a fold), bone voxels (one-hot
         weights, or the voxels of the label map) win over soft tissue (bone is solid, as in the
         volume SSD's bone priority), tissue over air (with ``body``, as the SSD's body
-        priority), and then the first bone, in the weights' or ``bone_labels``' order.  Elsewhere the candidate of the smallest residual ``|T_h x - y|``
-        (output voxels) is taken if it is at most ``max_residual``; output voxels without one are
-        invalid (the tears).  A bone's candidate is tried only where it falls within
-        ``_RIGID_REACH`` rest voxels of the box of the bone's own voxels.  Vectorised numpy: no
-        compiled kernel.
+        priority), and then the first bone, in the weights' or ``bone_labels``' order.
+        Elsewhere the candidate of the smallest residual ``|T_h x - y|`` (output voxels) is
+        taken if it is at most ``max_residual``; output voxels without one are invalid (the
+        tears).  A bone's candidate is tried only where it falls within ``_RIGID_REACH`` rest
+        voxels of the box of the bone's own voxels.  Vectorised numpy: no compiled kernel.
     """
     hard = _hard_assignment(labels_or_weights, rest, bone_labels)
     out = reference if reference is not None else rest
@@ -622,8 +622,8 @@ def _sample_at(values: np.ndarray, grid: _Grid, pre: np.ndarray, found: np.ndarr
 
 
 def _check_max_residual(max_residual: float) -> None:
-    if isinstance(max_residual, bool) or not isinstance(max_residual, (int, float)) or not max_residual > 0 \
-            or not math.isfinite(max_residual):
+    if (isinstance(max_residual, bool) or not isinstance(max_residual, (int, float)) or not max_residual > 0
+            or not math.isfinite(max_residual)):
         raise InputError(f"piecewise_rigid: max_residual must be a positive number of output voxels, "
                          f"got {max_residual!r}")
 
