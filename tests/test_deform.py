@@ -388,6 +388,21 @@ def test_piecewise_rigid_baseline_keeps_bone_in_folds_and_the_smallest_residual_
         deform.piecewise_rigid(rest, weights, tr, max_residual=0.0)
 
 
+def test_body_mask_read_on_another_grid_is_its_nearest_voxel():
+    """The baseline's body mask on a grid other than the hard assignment's: a grid one voxel
+    further along x and three times as fine along y reads the mask's voxel nearest each centre,
+    and air beyond the mask's grid."""
+    a = _grid(size=(6, 5, 4))
+    body = (np.random.default_rng(0).random((4, 5, 6)) > 0.5).astype(np.uint8)
+    d = np.array(a.GetDirection()).reshape(3, 3) * np.array(a.GetSpacing())
+    b = _grid(size=(6, 14, 4), spacing=(0.9, 0.7 / 3, 1.2), origin=tuple(np.array(a.GetOrigin()) + d[:, 0]))
+    got = deform._body_on(body, deform._grid_of(a), deform._grid_of(b))
+    rows = np.floor(np.arange(14) / 3 + 0.5).astype(int)  # 13 / 3 = 4.33: still the last row
+    np.testing.assert_array_equal(got[:, :, :5], body[:, rows, 1:] != 0)
+    assert not got[:, :, 5].any()  # a voxel beyond the mask's grid: air
+    np.testing.assert_array_equal(deform._body_on(body, deform._grid_of(a), deform._grid_of(a)), body != 0)
+
+
 def test_bad_inputs_raise_clear_errors(scene):
     with pytest.raises(InputError, match=r"lack bone\(s\) \['b'\]"):
         deform.deform_volume(scene.rest, scene.weights, {"a": np.eye(4)})

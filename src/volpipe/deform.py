@@ -503,17 +503,19 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The piecewise-rigid baseline's physical pre-image of every output voxel ((Z, Y, X, 3)) and
     whether it has one ((Z, Y, X) bool): see :func:`piecewise_rigid` (``body``: the body mask on
-    ``body_grid``, read at the voxel nearest a candidate, or None)."""
+    ``body_grid``, or None; it is read at the rest voxel nearest a candidate, through
+    :func:`_body_on` when its grid is not the hard assignment's)."""
     mats = _bone_matrices(hard.bones, transforms, "the piecewise-rigid baseline")
     w_grid = _grid_from_geometry(hard.geometry)
-    bone, solid = hard.bone, hard.solid
+    bone = hard.bone
     n_w = np.asarray(bone.shape[::-1], np.float64)  # x, y, z
     forward = [np.vstack([f, [0.0, 0.0, 0.0, 1.0]]) for f in mats.forward]
-    # weight index (x, y, z, 1) -> the body mask's index
-    to_body = body_grid.to_index @ w_grid.to_phys
-    n_b = np.asarray(body_grid.shape[::-1], np.float64)
-    # the best candidate so far: its rank (0: a bone voxel of its own bone, 1: its own soft tissue
-    # in the body, 2: in the air, 3: another bone's material, 4: none) and residual
+    # each rest voxel's rank as its own bone's candidate: 0 bone, 1 soft tissue in the body, 2 air
+    kind = np.where(hard.solid, 0, 1).astype(np.int8)
+    if body is not None:
+        kind[(kind == 1) & ~_body_on(body, body_grid, w_grid)] = 2
+    # the best candidate so far: its rank (the kind of its own bone's material, 3: another bone's
+    # material, 4: none) and residual
     rank = np.full(out_grid.shape, 4, np.int8)
     best = np.full(out_grid.shape, np.inf)
     pre_w = np.zeros((*out_grid.shape, 3))  # weight continuous index (x, y, z) of the best candidate
@@ -546,13 +548,7 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
             uc = np.stack([a[tried] for a in u], axis=-1)  # (M, 3)
             near = np.clip(np.floor(uc + 0.5), 0, n_w - 1).astype(np.int64)
             h = bone[near[:, 2], near[:, 1], near[:, 0]]
-            own = np.where(solid[near[:, 2], near[:, 1], near[:, 0]], 0, 1).astype(np.int8)
-            if body is not None:
-                ub = uc @ to_body[:3, :3].T + to_body[:3, 3]
-                kept = np.all((ub >= -0.5) & (ub <= n_b - 0.5), axis=1)
-                nb = np.clip(np.floor(ub + 0.5), 0, n_b - 1).astype(np.int64)
-                in_body = kept & (body[nb[:, 2], nb[:, 1], nb[:, 0]] != 0)
-                own[(own == 1) & ~in_body] = 2
+            own = kind[near[:, 2], near[:, 1], near[:, 0]]
             own[h != j] = 3
             res = np.zeros(len(h))
             other = np.flatnonzero(h != j)
@@ -569,6 +565,21 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
             pre_w[zi, yi, xi] = uc[better]
     found = best <= max_residual
     return pre_w @ w_grid.to_phys[:3, :3].T + w_grid.to_phys[:3, 3], found
+
+
+def _body_on(body: np.ndarray, body_grid: _Grid, grid: _Grid) -> np.ndarray:
+    """The body mask (on ``body_grid``) at every voxel of ``grid``: its own voxels where the two
+    grids are one, else the body voxel nearest each voxel's centre (outside the mask's grid by
+    more than half a voxel: air)."""
+    to_body = body_grid.to_index @ grid.to_phys
+    if body.shape == grid.shape and np.allclose(to_body, np.eye(4), atol=1e-6):
+        return body != 0
+    zz, yy, xx = np.indices(grid.shape, dtype=np.float64)
+    u = [to_body[k, 0] * xx + to_body[k, 1] * yy + to_body[k, 2] * zz + to_body[k, 3] for k in range(3)]
+    n = body.shape[::-1]
+    kept = np.logical_and.reduce([(u[k] >= -0.5) & (u[k] <= n[k] - 0.5) for k in range(3)])
+    i = [np.clip(np.floor(u[k] + 0.5), 0, n[k] - 1).astype(np.int64) for k in range(3)]
+    return kept & (body[i[2], i[1], i[0]] != 0)
 
 
 def _bone_reach(own: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
