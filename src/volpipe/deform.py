@@ -360,12 +360,13 @@ def piecewise_rigid_labels(
     the volume's pre-images).
     """
     arr = _check_labels(labels)
-    hard = _hard_assignment(labels_or_weights, labels, bone_labels)
+    hard = _hard_assignment(labels_or_weights, bone_labels)
+    label_grid = _grid_of(labels)
     pre, found = _rigid_preimages(hard, transforms, _grid_of(reference if reference is not None else labels),
-                                  max_residual=0.5, body=_body_array(body, labels), body_grid=_grid_of(labels))
+                                  max_residual=0.5, body=_body_array(body, labels), body_grid=label_grid)
 
     def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        image, status = _sample_at(values, _grid_of(labels), pre, found, nearest=nearest, default=0.0)
+        image, status = _sample_at(values, label_grid, pre, found, nearest=nearest, default=0.0)
         return image, status, pre
 
     return _move_labels(labels, arr, move, reference, interpolation)
@@ -488,12 +489,13 @@ def piecewise_rigid(
         tears).  A bone's candidate is tried only where it falls within ``_RIGID_REACH`` rest
         voxels of the box of the bone's own voxels.  Vectorised numpy: no compiled kernel.
     """
-    hard = _hard_assignment(labels_or_weights, rest, bone_labels)
+    hard = _hard_assignment(labels_or_weights, bone_labels)
     out = reference if reference is not None else rest
     _check_max_residual(max_residual)
+    rest_grid = _grid_of(rest)
     pre, found = _rigid_preimages(hard, transforms, _grid_of(out), max_residual=float(max_residual),
-                                  body=_body_array(body, rest), body_grid=_grid_of(rest))
-    image, status = _sample_at(sitk.GetArrayViewFromImage(rest), _grid_of(rest), pre, found,
+                                  body=_body_array(body, rest), body_grid=rest_grid)
+    image, status = _sample_at(sitk.GetArrayViewFromImage(rest), rest_grid, pre, found,
                                nearest=bool(nearest_sample), default=float(default))
     return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
 
@@ -519,8 +521,7 @@ def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray]
     rank = np.full(out_grid.shape, 4, np.int8)
     best = np.full(out_grid.shape, np.inf)
     pre_w = np.zeros((*out_grid.shape, 3))  # weight continuous index (x, y, z) of the best candidate
-    for j in range(len(hard.bones)):
-        reach = _bone_reach(bone == j, n_w)
+    for j, reach in enumerate(_bone_reaches(bone, len(hard.bones), n_w)):
         if reach is None:
             continue
         lo, hi = reach
@@ -582,16 +583,22 @@ def _body_on(body: np.ndarray, body_grid: _Grid, grid: _Grid) -> np.ndarray:
     return kept & (body[i[2], i[1], i[0]] != 0)
 
 
-def _bone_reach(own: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The rest-index box (lo, hi: x, y, z, continuous) where a bone's candidate pre-images are
-    tried: the box of its own voxels (``own``), :data:`_RIGID_REACH` voxels wider, within half a
-    voxel of the grid (``n_w``: its size x, y, z); None for a bone without voxels."""
-    axes = [np.flatnonzero(own.any(axis=tuple(a for a in range(3) if a != k))) for k in (2, 1, 0)]
-    if any(len(a) == 0 for a in axes):
-        return None
-    lo = np.maximum(np.array([a[0] for a in axes], np.float64) - _RIGID_REACH - 0.5, -0.5)
-    hi = np.minimum(np.array([a[-1] for a in axes], np.float64) + _RIGID_REACH + 0.5, n_w - 0.5)
-    return lo, hi
+def _bone_reaches(bone: np.ndarray, nbones: int, n_w: np.ndarray) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Per bone, the rest-index box (lo, hi: x, y, z, continuous) where its candidate pre-images
+    are tried: the box of its own voxels (``bone``: each voxel's bone), :data:`_RIGID_REACH`
+    voxels wider, within half a voxel of the grid (``n_w``: its size x, y, z); None for a bone
+    without voxels.  One pass over the grid for all bones (``scipy.ndimage.find_objects``)."""
+    import scipy.ndimage as ndi
+
+    reaches: list[tuple[np.ndarray, np.ndarray] | None] = []
+    for box in ndi.find_objects(bone + 1, max_label=nbones):
+        if box is None:
+            reaches.append(None)
+            continue
+        first = np.array([s.start for s in box[::-1]], np.float64)  # x, y, z
+        last = np.array([s.stop - 1 for s in box[::-1]], np.float64)
+        reaches.append((np.maximum(first - _RIGID_REACH - 0.5, -0.5), np.minimum(last + _RIGID_REACH + 0.5, n_w - 0.5)))
+    return reaches
 
 
 def _landing_box(lo: np.ndarray, hi: np.ndarray, to_out: np.ndarray, out_shape: tuple[int, int, int]
@@ -599,10 +606,9 @@ def _landing_box(lo: np.ndarray, hi: np.ndarray, to_out: np.ndarray, out_shape: 
     """Output-index box ((z0, y0, x0), (z1, y1, x1), end exclusive) that holds where the rest-index
     box [lo, hi] (x, y, z) lands under ``to_out`` (rest index (x, y, z, 1) -> output index), or
     None when it lands outside the output grid."""
-    corners = np.array([[(hi if c & 1 << k else lo)[k] for k in range(3)] + [1.0] for c in range(8)])
-    landed = corners @ to_out.T  # (8, 3) output index x, y, z
-    start = np.maximum(np.floor(landed.min(axis=0)).astype(np.int64), 0)[::-1]
-    stop = np.minimum(np.ceil(landed.max(axis=0)).astype(np.int64) + 1, np.asarray(out_shape[::-1]))[::-1]
+    first, last = _mapped_box(lo, hi, to_out)
+    start = np.maximum(first, 0)[::-1]
+    stop = np.minimum(last + 1, np.asarray(out_shape[::-1]))[::-1]
     if np.any(stop <= start):
         return None
     return tuple(int(v) for v in start), tuple(int(v) for v in stop)  # type: ignore[return-value]
@@ -1318,14 +1324,20 @@ def _rigid_boxes(one_hot_lo: np.ndarray, one_hot_hi: np.ndarray, mats: _BoneMatr
     for b in range(one_hot_lo.shape[0]):
         if one_hot_hi[b, 0] < 0:
             continue
-        lo_, hi_ = one_hot_lo[b] - 1, one_hot_hi[b] + 1
-        corners = np.array([[x, y, z, 1.0] for z in (lo_[0], hi_[0]) for y in (lo_[1], hi_[1])
-                            for x in (lo_[2], hi_[2])])
         fwd = np.vstack([mats.forward[b], [0, 0, 0, 1]])
-        posed = (out_grid.to_index @ fwd @ w_grid.to_phys @ corners.T)[:3].T  # output (x, y, z)
-        rigid_lo[b] = np.floor(posed.min(axis=0)).astype(np.int64)[::-1]
-        rigid_hi[b] = np.ceil(posed.max(axis=0)).astype(np.int64)[::-1]
+        lo, hi = _mapped_box((one_hot_lo[b] - 1)[::-1], (one_hot_hi[b] + 1)[::-1],
+                             out_grid.to_index @ fwd @ w_grid.to_phys)  # output (x, y, z)
+        rigid_lo[b], rigid_hi[b] = lo[::-1], hi[::-1]
     return rigid_lo, rigid_hi
+
+
+def _mapped_box(lo: np.ndarray, hi: np.ndarray, to_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The integer box (x, y, z: floor of the least, ceiling of the greatest) that holds the 8
+    corners of the box [lo, hi] (x, y, z) mapped by ``to_out`` (a 3 x 4 or 4 x 4 matrix of
+    homogeneous points)."""
+    corners = np.array([[x, y, z, 1.0] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])])
+    mapped = (to_out @ corners.T)[:3].T
+    return np.floor(mapped.min(axis=0)).astype(np.int64), np.ceil(mapped.max(axis=0)).astype(np.int64)
 
 
 def _coarse_arrays(start: tuple[int, int, int], stop: tuple[int, int, int],
@@ -1370,8 +1382,7 @@ def _image_from_geometry(array: np.ndarray, geom: Mapping[str, Any]) -> sitk.Ima
     return img
 
 
-def _hard_assignment(labels_or_weights: Any, rest: sitk.Image,
-                     bone_labels: Mapping[str, int] | None) -> _HardAssignment:
+def _hard_assignment(labels_or_weights: Any, bone_labels: Mapping[str, int] | None) -> _HardAssignment:
     """Every rest voxel's bone, the nearest bone (label map) or the largest weight's (weights), and
     whether it is bone."""
     if isinstance(labels_or_weights, sitk.Image):
