@@ -317,15 +317,15 @@ def _piecewise_by_hand(rest: sitk.Image, bone: np.ndarray, solid: np.ndarray, bo
     out_to_index = np.linalg.inv(np.array(out.GetDirection()).reshape(3, 3) * np.array(out.GetSpacing()))
     image = np.zeros(sitk.GetArrayViewFromImage(out).shape, np.float32)
     valid = np.zeros(image.shape, np.uint8)
+    own = [np.argwhere(bone == j)[:, ::-1] for j in range(len(mats))]  # each bone's voxels, x, y, z
     for z, y, x in np.ndindex(*image.shape):
         yp = np.array(out.TransformContinuousIndexToPhysicalPoint((float(x), float(y), float(z))))
         best, where = (4, np.inf), None
         for j, t in enumerate(mats):
             xp = invert_rigid(t)[:3, :3] @ yp + invert_rigid(t)[:3, 3]
             u = np.array(rest.TransformPhysicalPointToContinuousIndex(tuple(xp)))
-            own = np.argwhere(bone == j)[:, ::-1]  # x, y, z
-            if (np.any(u < -0.5) or np.any(u > n - 0.5) or np.any(u < own.min(axis=0) - reach - 0.5)
-                    or np.any(u > own.max(axis=0) + reach + 0.5)):
+            if (np.any(u < -0.5) or np.any(u > n - 0.5) or np.any(u < own[j].min(axis=0) - reach - 0.5)
+                    or np.any(u > own[j].max(axis=0) + reach + 0.5)):
                 continue
             i = np.clip(np.floor(u + 0.5), 0, n - 1).astype(int)
             h = bone[i[2], i[1], i[0]]
