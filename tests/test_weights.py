@@ -16,9 +16,11 @@ import pytest
 import SimpleITK as sitk
 
 from volpipe.io import InputError
+from volpipe.preimage import _ONE_HOT_EPS
 from volpipe.skeleton import Bone, Skeleton
 from volpipe.spatial import grid_points, physical_to_continuous_index, rotation_matrix
 from volpipe.weights import (
+    _SOFT_FLOOR,
     VoxelWeights,
     compute_weights,
     dense_weights,
@@ -85,6 +87,10 @@ def _check_invariants(vw: VoxelWeights, labels: sitk.Image, skeleton: Skeleton) 
     for j, name in enumerate(vw.bones):
         bone = lab == skeleton.labels[name]
         assert np.all(vw.indices[bone, 0] == j) and np.all(vw.weights[bone, 0] == 1.0)
+    # one-hot means bone (the deform stage gives such voxels the bone's priority in folds)
+    w = vw.weights
+    one_hot = (w.max(axis=-1) >= 1.0 - _ONE_HOT_EPS) & (w.sum(axis=-1) - w.max(axis=-1) <= _ONE_HOT_EPS)
+    assert not np.any(one_hot & (lab == 0)), "a voxel that is not bone has one-hot weights"
 
 
 @pytest.mark.parametrize("method", ["harmonic", "rbf", "rbf-local"])
@@ -379,7 +385,9 @@ def test_degenerate_inputs(oblique_rod, method):
     lab = sitk.GetArrayFromImage(labels)
     one = Skeleton((Bone("upper", 3),))
     vw = compute_weights(_on(labels, np.where(lab == 3, 3, 0)), body, one, method=method)
-    assert np.all(vw.indices == 0) and np.all(vw.weights[..., 0] == 1.0)
+    assert np.all(vw.indices == 0)  # every slot names the one bone, so it moves every voxel
+    np.testing.assert_allclose(vw.weights.sum(axis=-1), 1.0, atol=1e-6)
+    assert np.all(vw.weights[lab == 3, 0] == 1.0) and np.all(vw.weights[lab != 3, 0] < 1.0)  # one-hot: bone
     empty = compute_weights(labels, _on(labels, np.zeros_like(lab)), TWO, method=method)
     _check_invariants(empty, labels, TWO)
 
@@ -523,9 +531,10 @@ def test_sharpen_weights_keeps_the_invariants_and_composes(oblique_rod, rod_weig
     _check_invariants(sharp, labels, TWO)
     np.testing.assert_array_equal(sharp.indices, rod_weights.indices)
     assert sharp.sharpness == 2.0 and rod_weights.sharpness == 1.0
-    # sharper: the largest weight never drops, and rises where the voxel was blended
+    # sharper: the largest weight never drops (below the soft-tissue floor), and rises where the
+    # voxel was blended
     top, top0 = sharp.weights[..., 0], rod_weights.weights[..., 0]
-    assert np.all(top >= top0 - 1e-6)
+    assert np.all(top >= np.minimum(top0, 1.0 - _SOFT_FLOOR) - 1e-6)
     blended = (top0 > 0.55) & (top0 < 0.95)
     assert blended.sum() > 50 and np.all(top[blended] > top0[blended] + 1e-3)
     twice = sharpen_weights(sharpen_weights(rod_weights, 1.5), 2.0)
@@ -533,7 +542,10 @@ def test_sharpen_weights_keeps_the_invariants_and_composes(oblique_rod, rod_weig
     assert twice.sharpness == 3.0
     np.testing.assert_array_equal(sharpen_weights(rod_weights, 1).weights, rod_weights.weights)
     back = sharpen_weights(twice, 1.0 / twice.sharpness)
-    np.testing.assert_allclose(back.weights, rod_weights.weights, atol=1e-5)
+    # back where sharpening by 3 had not pushed the second weight down to the soft-tissue floor
+    kept = twice.weights[..., 1] > 1.01 * _SOFT_FLOOR
+    assert kept.mean() > 0.5
+    np.testing.assert_allclose(back.weights[kept], rod_weights.weights[kept], atol=1e-5)
     assert back.sharpness == pytest.approx(1.0)
     for bad in (0, -1.0, float("nan"), "2", True):
         with pytest.raises(InputError, match="sharpness"):

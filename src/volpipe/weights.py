@@ -43,8 +43,15 @@ domain cell, blended into a Gaussian-smoothed copy held on a coarser grid as the
 the skin grows; then the field is interpolated trilinearly to the full grid, bone voxels are set
 one-hot, the ``K`` largest weights are kept and renormalised (one numba pass).
 
+One-hot means bone: the deform stage gives a voxel whose weights are one-hot the bone's priority
+where the blend folds (bone over soft tissue).  So a voxel that is not bone never has one-hot
+weights (with ``K >= 2``): where its weights came out as one bone's alone (far from every other
+bone, or after sharpening) its second slot keeps ``_SOFT_FLOOR`` (4e-6), on the same bone when
+it has no other, so that it still moves exactly as that bone does.
+
 Sharpness: :func:`sharpen_weights` raises the soft-tissue weights to a power and renormalises
-them (bone voxels stay one-hot; sums, bounds and the top-``K`` bones are kept), which narrows the
+them (bone voxels stay one-hot and no other voxel becomes one-hot; sums, bounds and the top-``K``
+bones are kept), which narrows the
 blend zones around the joints; :func:`calibrate_sharpness` picks that power from the subject's
 own scanned poses: the one whose reposed base scan agrees best (smoothed NCC) with the scans of
 the other poses, through their registered bone transforms.
@@ -73,6 +80,7 @@ import SimpleITK as sitk
 from skimage.segmentation import watershed
 
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, same_geometry
+from volpipe.preimage import _ONE_HOT_EPS
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import apply_matrix, index_to_physical_matrix, physical_to_index_matrix
 
@@ -94,6 +102,9 @@ CONTACTS = ("separate", "attached")
 _SEED = 0
 _AUTO_UNKNOWNS = {"harmonic": 250_000, "rbf": 40_000}
 _CUTOFF = 1e-6  # weights below this are dropped before renormalising
+_SOFT_FLOOR = 4 * _ONE_HOT_EPS
+"""Least second weight of a voxel that is not bone: the deform stage reads one-hot weights (the
+largest within ``_ONE_HOT_EPS`` of 1) as bone, which wins over soft tissue where the blend folds."""
 _CONTACT_DEPTH = 1.5  # (depth of a contact) / (its distance to the bones) below which it is one
 SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 2.5, 3.0)
 """Powers :func:`calibrate_sharpness` tries (1: the weights as computed)."""
@@ -271,6 +282,7 @@ def compute_weights(
     field = _outside_field(values, grid, sigma_mm=outside_sigma_mm)
     del values
     indices, weights = _assemble(field, grid, bone_index, max_influences)
+    _keep_soft_tissue_blended(weights, bone_index < 0)
     return VoxelWeights(indices=indices, weights=weights, bones=list(names),
                         geometry=image_geometry(labels), method=method)
 
@@ -991,6 +1003,24 @@ def _assemble_kernel(values, nearest, alpha, far, taps, far_taps, bone_index, in
                     weights[z, y, x, s] = weights[z, y, x, s] / total
 
 
+def _one_hot(weights: np.ndarray) -> np.ndarray:
+    """Whether each voxel's weights (..., K) are one-hot, as the deform stage tests it."""
+    top = weights.max(axis=-1)
+    return (top >= 1.0 - _ONE_HOT_EPS) & (weights.sum(axis=-1) - top <= _ONE_HOT_EPS)
+
+
+def _keep_soft_tissue_blended(weights: np.ndarray, soft: np.ndarray) -> None:
+    """Give every ``soft`` voxel whose weights (Z, Y, X, K; slots by decreasing weight) are
+    one-hot the second weight ``_SOFT_FLOOR`` in place (the module docstring says why); the
+    slot keeps its bone (the best one again where the voxel has no other)."""
+    if weights.shape[-1] < 2:
+        return  # one slot: every voxel is one bone's
+    fix = soft & _one_hot(weights)
+    weights[fix, 0] = np.float32(1.0 - _SOFT_FLOOR)
+    weights[fix, 1] = np.float32(_SOFT_FLOOR)
+    weights[fix, 2:] = 0.0
+
+
 # ============================================================================ the store
 def dense_weights(weights: VoxelWeights, *, bones: Sequence[str] | None = None) -> np.ndarray:
     """Full weight per bone for every voxel.
@@ -1024,7 +1054,10 @@ def sharpen_weights(weights: VoxelWeights, power: float) -> VoxelWeights:
     ``power > 1`` narrows the blend zones (a voxel that is 0.8 / 0.2 between two bones becomes
     0.94 / 0.06 with power 2); one-hot voxels, the bones of every voxel, the bounds [0, 1] and the
     sums to 1 are kept, and sharpening twice composes (``p`` then ``q`` is ``p * q``), so
-    ``1 / weights.sharpness`` gives back the weights as computed.
+    ``1 / weights.sharpness`` gives back the weights as computed.  A voxel that was not one-hot
+    (not bone) does not become one-hot: its second weight is kept at least ``_SOFT_FLOOR``
+    (4e-6; the module docstring says why).  Composition holds to that floor; the way back
+    restores a voxel only where sharpening had not pushed its second weight down to the floor.
 
     Raises
     ------
@@ -1037,6 +1070,7 @@ def sharpen_weights(weights: VoxelWeights, power: float) -> VoxelWeights:
     w = np.asarray(weights.weights, dtype=np.float64) ** float(power)
     total = w.sum(axis=-1, keepdims=True)
     out = np.divide(w, total, out=np.zeros_like(w), where=total > 0).astype(np.float32)
+    _keep_soft_tissue_blended(out, ~_one_hot(np.asarray(weights.weights)))
     return replace(weights, weights=out, sharpness=float(weights.sharpness) * float(power))
 
 
