@@ -556,7 +556,7 @@ def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, 
     """A 'scanned' pose made with weights sharpened by 2: the calibration picks 2."""
     from volpipe import deform
     from volpipe.spatial import rigid_matrix
-    from volpipe.weights import calibrate_sharpness, sharpen_weights
+    from volpipe.weights import SHARPNESS_CANDIDATES, calibrate_sharpness, sharpen_weights
 
     labels, body, centre, axis = oblique_rod
     pts = grid_points(labels)
@@ -573,7 +573,7 @@ def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, 
     scan = deform.deform_volume(base, sharpen_weights(rod_weights, 2.0), transforms, body=body).image
     best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body)
     assert best == 2.0, scores
-    assert set(scores) == {1.0, 1.5, 2.0, 2.5, 3.0}
+    assert set(scores) == set(SHARPNESS_CANDIDATES)
     assert scores[2.0] > scores[1.0] and scores[2.0] > scores[3.0]
     with pytest.raises(InputError, match="no scanned pose"):
         calibrate_sharpness(base, rod_weights, [], body=body)

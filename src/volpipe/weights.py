@@ -106,7 +106,7 @@ _SOFT_FLOOR = 4 * _ONE_HOT_EPS
 """Least second weight of a voxel that is not bone: the deform stage reads one-hot weights (the
 largest within ``_ONE_HOT_EPS`` of 1) as bone, which wins over soft tissue where the blend folds."""
 _CONTACT_DEPTH = 1.5  # (depth of a contact) / (its distance to the bones) below which it is one
-SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 2.5, 3.0)
+SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 """Powers :func:`calibrate_sharpness` tries (1: the weights as computed)."""
 
 
@@ -1087,11 +1087,16 @@ def calibrate_sharpness(
     """The sharpness (:func:`sharpen_weights` power) that best reposes the base scan onto the
     subject's other scanned poses.
 
-    For every candidate power and pose, the base scan (smoothed by a ``smoothing_mm`` Gaussian,
-    or half the coarse spacing if that is wider) is deformed by the volume SSD with the pose's
-    registered bone transforms onto the pose scan's grid (coarsened by an integer factor to at
-    most ``max_voxels`` voxels) and compared with the equally smoothed scan by normalised cross-correlation over the voxels with a pre-image.  The power
-    with the largest mean NCC over the poses wins (the smallest among equals).
+    The score is ``reposed/<pose>.json``'s smoothed NCC
+    (:func:`volpipe.evaluate.compare_to_scan`): for every candidate power and pose, the base scan
+    is deformed by the volume SSD with the pose's registered bone transforms onto the pose
+    scan's grid (voxels without a pre-image hold the air level,
+    :func:`volpipe.segment.air_level`), smoothed by a ``smoothing_mm`` Gaussian, and compared
+    with the equally smoothed scan by normalised cross-correlation over the whole field of view.
+    A scan of more than ``max_voxels`` voxels is compared on its grid coarsened by an integer
+    factor; the base scan is then first smoothed by half the coarse spacing, and the pose scan by
+    that and ``smoothing_mm`` together, so that neither aliases.  The power with the largest mean
+    NCC over the poses wins (the smallest among equals).
 
     Parameters
     ----------
@@ -1102,7 +1107,8 @@ def calibrate_sharpness(
     poses : sequence of (SimpleITK.Image, mapping of str to ndarray (4, 4))
         Each other pose's scan and its registered base -> pose bone transforms.
     body : SimpleITK.Image, optional
-        The base scan's body mask (:func:`volpipe.deform.deform_volume`'s ``body``).
+        The base scan's body mask (:func:`volpipe.deform.deform_volume`'s ``body``; by default
+        :func:`volpipe.segment.body_mask`'s).
     candidates : sequence of float
         Powers to try (each >= 1).
     smoothing_mm : float
@@ -1122,29 +1128,36 @@ def calibrate_sharpness(
     """
     from volpipe import deform
     from volpipe.evaluate import ncc
+    from volpipe.segment import air_level, body_mask
 
     if not poses:
         raise InputError("calibrate_sharpness: no scanned pose besides the base to calibrate on")
     for c in candidates:
         _check_sharpness(c)
+    if body is None:
+        body = body_mask(base)
     grids = [_coarse_reference(scan, int(max_voxels)) for scan, _ in poses]
-    # on a coarsened grid the Gaussian also keeps the comparison from aliasing
-    sigma = max([float(smoothing_mm)] + [0.5 * max(g.GetSpacing()) for (scan, _), g in zip(poses, grids, strict=True)
-                                         if g is not scan])
-    base_s = sitk.SmoothingRecursiveGaussian(sitk.Cast(base, sitk.sitkFloat32), sigma)
+    # on a coarsened grid, a Gaussian of half its spacing keeps both scans from aliasing
+    aliasing = max([0.0] + [0.5 * max(g.GetSpacing()) for (scan, _), g in zip(poses, grids, strict=True)
+                            if g is not scan])
+    rest = sitk.Cast(base, sitk.sitkFloat32)
+    if aliasing > 0:
+        rest = sitk.SmoothingRecursiveGaussian(rest, aliasing)
+    air = air_level(base, body)
     prepared = []
     for (scan, transforms), grid in zip(poses, grids, strict=True):
-        scan_s = sitk.SmoothingRecursiveGaussian(sitk.Cast(scan, sitk.sitkFloat32), sigma)
-        target = sitk.GetArrayFromImage(sitk.Resample(scan_s, grid, sitk.Transform(), sitk.sitkLinear, 0.0))
+        scan_s = sitk.SmoothingRecursiveGaussian(sitk.Cast(scan, sitk.sitkFloat32),
+                                                 float(np.hypot(smoothing_mm, aliasing)))
+        target = sitk.GetArrayFromImage(sitk.Resample(scan_s, grid, sitk.Transform(), sitk.sitkLinear, air))
         prepared.append((grid, target, transforms))
     scores: dict[float, float] = {}
     for c in candidates:
         sharp = sharpen_weights(weights, float(c))
         values = []
         for grid, target, transforms in prepared:
-            moved = deform.deform_volume(base_s, sharp, transforms, reference=grid, body=body)
-            valid = sitk.GetArrayViewFromImage(moved.valid) > 0
-            values.append(ncc(sitk.GetArrayViewFromImage(moved.image), target, valid))
+            moved = deform.deform_volume(rest, sharp, transforms, reference=grid, body=body, default=air).image
+            moved_s = sitk.SmoothingRecursiveGaussian(moved, float(smoothing_mm))
+            values.append(ncc(sitk.GetArrayViewFromImage(moved_s), target))
         scores[float(c)] = float(np.mean(values))
     best = max(sorted(scores), key=lambda c: (scores[c], -c))
     return best, scores
