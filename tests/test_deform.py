@@ -116,7 +116,9 @@ def test_bone_voxels_move_exactly_rigidly(scene, blend):
 
 def test_residual_small_in_tissue_checked_independently(scene):
     """Deform the coordinate functions (trilinear is exact for them) to read back every pre-image x,
-    then check |M(x) x - y| with an independent numpy blend of the dense weights."""
+    then check |M(x) x - y| with an independent numpy blend of the dense weights (where x lies
+    nearest a voxel of bone b, which bone priority moves rigidly out to its faces, the smaller of
+    that and |T_b x - y|)."""
     tr = scene.flex(40.0)
     pts = grid_points(scene.grid)
     pre = []
@@ -134,9 +136,14 @@ def test_residual_small_in_tissue_checked_independently(scene):
     w = np.stack([ndi.map_coordinates(dense[..., j], coords, order=1) for j in range(2)], -1)
     xi = x[interior]
     moved = sum(w[:, j:j + 1] * (xi @ tr[b][:3, :3].T + tr[b][:3, 3]) for j, b in enumerate("ab"))
-    resid_mm = moved - pts[interior]
     a_out = np.array(scene.grid.GetDirection()).reshape(3, 3) * np.array(scene.grid.GetSpacing())
-    resid_vox = np.linalg.norm(resid_mm @ np.linalg.inv(a_out).T, axis=-1)
+    resid_vox = np.linalg.norm((moved - pts[interior]) @ np.linalg.inv(a_out).T, axis=-1)
+    near = np.floor(u[interior] + 0.5).astype(int)
+    near_w = dense[near[:, 2], near[:, 1], near[:, 0]]
+    for j, b in enumerate("ab"):
+        in_bone = near_w[:, j] == 1.0
+        rigid = xi[in_bone] @ tr[b][:3, :3].T + tr[b][:3, 3] - pts[interior][in_bone]
+        resid_vox[in_bone] = np.minimum(resid_vox[in_bone], np.linalg.norm(rigid @ np.linalg.inv(a_out).T, axis=-1))
     assert np.percentile(resid_vox, 99) < 0.15
     assert resid_vox.max() < 0.5
     # the kernel's own residual agrees with the independent one

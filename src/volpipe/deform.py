@@ -42,10 +42,12 @@ so the output grid is covered by coarse cells of ``coarse`` voxels:
    only some have, and not at all in a cell where none has.
 3. **Bone priority.**  Where the blended mapping folds (a finger flexed against the palm) an
    output voxel can have several pre-images; bone is solid, so an output voxel covered by a posed
-   bone ``b`` whose rigid pre-image ``T_b^-1 y`` lies in a trilinear cell of ``b``'s one-hot
-   voxels takes that pre-image.  One whose rigid pre-image lies in a cell with only some corners
-   in ``b`` (the bone's surface layer, most of a small bone) is solved from ``T_b^-1 y`` first,
-   and takes that pre-image when the fixed point converges there.
+   bone ``b`` whose rigid pre-image ``T_b^-1 y`` lies nearest a voxel of ``b`` (one-hot weights)
+   takes that pre-image: every bone voxel moves rigidly out to its faces, as the piecewise-rigid
+   baseline moves it, not only between bone voxel centres (where the blend is exactly ``T_b``).
+   One whose rigid pre-image lies in a cell with some corners in ``b`` but nearest a voxel that
+   is not is solved from ``T_b^-1 y`` first, and takes that pre-image when the fixed point
+   converges there.
 
 4. **Newton.**  Where the tissue is stretched to more than twice its length (the fixed point
    multiplies its error by ``-d dw/dx`` along a weight ramp whose bones move apart by ``d``, and
@@ -1317,8 +1319,9 @@ def _rigid_boxes(one_hot_lo: np.ndarray, one_hot_hi: np.ndarray, mats: _BoneMatr
 
     An output voxel in bone b's box is a candidate for bone priority: where the blended mapping
     folds (a finger flexed against the palm) an output voxel can have several pre-images, and the
-    one in a posed bone wins (bone is solid), namely ``T_b^-1 y`` when it falls in a trilinear
-    cell of b's one-hot voxels, where the blend is exactly ``T_b``.
+    one in a posed bone wins (bone is solid), namely ``T_b^-1 y`` when the weight voxel nearest
+    it is one-hot of b (the box grows by one voxel: the half voxel out to the bone's faces, and
+    the surface layer that the fixed point solves from ``T_b^-1 y``).
     """
     rigid_lo, rigid_hi = _empty_boxes(one_hot_lo.shape[0])
     for b in range(one_hot_lo.shape[0]):

@@ -976,7 +976,7 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     """Every voxel of one output row (z, y) of the block.
 
     Per voxel: first the posed bones whose box holds it (bone priority: a rigid pre-image
-    ``T_b^-1 y`` in a cell of b's one-hot weights wins, bone being solid); then by the class of
+    ``T_b^-1 y`` whose nearest weight voxel is one-hot of b wins, bone being solid); then by the class of
     its coarse cell: interpolated from the cell's nodes, solved from the interpolated start,
     solved from the pre-images of its valid nodes (mixed cells), or no pre-image (empty cells).
     Without coarse nodes (``step == 1``) every voxel is solved, warm-started from the previous
@@ -1037,13 +1037,16 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
             if gx < rigid_lo[b, 2] or gx > rigid_hi[b, 2]:
                 continue
             x[0], x[1], x[2] = _affine(inv[b], y0, y1, y2)
-            there, jx0, jy0, jz0, jx1, jy1, jz1, _, _, _ = _weight_cell(x[0], x[1], x[2], wpi, wfull, wlay,
-                                                                        winterp)
+            there, jx0, jy0, jz0, jx1, jy1, jz1, fx, fy, fz = _weight_cell(x[0], x[1], x[2], wpi, wfull, wlay,
+                                                                           winterp)
             if not there:
                 continue
             if _unloaded(onehot, jx0, jy0, jz0, jx1, jy1, jz1):
                 continue  # a tile without weight of b (else it would have been read): not b's bone
-            if _uniform_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1) != b:
+            # a bone voxel moves rigidly out to its faces: the weight voxel nearest T_b^-1 y
+            nearest_code = onehot[(jz1 if fz >= 0.5 else jz0) + (jy1 if fy >= 0.5 else jy0)
+                                  + (jx1 if fx >= 0.5 else jx0)]
+            if nearest_code != b + 1:
                 if not near_bone and _touches_bone(onehot, jx0, jy0, jz0, jx1, jy1, jz1, b):
                     near_bone = True  # the bone's surface layer: solved below if no bone holds it
                     xr[0], xr[1], xr[2] = x[0], x[1], x[2]

@@ -36,8 +36,8 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
 
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
 the highest priority wins: bone (a cell whose corners and test voxels are one-hot of one bone,
-or a rigid pre-image ``T_b^-1 y`` in a trilinear cell of bone b's one-hot voxels, for the one or
-two bones met in the cell), then body, then air; on a tie, a tetrahedron that keeps its
+or a rigid pre-image ``T_b^-1 y`` whose nearest weight voxel is one-hot of bone b, for the one
+or two bones met in the cell: a bone voxel moves rigidly out to its faces), then body, then air; on a tie, a tetrahedron that keeps its
 orientation wins over one turned inside out (the fold's middle layer), then the first.  The
 output is cut into slabs of ``_SLAB`` planes, scan converted in parallel, each slab going
 through the cells in one fixed order, so that the result does not depend on the threads.
@@ -64,9 +64,9 @@ from volpipe.preimage import (
     _one_hot_bone,
     _parallel_and_serial,
     _residual_at,
+    _residual_norm,
     _sample_dense,
     _sample_index,
-    _weight_cell,
 )
 
 # cell classes of the body mask
@@ -499,34 +499,21 @@ def _nearest_bone(x0, x1, x2, wpi, wfull, wlay, widx, wval):
     return _voxel_bone(widx, wval, wlay, iz, iy, ix)
 
 
-@njit(fastmath=False, cache=True, inline="always")
-def _rigid_at(x0, x1, x2, b, wpi, wfull, wlay, widx, wval):
-    """Whether physical x lies in a trilinear cell of the weight grid whose 8 voxels are one-hot
-    of bone b (where the blend is exactly T_b)."""
-    _, ix0, iy0, iz0, ix1, iy1, iz1, _, _, _ = _weight_cell(x0, x1, x2, wpi, wfull, wlay, 0)
-    for corner in range(8):
-        e = ((iz1 if corner & 4 else iz0) + (iy1 if corner & 2 else iy0) + (ix1 if corner & 1 else ix0))
-        if _one_hot_bone(widx[e], wval[e]) != b:
-            return False
-    return True
-
-
 @njit(fastmath=False, cache=True, _nrt=False)
 def _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull, wlay, widx, wval):
     """Where output voxel (x, y, z) (whose scan-converted pre-image is physical w) has a rigid
-    pre-image ``T_b^-1 y`` of bone ``bone_a`` or ``bone_b``: the one-hot bone b of the weight voxel
-    nearest w, when ``T_b^-1 y`` lies in a trilinear cell of b's one-hot voxels.  Returns
-    (whether one was found, its physical point)."""
-    near = _nearest_bone(w0, w1, w2, wpi, wfull, wlay, widx, wval)
-    if near >= 0:
-        y0, y1, y2 = _affine(opm, x, y, z)
-        for which in range(2):
-            b = bone_a if which == 0 else bone_b
-            if b != near:
-                continue
-            s0, s1, s2 = _affine(inv[b], y0, y1, y2)
-            if _rigid_at(s0, s1, s2, b, wpi, wfull, wlay, widx, wval):
-                return True, s0, s1, s2
+    pre-image ``T_b^-1 y`` of bone ``bone_a`` or ``bone_b`` (the first of them): one whose
+    nearest weight voxel is one-hot of b, so that every bone voxel moves rigidly out to its
+    faces, as the piecewise-rigid baseline moves it.  Returns (whether one was found, its
+    physical point)."""
+    y0, y1, y2 = _affine(opm, x, y, z)
+    for which in range(2):
+        b = bone_a if which == 0 else bone_b
+        if b < 0:
+            continue
+        s0, s1, s2 = _affine(inv[b], y0, y1, y2)
+        if _nearest_bone(s0, s1, s2, wpi, wfull, wlay, widx, wval) == b:
+            return True, s0, s1, s2
     return False, w0, w1, w2
 
 
@@ -881,7 +868,9 @@ _scan, _scan_serial = _parallel_and_serial(_scan_slabs)
 
 @njit(parallel=True, fastmath=False, cache=True)
 def _residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, blend):
-    """|M(x) x - y| in output voxels of every output voxel with a pre-image (NaN elsewhere)."""
+    """|M(x) x - y| in output voxels of every output voxel with a pre-image (NaN elsewhere); for a
+    pre-image nearest a bone voxel (one-hot weights of bone b), which bone priority moves rigidly
+    out to its faces, the smaller of that and |T_b x - y| (0 where the bone took the voxel)."""
     nz, ny, nx = status.shape
     res = np.full((nz, ny, nx), np.nan, np.float32)
     for z in prange(nz):
@@ -890,7 +879,14 @@ def _residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, bl
             for x in range(nx):
                 if status[z, y, x]:
                     y0, y1, y2 = _affine(opm, x, y, z)
-                    res[z, y, x] = _residual_at(pre[z, y, x, 0], pre[z, y, x, 1], pre[z, y, x, 2], y0, y1, y2, pout,
-                                                wpi, wfull, wlay, widx, wval, _EMPTY_U8, _EMPTY_FIELD, fwd, dq, blend,
-                                                0, acc, touched, m)
+                    p0, p1, p2 = pre[z, y, x, 0], pre[z, y, x, 1], pre[z, y, x, 2]
+                    r = _residual_at(p0, p1, p2, y0, y1, y2, pout, wpi, wfull, wlay, widx, wval, _EMPTY_U8,
+                                     _EMPTY_FIELD, fwd, dq, blend, 0, acc, touched, m)
+                    b = _nearest_bone(p0, p1, p2, wpi, wfull, wlay, widx, wval)
+                    if b >= 0:
+                        for i in range(3):
+                            for c in range(4):
+                                m[i * 4 + c] = fwd[b, i, c]
+                        r = min(r, _residual_norm(m, p0, p1, p2, y0, y1, y2, pout))
+                    res[z, y, x] = r
     return res
