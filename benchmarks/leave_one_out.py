@@ -22,13 +22,14 @@ from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
+import zarr
 
 from volpipe import deform, evaluate, joints, kinematics
 from volpipe.io import read_image, read_json
 from volpipe.register import joint_pivot
 from volpipe.segment import air_level, body_mask
 from volpipe.skeleton import read_skeleton
-from volpipe.weights import calibrate_sharpness, read_weights, sharpen_weights
+from volpipe.weights import calibrate_sharpness, compute_weights, read_weights, sharpen_weights
 
 
 def _within_limits(record: dict, angles: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
@@ -62,8 +63,14 @@ def main() -> None:
     base_pose = read_json(res / "skeleton.json")["base_pose"]
     base = read_image(res / f"phantom/poses/{base_pose}.nii.gz")
     stored = read_weights(res / "weights.zarr")
-    computed = sharpen_weights(stored, 1.0 / stored.sharpness)  # the weights before the calibration
     body = body_mask(base)
+    # the weights before the calibration, computed again as compute_weights did (sharpening is not
+    # undone exactly: a soft-tissue voxel it pushed to the floor has lost its second weight)
+    contacts = zarr.open_group(str(res / "weights.zarr"), mode="r").attrs.get("contacts", "separate")
+    with np.load(res / "model/surface-weights.npz") as data:
+        points, values = (data["points"], data["weights"]) if len(data["points"]) else (None, None)
+    computed = compute_weights(labels, body, skel, method=stored.method, surface_points=points,
+                               surface_weights=values, max_influences=stored.max_influences, contacts=contacts)
     background = air_level(base, body)  # as repose_scan: what voxels without a pre-image hold
     scans = {p: read_image(res / f"phantom/poses/{p}.nii.gz") for p in registrations}
     for pose in registrations:

@@ -1053,11 +1053,12 @@ def sharpen_weights(weights: VoxelWeights, power: float) -> VoxelWeights:
 
     ``power > 1`` narrows the blend zones (a voxel that is 0.8 / 0.2 between two bones becomes
     0.94 / 0.06 with power 2); one-hot voxels, the bones of every voxel, the bounds [0, 1] and the
-    sums to 1 are kept, and sharpening twice composes (``p`` then ``q`` is ``p * q``), so
-    ``1 / weights.sharpness`` gives back the weights as computed.  A voxel that was not one-hot
-    (not bone) does not become one-hot: its second weight is kept at least ``_SOFT_FLOOR``
-    (4e-6; the module docstring says why).  Composition holds to that floor; the way back
-    restores a voxel only where sharpening had not pushed its second weight down to the floor.
+    sums to 1 are kept, and sharpening twice composes (``p`` then ``q`` is ``p * q``).  A voxel
+    that was not one-hot (not bone) does not become one-hot: its second weight is kept at least
+    ``_SOFT_FLOOR`` (4e-6; the module docstring says why).  Composition holds to that floor, but
+    ``1 / weights.sharpness`` gives back the weights as computed only where sharpening had not
+    pushed a voxel down to it (by 8, every voxel whose second weight was below about 0.18 of its
+    first): to calibrate again, compute the weights again.
 
     Raises
     ------
