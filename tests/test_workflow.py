@@ -130,9 +130,13 @@ def test_end_to_end_on_the_small_phantom(completed_run):
     np.testing.assert_allclose(w.sum(axis=-1), 1.0, atol=1e-4)
     seg = sitk.GetArrayFromImage(sitk.ReadImage(str(res / "segmentation/labels.nii.gz")))
     assert np.all(w[seg > 0][:, 0] == 1.0)
+    top = w.max(axis=-1)  # and only there (one-hot means bone to the deform stage)
+    assert not np.any((top >= 1 - 1e-6) & (w.sum(axis=-1) - top <= 1e-6) & (seg == 0))
     # the sharpness was calibrated on the 4 other poses: the best-scoring candidate was kept
+    from volpipe.weights import SHARPNESS_CANDIDATES
+
     calibration = store.attrs["sharpness_calibration"]
-    assert calibration["poses"] == 4 and len(calibration["scores"]) == 5
+    assert calibration["poses"] == 4 and len(calibration["scores"]) == len(SHARPNESS_CANDIDATES)
     scores = {float(c): v for c, v in calibration["scores"].items()}
     assert store.attrs["sharpness"] == max(scores, key=scores.get)
     assert store.attrs["contacts"] == "separate"  # the default: no weight across touching fingers
