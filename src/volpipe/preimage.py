@@ -976,8 +976,8 @@ def _voxel_row(task, out, status, residual, ooff, ofull, opm, pout, rest, body, 
     """Every voxel of one output row (z, y) of the block.
 
     Per voxel: first the posed bones whose box holds it (bone priority: a rigid pre-image
-    ``T_b^-1 y`` whose nearest weight voxel is one-hot of b wins, bone being solid); then by the class of
-    its coarse cell: interpolated from the cell's nodes, solved from the interpolated start,
+    ``T_b^-1 y`` whose nearest weight voxel is one-hot of b wins, bone being solid); then by the
+    class of its coarse cell: interpolated from the cell's nodes, solved from the interpolated start,
     solved from the pre-images of its valid nodes (mixed cells), or no pre-image (empty cells).
     Without coarse nodes (``step == 1``) every voxel is solved, warm-started from the previous
     voxel of its row segment.  With a body mask (``body`` not empty), a voxel left without a

@@ -37,10 +37,11 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
 the highest priority wins: bone (a cell whose corners and test voxels are one-hot of one bone,
 or a rigid pre-image ``T_b^-1 y`` whose nearest weight voxel is one-hot of bone b, for the one
-or two bones met in the cell: a bone voxel moves rigidly out to its faces), then body, then air; on a tie, a tetrahedron that keeps its
-orientation wins over one turned inside out (the fold's middle layer), then the first.  The
-output is cut into slabs of ``_SLAB`` planes, scan converted in parallel, each slab going
-through the cells in one fixed order, so that the result does not depend on the threads.
+or two bones met in the cell: a bone voxel moves rigidly out to its faces), then body, then
+air; on a tie, a tetrahedron that keeps its orientation wins over one turned inside out (the
+fold's middle layer), then the first.  The output is cut into slabs of ``_SLAB`` planes, scan
+converted in parallel, each slab going through the cells in one fixed order, so that the result
+does not depend on the threads.
 
 They live in their own module, as :mod:`volpipe.preimage`'s do, so that numba's on-disk cache of
 them survives changes to the Python code around them; the blend, sampling, body and residual

@@ -51,10 +51,10 @@ it has no other, so that it still moves exactly as that bone does.
 
 Sharpness: :func:`sharpen_weights` raises the soft-tissue weights to a power and renormalises
 them (bone voxels stay one-hot and no other voxel becomes one-hot; sums, bounds and the top-``K``
-bones are kept), which narrows the
-blend zones around the joints; :func:`calibrate_sharpness` picks that power from the subject's
-own scanned poses: the one whose reposed base scan agrees best (smoothed NCC) with the scans of
-the other poses, through their registered bone transforms.
+bones are kept), which narrows the blend zones around the joints; :func:`calibrate_sharpness`
+picks that power from the subject's own scanned poses: the one whose reposed base scan agrees
+best (smoothed NCC, as ``reposed/<pose>.json`` reports it) with the scans of the other poses,
+through their registered bone transforms.
 
 Memory: the solve grid holds one (bones) row per domain cell plus one int32 and two float32
 values per cell; no (voxels x bones) array is ever built.  On 255 x 255 x 100 grids the peak
