@@ -93,7 +93,7 @@ import SimpleITK as sitk
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, write_image
 from volpipe.preimage import (
     _MISS,
-    _ONE_HOT_EPS,
+    _NOT_ONE_HOT,
     _VALID,
     _grow_one_hot_boxes,
     _matrix_field,
@@ -1409,10 +1409,8 @@ def _hard_assignment(labels_or_weights: Any, bone_labels: Mapping[str, int] | No
     else:
         idx, w = _check_weight_arrays(labels_or_weights)
         bones = list(labels_or_weights.bones)
-        first = np.argmax(w, axis=-1)[..., None]
-        nearest = np.take_along_axis(idx, first, axis=-1)[..., 0]
-        top = np.take_along_axis(w, first, axis=-1)[..., 0]
-        solid = (top >= 1.0 - _ONE_HOT_EPS) & (w.sum(axis=-1) - top <= _ONE_HOT_EPS)  # one-hot
+        nearest = np.take_along_axis(idx, np.argmax(w, axis=-1)[..., None], axis=-1)[..., 0]
+        solid = _one_hot_map(idx, w) != _NOT_ONE_HOT
         geometry = labels_or_weights.geometry
     return _HardAssignment(bone=nearest.astype(np.int64), solid=solid, bones=bones, geometry=geometry)
 
