@@ -93,7 +93,6 @@ import SimpleITK as sitk
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, write_image
 from volpipe.preimage import (
     _MISS,
-    _NOT_ONE_HOT,
     _VALID,
     _grow_one_hot_boxes,
     _matrix_field,
@@ -1409,8 +1408,10 @@ def _hard_assignment(labels_or_weights: Any, bone_labels: Mapping[str, int] | No
     else:
         idx, w = _check_weight_arrays(labels_or_weights)
         bones = list(labels_or_weights.bones)
+        from volpipe.weights import _one_hot
+
         nearest = np.take_along_axis(idx, np.argmax(w, axis=-1)[..., None], axis=-1)[..., 0]
-        solid = _one_hot_map(idx, w) != _NOT_ONE_HOT
+        solid = _one_hot(w)
         geometry = labels_or_weights.geometry
     return _HardAssignment(bone=nearest.astype(np.int64), solid=solid, bones=bones, geometry=geometry)
 

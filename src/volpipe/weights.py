@@ -80,7 +80,7 @@ import SimpleITK as sitk
 from skimage.segmentation import watershed
 
 from volpipe.io import SPACE, InputError, atomic_path, image_geometry, same_geometry
-from volpipe.preimage import _NOT_ONE_HOT, _ONE_HOT_EPS, _one_hot_map
+from volpipe.preimage import _ONE_HOT_EPS
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import apply_matrix, index_to_physical_matrix, physical_to_index_matrix
 
@@ -282,7 +282,7 @@ def compute_weights(
     field = _outside_field(values, grid, sigma_mm=outside_sigma_mm)
     del values
     indices, weights = _assemble(field, grid, bone_index, max_influences)
-    _keep_soft_tissue_blended(indices, weights, bone_index < 0)
+    _keep_soft_tissue_blended(weights, bone_index < 0)
     return VoxelWeights(indices=indices, weights=weights, bones=list(names),
                         geometry=image_geometry(labels), method=method)
 
@@ -1003,18 +1003,19 @@ def _assemble_kernel(values, nearest, alpha, far, taps, far_taps, bone_index, in
                     weights[z, y, x, s] = weights[z, y, x, s] / total
 
 
-def _one_hot(indices: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Whether each voxel's weights (Z, Y, X, K) are one-hot, by the deform stage's own test."""
-    return _one_hot_map(indices, weights) != _NOT_ONE_HOT
+def _one_hot(weights: np.ndarray) -> np.ndarray:
+    """Whether each voxel's weights (..., K) are one-hot, as the deform stage tests it."""
+    top = weights.max(axis=-1)
+    return (top >= 1.0 - _ONE_HOT_EPS) & (weights.sum(axis=-1) - top <= _ONE_HOT_EPS)
 
 
-def _keep_soft_tissue_blended(indices: np.ndarray, weights: np.ndarray, soft: np.ndarray) -> None:
+def _keep_soft_tissue_blended(weights: np.ndarray, soft: np.ndarray) -> None:
     """Give every ``soft`` voxel whose weights (Z, Y, X, K; slots by decreasing weight) are
     one-hot the second weight ``_SOFT_FLOOR`` in place (the module docstring says why); the
     slot keeps its bone (the best one again where the voxel has no other)."""
     if weights.shape[-1] < 2:
         return  # one slot: every voxel is one bone's
-    fix = soft & _one_hot(indices, weights)
+    fix = soft & _one_hot(weights)
     weights[fix, 0] = np.float32(1.0 - _SOFT_FLOOR)
     weights[fix, 1] = np.float32(_SOFT_FLOOR)
     weights[fix, 2:] = 0.0
@@ -1070,7 +1071,7 @@ def sharpen_weights(weights: VoxelWeights, power: float) -> VoxelWeights:
     w = np.asarray(weights.weights, dtype=np.float64) ** float(power)
     total = w.sum(axis=-1, keepdims=True)
     out = np.divide(w, total, out=np.zeros_like(w), where=total > 0).astype(np.float32)
-    _keep_soft_tissue_blended(weights.indices, out, ~_one_hot(weights.indices, np.asarray(weights.weights)))
+    _keep_soft_tissue_blended(out, ~_one_hot(np.asarray(weights.weights)))
     return replace(weights, weights=out, sharpness=float(weights.sharpness) * float(power))
 
 
