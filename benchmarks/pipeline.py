@@ -85,7 +85,8 @@ def main() -> None:
             f = rec[method]
             print(f"reposed {rec['pose']} {method:15s} ncc_smoothed {f['ncc_smoothed']:.3f}  "
                   f"body_dice {f['body_dice']:.3f}  bone_dice_mean {f.get('bone_dice_mean', float('nan')):.3f}  "
-                  f"skin_distance {f['skin_distance_mm']:.2f} mm  near-joint ncc {f.get('ncc_near_joints', float('nan')):.3f}")
+                  f"skin_distance {f['skin_distance_mm']:.2f} mm  near-joint ncc {f.get('ncc_smoothed_near_joints', float('nan')):.3f} "
+                  f"(raw {f.get('ncc_near_joints', float('nan')):.3f})")
 
     segmented = sitk.ReadImage(str(res / "segmentation/labels.nii.gz"))
     for figure_file in sorted((res / "reposed").glob("*.json")):

@@ -93,6 +93,26 @@ def test_near_joint_correlation_only_looks_near_the_joints():
     assert "ncc_near_joints" not in compare_to_scan(_image(g, moved), _image(g, scan))
 
 
+def test_smoothed_near_joint_correlation_counts_holes_there_and_nothing_far_away():
+    g = _grid()
+    pts = grid_points(g)
+    scan = sitk.GetArrayFromImage(_body(g, 8.0, noise=0.0)) + 20 * np.sin(0.9 * pts[..., 0]) * np.cos(0.7 * pts[..., 1])
+    joint = pts[15, 18, 20]
+    far = np.linalg.norm(pts - joint, axis=-1) > 12.0  # 6 mm and six Gaussian sigmas away
+    assert far.mean() > 0.2
+    wrong_far = np.where(far, RNG.normal(0, 20, scan.shape), scan)
+    f = compare_to_scan(_image(g, wrong_far), _image(g, scan), joint_centers=joint[None])
+    assert f["ncc_smoothed_near_joints"] == pytest.approx(1.0, abs=1e-6)
+    assert f["ncc_smoothed"] < 0.999  # the whole field of view sees the far errors
+    hole, _ = _ball(g, 3.0, joint)
+    holed = compare_to_scan(_image(g, np.where(hole, 0.0, scan)), _image(g, scan), joint_centers=joint[None],
+                            valid=_image(g, (~hole).astype(np.uint8)))
+    # a voxel without a pre-image is left out of the raw figure, but counts in the smoothed one
+    assert holed["ncc_near_joints"] == pytest.approx(1.0)
+    assert holed["ncc_smoothed_near_joints"] < 0.95
+    assert "ncc_smoothed_near_joints" not in compare_to_scan(_image(g, scan), _image(g, scan))
+
+
 def test_bone_dice_per_bone_against_known_overlap():
     g = _grid()
     true = np.zeros(sitk.GetArrayViewFromImage(g).shape, np.uint16)

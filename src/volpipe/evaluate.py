@@ -42,9 +42,10 @@ def compare_to_scan(
         Real scan of the pose.
     valid : SimpleITK.Image, optional
         uint8 mask of reposed voxels that have a pre-image; the raw correlations (``ncc_body``,
-        ``ncc_near_joints``) are computed only there, ``ncc_smoothed`` over the whole field of
-        view (a voxel without a pre-image counts with the value it holds, so that a method is not
-        scored on the voxels it could map alone).
+        ``ncc_near_joints``) are computed only there, the smoothed ones (``ncc_smoothed``,
+        ``ncc_smoothed_near_joints``) over every voxel of their region (a voxel without a
+        pre-image counts with the value it holds, so that a method is not scored on the voxels it
+        could map alone).
     reposed_labels, true_labels : SimpleITK.Image, optional
         Bone label maps (deformed base labels, and the true labels of the pose); bone Dice is
         reported when both are given.
@@ -60,16 +61,17 @@ def compare_to_scan(
     near_joint_mm : float
         Radius of the near-joint region.
     smoothing_mm : float
-        Gaussian standard deviation of ``ncc_smoothed``.
+        Gaussian standard deviation of ``ncc_smoothed`` and ``ncc_smoothed_near_joints``.
 
     Returns
     -------
     dict
         ``ncc_smoothed`` (the whole field of view, after the Gaussian), ``ncc_body`` (raw, inside
-        the scan's body), ``ncc_near_joints`` (raw, within ``near_joint_mm`` of a joint centre,
-        when centres are known), ``body_dice``, ``skin_distance_mm`` (symmetric mean distance
-        between the two skin surfaces), ``valid_fraction``, and with labels ``bone_dice``
-        ({bone: Dice}) and ``bone_dice_mean``.
+        the scan's body), ``ncc_near_joints`` (raw, within ``near_joint_mm`` of a joint centre)
+        and ``ncc_smoothed_near_joints`` (after the Gaussian, there) when centres are known,
+        ``body_dice``, ``skin_distance_mm`` (symmetric mean distance between the two skin
+        surfaces), ``valid_fraction``, and with labels ``bone_dice`` ({bone: Dice}) and
+        ``bone_dice_mean``.
     """
     from volpipe.segment import body_mask, skin_level, tissue_threshold
 
@@ -100,6 +102,8 @@ def compare_to_scan(
     if centers is not None and len(centers):
         near = _near_points(scan, centers, near_joint_mm)
         figures["ncc_near_joints"] = ncc(a, b, ok & near)
+        # the Gaussian runs over the whole field of view, the correlation only near the joints
+        figures["ncc_smoothed_near_joints"] = ncc(a_s, b_s, near)
     if reposed_labels is not None and true_labels is not None:
         la = sitk.GetArrayFromImage(_on_grid(reposed_labels, scan, sitk.sitkNearestNeighbor,
                                              "reposed label map")).astype(np.int64)
