@@ -552,11 +552,12 @@ def test_sharpen_weights_keeps_the_invariants_and_composes(oblique_rod, rod_weig
             sharpen_weights(rod_weights, bad)
 
 
-def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, rod_weights):
-    """A 'scanned' pose made with weights sharpened by 2: the calibration picks 2."""
+def _rod_scan_and_pose(oblique_rod, rod_weights, power):
+    """The rod's base scan, and its lower bone bent by 45 degrees with weights sharpened by
+    ``power`` (the 'scanned' pose), with the bone transforms."""
     from volpipe import deform
     from volpipe.spatial import rigid_matrix
-    from volpipe.weights import SHARPNESS_CANDIDATES, calibrate_sharpness, sharpen_weights
+    from volpipe.weights import sharpen_weights
 
     labels, body, centre, axis = oblique_rod
     pts = grid_points(labels)
@@ -570,13 +571,40 @@ def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, 
     transforms = {"upper": np.eye(4),
                   "lower": rigid_matrix(rotation_matrix(normal / np.linalg.norm(normal), np.radians(45.0)),
                                         np.zeros(3), center=centre)}
-    scan = deform.deform_volume(base, sharpen_weights(rod_weights, 2.0), transforms, body=body).image
+    scan = deform.deform_volume(base, sharpen_weights(rod_weights, power), transforms, body=body).image
+    return base, scan, transforms
+
+
+def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, rod_weights):
+    """A 'scanned' pose made with weights sharpened by 2: the calibration picks 2."""
+    from volpipe.weights import SHARPNESS_CANDIDATES, calibrate_sharpness
+
+    body = oblique_rod[1]
+    base, scan, transforms = _rod_scan_and_pose(oblique_rod, rod_weights, 2.0)
     best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body)
     assert best == 2.0, scores
-    assert set(scores) == set(SHARPNESS_CANDIDATES)
+    assert set(scores) == set(SHARPNESS_CANDIDATES)  # the largest candidate lost: no search beyond
     assert scores[2.0] > scores[1.0] and scores[2.0] > scores[3.0]
     with pytest.raises(InputError, match="no scanned pose"):
         calibrate_sharpness(base, rod_weights, [], body=body)
+    with pytest.raises(InputError, match="no candidate"):
+        calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body, candidates=())
+
+
+def test_calibrate_sharpness_goes_on_past_the_candidates_while_the_largest_wins(oblique_rod, rod_weights):
+    """A pose made with weights sharpened by 12, beyond the largest candidate (8): the search goes
+    on to 12, then 16, which scores worse, and stops; with a limit under 12 it stops at 8."""
+    from volpipe.weights import SHARPNESS_CANDIDATES, SHARPNESS_LIMIT, calibrate_sharpness
+
+    body = oblique_rod[1]
+    base, scan, transforms = _rod_scan_and_pose(oblique_rod, rod_weights, 12.0)
+    best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body)
+    assert best == 12.0, scores
+    assert set(scores) == set(SHARPNESS_CANDIDATES) | {12.0, 16.0}
+    assert scores[12.0] > scores[16.0] and scores[12.0] > scores[8.0] > scores[6.0]
+    capped, capped_scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body, limit=10.0)
+    assert capped == 8.0 and set(capped_scores) == set(SHARPNESS_CANDIDATES)
+    assert SHARPNESS_LIMIT >= 16.0
 
 
 def test_sharpness_is_stored(rod_weights, tmp_path):

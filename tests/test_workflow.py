@@ -133,12 +133,17 @@ def test_end_to_end_on_the_small_phantom(completed_run):
     top = w.max(axis=-1)  # and only there (one-hot means bone to the deform stage)
     assert not np.any((top >= 1 - 1e-6) & (w.sum(axis=-1) - top <= 1e-6) & (seg == 0))
     # the sharpness was calibrated on the 4 other poses: the best-scoring candidate was kept
-    from volpipe.weights import SHARPNESS_CANDIDATES
+    from volpipe.weights import SHARPNESS_CANDIDATES, SHARPNESS_LIMIT
 
     calibration = store.attrs["sharpness_calibration"]
-    assert calibration["poses"] == 4 and len(calibration["scores"]) == len(SHARPNESS_CANDIDATES)
     scores = {float(c): v for c, v in calibration["scores"].items()}
+    assert calibration["poses"] == 4 and set(SHARPNESS_CANDIDATES) <= set(scores)
     assert store.attrs["sharpness"] == max(scores, key=scores.get)
+    for power in sorted(scores):  # past the candidates only while the largest power tried won
+        if power > max(SHARPNESS_CANDIDATES):
+            assert power <= SHARPNESS_LIMIT
+            before = {c: v for c, v in scores.items() if c < power}
+            assert max(before, key=before.get) == max(before), scores
     assert store.attrs["contacts"] == "separate"  # the default: no weight across touching fingers
 
     # the reposed volume matches the scan in the bones

@@ -92,6 +92,7 @@ __all__ = [
     "sharpen_weights",
     "calibrate_sharpness",
     "SHARPNESS_CANDIDATES",
+    "SHARPNESS_LIMIT",
     "write_weights",
     "read_weights",
     "dense_weights",
@@ -107,7 +108,10 @@ _SOFT_FLOOR = 4 * _ONE_HOT_EPS
 largest within ``_ONE_HOT_EPS`` of 1) as bone, which wins over soft tissue where the blend folds."""
 _CONTACT_DEPTH = 1.5  # (depth of a contact) / (its distance to the bones) below which it is one
 SHARPNESS_CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
-"""Powers :func:`calibrate_sharpness` tries (1: the weights as computed)."""
+"""Powers :func:`calibrate_sharpness` tries first (1: the weights as computed)."""
+SHARPNESS_LIMIT = 32.0
+"""Largest power :func:`calibrate_sharpness` goes on to while the largest power it tried scores
+best (by 12, 16, 24 and 32: near it, soft tissue follows its nearest bone almost alone)."""
 
 
 @dataclass(frozen=True)
@@ -1082,6 +1086,7 @@ def calibrate_sharpness(
     *,
     body: sitk.Image | None = None,
     candidates: Sequence[float] = SHARPNESS_CANDIDATES,
+    limit: float = SHARPNESS_LIMIT,
     smoothing_mm: float = 1.0,
     max_voxels: int = 2_000_000,
 ) -> tuple[float, dict[float, float]]:
@@ -1097,7 +1102,9 @@ def calibrate_sharpness(
     A scan of more than ``max_voxels`` voxels is compared on its grid coarsened by an integer
     factor; the base scan is then first smoothed by half the coarse spacing, and the pose scan by
     that and ``smoothing_mm`` together, so that neither aliases.  The power with the largest mean
-    NCC over the poses wins (the smallest among equals).
+    NCC over the poses wins (the smallest among equals).  While the largest power tried wins, the
+    search goes on to the next one of the sequence 1, 1.5, 2, 3, 4, 6, 8, 12, ... (each power of 2
+    and 1.5 times it) up to ``limit``, so the answer is not capped by the candidates.
 
     Parameters
     ----------
@@ -1111,7 +1118,9 @@ def calibrate_sharpness(
         The base scan's body mask (:func:`volpipe.deform.deform_volume`'s ``body``; by default
         :func:`volpipe.segment.body_mask`'s).
     candidates : sequence of float
-        Powers to try (each >= 1).
+        Powers to try first (each >= 1).
+    limit : float
+        Largest power the search goes on to (no further than the largest candidate when smaller).
     smoothing_mm : float
         Gaussian standard deviation applied to both scans.
     max_voxels : int
@@ -1133,7 +1142,9 @@ def calibrate_sharpness(
 
     if not poses:
         raise InputError("calibrate_sharpness: no scanned pose besides the base to calibrate on")
-    for c in candidates:
+    if not len(candidates):
+        raise InputError("calibrate_sharpness: no candidate power to try")
+    for c in (*candidates, limit):
         _check_sharpness(c)
     if body is None:
         body = body_mask(base)
@@ -1151,17 +1162,29 @@ def calibrate_sharpness(
                                                  float(np.hypot(smoothing_mm, aliasing)))
         target = sitk.GetArrayFromImage(sitk.Resample(scan_s, grid, sitk.Transform(), sitk.sitkLinear, air))
         prepared.append((grid, target, transforms))
-    scores: dict[float, float] = {}
-    for c in candidates:
-        sharp = sharpen_weights(weights, float(c))
+
+    def score(power: float) -> float:
+        sharp = sharpen_weights(weights, power)
         values = []
         for grid, target, transforms in prepared:
             moved = deform.deform_volume(rest, sharp, transforms, reference=grid, body=body, default=air).image
             moved_s = sitk.SmoothingRecursiveGaussian(moved, float(smoothing_mm))
             values.append(ncc(sitk.GetArrayViewFromImage(moved_s), target))
-        scores[float(c)] = float(np.mean(values))
+        return float(np.mean(values))
+
+    scores = {float(c): score(float(c)) for c in candidates}
     best = max(sorted(scores), key=lambda c: (scores[c], -c))
+    while best == max(scores) and _next_sharpness(best) <= limit:
+        power = _next_sharpness(best)
+        scores[power] = score(power)
+        best = max(sorted(scores), key=lambda c: (scores[c], -c))
     return best, scores
+
+
+def _next_sharpness(power: float) -> float:
+    """The power after ``power`` in the sequence 1, 1.5, 2, 3, 4, 6, ... (2^k and 1.5 * 2^k)."""
+    octave = 2.0 ** np.floor(np.log2(power))
+    return float(1.5 * octave if power < 1.5 * octave else 2.0 * octave)
 
 
 def _check_sharpness(power: Any, *, least: float = 1.0) -> None:
