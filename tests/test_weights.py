@@ -592,19 +592,21 @@ def test_calibrate_sharpness_recovers_the_power_that_made_the_pose(oblique_rod, 
 
 
 def test_calibrate_sharpness_goes_on_past_the_candidates_while_the_largest_wins(oblique_rod, rod_weights):
-    """A pose made with weights sharpened by 12, beyond the largest candidate (8): the search goes
-    on to 12, then 16, which scores worse, and stops; with a limit under 12 it stops at 8."""
-    from volpipe.weights import SHARPNESS_CANDIDATES, SHARPNESS_LIMIT, calibrate_sharpness
+    """A pose made with weights sharpened by 3, beyond the largest candidate given (2): the search
+    goes on along 1, 1.5, 2, 3, 4, 6, ... to 3, then 4, which scores worse, and stops there; with
+    a limit under 3 it stops at 2."""
+    from volpipe.weights import calibrate_sharpness
 
     body = oblique_rod[1]
-    base, scan, transforms = _rod_scan_and_pose(oblique_rod, rod_weights, 12.0)
-    best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body)
-    assert best == 12.0, scores
-    assert set(scores) == set(SHARPNESS_CANDIDATES) | {12.0, 16.0}
-    assert scores[12.0] > scores[16.0] and scores[12.0] > scores[8.0] > scores[6.0]
-    capped, capped_scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body, limit=10.0)
-    assert capped == 8.0 and set(capped_scores) == set(SHARPNESS_CANDIDATES)
-    assert SHARPNESS_LIMIT >= 16.0
+    base, scan, transforms = _rod_scan_and_pose(oblique_rod, rod_weights, 3.0)
+    given = (1.0, 1.5, 2.0)
+    best, scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body, candidates=given)
+    assert best == 3.0, scores
+    assert set(scores) == {*given, 3.0, 4.0}
+    assert scores[3.0] > scores[4.0] and scores[3.0] > scores[2.0] > scores[1.5]
+    capped, capped_scores = calibrate_sharpness(base, rod_weights, [(scan, transforms)], body=body,
+                                                candidates=given, limit=2.5)
+    assert capped == 2.0 and set(capped_scores) == set(given)
 
 
 def test_sharpness_is_stored(rod_weights, tmp_path):
