@@ -63,9 +63,9 @@ from volpipe.preimage import (
     _in_body,
     _newton,
     _one_hot_bone,
+    _output_norm,
     _parallel_and_serial,
     _residual_at,
-    _residual_norm,
     _sample_dense,
     _sample_index,
 )
@@ -885,9 +885,7 @@ def _residuals(status, pre, opm, pout, wpi, wfull, wlay, widx, wval, fwd, dq, bl
                                      _EMPTY_FIELD, fwd, dq, blend, 0, acc, touched, m)
                     b = _nearest_bone(p0, p1, p2, wpi, wfull, wlay, widx, wval)
                     if b >= 0:
-                        for i in range(3):
-                            for c in range(4):
-                                m[i * 4 + c] = fwd[b, i, c]
-                        r = min(r, _residual_norm(m, p0, p1, p2, y0, y1, y2, pout))
+                        t0, t1, t2 = _affine(fwd[b], p0, p1, p2)
+                        r = min(r, _output_norm(pout, t0 - y0, t1 - y1, t2 - y2))
                     res[z, y, x] = r
     return res
