@@ -7,8 +7,8 @@ reposed-vs-scan figures of the volume SSD and of the piecewise-rigid baseline, t
 budget of every pose, and the wall time of every rule from Snakemake's benchmark files.
 
 The budget says where the reposed bone Dice is lost.  Each bone's mask is moved rigidly by its
-4 x 4 transform onto the pose's grid (trilinear, kept at 0.5 and above: the binary form of the
-label vote of ``deform_labels``) and compared with the pose's true labels: the true base labels
+4 x 4 transform onto the pose's grid (its signed distance, trilinear, kept below 0: the binary form
+of ``deform_labels``' default interpolation) and compared with the pose's true labels: the true base labels
 by the true transforms (the ceiling that the voxel grid itself sets: a voxelised shape moved and
 voxelised again), the true base labels by the registered transforms (what registration loses),
 the segmented labels by the registered transforms (segmentation and registration, no blend);
@@ -28,7 +28,7 @@ import numpy as np
 import SimpleITK as sitk
 import zarr
 
-from volpipe import evaluate
+from volpipe import deform, evaluate
 from volpipe.spatial import apply_matrix, sitk_from_matrix, voxel_points
 
 
@@ -117,11 +117,13 @@ def main() -> None:
 
 def _moved_dice(labels: sitk.Image, value: int, matrix: list, target: sitk.Image) -> float:
     """Dice of label ``value`` of ``labels`` moved by the base-to-pose ``matrix`` (4 x 4, LPS mm)
-    onto ``target``'s grid (trilinear, kept at 0.5 and above) against the same label there."""
+    onto ``target``'s grid (its signed distance, trilinear, kept below 0) against the same label there."""
     # resampling maps the pose's points back to the base
     tx = sitk_from_matrix(np.linalg.inv(np.asarray(matrix, dtype=float)))
-    mask = sitk.Cast(sitk.BinaryThreshold(labels, value, value, 1, 0), sitk.sitkFloat32)
-    moved = sitk.GetArrayFromImage(sitk.Resample(mask, target, tx, sitk.sitkLinear, 0.0)) >= 0.5
+    inside = sitk.GetArrayViewFromImage(labels) == value
+    distance = sitk.GetImageFromArray(deform.signed_distance_mm(inside, labels.GetSpacing()[::-1]))
+    distance.CopyInformation(labels)
+    moved = sitk.GetArrayFromImage(sitk.Resample(distance, target, tx, sitk.sitkLinear, 1.0)) < 0.0
     return evaluate.dice(moved, sitk.GetArrayFromImage(target) == value)
 
 

@@ -15,6 +15,7 @@ from scenes import along_axis, on_grid, smoothstep_weights
 from volpipe import deform, preimage
 from volpipe.io import InputError, image_geometry
 from volpipe.spatial import (
+    apply_matrix,
     grid_points,
     invert_rigid,
     physical_to_continuous_index,
@@ -262,10 +263,12 @@ def test_scan_moves_labels_in_one_pass_with_the_pre_images_of_its_samples(scene)
         return image, status, None
 
     arr = sitk.GetArrayViewFromImage(scene.labels)
-    expected = sitk.GetArrayFromImage(deform._move_labels(scene.labels, arr, three_passes, None, "linear"))
-    got = sitk.GetArrayFromImage(deform.deform_labels(scene.labels, scene.weights, tr, method="scan"))
-    assert {1, 2} <= set(np.unique(got).tolist())
-    np.testing.assert_array_equal(got, expected)
+    for interpolation in ("distance", "linear"):
+        expected = sitk.GetArrayFromImage(deform._move_labels(scene.labels, arr, three_passes, None, interpolation))
+        got = sitk.GetArrayFromImage(deform.deform_labels(scene.labels, scene.weights, tr, method="scan",
+                                                          interpolation=interpolation))
+        assert {1, 2} <= set(np.unique(got).tolist())
+        np.testing.assert_array_equal(got, expected)
 
 
 @pytest.mark.parametrize(("interpolation", "reference"), [("linear", sitk.sitkLabelLinear),
@@ -287,6 +290,59 @@ def test_labels_moved_rigidly_match_simpleitk(scene, interpolation, reference):
         assert np.mean(got[inside] == expected[inside]) >= np.mean(nearest[inside] == expected[inside])
 
 
+def _two_ellipsoids(motion: np.ndarray | None = None) -> sitk.Image:
+    """Two touching ellipsoids (labels 1, a thin one, and 2) on an anisotropic oblique grid,
+    voxelised at the voxel centres after ``motion`` (4 x 4, LPS mm; none: at rest)."""
+    grid = _grid(size=(34, 30, 24), spacing=(0.9, 0.8, 1.3), angle=0.2)
+    points = grid_points(grid).reshape(-1, 3)
+    if motion is not None:  # the rest point of each posed voxel centre
+        points = apply_matrix(np.linalg.inv(motion), points)
+    centre = np.asarray(grid.TransformContinuousIndexToPhysicalPoint((17.0, 15.0, 12.0)))
+    thin = np.sum(((points - centre) / np.array([6.0, 2.0, 2.4])) ** 2, axis=1) <= 1.0
+    round_ = np.sum(((points - centre - np.array([0.0, 4.5, 0.0])) / np.array([4.5, 3.5, 3.0])) ** 2, axis=1) <= 1.0
+    labels = np.where(thin, 1, np.where(round_, 2, 0)).astype(np.uint16)
+    image = sitk.GetImageFromArray(labels.reshape(sitk.GetArrayViewFromImage(grid).shape))
+    image.CopyInformation(grid)
+    return image
+
+
+def test_distance_labels_follow_a_moved_smooth_shape_closer_than_the_vote():
+    """Rigid motions of two voxelised ellipsoids (one 4 voxels thin) against the ellipsoids
+    voxelised after the motion: the signed-distance choice beats the trilinear vote on average
+    (by 0.008 in Dice when written) and never loses by more than a few voxels."""
+    rest = _two_ellipsoids()
+    centre = np.asarray(rest.TransformContinuousIndexToPhysicalPoint((17.0, 15.0, 12.0)))
+    rng = np.random.default_rng(3)
+    dice = {"distance": [], "linear": []}
+    for _ in range(6):
+        axis = rng.normal(size=3)
+        motion = rigid_matrix(rotation_matrix(axis / np.linalg.norm(axis), np.radians(rng.uniform(5.0, 40.0))),
+                              rng.uniform(-1.0, 1.0, 3), center=centre)
+        truth = sitk.GetArrayFromImage(_two_ellipsoids(motion))
+        for interpolation, figures in dice.items():
+            moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(
+                rest, rest, {"a": motion, "b": motion}, bone_labels={"a": 1, "b": 2}, interpolation=interpolation))
+            figures.append([2 * np.sum((moved == v) & (truth == v)) / (np.sum(moved == v) + np.sum(truth == v))
+                            for v in (1, 2)])
+    distance, vote = np.array(dice["distance"]), np.array(dice["linear"])
+    assert distance.mean() > vote.mean() + 0.006
+    assert np.all(distance > vote - 0.02)
+    assert distance.min() > 0.85
+
+
+def test_signed_distance_is_half_a_spacing_across_a_face():
+    inside = np.zeros((5, 6, 7), bool)
+    inside[1:4, 2:5, 2:6] = True
+    spacing = (0.5, 0.8, 0.9)  # z, y, x
+    sd = deform.signed_distance_mm(inside, spacing)
+    assert sd[0, 3, 3] == pytest.approx(0.25) and sd[1, 3, 3] == pytest.approx(-0.25)  # across z
+    assert sd[2, 3, 1] == pytest.approx(0.45) and sd[2, 3, 2] == pytest.approx(-0.45)  # across x
+    assert sd[2, 2, 3] == pytest.approx(-0.4)  # inside: the nearest voxel outside is across y
+    assert np.all(sd[inside] < 0) and np.all(sd[~inside] > 0)
+    with pytest.raises(InputError, match="inside and outside"):
+        deform.signed_distance_mm(np.ones((3, 3, 3), bool), spacing)
+
+
 def test_piecewise_rigid_labels(scene):
     tr = scene.flex(30.0)
     moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(scene.labels, scene.labels, tr,
@@ -296,6 +352,9 @@ def test_piecewise_rigid_labels(scene):
     np.testing.assert_array_equal(moved[deep], expected[deep])
     with pytest.raises(InputError, match="interpolation"):
         deform.deform_labels(scene.labels, scene.weights, tr, interpolation="cubic")
+    negative = sitk.Cast(scene.labels, sitk.sitkInt16) - 1
+    with pytest.raises(InputError, match="from 0"):
+        deform.deform_labels(negative, scene.weights, tr)
 
 
 def test_piecewise_rigid_baseline(scene):

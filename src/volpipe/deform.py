@@ -134,11 +134,14 @@ __all__ = [
     "write_volume_zarr",
     "read_volume_zarr",
     "chunk_edges",
+    "LABEL_INTERPOLATIONS",
+    "signed_distance_mm",
 ]
 
 BLENDS = ("linear", "dq")
 METHODS = ("scan", "fixed-point")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
+LABEL_INTERPOLATIONS = ("distance", "linear", "nearest")
 _MAX_BONES = 254
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
@@ -306,7 +309,7 @@ def deform_labels(
     segment: int = 64,
     coarse: int = 4,
     bone_priority: bool = True,
-    interpolation: str = "linear",
+    interpolation: str = "distance",
     body: sitk.Image | None = None,
     method: str = "scan",
 ) -> sitk.Image:
@@ -315,14 +318,18 @@ def deform_labels(
     Parameters
     ----------
     labels : SimpleITK.Image
-        Integer label map on the rest grid (values below 2**24).
+        Integer label map on the rest grid (values from 0 to below 2**24).
     weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority, body, method
         As :func:`deform_volume` (the same ``body`` and ``method`` give the same pre-images as the
         volume's).
-    interpolation : {"linear", "nearest"}
-        ``"linear"``: every output voxel takes the label with the largest trilinear weight
-        among the 8 rest voxels around its pre-image (a label boundary moves by fractions of a
-        voxel, as a smooth surface would); ``"nearest"``: the nearest rest voxel's label.
+    interpolation : {"distance", "linear", "nearest"}
+        ``"distance"``: every output voxel takes, among the labels of the 8 rest voxels around
+        its pre-image, the one whose signed distance (:func:`signed_distance_mm`, trilinear) is
+        lowest there, or 0 where 0 is among them and no other label's is below 0: a label's
+        boundary moves as the smooth surface through the middles between its voxels and the
+        others' would, to within a fraction of a voxel, thin parts included; ``"linear"``: the
+        label with the largest trilinear weight among the 8 (SimpleITK's label-linear); ``"nearest"``:
+        the nearest rest voxel's label.
 
     Returns
     -------
@@ -351,7 +358,7 @@ def piecewise_rigid_labels(
     *,
     reference: sitk.Image | None = None,
     bone_labels: Mapping[str, int] | None = None,
-    interpolation: str = "linear",
+    interpolation: str = "distance",
     body: sitk.Image | None = None,
 ) -> sitk.Image:
     """Move a label map with the piecewise-rigid baseline (:func:`piecewise_rigid`).
@@ -375,8 +382,8 @@ def piecewise_rigid_labels(
 
 def _check_labels(labels: sitk.Image) -> np.ndarray:
     arr = sitk.GetArrayViewFromImage(labels)
-    if arr.dtype.kind == "f" or (arr.size and int(np.max(arr)) >= 2**24):
-        raise InputError("deform_labels: labels must be an integer image with values below 2**24")
+    if arr.dtype.kind == "f" or (arr.size and (int(np.max(arr)) >= 2**24 or int(np.min(arr)) < 0)):
+        raise InputError("deform_labels: labels must be an integer image with values from 0 to below 2**24")
     return arr
 
 
@@ -393,8 +400,9 @@ def _body_array(body: sitk.Image | None, rest: sitk.Image) -> np.ndarray | None:
 
 def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk.Image | None,
                  interpolation: str) -> sitk.Image:
-    """Labels on the output grid: nearest rest voxel, or the trilinear-weight vote of the 8 rest
-    voxels around each pre-image.
+    """Labels on the output grid: nearest rest voxel, or a choice among the labels of the 8 rest
+    voxels around each pre-image (their trilinear-weight vote, or the lowest signed distance:
+    :func:`deform_labels`).
 
     ``move(values, nearest, want_pre)`` deforms a rest array: (image, status, pre-images).  The
     pre-images (physical, (Z, Y, X, 3)) come from the scan conversion, which keeps them in the
@@ -402,8 +410,9 @@ def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk
     back by moving the rest index coordinates (three passes), which trilinear sampling
     reproduces exactly."""
     out = reference if reference is not None else labels
-    if interpolation not in ("linear", "nearest"):
-        raise InputError(f"deform_labels: interpolation must be 'linear' or 'nearest', got {interpolation!r}")
+    if interpolation not in LABEL_INTERPOLATIONS:
+        raise InputError(f"deform_labels: interpolation must be one of {list(LABEL_INTERPOLATIONS)}, "
+                         f"got {interpolation!r}")
     if interpolation == "nearest":
         image, _, _ = move(arr.astype(np.float32), True, False)
         return _image_like(image.astype(arr.dtype), out)
@@ -432,11 +441,92 @@ def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk
     if mixed.size:
         fm, cm = f[:, mixed], corner_labels[:, mixed]
         corner_weights = np.stack([np.prod(np.where(d == 1, fm, 1.0 - fm), axis=0) for d in offsets])
-        score = np.stack([np.sum(corner_weights * (cm == cm[c]), axis=0) for c in range(8)])
-        voted[mixed] = cm[np.argmax(score, axis=0), np.arange(mixed.size)]
+        if interpolation == "distance":
+            voted[mixed] = _distance_vote(arr, np.asarray(labels.GetSpacing(), np.float64)[::-1], i0[:, mixed],
+                                          corner_weights, cm, offsets)
+        else:
+            score = np.stack([np.sum(corner_weights * (cm == cm[c]), axis=0) for c in range(8)])
+            voted[mixed] = cm[np.argmax(score, axis=0), np.arange(mixed.size)]
     result = np.zeros(valid.shape, arr.dtype)
     result[valid] = voted
     return _image_like(result, out)
+
+
+def signed_distance_mm(inside: np.ndarray, spacing: Any) -> np.ndarray:
+    """Signed distance (mm) of every voxel of a mask to its boundary, taken through the middles
+    between its voxels and the others: half of (distance to the nearest voxel of the mask minus
+    distance to the nearest voxel outside it), negative inside.
+
+    Two face neighbours across the boundary get minus and plus half their spacing, so that the
+    zero of the trilinear interpolation lies half way between them, as a label's boundary does.
+
+    Parameters
+    ----------
+    inside : ndarray of bool, shape (Z, Y, X)
+        The mask.
+    spacing : sequence of 3 floats
+        Voxel spacing along z, y, x (mm).
+
+    Returns
+    -------
+    ndarray of float32, shape (Z, Y, X)
+    """
+    import scipy.ndimage as ndi
+
+    inside = np.asarray(inside, dtype=bool)
+    if not inside.any() or inside.all():
+        raise InputError("signed_distance_mm: the mask must have voxels both inside and outside")
+    spacing = np.asarray(spacing, np.float64)
+    to_inside = ndi.distance_transform_edt(~inside, sampling=spacing)
+    to_outside = ndi.distance_transform_edt(inside, sampling=spacing)
+    return (0.5 * (to_inside - to_outside)).astype(np.float32)
+
+
+_DISTANCE_MARGIN = 2  # voxels around a label's box where its signed distance is computed
+
+
+def _distance_vote(arr: np.ndarray, spacing: np.ndarray, i0: np.ndarray, corner_weights: np.ndarray,
+                   corner_labels: np.ndarray, offsets: list[np.ndarray]) -> np.ndarray:
+    """The label of each pre-image whose 8 rest voxels hold different labels: among them, the one
+    of the lowest trilinear signed distance (:func:`signed_distance_mm`); 0 (where it is among
+    them) where no other label's is below 0.
+
+    ``i0`` (3, M): the first corner's rest index (z, y, x); ``corner_weights`` and
+    ``corner_labels`` (8, M): the trilinear weights and labels of the corners ``offsets``
+    (z, y, x). Each label's distance is computed in its bounding box with a margin of
+    :data:`_DISTANCE_MARGIN` voxels, one label at a time (the memory of one box)."""
+    import scipy.ndimage as ndi
+
+    m = corner_labels.shape[1]
+    best = np.full(m, np.inf)
+    chosen = np.zeros(m, arr.dtype)
+    present = np.unique(corner_labels)
+    present = present[present != 0]
+    boxes = ndi.find_objects(np.ascontiguousarray(arr).astype(np.int64, copy=False), max_label=int(present.max()))
+    shape = np.asarray(arr.shape)
+    for value in present:  # ascending: on a tie the lower label wins
+        rows = np.flatnonzero((corner_labels == value).any(axis=0))
+        box = boxes[int(value) - 1]
+        lo = np.array([s.start for s in box]) - _DISTANCE_MARGIN
+        hi = np.array([s.stop for s in box]) + _DISTANCE_MARGIN
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, shape)
+        inside = arr[tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))] == value
+        if inside.all():  # no other label in the box (which then spans the grid): deep inside
+            distance = np.full(inside.shape, -float(np.sum(shape * spacing)), np.float32)
+        else:
+            distance = signed_distance_mm(inside, spacing)
+        # every corner of a cube that holds the label lies within a voxel of it: in the box
+        local = i0[:, rows] - lo[:, None]
+        at = np.zeros(rows.size)
+        for c, d in enumerate(offsets):
+            corner = np.minimum(local + d, (hi - lo - 1)[:, None])
+            at += corner_weights[c, rows] * distance[tuple(corner)]
+        lower = at < best[rows]
+        best[rows[lower]] = at[lower]
+        chosen[rows[lower]] = value
+    background = (corner_labels == 0).any(axis=0) & (best >= 0.0)
+    chosen[background] = 0
+    return chosen
 
 
 def piecewise_rigid(
