@@ -330,6 +330,35 @@ def test_distance_labels_follow_a_moved_smooth_shape_closer_than_the_vote():
     assert distance.min() > 0.85
 
 
+def test_distance_labels_open_no_gap_between_two_labels_that_touch():
+    """Two labels that share a face (an oblique plane through a block, 0 around it) moved rigidly
+    by a fraction of a voxel: every output voxel whose 8 rest voxels are all in the block keeps
+    one of the two labels (0 is chosen only where 0 is among the 8), and the plane moves with
+    the block."""
+    grid = _grid(size=(24, 22, 20), spacing=(0.9, 0.8, 1.3), angle=0.2)
+    index = np.stack(np.meshgrid(*(np.arange(n) for n in (20, 22, 24)), indexing="ij"), axis=-1)  # z, y, x
+    block = np.all((index >= 3) & (index <= np.array([16, 18, 20])), axis=-1)
+    side = index @ np.array([0.5, 0.9, 1.1]) > np.array([10.0, 11.0, 12.0]) @ np.array([0.5, 0.9, 1.1])
+    labels = sitk.GetImageFromArray(np.where(block, np.where(side, 2, 1), 0).astype(np.uint8))
+    labels.CopyInformation(grid)
+    centre = np.asarray(grid.TransformContinuousIndexToPhysicalPoint((12.0, 11.0, 10.0)))
+    motion = rigid_matrix(rotation_matrix(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]),
+                                          np.radians(7.0)), np.array([0.31, -0.23, 0.17]), center=centre)
+    moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(labels, labels, {"a": motion, "b": motion},
+                                                                 bone_labels={"a": 1, "b": 2}))
+    # the rest index of each output voxel's pre-image
+    u = physical_to_continuous_index(grid, apply_matrix(np.linalg.inv(motion), grid_points(grid).reshape(-1, 3)))
+    u = u.reshape(*moved.shape, 3)[..., ::-1]  # z, y, x
+    within = np.all((np.floor(u) >= 3) & (np.floor(u) + 1 <= np.array([16, 18, 20])), axis=-1)
+    assert within.sum() > 2000
+    assert np.all(moved[within] > 0)
+    # the plane moved with the block: the label follows the side of the pre-image, but within a
+    # voxel of the plane
+    plane = u @ np.array([0.5, 0.9, 1.1]) - np.array([10.0, 11.0, 12.0]) @ np.array([0.5, 0.9, 1.1])
+    clear = within & (np.abs(plane) > 1.5)
+    np.testing.assert_array_equal(moved[clear], np.where(plane[clear] > 0, 2, 1))
+
+
 def test_signed_distance_is_half_a_spacing_across_a_face():
     inside = np.zeros((5, 6, 7), bool)
     inside[1:4, 2:5, 2:6] = True
