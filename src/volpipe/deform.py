@@ -502,7 +502,7 @@ def _distance_vote(arr: np.ndarray, spacing: np.ndarray, i0: np.ndarray, corner_
     chosen = np.zeros(m, arr.dtype)
     present = np.unique(corner_labels)
     present = present[present != 0]
-    boxes = ndi.find_objects(np.ascontiguousarray(arr).astype(np.int64, copy=False), max_label=int(present.max()))
+    boxes = ndi.find_objects(arr, max_label=int(present.max()))  # any integer type, no copy
     shape = np.asarray(arr.shape)
     for value in present:  # ascending: on a tie the lower label wins
         rows = np.flatnonzero((corner_labels == value).any(axis=0))
