@@ -99,7 +99,8 @@ def main() -> None:
                           else kinematics.pose_bones(fitted, rotations, root=target[skel.root.name]))
             moved = deform.deform_volume(base, weights, transforms, reference=scan, body=body,
                                          default=background)
-            moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan, body=body)
+            moved_labels = deform.deform_labels(labels, weights, transforms, reference=scan, body=body,
+                                                interpolation=deform.BONE_LABEL_INTERPOLATION)
             f = evaluate.compare_to_scan(moved.image, scan, valid=moved.valid, reposed_labels=moved_labels,
                                          true_labels=truth, skeleton=skel)
             line = (f"{pose} {name:20s} ncc_smoothed {f['ncc_smoothed']:.3f}  body_dice {f['body_dice']:.3f}  "

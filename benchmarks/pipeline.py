@@ -7,9 +7,9 @@ reposed-vs-scan figures of the volume SSD and of the piecewise-rigid baseline, t
 budget of every pose, and the wall time of every rule from Snakemake's benchmark files.
 
 The budget says where the reposed bone Dice is lost.  Each bone's mask is moved rigidly by its
-4 x 4 transform onto the pose's grid (its signed distance, trilinear, kept below 0: the binary form
-of ``deform_labels``' default interpolation) and compared with the pose's true labels: the true base labels
-by the true transforms (the ceiling that the voxel grid itself sets: a voxelised shape moved and
+4 x 4 transform onto the pose's grid (its signed distance, trilinear, kept below 0: the binary
+form of how the workflow moves bone labels, ``deform.BONE_LABEL_INTERPOLATION``) and compared
+with the pose's true labels: the true base labels by the true transforms (the ceiling that the voxel grid itself sets: a voxelised shape moved and
 voxelised again), the true base labels by the registered transforms (what registration loses),
 the segmented labels by the registered transforms (segmentation and registration, no blend);
 beside them the volume SSD's figure from ``reposed/<pose>.json``.  Usage::

@@ -330,6 +330,46 @@ def test_distance_labels_follow_a_moved_smooth_shape_closer_than_the_vote():
     assert distance.min() > 0.85
 
 
+def _shell(motion: np.ndarray | None = None) -> sitk.Image:
+    """A shell one voxel thick (label 1) around a core (label 2), voxelised at the voxel centres
+    after ``motion``."""
+    grid = _grid(size=(40, 40, 30), spacing=(1.0, 1.0, 1.2), angle=0.0)
+    points = grid_points(grid).reshape(-1, 3)
+    if motion is not None:
+        points = apply_matrix(np.linalg.inv(motion), points)
+    centre = np.asarray(grid.TransformContinuousIndexToPhysicalPoint((20.0, 20.0, 15.0)))
+    r = np.linalg.norm((points - centre) / np.array([1.0, 0.8, 0.9]), axis=1)
+    labels = np.where((r >= 9.0) & (r < 10.0), 1, np.where(r < 9.0, 2, 0)).astype(np.uint8)
+    image = sitk.GetImageFromArray(labels.reshape(30, 40, 40))
+    image.CopyInformation(grid)
+    return image
+
+
+def test_the_default_vote_keeps_a_layer_one_voxel_thin_better_than_the_distance():
+    """Why ``deform_labels`` votes by default and the workflow moves only bones by distance: a
+    layer one voxel thin between two labels, moved rigidly, is kept better by the trilinear vote
+    (Dice 0.79 against 0.75 when written)."""
+    rest = _shell()
+    centre = np.asarray(rest.TransformContinuousIndexToPhysicalPoint((20.0, 20.0, 15.0)))
+    rng = np.random.default_rng(0)
+    dice = {"linear": [], "distance": []}
+    for _ in range(4):
+        axis = rng.normal(size=3)
+        motion = rigid_matrix(rotation_matrix(axis / np.linalg.norm(axis), np.radians(rng.uniform(5.0, 30.0))),
+                              rng.uniform(-1.0, 1.0, 3), center=centre)
+        truth = sitk.GetArrayFromImage(_shell(motion)) == 1
+        for interpolation, figures in dice.items():
+            moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(
+                rest, rest, {"a": motion}, bone_labels={"a": 2}, interpolation=interpolation)) == 1
+            figures.append(2 * np.sum(moved & truth) / (np.sum(moved) + np.sum(truth)))
+    assert np.mean(dice["linear"]) > np.mean(dice["distance"]) + 0.02
+    assert deform.BONE_LABEL_INTERPOLATION == "distance"
+    default = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(rest, rest, {"a": motion}, bone_labels={"a": 2}))
+    voted = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(rest, rest, {"a": motion}, bone_labels={"a": 2},
+                                                                 interpolation="linear"))
+    np.testing.assert_array_equal(default, voted)
+
+
 def test_distance_labels_open_no_gap_between_two_labels_that_touch():
     """Two labels that share a face (an oblique plane through a block, 0 around it) moved rigidly
     by a fraction of a voxel: every output voxel whose 8 rest voxels are all in the block keeps

@@ -135,13 +135,18 @@ __all__ = [
     "read_volume_zarr",
     "chunk_edges",
     "LABEL_INTERPOLATIONS",
+    "BONE_LABEL_INTERPOLATION",
     "signed_distance_mm",
 ]
 
 BLENDS = ("linear", "dq")
 METHODS = ("scan", "fixed-point")
 _WEIGHT_INTERPOLATIONS = ("linear", "nearest")
-LABEL_INTERPOLATIONS = ("distance", "linear", "nearest")
+LABEL_INTERPOLATIONS = ("linear", "distance", "nearest")
+# how the workflow moves bone label maps (compact shapes, two voxels across or more, where the
+# signed distance follows the moved shape more closely than the vote; the vote, the default,
+# keeps structures one voxel thin better)
+BONE_LABEL_INTERPOLATION = "distance"
 _MAX_BONES = 254
 _PARALLEL_CHUNK = 8  # rows per dynamically scheduled parallel chunk
 _MAX_GROW = 16  # largest growth of a chunked block's margin (pad * _MAX_GROW voxels)
@@ -309,7 +314,7 @@ def deform_labels(
     segment: int = 64,
     coarse: int = 4,
     bone_priority: bool = True,
-    interpolation: str = "distance",
+    interpolation: str = "linear",
     body: sitk.Image | None = None,
     method: str = "scan",
 ) -> sitk.Image:
@@ -322,14 +327,15 @@ def deform_labels(
     weights, transforms, reference, blend, iterations, tolerance, max_residual, segment, coarse, bone_priority, body, method
         As :func:`deform_volume` (the same ``body`` and ``method`` give the same pre-images as the
         volume's).
-    interpolation : {"distance", "linear", "nearest"}
-        ``"distance"``: every output voxel takes, among the labels of the 8 rest voxels around
-        its pre-image, the one whose signed distance (:func:`signed_distance_mm`, trilinear) is
-        lowest there, or 0 where 0 is among them and no other label's is below 0: a label's
-        boundary moves as the smooth surface through the middles between its voxels and the
-        others' would, to within a fraction of a voxel, thin parts included; ``"linear"``: the
-        label with the largest trilinear weight among the 8 (SimpleITK's label-linear); ``"nearest"``:
-        the nearest rest voxel's label.
+    interpolation : {"linear", "distance", "nearest"}
+        ``"linear"``: every output voxel takes the label with the largest trilinear weight
+        among the 8 rest voxels around its pre-image (SimpleITK's label-linear; a label boundary
+        moves by fractions of a voxel, as a smooth surface would); ``"distance"``: among those
+        8 labels, the one whose signed distance (:func:`signed_distance_mm`, trilinear) is
+        lowest there, or 0 where 0 is among them and no other label's is below 0, which follows
+        a moved shape two voxels across or more more closely than the vote but keeps a layer
+        one voxel thin less well (:data:`BONE_LABEL_INTERPOLATION`: how the workflow moves
+        bones); ``"nearest"``: the nearest rest voxel's label.
 
     Returns
     -------
@@ -358,7 +364,7 @@ def piecewise_rigid_labels(
     *,
     reference: sitk.Image | None = None,
     bone_labels: Mapping[str, int] | None = None,
-    interpolation: str = "distance",
+    interpolation: str = "linear",
     body: sitk.Image | None = None,
 ) -> sitk.Image:
     """Move a label map with the piecewise-rigid baseline (:func:`piecewise_rigid`).

@@ -657,10 +657,12 @@ def repose_scan(
         seconds = time.perf_counter() - start
         if name == "ssd":
             moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
-                                                blend=blend, body=body, method=method)
+                                                blend=blend, body=body, method=method,
+                                                interpolation=deform.BONE_LABEL_INTERPOLATION)
         else:
             moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
-                                                         reference=scan_image, body=body)
+                                                         reference=scan_image, body=body,
+                                                         interpolation=deform.BONE_LABEL_INTERPOLATION)
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=moved_labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
