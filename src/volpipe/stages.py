@@ -580,7 +580,8 @@ def repose_scan(
         Mask NIfTI (uint8, the scan's grid) of the reposed voxels with a pre-image: 1 where the
         volume SSD found one, 0 where it did not (there the reposed volume holds the air level).
     true_labels : path-like, optional
-        True label map of the pose (phantoms), for bone Dice.
+        True label map of the pose (phantoms), for bone Dice: both methods move the base label
+        map by :data:`volpipe.deform.BONE_LABEL_INTERPOLATION` (signed distance).
     options : mapping, optional
         The config's ``deform`` section: ``blend`` (linear | dq), ``method`` (scan | fixed-point:
         how either engine finds the pre-images; see :func:`volpipe.deform.deform_volume`),
