@@ -306,25 +306,37 @@ def _two_ellipsoids(motion: np.ndarray | None = None) -> sitk.Image:
     return image
 
 
+def _dice_after_motions(voxelise, centre_index: tuple[float, float, float], bone_labels: dict[str, int], *,
+                        values: tuple[int, ...], motions: int, seed: int, max_deg: float) -> dict[str, np.ndarray]:
+    """Dice of each label of ``values`` between ``voxelise(None)`` moved by the baseline (every
+    bone of ``bone_labels`` by the same seeded rigid motion about the grid point ``centre_index``)
+    and ``voxelise(motion)``, the shape voxelised after the motion: (motions, len(values)) per
+    label interpolation, ``"distance"`` and ``"linear"``."""
+    rest = voxelise(None)
+    centre = np.asarray(rest.TransformContinuousIndexToPhysicalPoint(centre_index))
+    rng = np.random.default_rng(seed)
+    dice: dict[str, list] = {"distance": [], "linear": []}
+    for _ in range(motions):
+        axis = rng.normal(size=3)
+        motion = rigid_matrix(rotation_matrix(axis / np.linalg.norm(axis), np.radians(rng.uniform(5.0, max_deg))),
+                              rng.uniform(-1.0, 1.0, 3), center=centre)
+        truth = sitk.GetArrayFromImage(voxelise(motion))
+        for interpolation, figures in dice.items():
+            moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(
+                rest, rest, dict.fromkeys(bone_labels, motion), bone_labels=bone_labels,
+                interpolation=interpolation))
+            figures.append([2 * np.sum((moved == v) & (truth == v)) / (np.sum(moved == v) + np.sum(truth == v))
+                            for v in values])
+    return {k: np.array(v) for k, v in dice.items()}
+
+
 def test_distance_labels_follow_a_moved_smooth_shape_closer_than_the_vote():
     """Rigid motions of two voxelised ellipsoids (one 4 voxels thin) against the ellipsoids
     voxelised after the motion: the signed-distance choice beats the trilinear vote on average
     (by 0.008 in Dice when written) and never loses by more than a few voxels."""
-    rest = _two_ellipsoids()
-    centre = np.asarray(rest.TransformContinuousIndexToPhysicalPoint((17.0, 15.0, 12.0)))
-    rng = np.random.default_rng(3)
-    dice = {"distance": [], "linear": []}
-    for _ in range(6):
-        axis = rng.normal(size=3)
-        motion = rigid_matrix(rotation_matrix(axis / np.linalg.norm(axis), np.radians(rng.uniform(5.0, 40.0))),
-                              rng.uniform(-1.0, 1.0, 3), center=centre)
-        truth = sitk.GetArrayFromImage(_two_ellipsoids(motion))
-        for interpolation, figures in dice.items():
-            moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(
-                rest, rest, {"a": motion, "b": motion}, bone_labels={"a": 1, "b": 2}, interpolation=interpolation))
-            figures.append([2 * np.sum((moved == v) & (truth == v)) / (np.sum(moved == v) + np.sum(truth == v))
-                            for v in (1, 2)])
-    distance, vote = np.array(dice["distance"]), np.array(dice["linear"])
+    dice = _dice_after_motions(_two_ellipsoids, (17.0, 15.0, 12.0), {"a": 1, "b": 2}, values=(1, 2), motions=6,
+                               seed=3, max_deg=40.0)
+    distance, vote = dice["distance"], dice["linear"]
     assert distance.mean() > vote.mean() + 0.006
     assert np.all(distance > vote - 0.02)
     assert distance.min() > 0.85
@@ -349,25 +361,18 @@ def test_the_default_vote_keeps_a_layer_one_voxel_thin_better_than_the_distance(
     """Why ``deform_labels`` votes by default and the workflow moves only bones by distance: a
     layer one voxel thin between two labels, moved rigidly, is kept better by the trilinear vote
     (Dice 0.79 against 0.75 when written)."""
-    rest = _shell()
-    centre = np.asarray(rest.TransformContinuousIndexToPhysicalPoint((20.0, 20.0, 15.0)))
-    rng = np.random.default_rng(0)
-    dice = {"linear": [], "distance": []}
-    for _ in range(4):
-        axis = rng.normal(size=3)
-        motion = rigid_matrix(rotation_matrix(axis / np.linalg.norm(axis), np.radians(rng.uniform(5.0, 30.0))),
-                              rng.uniform(-1.0, 1.0, 3), center=centre)
-        truth = sitk.GetArrayFromImage(_shell(motion)) == 1
-        for interpolation, figures in dice.items():
-            moved = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(
-                rest, rest, {"a": motion}, bone_labels={"a": 2}, interpolation=interpolation)) == 1
-            figures.append(2 * np.sum(moved & truth) / (np.sum(moved) + np.sum(truth)))
-    assert np.mean(dice["linear"]) > np.mean(dice["distance"]) + 0.02
+    dice = _dice_after_motions(_shell, (20.0, 20.0, 15.0), {"a": 2}, values=(1,), motions=4, seed=0, max_deg=30.0)
+    assert dice["linear"].mean() > dice["distance"].mean() + 0.02
     assert deform.BONE_LABEL_INTERPOLATION == "distance"
+    rest = _shell()
+    motion = rigid_matrix(np.eye(3), np.array([0.4, -0.3, 0.5]))
     default = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(rest, rest, {"a": motion}, bone_labels={"a": 2}))
     voted = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(rest, rest, {"a": motion}, bone_labels={"a": 2},
                                                                  interpolation="linear"))
+    distance = sitk.GetArrayFromImage(deform.piecewise_rigid_labels(rest, rest, {"a": motion}, bone_labels={"a": 2},
+                                                                    interpolation="distance"))
     np.testing.assert_array_equal(default, voted)
+    assert np.any(default != distance)  # so that the default's check can tell the two apart
 
 
 def test_distance_labels_open_no_gap_between_two_labels_that_touch():
