@@ -229,6 +229,25 @@ def test_register_bone_from_a_perturbed_start_is_accurate_and_reproducible():
     assert a.iterations > 0 and a.seconds > 0
 
 
+@pytest.mark.parametrize("seed", [1, 2, 5])
+def test_a_registration_started_at_the_true_transform_passes_and_ends_no_worse(seed):
+    """From the true transform, the smoothed levels and the sampled metric can leave the optimiser
+    a little worse off by the exact metric (before: 7 of 36 such registrations of these scenes
+    failed their check, 'the metric rose', among them a root of seeds 1 and 2 and the child of
+    seed 5); the start is then kept, so that the registration passes and ends no worse than it
+    began, on the bone to within a fraction of a voxel."""
+    base, pose, labels, truth, _ = _scene(20.0, seed=seed, noise=0.05)
+    lab = sitk.GetArrayFromImage(labels)
+    for label, name in ((1, "root"), (2, "child")):
+        mask = dilate_mask(lab == label, base.GetSpacing(), 1.5)
+        centre = voxel_points(base, lab == label).mean(axis=0)
+        res = register_bone(base, pose, mask, initial=truth[name], center=centre, threads=1)
+        assert res.ok, (name, res.reason)
+        assert res.metric <= res.initial_metric, name
+        mean, worst = _errors(base, labels, label, res.matrix, truth[name])
+        assert mean <= 0.3 and worst <= 0.6, (name, mean, worst)
+
+
 def test_quality_check_rejects_a_registration_to_an_unrelated_scan():
     base, _, labels, _, _ = _scene(0.0, noise=0.03)
     other = sitk.GetImageFromArray(np.random.default_rng(5).normal(

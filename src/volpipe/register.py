@@ -45,6 +45,10 @@ prior moved with the bone and with its parent must stay within ``max_dislocation
 prior's distance to the bone (at least the bone's radius), and at most ``max_overlap`` of the bone's voxels may lie more than a
 voxel deep inside a bone registered before it that passed.  The anatomical check also chooses
 among the candidates of a bone, so a failure it flags is one that no candidate could avoid.
+Where no result improves on the initial transform by the exact metric (a start already at the
+optimum, from which the smoothed levels and the sampled metric leave the optimiser a little
+off), the initial transform is kept if it passes these checks: a registration never ends worse
+than it began.
 """
 
 from __future__ import annotations
@@ -603,7 +607,8 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     ties between final results whose metrics do not differ significantly by the least twist
     about the bone's axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)``
     adds to the quality check of each final result (:func:`_anatomical_check`); its figures go
-    to ``details``.
+    to ``details``.  If no final result scores better than ``initial`` (``starts[0]`` when None)
+    by the exact metric, ``initial`` itself is the answer when it passes the checks.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -643,6 +648,16 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
                 chosen.append(entry)
         return chosen
 
+    def judged(matrix: np.ndarray) -> tuple:
+        """(metric, matrix, NCC, fraction inside, reason it fails or '', figures) of a result."""
+        msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index, matrix[None]))
+        reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc, max_self_ratio=max_self_ratio)
+        figures: dict[str, float] = {}
+        if extra_check is not None:
+            extra, figures = extra_check(matrix)
+            reason = reason or extra
+        return msd, matrix, ncc, frac, reason, figures
+
     def finish(entries: list[tuple[float, int, np.ndarray]], levels_here: tuple[int, ...]) -> list[tuple]:
         nonlocal total_it
         results = []
@@ -652,16 +667,9 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
             total_it += it
             if polish:
                 matrix = _polish(polish_region, ctx, matrix, center)
-            msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index,
-                                                           matrix[None]))
-            reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc,
-                            max_self_ratio=max_self_ratio)
-            figures: dict[str, float] = {}
-            if extra_check is not None:
-                extra, figures = extra_check(matrix)
-                reason = reason or extra
-            log.debug("start %d: metric %.4g ncc %.3f %s", k, msd, ncc, reason or "ok")
-            results.append((msd, matrix, ncc, frac, reason, figures))
+            result = judged(matrix)
+            log.debug("start %d: metric %.4g ncc %.3f %s", k, result[0], result[2], result[4] or "ok")
+            results.append(result)
         return results
 
     screened = len(starts) > 1 and bool(coarse)
@@ -672,6 +680,14 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         plausible = [np.asarray(m, dtype=float) for m in starts if not extra_check(np.asarray(m, dtype=float))[0]]
         if plausible:
             done += finish(distinct_best(plausible), tuple(levels[-1:]))
+    if all(d[0] > float(m0[0]) for d in done):
+        # no result improved on the initial transform by the exact metric: where the start was
+        # already at the optimum, the smoothed levels and the sampled metric can leave the
+        # optimiser a little off it; the initial transform is then the answer, if it passes
+        initial_result = judged(init)
+        if not initial_result[4]:
+            log.debug("no start improved on the initial transform (metric %.4g): kept", initial_result[0])
+            done.append(initial_result)
     passing = [d for d in done if not d[4]] or done
     best = min(passing, key=lambda d: d[0])
     if twist is not None and len(passing) > 1:
