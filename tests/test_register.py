@@ -230,12 +230,12 @@ def test_register_bone_from_a_perturbed_start_is_accurate_and_reproducible():
 
 
 @pytest.mark.parametrize("seed", [1, 2, 5])
-def test_a_registration_started_at_the_true_transform_passes_and_ends_no_worse(seed):
-    """From the true transform, the smoothed levels and the sampled metric can leave the optimiser
-    a little worse off by the exact metric (before: 7 of 36 such registrations of these scenes
-    failed their check, 'the metric rose', among them a root of seeds 1 and 2 and the child of
-    seed 5); the start is then kept, so that the registration passes and ends no worse than it
-    began, on the bone to within a fraction of a voxel."""
+def test_a_registration_started_at_the_true_transform_passes(seed):
+    """From the true transform the optimiser can end a hair above the start's metric (the scan's
+    noise puts the optimum a little off the truth; before, 7 of 36 such registrations of these
+    scenes failed 'the metric rose', among them a root of seeds 1 and 2 and the child of seed 5):
+    a rise within the metric's noise is no failure, and the bone stays within a fraction of a
+    voxel of the truth."""
     base, pose, labels, truth, _ = _scene(20.0, seed=seed, noise=0.05)
     lab = sitk.GetArrayFromImage(labels)
     for label, name in ((1, "root"), (2, "child")):
@@ -243,9 +243,28 @@ def test_a_registration_started_at_the_true_transform_passes_and_ends_no_worse(s
         centre = voxel_points(base, lab == label).mean(axis=0)
         res = register_bone(base, pose, mask, initial=truth[name], center=centre, threads=1)
         assert res.ok, (name, res.reason)
-        assert res.metric <= res.initial_metric, name
+        assert res.metric <= 1.01 * res.initial_metric, name
         mean, worst = _errors(base, labels, label, res.matrix, truth[name])
-        assert mean <= 0.3 and worst <= 0.6, (name, mean, worst)
+        assert mean <= 0.2 and worst <= 0.4, (name, mean, worst)
+
+
+def test_a_registration_that_only_ends_worse_keeps_its_start():
+    """A heavily smoothed level alone pulls the optimiser off a start at the true transform, to a
+    metric far above it (a quarter, on this scene): the start is kept, and passes."""
+    from volpipe.register import _Context, _register
+
+    base, pose, labels, truth, _ = _scene(20.0, seed=0, noise=0.05)
+    lab = sitk.GetArrayFromImage(labels)
+    mask = dilate_mask(lab == 1, base.GetSpacing(), 1.5)
+    ctx = _Context.make(sitk.Cast(base, sitk.sitkFloat32), sitk.Cast(pose, sitk.sitkFloat32))
+    options = dict(center=voxel_points(base, lab == 1).mean(axis=0), levels=(8,), sampling=0.5, seed=1,
+                   optimizer="lbfgs2", iterations=200, threads=1, min_ncc=0.5, max_self_ratio=4.0, polish=False)
+    res = _register(ctx, mask, [truth["root"]], initial=truth["root"], **options)
+    assert res.ok, res.reason
+    np.testing.assert_array_equal(res.matrix, truth["root"])
+    assert res.metric == res.initial_metric
+    moved = _register(ctx, mask, [truth["root"]], initial=np.eye(4), **options)  # the start is not the initial
+    assert moved.metric > 1.1 * res.metric  # where it went: a quarter worse than the start
 
 
 def test_quality_check_rejects_a_registration_to_an_unrelated_scan():

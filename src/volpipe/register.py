@@ -36,7 +36,9 @@ tissue that does not follow the bone drops out).
 
 Quality check (``ok``/``reason``): a registration fails when less than 90 % of the bone's region
 maps inside the pose scan, when the NCC inside the region is under ``min_ncc``, when the final
-metric is above the initial one, or when the final metric exceeds ``max_self_ratio`` times the
+metric is significantly above the initial one (by more than 3 paired standard errors over the
+region's voxels: within that the two cannot be told apart, and the noise of a scan can put the
+optimum a little above a start that is already on it), or when the final metric exceeds ``max_self_ratio`` times the
 base *self-similarity* of the region (the mean squared difference of the base scan with itself
 shifted by one voxel, i.e. the residual of a one-voxel misregistration plus the noise).  Intensity
 alone cannot catch a bone registered onto a neighbour that looks alike (a phalanx onto the next
@@ -45,10 +47,9 @@ prior moved with the bone and with its parent must stay within ``max_dislocation
 prior's distance to the bone (at least the bone's radius), and at most ``max_overlap`` of the bone's voxels may lie more than a
 voxel deep inside a bone registered before it that passed.  The anatomical check also chooses
 among the candidates of a bone, so a failure it flags is one that no candidate could avoid.
-Where no result improves on the initial transform by the exact metric (a start already at the
-optimum, from which the smoothed levels and the sampled metric leave the optimiser a little
-off), the initial transform is kept if it passes these checks: a registration never ends worse
-than it began.
+Where every result fails and scores worse than the initial transform (the smoothed levels can
+pull the optimiser off a start already at the optimum), the initial transform is kept if it
+passes these checks: a registration never ends significantly worse than it began.
 """
 
 from __future__ import annotations
@@ -550,7 +551,7 @@ class _Context:
         return self.gradient
 
 
-def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: float, *,
+def _check(msd: float, ncc: float, frac: float, self_msd: float, *, rose_from: float | None,
            min_ncc: float, max_self_ratio: float) -> str:
     if frac < 0.9:
         return f"only {100 * frac:.0f}% of the bone's region maps inside the pose scan"
@@ -558,8 +559,8 @@ def _check(msd: float, ncc: float, frac: float, initial_msd: float, self_msd: fl
         return "the metric is not finite"
     if ncc < min_ncc:
         return f"NCC inside the bone {ncc:.2f} < {min_ncc:.2f}"
-    if msd > initial_msd * (1 + 1e-6) + 1e-12:
-        return f"the metric rose from {initial_msd:.4g} to {msd:.4g}"
+    if rose_from is not None:  # significantly above the initial metric
+        return f"the metric rose from {rose_from:.4g} to {msd:.4g}"
     if self_msd > 0 and msd > max_self_ratio * self_msd:
         return (f"final metric {msd:.4g} is {msd / self_msd:.1f}x the base self-similarity "
                 f"{self_msd:.4g} (limit {max_self_ratio:g}x)")
@@ -607,8 +608,8 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     ties between final results whose metrics do not differ significantly by the least twist
     about the bone's axis relative to the parent.  ``extra_check(matrix) -> (reason, figures)``
     adds to the quality check of each final result (:func:`_anatomical_check`); its figures go
-    to ``details``.  If no final result scores better than ``initial`` (``starts[0]`` when None)
-    by the exact metric, ``initial`` itself is the answer when it passes the checks.
+    to ``details``.  If every final result fails and scores worse than ``initial`` (``starts[0]``
+    when None) by the exact metric, ``initial`` itself is the answer when it passes the checks.
     """
     t0 = time.perf_counter()
     if optimizer not in _OPTIMIZERS:
@@ -651,7 +652,9 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
     def judged(matrix: np.ndarray) -> tuple:
         """(metric, matrix, NCC, fraction inside, reason it fails or '', figures) of a result."""
         msd, ncc, frac = (float(v[0]) for v in _scores(region, ctx.pose_array, ctx.pose_index, matrix[None]))
-        reason = _check(msd, ncc, frac, float(m0[0]), self_msd, min_ncc=min_ncc, max_self_ratio=max_self_ratio)
+        rose = msd > float(m0[0]) * (1 + 1e-6) + 1e-12 and _differs(region, ctx, matrix, init)
+        reason = _check(msd, ncc, frac, self_msd, rose_from=float(m0[0]) if rose else None, min_ncc=min_ncc,
+                        max_self_ratio=max_self_ratio)
         figures: dict[str, float] = {}
         if extra_check is not None:
             extra, figures = extra_check(matrix)
@@ -680,13 +683,13 @@ def _register(ctx: _Context, mask: np.ndarray, starts: list[np.ndarray], *, cent
         plausible = [np.asarray(m, dtype=float) for m in starts if not extra_check(np.asarray(m, dtype=float))[0]]
         if plausible:
             done += finish(distinct_best(plausible), tuple(levels[-1:]))
-    if all(d[0] > float(m0[0]) for d in done):
-        # no result improved on the initial transform by the exact metric: where the start was
-        # already at the optimum, the smoothed levels and the sampled metric can leave the
-        # optimiser a little off it; the initial transform is then the answer, if it passes
+    if all(d[4] and d[0] > float(m0[0]) for d in done):
+        # every result fails and scores worse than the initial transform by the exact metric (the
+        # smoothed levels can pull the optimiser off a start that was at the optimum): the
+        # initial transform is then the answer, if it passes
         initial_result = judged(init)
         if not initial_result[4]:
-            log.debug("no start improved on the initial transform (metric %.4g): kept", initial_result[0])
+            log.debug("every result scored worse than the initial transform (metric %.4g): kept", initial_result[0])
             done.append(initial_result)
     passing = [d for d in done if not d[4]] or done
     best = min(passing, key=lambda d: d[0])
