@@ -89,6 +89,8 @@ def main() -> None:
                   f"(raw {f.get('ncc_near_joints', float('nan')):.3f})")
 
     segmented = sitk.ReadImage(str(res / "segmentation/labels.nii.gz"))
+    # each bone's signed distance, once per label map (every pose and row moves the same ones)
+    true_distances, segmented_distances = _distance_images(true_base, bones), _distance_images(segmented, bones)
     for figure_file in sorted((res / "reposed").glob("*.json")):
         rec = json.loads(figure_file.read_text())
         pose = rec["pose"]
@@ -96,12 +98,12 @@ def main() -> None:
         registered = {b: r["matrix"] for b, r in
                       json.loads((res / "registration" / f"{pose}.json").read_text())["bones"].items()}
         rows = {
-            "voxel ceiling (true labels, true transforms)": (true_base, truth_tx[pose]),
-            "registration (true labels, registered)": (true_base, registered),
-            "segmentation + registration (rigid)": (segmented, registered),
+            "voxel ceiling (true labels, true transforms)": (true_distances, truth_tx[pose]),
+            "registration (true labels, registered)": (true_distances, registered),
+            "segmentation + registration (rigid)": (segmented_distances, registered),
         }
-        parts = [f"{name} {np.mean([_moved_dice(labels, v['label'], tx[b], target) for b, v in bones.items()]):.3f}"
-                 for name, (labels, tx) in rows.items()]
+        parts = [f"{name} {np.mean([_moved_dice(dist[b], v['label'], tx[b], target) for b, v in bones.items()]):.3f}"
+                 for name, (dist, tx) in rows.items()]
         print(f"bone Dice budget {pose}: " + ", ".join(parts)
               + f", volume SSD {rec['ssd'].get('bone_dice_mean', float('nan')):.3f}")
 
@@ -115,14 +117,23 @@ def main() -> None:
     print(f"sum of rule wall times: {total:.0f} s")
 
 
-def _moved_dice(labels: sitk.Image, value: int, matrix: list, target: sitk.Image) -> float:
-    """Dice of label ``value`` of ``labels`` moved by the base-to-pose ``matrix`` (4 x 4, LPS mm)
-    onto ``target``'s grid (its signed distance, trilinear, kept below 0) against the same label there."""
+def _distance_images(labels: sitk.Image, bones: dict) -> dict[str, sitk.Image]:
+    """Each bone's signed distance (mm, ``deform.signed_distance_mm``) on the grid of ``labels``,
+    which :func:`_moved_dice` moves."""
+    arr, spacing = sitk.GetArrayViewFromImage(labels), labels.GetSpacing()[::-1]
+    out = {}
+    for bone, v in bones.items():
+        out[bone] = sitk.GetImageFromArray(deform.signed_distance_mm(arr == v["label"], spacing))
+        out[bone].CopyInformation(labels)
+    return out
+
+
+def _moved_dice(distance: sitk.Image, value: int, matrix: list, target: sitk.Image) -> float:
+    """Dice of a bone whose signed distance (:func:`_distance_images`) is moved by the base-to-pose
+    ``matrix`` (4 x 4, LPS mm) onto ``target``'s grid (trilinear, kept below 0) against its label
+    ``value`` there."""
     # resampling maps the pose's points back to the base
     tx = sitk_from_matrix(np.linalg.inv(np.asarray(matrix, dtype=float)))
-    inside = sitk.GetArrayViewFromImage(labels) == value
-    distance = sitk.GetImageFromArray(deform.signed_distance_mm(inside, labels.GetSpacing()[::-1]))
-    distance.CopyInformation(labels)
     moved = sitk.GetArrayFromImage(sitk.Resample(distance, target, tx, sitk.sitkLinear, 1.0)) < 0.0
     return evaluate.dice(moved, sitk.GetArrayFromImage(target) == value)
 
