@@ -280,6 +280,24 @@ def test_quality_check_rejects_a_registration_to_an_unrelated_scan():
     assert res.reason
 
 
+
+def test_a_start_that_carries_the_region_out_of_the_pose_scan_fails_quietly(capfd):
+    """A start that maps the bone's region wholly outside the pose scan (as the rotation search's
+    starts and LBFGS2's line search can): the result fails its check, and ITK prints nothing (it
+    warned once per metric evaluation on standard error, some hundred and fifty times for one
+    start of a phantom's finger bone)."""
+    base, pose, labels, truth, _ = _scene(20.0, seed=0, noise=0.05)
+    lab = sitk.GetArrayFromImage(labels)
+    mask = dilate_mask(lab == 2, base.GetSpacing(), 1.5)
+    away = rigid_matrix(np.eye(3), np.array([500.0, 0.0, 0.0])) @ truth["child"]
+    shown = sitk.ProcessObject.GetGlobalWarningDisplay()
+    res = register_bone(base, pose, mask, initial=away, center=voxel_points(base, lab == 2).mean(axis=0),
+                        levels=(2, 1), threads=1)
+    assert not res.ok
+    assert "inside the pose scan" in res.reason
+    assert "WARNING" not in capfd.readouterr().err
+    assert sitk.ProcessObject.GetGlobalWarningDisplay() == shown  # the switch is restored
+
 # ----------------------------------------------------------------------------- inputs, helpers
 def test_bad_inputs_name_the_problem():
     base, pose, labels, _, _ = _scene(0.0)

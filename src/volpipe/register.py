@@ -54,9 +54,10 @@ passes these checks: a registration never ends significantly worse than it began
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -371,11 +372,33 @@ def _run_registration(base: sitk.Image, pose: sitk.Image, mask: np.ndarray, *, i
     count = [0]
     reg.AddCommand(sitk.sitkIterationEvent, lambda: count.__setitem__(0, count[0] + 1))
     try:
-        out = reg.Execute(fixed, pose)
+        with _itk_warnings_off():
+            out = reg.Execute(fixed, pose)
     except RuntimeError as exc:  # e.g. all samples mapped outside the moving image
         log.warning("registration failed to run: %s", str(exc).strip().splitlines()[-1])
         return np.asarray(initial, dtype=float).copy(), count[0]
+    if reg.GetMetricNumberOfValidPoints() == 0:
+        log.debug("registration ended with the bone's region outside the pose scan (%d iterations)", count[0])
     return matrix_from_sitk(out), count[0]
+
+
+@contextlib.contextmanager
+def _itk_warnings_off() -> Iterator[None]:
+    """ITK's warnings off for the block (SimpleITK's global switch, restored after it).
+
+    LBFGS2's line search, and the screening of the rotation search's starts, probe transforms
+    that carry the bone's region out of the pose scan; ITK then prints a warning to standard
+    error for each evaluation ("No valid points were found during metric evaluation",
+    "Variation in any parameter won't change a voxel position"), some hundred and fifty for a
+    single start, while the search backtracks and goes on.  Nothing is lost by silencing them:
+    every result is judged afterwards on the region's fraction inside the pose scan, its metric
+    and its NCC (:func:`_check`), and a run that ends outside is logged."""
+    shown = sitk.ProcessObject.GetGlobalWarningDisplay()
+    sitk.ProcessObject.SetGlobalWarningDisplay(False)
+    try:
+        yield
+    finally:
+        sitk.ProcessObject.SetGlobalWarningDisplay(shown)
 
 
 def _polish(region: _Region, ctx: _Context, matrix: np.ndarray, center: np.ndarray, *,
