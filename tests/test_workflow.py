@@ -23,7 +23,7 @@ def test_dry_run_plans_every_stage(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     text = out.stdout + out.stderr
     for rule in ("make_phantom_phantom", "segment_bones", "describe_bones", "register_pose",
-                 "fit_joints", "compute_weights", "repose_scan", "render_animation",
+                 "fit_joints", "compute_weights", "repose_scan", "leave_one_out", "render_animation",
                  "write_provenance"):
         assert rule in text, rule
     # one registration per pose, one reposed scan per non-base pose
@@ -150,6 +150,20 @@ def test_end_to_end_on_the_small_phantom(completed_run):
     for p in range(1, 5):
         figures = json.loads((res / f"reposed/pose{p}.json").read_text())
         assert figures["ssd"]["bone_dice_mean"] > 0.8, (p, figures["ssd"])
+
+    # leave-one-pose-out: each pose reached by joint angles from the joints fitted without it
+    loo = json.loads((res / "validation/leave-one-out.json").read_text())
+    assert loo["space"] == "LPS-mm" and loo["skipped"] == {} and set(loo["poses"]) == {f"pose{p}" for p in range(1, 5)}
+    for p, record in loo["poses"].items():
+        assert "pose0" in record["joints_fitted_from"] and p not in record["joints_fitted_from"]
+        reached, registered = record["figures"]["all_angles"], record["figures"]["registered"]
+        assert record["centroid_error_mm"]["all_angles"]["max"] < 1.0, (p, record["centroid_error_mm"])
+        assert reached["ncc_smoothed"] > registered["ncc_smoothed"] - 0.005, (p, reached, registered)
+        assert reached["bone_dice_mean"] > 0.8, (p, reached)
+        # within the limits the figures can only fall from there, and the clipped angles are named
+        assert record["figures"]["within_limits"]["ncc_smoothed"] <= reached["ncc_smoothed"] + 1e-3
+        if record["figures"]["within_limits"]["ncc_smoothed"] < reached["ncc_smoothed"] - 1e-3:
+            assert record["angles_beyond_limits_deg"], p
 
     # joint centres against the phantom's truth
     truth = json.loads((res / "phantom/truth/joints.json").read_text())

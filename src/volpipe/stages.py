@@ -426,21 +426,9 @@ def compute_weights(
     image = read_image(base, what="base pose scan")
     label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
     body = segment.body_mask(image)
-    method = opts.get("method", "harmonic")
-    contacts = opts.get("contacts", "separate")
-    points = values = None
-    if surface:
-        with np.load(surface) as data:
-            if len(data["points"]):
-                points, values = data["points"], data["weights"]
-    log.info("computing %s weights for %d bones%s", method, len(skel.bones),
-             f" with {len(points)} surface features" if points is not None else " from the bones alone")
-    result = weights.compute_weights(label_image, body, skel, method=method,
-                                     surface_points=points, surface_weights=values,
-                                     max_influences=int(opts.get("max_influences", 4)),
-                                     contacts=contacts)
+    result = _computed_weights(label_image, body, skel, surface, opts)
     sharpness = opts.get("sharpness", "auto")
-    extra: dict[str, Any] = {"contacts": contacts}
+    extra: dict[str, Any] = {"contacts": opts.get("contacts", "separate")}
     if sharpness == "auto":
         poses = _calibration_poses(scans, registrations)
         if poses:
@@ -460,6 +448,26 @@ def compute_weights(
             raise InputError(f"config weights/sharpness: {sharpness!r} is neither 'auto' nor a number >= 1") from None
     result = weights.sharpen_weights(result, power)
     weights.write_weights(result, out_weights, chunks=int(opts.get("chunk", 64)), extra_attrs=extra)
+
+
+def _computed_weights(label_image: Any, body: Any, skel: Any, surface: PathLike | None,
+                      options: Mapping[str, Any]) -> Any:
+    """The weights as the config's ``weights`` section computes them, before sharpening: from the
+    bones and, where ``surface`` (:func:`align_model`'s ``.npz``) holds a skinned model's
+    vertices, their surface weights."""
+    from volpipe import weights
+
+    method = options.get("method", "harmonic")
+    points = values = None
+    if surface:
+        with np.load(surface) as data:
+            if len(data["points"]):
+                points, values = data["points"], data["weights"]
+    log.info("computing %s weights for %d bones%s", method, len(skel.bones),
+             f" with {len(points)} surface features" if points is not None else " from the bones alone")
+    return weights.compute_weights(label_image, body, skel, method=method, surface_points=points,
+                                   surface_weights=values, max_influences=int(options.get("max_influences", 4)),
+                                   contacts=options.get("contacts", "separate"))
 
 
 def _calibration_poses(scans: Sequence[PathLike], registrations: Sequence[PathLike]) -> list[tuple[Any, Any]]:
@@ -677,6 +685,90 @@ def repose_scan(
                 "blend": blend, "engine": engine, "method": method, "background": background, **figures},
                out_figures)
 
+
+
+def leave_one_out(
+    *,
+    base: PathLike,
+    scans: Sequence[PathLike],
+    labels: PathLike,
+    bones: PathLike,
+    skeleton: PathLike,
+    registrations: Sequence[PathLike],
+    out_figures: PathLike,
+    base_pose: str,
+    surface: PathLike | None = None,
+    true_labels: Sequence[PathLike] = (),
+    weights_options: Mapping[str, Any] | None = None,
+    joint_options: Mapping[str, Any] | None = None,
+    options: Mapping[str, Any] | None = None,
+    threads: int = 1,
+) -> None:
+    """Leave-one-pose-out validation (:func:`volpipe.validation.leave_one_pose_out`); writes
+    ``validation/leave-one-out.json``.
+
+    Parameters
+    ----------
+    base, labels, bones, skeleton : path-like
+        Base scan, base label map, the ``bones`` folder and the skeleton file.
+    scans, registrations : sequence of path-like
+        Every pose's scan and registration JSON, in the same order (the base pose's among them).
+    out_figures : path-like
+        The JSON written.
+    base_pose : str
+        The base pose.
+    surface : path-like, optional
+        :func:`align_model`'s surface weights (``.npz``), as :func:`compute_weights` reads them.
+    true_labels : sequence of path-like
+        True label maps of the poses (phantoms), each named ``labels-<pose>.nii.gz``, for bone Dice.
+    weights_options, joint_options : mapping, optional
+        The config's ``weights`` and ``joints`` sections: the weights are computed as
+        :func:`compute_weights` computes them, then sharpened by a power calibrated without the
+        left-out pose; the joints are fitted as :func:`fit_joints` fits them.
+    options : mapping, optional
+        The config's ``deform`` section (``blend`` and ``method``; the deformation runs in memory).
+    threads : int
+        Threads (numba, ITK).
+    """
+    import SimpleITK as sitk
+
+    from volpipe import deform, segment, validation
+    from volpipe.register import joint_pivot
+    from volpipe.skeleton import read_skeleton
+
+    opts = dict(options or {})
+    method = str(opts.get("method", "scan"))
+    if method not in deform.METHODS:
+        raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
+    if len(scans) != len(registrations):
+        raise InputError(f"leave_one_out: {len(scans)} pose scans but {len(registrations)} registration files")
+    _pin_threads(threads)
+    skel = read_skeleton(skeleton)
+    image = read_image(base, what="base pose scan")
+    label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
+    body = segment.body_mask(image)
+    records, scan_images = {}, {}
+    for scan, registration in zip(scans, registrations, strict=True):
+        record = read_json(registration, what="registration file")
+        records[record["pose"]] = record["bones"]
+        scan_images[record["pose"]] = read_image(scan, what=f"pose {record['pose']!r} scan")
+    truth = {}
+    for path in true_labels:
+        name = Path(path).name
+        if not (name.startswith("labels-") and name.endswith(".nii.gz")):
+            raise InputError(f"leave_one_out: true label map {path} is not named labels-<pose>.nii.gz")
+        truth[name[len("labels-"):-len(".nii.gz")]] = read_image(path, what="true label map",
+                                                                  pixel_type=sitk.sitkUInt16)
+    priors = {j.name: joint_pivot(label_image, skel.bone(j.parent).label, skel.bone(j.child).label)
+              for j in skel.joints}
+    computed = _computed_weights(label_image, body, skel, surface, dict(weights_options or {}))
+    result = validation.leave_one_pose_out(
+        image, scan_images, label_image, skel, _read_summaries(bones), records, computed, base_pose=base_pose,
+        body=body, priors=priors, true_labels=truth, joint_options=joint_options,
+        blend=opts.get("blend", "linear"), method=method, background=segment.air_level(image, body))
+    for pose, reason in result["skipped"].items():
+        log.warning("pose %s not left out: %s", pose, reason)
+    write_json({**result, "blend": opts.get("blend", "linear"), "method": method}, out_figures)
 
 # ----------------------------------------------------------------------------- stage 6: rendering
 def render_animation(

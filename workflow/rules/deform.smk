@@ -40,3 +40,44 @@ rule repose_scan:
         "../envs/volpipe.yaml"
     script:
         "../scripts/repose_scan.py"
+
+
+# Leave-one-pose-out validation: each pose reached by joint angles from the joints fitted without
+# it (and weights calibrated without it), compared with its scan; for subjects with at least two
+# poses besides the base (with one, no other pose is left to fit the joints from).
+rule leave_one_out:
+    input:
+        base=base_scan,
+        scans=lambda wildcards: list(SUBJECTS[wildcards.subject].poses.values()),
+        registrations=registration_files,
+        labels=rules.segment_bones.output.labels,
+        bones=rules.describe_bones.output.bones,
+        skeleton=skeleton_file,
+        surface=rules.align_model.output.surface,
+        true_labels=lambda wildcards: [
+            f"{SUBJECTS[wildcards.subject].truth}/labels-{p}.nii.gz"
+            for p in SUBJECTS[wildcards.subject].other_poses
+        ]
+        if SUBJECTS[wildcards.subject].truth
+        else [],
+    output:
+        figures=f"{RESULTS}/{{subject}}/validation/leave-one-out.json",
+    params:
+        base_pose=lambda wildcards: SUBJECTS[wildcards.subject].base_pose,
+        weights_options=config["weights"],
+        joint_options=config["joints"],
+        options={"blend": config["deform"]["blend"], "method": config["deform"]["method"]},
+    log:
+        f"{RESULTS}/{{subject}}/logs/leave_one_out.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/{{subject}}/leave_one_out.tsv"
+    threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=30,
+    group:
+        "subject"
+    conda:
+        "../envs/volpipe.yaml"
+    script:
+        "../scripts/leave_one_out.py"
