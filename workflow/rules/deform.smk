@@ -61,7 +61,8 @@ rule leave_one_out:
         if SUBJECTS[wildcards.subject].truth
         else [],
     output:
-        figures=f"{RESULTS}/{{subject}}/validation/leave-one-out.json",
+        figures=report(f"{RESULTS}/{{subject}}/validation/leave-one-out.json", category="{subject}",
+                       subcategory="5 volume SSD", caption="../report/leave_one_out.rst"),
     params:
         base_pose=lambda wildcards: SUBJECTS[wildcards.subject].base_pose,
         weights_options=config["weights"],
