@@ -293,17 +293,22 @@ def fit_joints(
     if labels:
         import SimpleITK as sitk
 
-        from volpipe.register import joint_pivot
-
-        label_image = read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16)
-        priors = {j.name: joint_pivot(label_image, skel.bone(j.parent).label, skel.bone(j.child).label)
-                  for j in skel.joints}
+        priors = _joint_priors(read_image(labels, what="bone label map", pixel_type=sitk.sitkUInt16), skel)
     result = joints.fit_joints(skel, transforms, _read_summaries(bones), base_pose=base_pose,
                                priors=priors, **dict(options or {}))
     for joint in result["joints"]:
         log.info("%s: %s, centre %s, residual %.3f mm", joint["name"], joint["kind"],
                  np.round(joint["center"], 2).tolist(), joint["residual_mm"])
     write_json(result, out_skeleton)
+
+
+def _joint_priors(label_image: Any, skel: Any) -> dict[str, np.ndarray]:
+    """Each joint's centre prior: the centre of the parent's articular head on the child's axis
+    (``register.joint_pivot``), from the base label map."""
+    from volpipe.register import joint_pivot
+
+    return {j.name: joint_pivot(label_image, skel.bone(j.parent).label, skel.bone(j.child).label)
+            for j in skel.joints}
 
 
 # ----------------------------------------------------------------------------- stage 4: weights
@@ -489,6 +494,16 @@ def _calibration_poses(scans: Sequence[PathLike], registrations: Sequence[PathLi
 
 
 # ----------------------------------------------------------------------------- stage 5: volume SSD
+def _deform_method(options: Mapping[str, Any]) -> str:
+    """The config's ``deform/method`` (``scan`` by default), checked."""
+    from volpipe import deform
+
+    method = str(options.get("method", "scan"))
+    if method not in deform.METHODS:
+        raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
+    return method
+
+
 def _registration_transforms(path: PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     record = read_json(path, what="registration file")
     return {b: np.asarray(e["matrix"], dtype=float) for b, e in record["bones"].items()}, record
@@ -622,9 +637,7 @@ def repose_scan(
         log.warning("config deform/scheduler %r is ignored: only the chunked engine uses it (engine: %s)",
                     scheduler, engine)
     blend = opts.get("blend", "linear")
-    method = str(opts.get("method", "scan"))
-    if method not in deform.METHODS:
-        raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
+    method = _deform_method(opts)
     _pin_threads(threads)
     skel_json = read_json(skeleton, what="skeleton.json")
     transforms, record = _registration_transforms(registration)
@@ -686,7 +699,6 @@ def repose_scan(
                out_figures)
 
 
-
 def leave_one_out(
     *,
     base: PathLike,
@@ -732,14 +744,11 @@ def leave_one_out(
     """
     import SimpleITK as sitk
 
-    from volpipe import deform, segment, validation
-    from volpipe.register import joint_pivot
+    from volpipe import segment, validation
     from volpipe.skeleton import read_skeleton
 
     opts = dict(options or {})
-    method = str(opts.get("method", "scan"))
-    if method not in deform.METHODS:
-        raise InputError(f"config deform/method: {method!r} is not one of {list(deform.METHODS)}")
+    method = _deform_method(opts)
     if len(scans) != len(registrations):
         raise InputError(f"leave_one_out: {len(scans)} pose scans but {len(registrations)} registration files")
     _pin_threads(threads)
@@ -759,8 +768,7 @@ def leave_one_out(
             raise InputError(f"leave_one_out: true label map {path} is not named labels-<pose>.nii.gz")
         truth[name[len("labels-"):-len(".nii.gz")]] = read_image(path, what="true label map",
                                                                   pixel_type=sitk.sitkUInt16)
-    priors = {j.name: joint_pivot(label_image, skel.bone(j.parent).label, skel.bone(j.child).label)
-              for j in skel.joints}
+    priors = _joint_priors(label_image, skel)
     computed = _computed_weights(label_image, body, skel, surface, dict(weights_options or {}))
     result = validation.leave_one_pose_out(
         image, scan_images, label_image, skel, _read_summaries(bones), records, computed, base_pose=base_pose,
@@ -769,6 +777,7 @@ def leave_one_out(
     for pose, reason in result["skipped"].items():
         log.warning("pose %s not left out: %s", pose, reason)
     write_json({**result, "blend": opts.get("blend", "linear"), "method": method}, out_figures)
+
 
 # ----------------------------------------------------------------------------- stage 6: rendering
 def render_animation(

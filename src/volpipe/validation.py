@@ -32,6 +32,7 @@ import SimpleITK as sitk
 from volpipe import deform, evaluate, joints, kinematics
 from volpipe.io import SPACE
 from volpipe.skeleton import Skeleton
+from volpipe.spatial import apply_matrix
 from volpipe.weights import VoxelWeights, calibrate_sharpness, sharpen_weights
 
 log = logging.getLogger(__name__)
@@ -183,8 +184,8 @@ def leave_one_pose_out(
         truth = (true_labels or {}).get(pose)
         for row in ROWS:
             transforms = reached[row][0]
-            centres = np.array([transforms[j["parent"]][:3, :3] @ np.asarray(j["center"], float)
-                                + transforms[j["parent"]][:3, 3] for j in fitted["joints"]])
+            centres = np.array([apply_matrix(transforms[j["parent"]], np.asarray(j["center"], float))
+                                for j in fitted["joints"]])
             moved = deform.deform_volume(base, sharpened, transforms, reference=scan, blend=blend, body=body,
                                          default=background, method=method)
             moved_labels = (deform.deform_labels(labels, sharpened, transforms, reference=scan, blend=blend,
