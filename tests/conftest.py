@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from scenes import along_axis, on_grid, smoothstep_weights
+from scenes import oblique_grid, on_grid, two_bone_limb
 from workflow_runs import copy_workflow, phantom_config, snakemake_in
 
-from volpipe.io import SPACE, image_geometry, write_image, write_json
+from volpipe.io import SPACE, write_image, write_json
 from volpipe.spatial import (
     invert_rigid,
     rigid_matrix,
@@ -101,17 +101,7 @@ def completed_run(tmp_path_factory) -> dict[str, Path]:
 
 
 # ----------------------------------------------------------------------------- a two-bone subject
-_BENT_SIZE = (28, 22, 20)  # x, y, z
 _BENT_BLEND_MM = 5.0
-
-
-def _bent_grid() -> sitk.Image:
-    """The oblique, anisotropic grid of ``bent_subject``."""
-    img = sitk.Image(list(_BENT_SIZE), sitk.sitkFloat32)
-    img.SetSpacing((0.9, 0.8, 1.1))
-    img.SetOrigin((-8.0, 15.0, 3.0))
-    img.SetDirection(tuple(rotation_matrix([1.0, -2.0, 2.5], 0.3).ravel()))
-    return img
 
 
 @pytest.fixture(scope="session")
@@ -121,17 +111,10 @@ def bent_subject(tmp_path_factory) -> dict[str, Path]:
     map, weights.zarr, registration and skeleton.json (joint "b" a hinge whose flexion axis is the
     grid's z axis through the grid's centre)."""
     d = tmp_path_factory.mktemp("bent_subject")
-    grid = _bent_grid()
-    pts, center, axis, s = along_axis(grid, 0)
+    grid = oblique_grid()
+    limb = two_bone_limb(grid, blend_mm=_BENT_BLEND_MM)
     direction = np.array(grid.GetDirection()).reshape(3, 3)
-    radial = np.linalg.norm(pts - center - s[..., None] * axis, axis=-1)
-    body = (radial < 6.5) & (np.abs(s) < 10.5)
-    texture = 60 + 15 * np.sin(0.7 * pts[..., 0]) * np.cos(0.5 * pts[..., 1]) + 10 * np.sin(0.6 * pts[..., 2])
-    bone = (radial < 2.5) & (np.abs(s) > _BENT_BLEND_MM) & (np.abs(s) < 9.0)
-    rest = np.where(body, texture, 0.0) + np.where(bone, 80.0, 0.0)
-    labels = np.where(bone & (s < 0), 1, np.where(bone & (s > 0), 2, 0)).astype(np.uint16)
-
-    weights = smoothstep_weights(s, _BENT_BLEND_MM, image_geometry(grid))
+    center, rest, labels, weights = limb["center"], limb["rest"], limb["labels"], limb["weights"]
 
     bend = rigid_matrix(rotation_matrix(direction[:, 2], np.radians(25.0)), np.zeros(3), center=center)
     transforms = {"a": np.eye(4), "b": bend}

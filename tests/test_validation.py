@@ -6,7 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scenes import oblique_grid, on_grid, two_bone_limb
 
+from volpipe.bones import bone_summaries
+from volpipe.deform import deform_volume
 from volpipe.kinematics import joint_rotation, pose_bones
 from volpipe.skeleton import Bone, Skeleton
 from volpipe.spatial import rigid_matrix, rotation_matrix
@@ -87,3 +90,47 @@ def test_poses_that_cannot_be_left_out_are_skipped_with_the_reason():
         assert out["poses"] == {}
         assert set(out["skipped"]) == set(records) - {"pose0"}
         assert all(reason in r for r in out["skipped"].values()), out["skipped"]
+
+
+def test_a_subject_without_true_labels_is_reached_by_joint_angles_and_clipped_at_the_limits():
+    """A scanned subject (no true labels): two bones, the child flexed 15, 30 and 45 degrees about
+    a hinge in three pose scans (made by the volume SSD with the weights as they are, so that the
+    calibration on the other poses picks no sharpening).  Each pose left out is reached again by its joint angles (bone
+    centroids within 0.05 mm of the registered, the same smoothed NCC); with limits of 5 degrees
+    beyond what the other poses showed, the 45-degree pose is clipped by 10 degrees of flexion and
+    reached worse, the 30-degree pose (inside the others' range) not at all; no bone Dice is
+    claimed."""
+    grid = oblique_grid()
+    limb = two_bone_limb(grid, blend_mm=2.0)
+    base, labels = on_grid(limb["rest"], grid), on_grid(limb["labels"], grid)
+    skeleton = Skeleton((Bone("a", 1), Bone("b", 2, "a", "b")))
+    flexion = {"rest": 0.0, "p15": 15.0, "p30": 30.0, "p45": 45.0}
+    transforms = {p: {"a": np.eye(4), "b": rigid_matrix(rotation_matrix(limb["hinge"], np.radians(deg)),
+                                                        np.zeros(3), center=limb["center"])}
+                  for p, deg in flexion.items()}
+    body = on_grid(limb["body"].astype(np.uint8), grid)
+    scans = {p: deform_volume(base, limb["weights"], t, reference=grid, body=body).image
+             for p, t in transforms.items()}
+    registrations = {p: {b: {"matrix": m.tolist(), "ok": True} for b, m in t.items()} for p, t in transforms.items()}
+    summaries = bone_summaries(labels, skeleton)
+
+    out = leave_one_pose_out(base, scans, labels, skeleton, summaries, registrations, limb["weights"],
+                             base_pose="rest", body=body,
+                             joint_options={"margin_deg": 5.0})
+
+    assert out["skipped"] == {} and set(out["poses"]) == {"p15", "p30", "p45"}
+    for pose, record in out["poses"].items():
+        assert record["joints_fitted_from"] == sorted(set(flexion) - {pose})
+        assert record["sharpness"] == 1.0  # the other scans were made with the weights as they are
+        figures = record["figures"]
+        assert all("bone_dice_mean" not in f for f in figures.values()), figures
+        assert record["centroid_error_mm"]["all_angles"]["max"] < 0.05, (pose, record["centroid_error_mm"])
+        assert abs(figures["all_angles"]["ncc_smoothed"] - figures["registered"]["ncc_smoothed"]) < 1e-3
+    clipped = out["poses"]["p45"]
+    assert list(clipped["angles_beyond_limits_deg"]) == ["b"], clipped["angles_beyond_limits_deg"]
+    assert abs(abs(clipped["angles_beyond_limits_deg"]["b"]["flexion"]) - 10.0) < 0.5
+    assert clipped["centroid_error_mm"]["within_limits"]["max"] > 0.5
+    assert clipped["figures"]["within_limits"]["ncc_smoothed"] < clipped["figures"]["all_angles"]["ncc_smoothed"] - 0.01
+    inside = out["poses"]["p30"]
+    assert inside["angles_beyond_limits_deg"] == {}
+    assert inside["centroid_error_mm"]["within_limits"]["max"] < 0.05
