@@ -107,6 +107,21 @@ def test_twist_noise_about_the_bone_axis_does_not_make_a_ball():
     assert np.linalg.norm(d - (d @ axis) * axis) < 0.3 and abs(d @ axis - 2.0) < 0.3
 
 
+def test_a_turn_about_the_bone_axis_is_the_motion_not_its_noise():
+    """A joint that turns its bone about the bone's own axis (forearm rotation), with a little
+    swing noise: its motion is its twist, so it is fitted as a hinge along the bone, not left as
+    "no motion observed" (the swings alone are below the motion threshold)."""
+    rng = np.random.default_rng(7)
+    centre, bone = np.array([3.0, -2.0, 5.0]), _unit([0.2, 1.0, 0.1])
+    rels = [_jitter(_about(centre, bone, a), rng, rot_deg=0.5, trans_mm=0.02) for a in (20.0, 45.0, 70.0)]
+    fit = fit_centre(rels, centre + 4.0 * bone + np.array([1.0, 0.0, 0.0]), bone_axis=bone)
+    assert fit["rank"] == 2
+    assert np.degrees(np.arccos(min(1.0, abs(fit["axis"] @ bone)))) < 2.0
+    d = fit["center"] - centre
+    assert np.linalg.norm(d - (d @ bone) * bone) < 0.2  # on the bone's axis
+    assert fit["residual_mm"] < 0.1
+
+
 def test_no_motion_returns_the_prior():
     prior = np.array([1.0, 2.0, 3.0])
     fit = fit_centre([np.eye(4), _about(prior + 5, [0, 0, 1], 0.5)], prior)

@@ -24,7 +24,7 @@ the off-axis part of each rotation (the rotation about directions other than the
 Otherwise it is a hinge (rank 2).  By default (``exclude_twist``) the decision and the hinge axis
 use the swings of the rotations (their twist about the child's long axis removed): that twist is
 the least well registered rotation of a nearly axisymmetric bone and is not what tells a hinge
-from a ball.  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
+from a ball (unless the twist is most of the motion: :data:`SWING_SHARE`).  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
 not move (rank 0): the centre is the prior.
 
 * rank 3: a ball joint, ``c = p0 + V S^-1 U^T b``;
@@ -57,7 +57,7 @@ from volpipe.io import SPACE, InputError
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import invert_rigid
 
-__all__ = ["fit_joints", "joint_angles", "fit_centre", "prior_centre", "ANGLES"]
+__all__ = ["fit_joints", "joint_angles", "fit_centre", "prior_centre", "ANGLES", "SWING_SHARE"]
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +99,12 @@ def prior_centre(summaries: Mapping[str, Mapping[str, Any]], parent: str, child:
 
 
 # ----------------------------------------------------------------------------- centre fit
+SWING_SHARE = 0.5
+"""The least share of the motion the swings must hold for :func:`fit_centre` to decide on them
+(the twist noise of a long bone is a few degrees against tens of degrees of flexion: a share
+near 1; a joint that turns the bone about its own axis leaves the swings near 0)."""
+
+
 def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: float = 0.1,
                noise_deg: float = 3.0, min_motion_deg: float = 2.0,
                force_hinge: bool = False, bone_axis: np.ndarray | None = None) -> dict[str, Any]:
@@ -123,7 +129,12 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
         *swings* (each rotation with its twist about this axis removed): the twist of a long,
         nearly axisymmetric bone about its own axis is the least well registered rotation, and
         its noise would otherwise make a hinge look like a ball.  The centre is still fitted to
-        the full motions.  A single motion is always a hinge about its own rotation axis.
+        the full motions.  A single motion is always a hinge about its own rotation axis.  Where
+        the swings hold less than :data:`SWING_SHARE` of the motion (the largest singular value
+        of the stacked swings against that of the full rotations) the twist *is* the motion, not
+        its noise, and the full rotations decide: a joint that turns its bone about that bone's
+        own axis (forearm rotation), or a squat bone whose "long" axis from its centroid is
+        across the hinge.
 
     Returns
     -------
@@ -141,11 +152,12 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
     a = np.concatenate([m[:3, :3] - np.eye(3) for m in mats])
     b = np.concatenate([-(m[:3, :3] @ p0 + m[:3, 3] - p0) for m in mats])
     u, s, vt = np.linalg.svd(a, full_matrices=False)
+    s_dec, vt_dec = s, vt
     if bone_axis is not None and len(mats) > 1:  # decide the rank and hinge axis on the swings
         swings = np.concatenate([_swing(m[:3, :3], bone_axis) - np.eye(3) for m in mats])
-        _, s_dec, vt_dec = np.linalg.svd(swings, full_matrices=False)
-    else:
-        s_dec, vt_dec = s, vt
+        _, s_swing, vt_swing = np.linalg.svd(swings, full_matrices=False)
+        if s_swing[0] >= SWING_SHARE * s[0]:
+            s_dec, vt_dec = s_swing, vt_swing
     # s2 >= s1 / sqrt(2) for any stack of rotations, so a moving joint has rank 2 or 3
     if s_dec[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
         rank = 0
