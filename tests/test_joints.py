@@ -231,6 +231,22 @@ def test_fit_joints_with_two_poses_reports_hinges_and_uses_missing_bones_safely(
     assert pip["poses_used"] == ["p2"] and pip["rank"] == 2
 
 
+def test_a_hinge_that_turns_its_bone_about_the_bone_axis_keeps_that_axis_as_flexion():
+    """The distal bone turned about its own long axis (y, through the joint: forearm rotation):
+    fitted as a hinge whose axis and flexion axis are the bone's, the turns read as flexion."""
+    skel, transforms, summaries, (_, j2, _), _ = _chain()
+    turns = {"p1": 25.0, "p2": 50.0, "p3": 80.0}
+    for pose, deg in turns.items():
+        transforms[pose]["dist"] = transforms[pose]["prox"] @ _about(j2, [0.0, 1.0, 0.0], deg)
+    pip = fit_joints(skel, transforms, summaries, base_pose="base")["joints"][1]
+    assert (pip["kind"], pip["rank"]) == ("hinge", 2)
+    assert abs(abs(pip["axis"][1]) - 1.0) < 1e-6
+    np.testing.assert_allclose(pip["frame"]["flexion"], pip["axis"], atol=1e-12)
+    for pose, deg in turns.items():
+        obs = pip["observed_deg"][pose]
+        assert abs(obs["flexion"] - deg) < 1e-6 and abs(obs["abduction"]) < 1e-6 and abs(obs["twist"]) < 1e-6
+
+
 def test_fit_joints_bad_input():
     skel, transforms, summaries, _, _ = _chain()
     with pytest.raises(InputError, match="kinds"):

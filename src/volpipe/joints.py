@@ -229,8 +229,11 @@ def _frame(twist: np.ndarray, flexion: np.ndarray | None, *, keep_flexion: bool)
     if t is None:
         t = np.array([0.0, 0.0, 1.0])
     f = None if flexion is None else _unit(flexion)
-    if f is not None and abs(float(f @ t)) > 0.999:
-        f = None  # flexion along the bone: no usable twist direction
+    if f is not None and abs(float(f @ t)) > 0.999:  # flexion along the bone
+        if keep_flexion:
+            t = _perpendicular(f)  # a hinge that turns the bone about its own axis keeps that axis
+        else:
+            f = None  # no usable twist direction
     if f is None:
         f = _perpendicular(t)
     if keep_flexion:
