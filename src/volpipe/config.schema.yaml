@@ -103,7 +103,7 @@ properties:
           - {type: string, enum: [auto]}
           - {type: number, minimum: 1}
         default: auto
-        description: "power the soft-tissue weights are raised to (then renormalised; bone voxels stay one-hot): auto picks it from 1, 1.5, 2, 2.5, 3 by how well the base scan reposed with each agrees with the subject's other scanned poses (mean smoothed NCC); 1 keeps the weights as computed"
+        description: "power the soft-tissue weights are raised to (then renormalised; bone voxels stay one-hot): auto picks it from 1, 1.5, 2, 3, 4, 6 and 8 (and on by 12, 16 and 24 up to 32 while the largest power tried scores best) by how well the base scan reposed with each agrees with the subject's other scanned poses (mean smoothed NCC); 1 keeps the weights as computed"
   deform:
     type: object
     additionalProperties: false
