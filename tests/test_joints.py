@@ -122,6 +122,20 @@ def test_a_turn_about_the_bone_axis_is_the_motion_not_its_noise():
     assert fit["residual_mm"] < 0.1
 
 
+def test_a_joint_that_barely_moved_keeps_its_twist_noise_out():
+    """A joint whose swings are below the motion threshold, with a few degrees of twist noise about
+    the bone (most of its rotation, but within what registration does to a long bone): still "no
+    motion observed", the centre the prior, not a hinge along the bone fitted to the noise."""
+    rng = np.random.default_rng(3)
+    centre, bone = np.array([3.0, -2.0, 5.0]), _unit([0.2, 1.0, 0.1])
+    prior = centre + np.array([0.5, 0.0, 0.3])
+    rels = [_about(centre, [1.0, 0.0, 0.0], 0.4 * rng.normal()) @ _about(centre, bone, rng.normal(0.0, 5.0))
+            for _ in range(4)]
+    fit = fit_centre(rels, prior, bone_axis=bone)
+    assert fit["rank"] == 0
+    np.testing.assert_allclose(fit["center"], prior)
+
+
 def test_no_motion_returns_the_prior():
     prior = np.array([1.0, 2.0, 3.0])
     fit = fit_centre([np.eye(4), _about(prior + 5, [0, 0, 1], 0.5)], prior)

@@ -24,7 +24,7 @@ the off-axis part of each rotation (the rotation about directions other than the
 Otherwise it is a hinge (rank 2).  By default (``exclude_twist``) the decision and the hinge axis
 use the swings of the rotations (their twist about the child's long axis removed): that twist is
 the least well registered rotation of a nearly axisymmetric bone and is not what tells a hinge
-from a ball (unless the twist is most of the motion: :data:`SWING_SHARE`).  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
+from a ball (unless the twist is most of the motion and more than noise: :data:`SWING_SHARE`).  If ``s1`` is below ``2 sin(min_motion_deg / 2)`` the joint did
 not move (rank 0): the centre is the prior.
 
 * rank 3: a ball joint, ``c = p0 + V S^-1 U^T b``;
@@ -57,7 +57,7 @@ from volpipe.io import SPACE, InputError
 from volpipe.skeleton import Skeleton
 from volpipe.spatial import invert_rigid
 
-__all__ = ["fit_joints", "joint_angles", "fit_centre", "prior_centre", "ANGLES", "SWING_SHARE"]
+__all__ = ["fit_joints", "joint_angles", "fit_centre", "prior_centre", "ANGLES", "SWING_SHARE", "TWIST_MOTION_DEG"]
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,11 @@ SWING_SHARE = 0.5
 """The least share of the motion the swings must hold for :func:`fit_centre` to decide on them
 (the twist noise of a long bone is a few degrees against tens of degrees of flexion: a share
 near 1; a joint that turns the bone about its own axis leaves the swings near 0)."""
+TWIST_MOTION_DEG = 15.0
+"""The RMS rotation over the poses above which a twist that holds most of the motion is taken as
+the joint's motion (:data:`SWING_SHARE`); below it, it may be registration noise (the twist of a
+long, nearly axisymmetric bone is its least well registered rotation, off by several degrees) of a
+joint that barely moved, and the swings still decide."""
 
 
 def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: float = 0.1,
@@ -131,8 +136,9 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
         its noise would otherwise make a hinge look like a ball.  The centre is still fitted to
         the full motions.  A single motion is always a hinge about its own rotation axis.  Where
         the swings hold less than :data:`SWING_SHARE` of the motion (the largest singular value
-        of the stacked swings against that of the full rotations) the twist *is* the motion, not
-        its noise, and the full rotations decide: a joint that turns its bone about that bone's
+        of the stacked swings against that of the full rotations) and the RMS rotation is above
+        :data:`TWIST_MOTION_DEG`, the twist *is* the motion, not its noise, and the full
+        rotations decide: a joint that turns its bone about that bone's
         own axis (forearm rotation), or a squat bone whose "long" axis from its centroid is
         across the hinge.
 
@@ -156,7 +162,9 @@ def fit_centre(relatives: list[np.ndarray], prior: np.ndarray, *, rank_tol: floa
     if bone_axis is not None and len(mats) > 1:  # decide the rank and hinge axis on the swings
         swings = np.concatenate([_swing(m[:3, :3], bone_axis) - np.eye(3) for m in mats])
         _, s_swing, vt_swing = np.linalg.svd(swings, full_matrices=False)
-        if s_swing[0] >= SWING_SHARE * s[0]:
+        twist_is_motion = (s_swing[0] < SWING_SHARE * s[0]
+                           and s[0] / np.sqrt(len(mats)) >= 2.0 * np.sin(np.deg2rad(TWIST_MOTION_DEG) / 2.0))
+        if not twist_is_motion:
             s_dec, vt_dec = s_swing, vt_swing
     # s2 >= s1 / sqrt(2) for any stack of rotations, so a moving joint has rank 2 or 3
     if s_dec[0] < 2.0 * np.sin(np.deg2rad(min_motion_deg) / 2.0):
