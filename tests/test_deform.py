@@ -271,6 +271,46 @@ def test_scan_moves_labels_in_one_pass_with_the_pre_images_of_its_samples(scene)
         np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.parametrize("method", ["scan", "fixed-point"])
+def test_labels_moved_with_the_volume_are_those_moved_alone(scene, method, monkeypatch):
+    """``deform_volume(labels=...)`` reads the labels at the volume's own pre-images: the label map
+    of ``deform_labels`` with the same options, for each resampling rule, beside the volume of a
+    call without labels, and the scan conversion makes one pass for both; the baseline's
+    ``piecewise_rigid(labels=...)`` is ``piecewise_rigid_labels``'."""
+    tr = scene.flex(35.0, shift=(0.4, -0.3, 0.2))
+    body = scene.image((np.abs(scene.s) < 11.0).astype(np.uint8))
+    out = _grid(size=(28, 24, 21), spacing=(0.8, 0.75, 1.1), origin=(12.4, -6.6, 4.3), angle=0.3)
+    alone = deform.deform_volume(scene.rest, scene.weights, tr, reference=out, body=body, method=method)
+    passes = []
+    real = deform._deform_array
+    monkeypatch.setattr(deform, "_deform_array", lambda *a, **k: passes.append(1) or real(*a, **k))
+    for interpolation in deform.LABEL_INTERPOLATIONS:
+        passes.clear()
+        both = deform.deform_volume(scene.rest, scene.weights, tr, reference=out, body=body, method=method,
+                                    labels=scene.labels, label_interpolation=interpolation)
+        if method == "scan":
+            assert len(passes) == 1
+        expected = sitk.GetArrayFromImage(deform.deform_labels(scene.labels, scene.weights, tr, reference=out,
+                                                               body=body, method=method, interpolation=interpolation))
+        got = sitk.GetArrayFromImage(both.labels)
+        assert {1, 2} <= set(np.unique(got).tolist())
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(sitk.GetArrayFromImage(both.image), sitk.GetArrayFromImage(alone.image))
+        np.testing.assert_array_equal(sitk.GetArrayFromImage(both.valid), sitk.GetArrayFromImage(alone.valid))
+        baseline = deform.piecewise_rigid(scene.rest, scene.weights, tr, reference=out, body=body,
+                                          labels=scene.labels, label_interpolation=interpolation)
+        expected = deform.piecewise_rigid_labels(scene.labels, scene.weights, tr, reference=out, body=body,
+                                                 interpolation=interpolation)
+        np.testing.assert_array_equal(sitk.GetArrayFromImage(baseline.labels), sitk.GetArrayFromImage(expected))
+    elsewhere = sitk.Image([n - 1 for n in scene.labels.GetSize()], sitk.sitkUInt16)
+    elsewhere.CopyInformation(_grid(size=elsewhere.GetSize()))
+    for run in (deform.deform_volume, deform.piecewise_rigid):
+        with pytest.raises(InputError, match="not on the rest grid"):
+            run(scene.rest, scene.weights, tr, labels=elsewhere)
+        with pytest.raises(InputError, match="interpolation"):
+            run(scene.rest, scene.weights, tr, labels=scene.labels, label_interpolation="cubic")
+
+
 @pytest.mark.parametrize(("interpolation", "reference"), [("linear", sitk.sitkLabelLinear),
                                                          ("nearest", sitk.sitkNearestNeighbor)])
 def test_labels_moved_rigidly_match_simpleitk(scene, interpolation, reference):

@@ -80,7 +80,7 @@ import mmap
 import os
 import sys
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -193,11 +193,15 @@ class Deformed:
     residual_vox : ndarray of shape (Z, Y, X) or None
         ``|M(x) x - y|`` of the chosen pre-image in output-voxel units (NaN where no candidate
         was tried), when asked for.
+    labels : SimpleITK.Image or None
+        A label map on the rest grid moved through the same pre-images (0 where none was found),
+        when one was given.
     """
 
     image: sitk.Image
     valid: sitk.Image
     residual_vox: np.ndarray | None = None
+    labels: sitk.Image | None = None
 
 
 # ============================================================================ public API
@@ -219,6 +223,8 @@ def deform_volume(
     bone_priority: bool = True,
     body: sitk.Image | None = None,
     method: str = "scan",
+    labels: sitk.Image | None = None,
+    label_interpolation: str = "linear",
 ) -> Deformed:
     """Deform a rest volume with per-bone transforms (in memory, numba-parallel).
 
@@ -274,30 +280,43 @@ def deform_volume(
         point, as :func:`deform_chunked` does (the two agree voxel for voxel).  ``"scan"``
         needs ``weight_interpolation="linear"`` (the nearest voxel's weights make the forward
         map tear at every voxel face).
+    labels : SimpleITK.Image, optional
+        A label map on the rest grid to move with the volume, as :func:`deform_labels` moves it
+        with the same options (the same label map, voxel for voxel): the scan conversion reuses
+        the volume's pre-images, so that the labels cost no second pass.
+    label_interpolation : {"linear", "distance", "nearest"}
+        How ``labels`` are resampled (:func:`deform_labels`' ``interpolation``).
 
     Returns
     -------
     Deformed
-        Image (float32) and valid mask on the output grid.
+        Image (float32) and valid mask on the output grid (and the moved ``labels``).
 
     Raises
     ------
     InputError
-        If a bone lacks a transform, a transform is not a finite 4x4 matrix, or an option is bad.
+        If a bone lacks a transform, a transform is not a finite 4x4 matrix, ``labels`` is not an
+        integer map on the rest grid, or an option is bad.
     """
     out = reference if reference is not None else rest
+    label_arr = _check_labels_on(labels, rest, label_interpolation)
     rest_arr = sitk.GetArrayViewFromImage(rest).astype(np.float32, copy=False)
-    image, status, residual, _ = _deform_array(
-        rest_arr, _grid_of(rest), weights, transforms, _grid_of(out),
-        blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
-        default=default, weight_interpolation=weight_interpolation, nearest_sample=False,
-        segment=segment, coarse=coarse, want_residual=return_residual,
-        bone_priority=bone_priority, body=_body_array(body, rest), method=method,
-    )
+    body_arr = _body_array(body, rest)
+    options = dict(blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
+                   weight_interpolation=weight_interpolation, segment=segment, coarse=coarse,
+                   bone_priority=bone_priority, body=body_arr, method=method)
+    image, status, residual, pre = _deform_array(
+        rest_arr, _grid_of(rest), weights, transforms, _grid_of(out), default=default, nearest_sample=False,
+        want_residual=return_residual, want_pre=labels is not None, **options)
+    moved_labels = None
+    if labels is not None:
+        move = _kernel_move(labels, weights, transforms, out, options, known=(status, pre))
+        moved_labels = _move_labels(labels, label_arr, move, reference, label_interpolation)
     return Deformed(
         image=_image_like(image, out),
         valid=_image_like(status, out),
         residual_vox=residual if return_residual else None,
+        labels=moved_labels,
     )
 
 
@@ -342,19 +361,35 @@ def deform_labels(
     SimpleITK.Image
         Label map of ``labels``' pixel type on the output grid; 0 where no pre-image was found.
     """
-    arr = _check_labels(labels)
+    arr = _check_labels(labels, interpolation)
     options = dict(blend=blend, iterations=iterations, tolerance=tolerance, max_residual=max_residual,
-                   segment=segment, coarse=coarse, bone_priority=bone_priority, body=_body_array(body, labels),
-                   method=method)
+                   weight_interpolation="linear", segment=segment, coarse=coarse, bone_priority=bone_priority,
+                   body=_body_array(body, labels), method=method)
+    move = _kernel_move(labels, weights, transforms, reference if reference is not None else labels, options)
+    return _move_labels(labels, arr, move, reference, interpolation)
 
-    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        image, status, _, pre = _deform_array(
-            values, _grid_of(labels), weights, transforms, _grid_of(reference if reference is not None else labels),
-            default=0.0, weight_interpolation="linear", nearest_sample=nearest, want_residual=False,
-            want_pre=want_pre, **options)
+
+_Move = Callable[[np.ndarray, bool, bool], tuple[np.ndarray | None, np.ndarray, np.ndarray | None]]
+
+
+def _kernel_move(labels: sitk.Image, weights: VoxelWeights, transforms: Mapping[str, np.ndarray],
+                 out: sitk.Image, options: Mapping[str, Any], *,
+                 known: tuple[np.ndarray, np.ndarray | None] | None = None) -> _Move:
+    """The ``move`` of :func:`_move_labels` by the SSD's kernels with ``options`` (those of
+    :func:`_deform_array` that choose the pre-images): it deforms a rest array on the grid of
+    ``labels`` onto ``out``'s grid.  ``known`` (status, pre-images) of a pass already made with the
+    same options is returned for the pass that asks for pre-images, where it holds them (the scan
+    conversion's), instead of computing them again."""
+
+    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
+        if known is not None and known[1] is not None:
+            return None, known[0], known[1]  # the labels are read at the known pre-images
+        image, status, _, pre = _deform_array(values, _grid_of(labels), weights, transforms, _grid_of(out),
+                                              default=0.0, nearest_sample=nearest, want_residual=False,
+                                              want_pre=want_pre, **options)
         return image, status, pre
 
-    return _move_labels(labels, arr, move, reference, interpolation)
+    return move
 
 
 def piecewise_rigid_labels(
@@ -373,24 +408,45 @@ def piecewise_rigid_labels(
     with the same label resampling; ``body`` as :func:`piecewise_rigid` (the same ``body`` gives
     the volume's pre-images).
     """
-    arr = _check_labels(labels)
+    arr = _check_labels(labels, interpolation)
     hard = _hard_assignment(labels_or_weights, bone_labels)
-    label_grid = _grid_of(labels)
     pre, found = _rigid_preimages(hard, transforms, _grid_of(reference if reference is not None else labels),
-                                  max_residual=0.5, body=_body_array(body, labels), body_grid=label_grid)
+                                  max_residual=0.5, body=_body_array(body, labels), body_grid=_grid_of(labels))
+    return _move_labels(labels, arr, _rigid_move(labels, pre, found), reference, interpolation)
 
-    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+
+def _rigid_move(labels: sitk.Image, pre: np.ndarray, found: np.ndarray) -> _Move:
+    """The ``move`` of :func:`_move_labels` by the baseline's pre-images ``pre`` where ``found``:
+    a rest array on the grid of ``labels`` sampled there."""
+    label_grid = _grid_of(labels)
+
+    def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
         image, status = _sample_at(values, label_grid, pre, found, nearest=nearest, default=0.0)
         return image, status, pre
 
-    return _move_labels(labels, arr, move, reference, interpolation)
+    return move
 
 
-def _check_labels(labels: sitk.Image) -> np.ndarray:
+def _check_labels(labels: sitk.Image, interpolation: str) -> np.ndarray:
+    if interpolation not in LABEL_INTERPOLATIONS:
+        raise InputError(f"deform_labels: interpolation must be one of {list(LABEL_INTERPOLATIONS)}, "
+                         f"got {interpolation!r}")
     arr = sitk.GetArrayViewFromImage(labels)
     if arr.dtype.kind == "f" or (arr.size and (int(np.max(arr)) >= 2**24 or int(np.min(arr)) < 0)):
         raise InputError("deform_labels: labels must be an integer image with values from 0 to below 2**24")
     return arr
+
+
+def _check_labels_on(labels: sitk.Image | None, rest: sitk.Image, interpolation: str) -> np.ndarray | None:
+    """The array of ``labels`` moved with ``rest`` (checked: an integer map on the rest grid), or
+    None without labels."""
+    if labels is None:
+        return None
+    if tuple(labels.GetSize()) != tuple(rest.GetSize()) or not np.allclose(
+            index_to_physical_matrix(labels), index_to_physical_matrix(rest), atol=1e-4):
+        raise InputError(f"deform: the label map to move with the volume (size {labels.GetSize()}) is not on the "
+                         f"rest grid (size {rest.GetSize()}, same spacing, origin and direction needed)")
+    return _check_labels(labels, interpolation)
 
 
 def _body_array(body: sitk.Image | None, rest: sitk.Image) -> np.ndarray | None:
@@ -414,17 +470,18 @@ def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk
     pre-images (physical, (Z, Y, X, 3)) come from the scan conversion, which keeps them in the
     one pass that it makes; the fixed point keeps none (None), and the pre-images are then read
     back by moving the rest index coordinates (three passes), which trilinear sampling
-    reproduces exactly."""
+    reproduces exactly.  A ``move`` that holds the pre-images of an earlier pass returns them
+    with no image (None): the labels are then read at them, nearest ones too."""
     out = reference if reference is not None else labels
-    if interpolation not in LABEL_INTERPOLATIONS:
-        raise InputError(f"deform_labels: interpolation must be one of {list(LABEL_INTERPOLATIONS)}, "
-                         f"got {interpolation!r}")
     if interpolation == "nearest":
-        image, _, _ = move(arr.astype(np.float32), True, False)
-        return _image_like(image.astype(arr.dtype), out)
-    index = [np.broadcast_to(np.arange(n, dtype=np.float32).reshape([-1 if a == k else 1 for a in range(3)]), arr.shape)
-             for k, n in enumerate(arr.shape)]  # z, y, x: views, made whole only when moved
-    moved, status, pre = move(index[0], False, True)
+        image, status, pre = move(arr.astype(np.float32), True, False)
+        if image is not None:
+            return _image_like(image.astype(arr.dtype), out)
+        moved = None
+    else:
+        index = [np.broadcast_to(np.arange(n, dtype=np.float32).reshape([-1 if a == k else 1 for a in range(3)]),
+                                 arr.shape) for k, n in enumerate(arr.shape)]  # z, y, x: views, made whole when moved
+        moved, status, pre = move(index[0], False, True)
     valid = status == _VALID
     if pre is not None:  # the rest grid's continuous index (x, y, z) of the physical pre-images
         to_index = _grid_of(labels).to_index
@@ -433,6 +490,10 @@ def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk
         coordinates = [moved, *(move(coordinate, False, False)[0] for coordinate in index[1:])]
         u = np.stack([c[valid] for c in coordinates]).astype(np.float64)  # (3, N) z, y, x
     shape = np.asarray(arr.shape)[:, None]
+    if interpolation == "nearest":  # as the kernels' nearest sample: clamped, rounded half up
+        result = np.zeros(valid.shape, arr.dtype)
+        result[valid] = arr[tuple(np.floor(np.clip(u, 0.0, shape - 1.0) + 0.5).astype(np.int64))]
+        return _image_like(result, out)
     u = np.clip(u, 0.0, shape - 1.0)
     i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(shape - 2, 0))
     f = u - i0
@@ -546,6 +607,8 @@ def piecewise_rigid(
     default: float = 0.0,
     nearest_sample: bool = False,
     body: sitk.Image | None = None,
+    labels: sitk.Image | None = None,
+    label_interpolation: str = "linear",
 ) -> Deformed:
     """Baseline without blending: every rest voxel follows its nearest bone rigidly.
 
@@ -571,6 +634,9 @@ def piecewise_rigid(
         Body mask of the rest volume (non-zero inside the skin; on the rest grid), as
         :func:`deform_volume`'s: where two bones' soft tissue lands on the same output voxel,
         tissue wins over air.
+    labels, label_interpolation
+        A label map on the rest grid to move through the same pre-images, as
+        :func:`piecewise_rigid_labels` moves it (which takes ``max_residual`` 0.5, the default).
 
     Returns
     -------
@@ -589,12 +655,17 @@ def piecewise_rigid(
     hard = _hard_assignment(labels_or_weights, bone_labels)
     out = reference if reference is not None else rest
     _check_max_residual(max_residual)
+    label_arr = _check_labels_on(labels, rest, label_interpolation)
     rest_grid = _grid_of(rest)
     pre, found = _rigid_preimages(hard, transforms, _grid_of(out), max_residual=float(max_residual),
                                   body=_body_array(body, rest), body_grid=rest_grid)
     image, status = _sample_at(sitk.GetArrayViewFromImage(rest), rest_grid, pre, found,
                                nearest=bool(nearest_sample), default=float(default))
-    return Deformed(image=_image_like(image, out), valid=_image_like(status, out))
+    moved_labels = None
+    if labels is not None:
+        moved_labels = _move_labels(labels, label_arr, _rigid_move(labels, pre, found), reference,
+                                    label_interpolation)
+    return Deformed(image=_image_like(image, out), valid=_image_like(status, out), labels=moved_labels)
 
 
 def _rigid_preimages(hard: _HardAssignment, transforms: Mapping[str, np.ndarray], out_grid: _Grid, *,

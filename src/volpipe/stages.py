@@ -659,34 +659,32 @@ def repose_scan(
     body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
     background = segment.air_level(base_image, body)  # what voxels without a pre-image hold
 
+    bones_moved = dict(labels=label_image, label_interpolation=deform.BONE_LABEL_INTERPOLATION)
+
     def ssd() -> Any:
-        if engine == "memory":
+        if engine == "memory":  # the labels at the volume's own pre-images
             return deform.deform_volume(base_image, voxel_weights, transforms, reference=scan_image, blend=blend,
-                                        body=body, default=background, method=method)
+                                        body=body, default=background, method=method, **bones_moved)
         image, valid = _ssd_chunked(base_image, body, weights, transforms, scan_image, blend=blend, method=method,
                                     chunks=opts.get("chunks"), scheduler=scheduler,
                                     out_image=Path(out_image), threads=threads, default=background)
-        return deform.Deformed(image=image, valid=valid)
+        moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
+                                            blend=blend, body=body, method=method,
+                                            interpolation=deform.BONE_LABEL_INTERPOLATION)
+        return deform.Deformed(image=image, valid=valid, labels=moved_labels)
 
     figures: dict[str, Any] = {}
     for name, run in (
         ("ssd", ssd),
         ("piecewise_rigid", lambda: deform.piecewise_rigid(base_image, voxel_weights, transforms,
-                                                            reference=scan_image, default=background, body=body)),
+                                                            reference=scan_image, default=background, body=body,
+                                                            **bones_moved)),
     ):
         start = time.perf_counter()
         result = run()
         seconds = time.perf_counter() - start
-        if name == "ssd":
-            moved_labels = deform.deform_labels(label_image, voxel_weights, transforms, reference=scan_image,
-                                                blend=blend, body=body, method=method,
-                                                interpolation=deform.BONE_LABEL_INTERPOLATION)
-        else:
-            moved_labels = deform.piecewise_rigid_labels(label_image, voxel_weights, transforms,
-                                                         reference=scan_image, body=body,
-                                                         interpolation=deform.BONE_LABEL_INTERPOLATION)
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
-                                        reposed_labels=moved_labels, true_labels=truth,
+                                        reposed_labels=result.labels, true_labels=truth,
                                         skeleton=skel, joint_centers=np.array(centers_pose))
         figures[name] = figs  # timings go to the log only: data files must be reproducible
         log.info("%s (%.1f s): %s", name, seconds, {k: v for k, v in figs.items() if not isinstance(v, dict)})

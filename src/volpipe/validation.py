@@ -187,13 +187,11 @@ def leave_one_pose_out(
             centres = np.array([apply_matrix(transforms[j["parent"]], np.asarray(j["center"], float))
                                 for j in fitted["joints"]])
             moved = deform.deform_volume(base, sharpened, transforms, reference=scan, blend=blend, body=body,
-                                         default=background, method=method)
-            moved_labels = (deform.deform_labels(labels, sharpened, transforms, reference=scan, blend=blend,
-                                                 body=body, method=method,
-                                                 interpolation=deform.BONE_LABEL_INTERPOLATION)
-                            if truth is not None else None)
+                                         default=background, method=method,
+                                         labels=labels if truth is not None else None,
+                                         label_interpolation=deform.BONE_LABEL_INTERPOLATION)
             record["figures"][row] = evaluate.compare_to_scan(
-                moved.image, scan, valid=moved.valid, reposed_labels=moved_labels, true_labels=truth,
+                moved.image, scan, valid=moved.valid, reposed_labels=moved.labels, true_labels=truth,
                 skeleton=skeleton, joint_centers=centres)
             if row != "registered":
                 err = {b: float(np.linalg.norm((transforms[b] - registered[b])[:3]
