@@ -378,8 +378,8 @@ def _kernel_move(labels: sitk.Image, weights: VoxelWeights, transforms: Mapping[
     """The ``move`` of :func:`_move_labels` by the SSD's kernels with ``options`` (those of
     :func:`_deform_array` that choose the pre-images): it deforms a rest array on the grid of
     ``labels`` onto ``out``'s grid.  ``known`` (status, pre-images) of a pass already made with the
-    same options is returned for the pass that asks for pre-images, where it holds them (the scan
-    conversion's), instead of computing them again."""
+    same options, where it holds the pre-images (the scan conversion's), is returned instead of
+    any pass, with no image (None): the labels are then read at those pre-images."""
 
     def move(values: np.ndarray, nearest: bool, want_pre: bool) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
         if known is not None and known[1] is not None:
