@@ -13,6 +13,7 @@ from volpipe.render import Camera
 from volpipe.report import (
     difference_image,
     frame_montage,
+    leave_one_out_chart,
     registration_overlay,
     segmentation_overlay,
     skeleton_overlay,
@@ -160,3 +161,36 @@ def test_frame_montage(tmp_path):
         frame_montage([], tmp_path / "e.png")
     with pytest.raises(InputError, match="at least 50"):
         frame_montage(frames, tmp_path / "e.png", size=(10, 10))
+
+
+def _loo_record(*, truth: bool = True) -> dict:
+    def figures(ncc: float) -> dict:
+        out = {"ncc_smoothed": ncc, "ncc_smoothed_near_joints": ncc - 0.05, "skin_distance_mm": 1.0 - ncc}
+        return out | ({"bone_dice_mean": ncc - 0.08} if truth else {})
+
+    poses = {}
+    for k, ncc in enumerate((0.99, 0.98, 0.97), start=1):
+        poses[f"pose{k}"] = {
+            "figures": {"all_angles": figures(ncc - 0.002), "within_limits": figures(ncc - 0.04 * (k == 2)),
+                        "registered": figures(ncc)},
+            "centroid_error_mm": {row: {"mean": 0.1 * k, "max": 0.3 * k, "bone": "finger"}
+                                  for row in ("all_angles", "within_limits")},
+            "angles_beyond_limits_deg": {"finger_joint": {"flexion": 12.5}} if k == 2 else {},
+        }
+    return {"poses": poses, "skipped": {"pose4": "bones without a registration that passed its checks: ['finger']"}}
+
+
+def test_leave_one_out_chart(tmp_path):
+    """Drawn with and without true labels, and for a subject none of whose poses could be left out;
+    a record without a row's figures is refused with the file named."""
+    _check_png(leave_one_out_chart(_loo_record(), tmp_path / "loo.png", size=(500, 1100)), (500, 1100))
+    _check_png(leave_one_out_chart(_loo_record(truth=False), tmp_path / "no-truth.png", size=(500, 1100)),
+               (500, 1100))
+    empty = leave_one_out_chart({"poses": {}, "skipped": {"pose1": "no other pose to fit the joints from"}},
+                                tmp_path / "empty.png", size=(300, 600))
+    assert iio.imread(empty).shape[:2] == (300, 600)
+    broken = _loo_record()
+    del broken["poses"]["pose1"]["figures"]["within_limits"]
+    with pytest.raises(InputError, match=r"broken\.png.*pose1.*within_limits"):
+        leave_one_out_chart(broken, tmp_path / "broken.png")
+    assert not (tmp_path / "broken.png").exists()

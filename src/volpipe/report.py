@@ -31,6 +31,7 @@ __all__ = [
     "weight_maps",
     "difference_image",
     "frame_montage",
+    "leave_one_out_chart",
 ]
 
 _DPI = 100
@@ -491,6 +492,87 @@ def frame_montage(
         ax.imshow(np.asarray(frames[k]), interpolation="nearest")
         ax.set_title(f"frame {k}", fontsize=8)
     fig.suptitle(f"{title} ({len(frames)} frames)", fontsize=10)
+    return _save(fig, path)
+
+
+# the leave-one-out chart's panels: (figure key, axis label, higher is better)
+_LOO_PANELS = (("ncc_smoothed", "smoothed NCC", True), ("ncc_smoothed_near_joints", "smoothed NCC near joints", True),
+               ("bone_dice_mean", "bone Dice (mean)", True), ("skin_distance_mm", "skin distance (mm)", False))
+_LOO_ROWS = {"all_angles": "all angles", "within_limits": "angles within limits", "registered": "registered"}
+
+
+def leave_one_out_chart(
+    record: Mapping[str, Any],
+    path: str | os.PathLike[str],
+    *,
+    size: tuple[int, int] = (700, 1200),
+    title: str = "leave one pose out",
+) -> Path:
+    """The leave-one-pose-out figures (``validation/leave-one-out.json``) per left-out pose: the
+    agreement figures with its scan of each way of reaching it, and the bone centroids' distance
+    to the registered ones; the clipped angles and the skipped poses are listed below.
+
+    Parameters
+    ----------
+    record : mapping
+        :func:`volpipe.validation.leave_one_pose_out`'s record (``poses``, ``skipped``).
+    path : path-like
+    size : (height, width)
+
+    Raises
+    ------
+    InputError
+        If a pose's record lacks the figures of a row (a file that is not leave-one-out's).
+    """
+    poses = dict(record.get("poses") or {})
+    skipped = dict(record.get("skipped") or {})
+    for pose, entry in poses.items():
+        missing = [row for row in _LOO_ROWS if row not in entry.get("figures", {})]
+        if missing:
+            raise InputError(f"leave_one_out_chart {path}: pose {pose!r} has no figures for {missing} "
+                             "(not a leave-one-out record?)")
+    panels = [(key, label, higher) for key, label, higher in _LOO_PANELS
+              if poses and all(key in entry["figures"]["registered"] for entry in poses.values())]
+    fig = _figure(size)
+    notes = [f"{pose}: clipped " + ", ".join(f"{joint} {axis} {angle:+.1f} deg" for joint, angles in clipped.items()
+                                             for axis, angle in angles.items())
+             for pose, entry in poses.items() if (clipped := entry.get("angles_beyond_limits_deg"))]
+    notes += [f"{pose}: skipped ({reason})" for pose, reason in skipped.items()]
+    if not poses:
+        fig.text(0.5, 0.5, "no pose could be left out", ha="center", va="center", fontsize=12)
+    else:
+        axes = fig.subplots(1, len(panels) + 1, squeeze=False)[0]
+        names = list(poses)
+        x = np.arange(len(names))
+        width = 0.8 / len(_LOO_ROWS)
+        colours = _colours(len(_LOO_ROWS))
+        for ax, (key, label, higher) in zip(axes, panels, strict=False):
+            for r, (row, row_label) in enumerate(_LOO_ROWS.items()):
+                values = [float(poses[p]["figures"][row][key]) for p in names]
+                ax.bar(x + (r - 1) * width, values, width, color=colours[r], label=row_label)
+            values = np.array([float(poses[p]["figures"][row][key]) for p in names for row in _LOO_ROWS])
+            lo, hi = float(values.min()), float(values.max())
+            pad = 0.1 * (hi - lo) + 1e-3 * max(abs(hi), 1e-3)
+            ax.set_ylim(max(lo - pad, 0.0) if higher else 0.0, hi + pad)  # higher-is-better: zoomed
+            ax.set_title(label + ("" if higher else ", lower is better"), fontsize=9)
+        ax = axes[-1]
+        for r, row in enumerate(("all_angles", "within_limits")):
+            errors = [poses[p]["centroid_error_mm"].get(row, {}) for p in names]
+            ax.bar(x + (r - 1) * width, [float(e.get("mean", np.nan)) for e in errors], width,
+                   color=colours[r], label=_LOO_ROWS[row])
+            ax.scatter(x + (r - 1) * width, [float(e.get("max", np.nan)) for e in errors], color="k", marker="_",
+                       s=80, zorder=3)
+        ax.set_title("bone centroid to registered (mm):\nbars mean, ticks max", fontsize=9)
+        for ax in axes:
+            ax.set_xticks(x, names, fontsize=8)
+            ax.tick_params(axis="y", labelsize=8)
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    lines = [f"{title}: each pose reached from the joints and weights fitted without it"]
+    lines += [line for note in notes for line in textwrap.wrap(note, width=max(40, size[1] // 7))]
+    fig.suptitle("\n".join(lines), fontsize=9)
+    if poses:
+        fig.subplots_adjust(top=max(0.5, 0.9 - 0.03 * len(lines)), bottom=0.1, left=0.05, right=0.98, wspace=0.35)
     return _save(fig, path)
 
 

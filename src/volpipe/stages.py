@@ -915,6 +915,13 @@ def plot_reposed(*, image: PathLike, scan: PathLike, figures: PathLike, out_figu
                             title=f"reposed {record['base_pose']} -> {record['pose']} vs scan")
 
 
+def plot_leave_one_out(*, figures: PathLike, out_figure: PathLike) -> None:
+    """The leave-one-pose-out figures (``validation/leave-one-out.json``) as a chart."""
+    from volpipe import report
+
+    report.leave_one_out_chart(read_json(figures, what="leave-one-out figures"), out_figure)
+
+
 def plot_animation(*, frames: PathLike, out_figure: PathLike) -> None:
     """A montage of sample frames of an animation."""
     import imageio.v3 as iio

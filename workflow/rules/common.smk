@@ -87,7 +87,7 @@ def all_targets():
         targets += [f"{root}/registration/{p}.json" for p in subject.poses]
         targets += [f"{root}/reposed/{p}.json" for p in subject.other_poses]
         if len(subject.other_poses) >= 2:  # leaving one out leaves another to fit the joints from
-            targets.append(f"{root}/validation/leave-one-out.json")
+            targets += [f"{root}/validation/leave-one-out.json", f"{root}/qc/leave-one-out.png"]
         targets += [f"{root}/animation/{name}.gif" for name in animations()]
         targets += [f"{root}/qc/{name}.png" for name in ("segmentation", "skeleton", "weights")]
         targets += [f"{root}/qc/registration-{p}.png" for p in subject.other_poses]

@@ -122,6 +122,28 @@ rule plot_reposed:
         "../scripts/plot_reposed.py"
 
 
+rule plot_leave_one_out:
+    input:
+        figures=rules.leave_one_out.output.figures,
+    output:
+        figure=report(f"{RESULTS}/{{subject}}/qc/leave-one-out.png", category="{subject}",
+                      subcategory="5 volume SSD", caption="../report/leave_one_out_chart.rst"),
+    log:
+        f"{RESULTS}/{{subject}}/logs/plot_leave_one_out.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/{{subject}}/plot_leave_one_out.tsv"
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=5,
+    group:
+        "subject"
+    conda:
+        "../envs/volpipe.yaml"
+    script:
+        "../scripts/plot_leave_one_out.py"
+
+
 rule plot_animation:
     input:
         frames=rules.render_animation.output.frames,
