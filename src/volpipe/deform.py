@@ -442,10 +442,7 @@ def _check_labels_on(labels: sitk.Image | None, rest: sitk.Image, interpolation:
     None without labels."""
     if labels is None:
         return None
-    if tuple(labels.GetSize()) != tuple(rest.GetSize()) or not np.allclose(
-            index_to_physical_matrix(labels), index_to_physical_matrix(rest), atol=1e-4):
-        raise InputError(f"deform: the label map to move with the volume (size {labels.GetSize()}) is not on the "
-                         f"rest grid (size {rest.GetSize()}, same spacing, origin and direction needed)")
+    _check_on_rest_grid(labels, rest, "the label map to move with the volume")
     return _check_labels(labels, interpolation)
 
 
@@ -453,11 +450,17 @@ def _body_array(body: sitk.Image | None, rest: sitk.Image) -> np.ndarray | None:
     """The body mask as a uint8 array on the rest grid (checked), or None."""
     if body is None:
         return None
-    if tuple(body.GetSize()) != tuple(rest.GetSize()) or not np.allclose(
-            index_to_physical_matrix(body), index_to_physical_matrix(rest), atol=1e-4):
-        raise InputError(f"deform: the body mask (size {body.GetSize()}) is not on the rest grid "
-                         f"(size {rest.GetSize()}, same spacing, origin and direction needed)")
+    _check_on_rest_grid(body, rest, "the body mask")
     return np.ascontiguousarray(sitk.GetArrayViewFromImage(body) != 0, dtype=np.uint8)
+
+
+def _check_on_rest_grid(image: sitk.Image, rest: sitk.Image, what: str) -> None:
+    """Raise unless ``image`` (``what`` it is, for the message) lies on the rest grid: the same size
+    and index-to-physical matrix (spacing, origin and direction) within 1e-4."""
+    if tuple(image.GetSize()) != tuple(rest.GetSize()) or not np.allclose(
+            index_to_physical_matrix(image), index_to_physical_matrix(rest), atol=1e-4):
+        raise InputError(f"deform: {what} (size {image.GetSize()}) is not on the rest grid "
+                         f"(size {rest.GetSize()}, same spacing, origin and direction needed)")
 
 
 def _move_labels(labels: sitk.Image, arr: np.ndarray, move: Any, reference: sitk.Image | None,
