@@ -650,11 +650,10 @@ def repose_scan(
     from volpipe.skeleton import skeleton_from_records
 
     skel = skeleton_from_records(skel_json["bones"], source=str(skeleton))
-    centers = [np.asarray(j["center"], dtype=float) for j in skel_json["joints"]]
-    centers_pose = []
-    for j, c in zip(skel_json["joints"], centers, strict=True):
-        t = transforms[j["parent"]]
-        centers_pose.append(t[:3, :3] @ c + t[:3, 3])
+    from volpipe.spatial import apply_matrix
+
+    centers_pose = np.array([apply_matrix(transforms[j["parent"]], np.asarray(j["center"], dtype=float))
+                             for j in skel_json["joints"]])  # each joint centre carried by its parent
 
     body = segment.body_mask(base_image)  # the weights stage's mask: tissue wins over air in folds
     background = segment.air_level(base_image, body)  # what voxels without a pre-image hold
@@ -685,7 +684,7 @@ def repose_scan(
         seconds = time.perf_counter() - start
         figs = evaluate.compare_to_scan(result.image, scan_image, valid=result.valid,
                                         reposed_labels=result.labels, true_labels=truth,
-                                        skeleton=skel, joint_centers=np.array(centers_pose))
+                                        skeleton=skel, joint_centers=centers_pose)
         figures[name] = figs  # timings go to the log only: data files must be reproducible
         log.info("%s (%.1f s): %s", name, seconds, {k: v for k, v in figs.items() if not isinstance(v, dict)})
         if name == "ssd":
