@@ -1334,6 +1334,32 @@ def test_scan_conversion_needs_trilinear_weights(scene):
         deform.deform_volume(scene.rest, scene.weights, scene.flex(10.0), method="newton")
 
 
+@pytest.mark.parametrize("degrees, with_body", [(35.0, True), (60.0, False)])
+def test_cells_scanned_by_one_affine_map_lose_no_voxel_of_their_tetrahedra(scene, degrees, with_body, monkeypatch):
+    """A linear cell whose corners one affine map fits within what its error budget leaves is
+    scanned as one region, a little wider than its own: every output voxel that the cells'
+    tetrahedra give a pre-image still gets one, its residual grows by at most that budget, and
+    the image barely changes."""
+    tr = scene.flex(degrees, shift=(0.3, 0.2, -0.1))
+    body = scene.image((np.abs(scene.s) < 11.0).astype(np.uint8)) if with_body else None
+    budgets = []
+    real = deform._affine_budget
+    monkeypatch.setattr(deform, "_affine_budget", lambda *a, **k: budgets.append(real(*a, **k)) or budgets[-1])
+    whole = deform.deform_volume(scene.rest, scene.weights, tr, body=body, return_residual=True)
+    monkeypatch.setattr(deform, "_affine_budget", lambda plan, *a, **k: np.full(plan.shape, -1.0))
+    tets = deform.deform_volume(scene.rest, scene.weights, tr, body=body, return_residual=True)
+    (budget,) = budgets
+    # half of what a linear cell may still take: 3 x tolerance (0.05), in the air half max_residual (0.5)
+    assert np.mean(budget >= 0) > 0.3 and 0 < budget.max() <= 0.5 * (0.25 if with_body else 0.15) + 1e-12
+    v_whole, v_tets = (sitk.GetArrayFromImage(r.valid) > 0 for r in (whole, tets))
+    assert not np.any(v_tets & ~v_whole)
+    both = v_whole & v_tets
+    diff = np.abs(sitk.GetArrayFromImage(whole.image) - sitk.GetArrayFromImage(tets.image))[both]
+    assert diff.max() > 0  # some cells took one map
+    assert diff.max() < 0.002 * float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
+    assert np.all(whole.residual_vox[both] <= tets.residual_vox[both] + budget.max() + 1e-6)
+
+
 def test_cut_cells_meet_whole_cells_without_cracks(monkeypatch):
     """Stretched tissue: the cells of the ramp are cut into sub-cells beside cells that are not;
     every output voxel whose exact pre-image lies inside the grid gets one, within the residual

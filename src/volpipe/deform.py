@@ -19,7 +19,9 @@ tetrahedra whose corners are mapped forward exactly, every output voxel inside a
 tetrahedron takes the pre-image of the tetrahedron's affine map, and where the blend bends over
 a cell (measured at its centre and face centres) that pre-image starts the chord iteration
 ``x <- x + A (y - M(x) x)`` (``A`` the tetrahedron's inverse) down to ``tolerance``; cells whose
-blend bends further than ``max_residual`` are cut in two along each axis first.  Bone priority
+blend bends further than ``max_residual`` are cut in two along each axis first; a cell whose
+blend is so nearly affine that one affine map of its corners stays within its error budget is
+scanned whole by that map instead of tetrahedron by tetrahedron.  Bone priority
 and body priority decide between the pre-images of a fold, as below.  A cell wholly in the air
 (with a body mask) whose blend bends by more than ``0.8 * max_residual`` gives no pre-images.
 
@@ -174,6 +176,7 @@ _RIGID_SLAB_VOXELS = 1 << 20
 # _SCAN_AIR_KEPT times max_residual, polished up to _SCAN_AIR times max_residual and gives no
 # pre-image above
 _SCAN_LINEAR, _SCAN_AIR_KEPT, _SCAN_AIR = 3.0, 0.5, 0.8
+_SCAN_AFFINE = 0.5  # of the error a linear cell may still take, what one affine map of it may add
 _SCAN_SPLIT = 2  # a fine cell is cut into this many sub-cells along each axis
 # the scan conversion's kernels, serial (one chunked block per dask task) and parallel (in memory)
 _SCAN_KERNELS = {False: (_lattice_serial, _cells_serial, _fine_nodes_serial, _scan_serial),
@@ -1442,6 +1445,7 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
                                               fwd, dq, code, oti, c0)
     fine_polish = (fine_err > _SCAN_LINEAR * tolerance) | fine_changes
     plan[~scanned] = _SKIP  # after the fine corners, which look at the neighbours' plans
+    affine = _affine_budget(plan, err, klass, tolerance=tolerance, max_residual=max_residual)
     fine_slot = np.full(plan.shape, -1, np.int64)
     fine_slot[tuple(fine_cells.T)] = np.arange(len(fine_cells))
     out = np.full(out_shape, default, np.float32)
@@ -1449,7 +1453,7 @@ def _scan_box(weights: _ScanWeights, rest: _ScanRest, mats: _BoneMatrices, out_g
     pre = np.zeros((*out_shape, 3) if keep_pre else (1, 1, 1, 3))
     previous_chunksize = numba.set_parallel_chunksize(1) if parallel else None  # slabs differ in cost
     try:
-        scan(out, status, pre, bool(keep_pre), step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid,
+        scan(out, status, pre, bool(keep_pre), step, fine_step, images, fine, fine_polish, fine_slot, plan, affine, rigid,
              bone_a, bone_b, klass, _read_only(rest.image), rest.body, rlay, rfull, rpi, bool(nearest_sample), float(default),
              bool(bone_priority), opm, oti, pout, wtp, wpi, wfull, wlay, widx, wval, fwd, inv, dq, code,
              float(tolerance), _SCAN_AIR * float(max_residual), float(max_residual), int(iterations), c0,
@@ -1475,6 +1479,18 @@ def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, support_ch
     plan[air & ((err > _SCAN_AIR_KEPT * max_residual) | support_changes) & (rigid < 0)] = _POLISH
     plan[air & (err > _SCAN_AIR * max_residual) & (rigid < 0)] = _SKIP
     return plan
+
+
+def _affine_budget(plan: np.ndarray, err: np.ndarray, klass: np.ndarray, *, tolerance: float,
+                   max_residual: float) -> np.ndarray:
+    """Per cell, how far (output voxels) one affine map of the whole cell may stray from its corners
+    in the scan conversion (:func:`volpipe.scan_conversion._scan_cell`), or -1: the tetrahedra are
+    scanned.  Only linear cells take one, within ``_SCAN_AFFINE`` of what their plan leaves of the
+    affine error they may have (a cell in the air ``_SCAN_AIR_KEPT * max_residual``, else
+    ``_SCAN_LINEAR * tolerance``) after the one measured."""
+    allowed = np.where(klass == _AIR, _SCAN_AIR_KEPT * float(max_residual), _SCAN_LINEAR * float(tolerance))
+    budget = np.maximum(_SCAN_AFFINE * (allowed - err), 0.0)
+    return np.where(plan == _LINEAR, budget, -1.0).astype(np.float64)
 
 
 def _empty_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:

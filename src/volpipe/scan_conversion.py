@@ -34,6 +34,15 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
   factors are :mod:`volpipe.deform`'s ``_SCAN_LINEAR``, ``_SCAN_AIR_KEPT``, ``_SCAN_AIR`` and
   ``_SCAN_SPLIT``.)
 
+A linear cell whose 8 posed corners one affine map (their least-squares fit) meets within
+``_SCAN_AFFINE`` of the error its plan still allows it (:func:`volpipe.deform._affine_budget`),
+and whose 6 tetrahedra all keep the cell's orientation, is scanned as one region by that map
+(:func:`_scan_cell`): each point of a tetrahedron is a convex combination of the corners, so the
+map strays from the tetrahedra's by no more than it does at the corners, and the region is taken
+that much wider, so that no voxel a tetrahedron would cover is missed (its neighbours cover the
+rest, and the priority below settles the overlap).  One region of a few rows instead of six thin
+ones: in a cell of 4 voxels a tetrahedron's rows hold about one voxel each.
+
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
 the highest priority wins: bone (a cell whose corners and test voxels are one-hot of one bone,
 or a rigid pre-image ``T_b^-1 y`` whose nearest weight voxel is one-hot of bone b, for the one
@@ -572,39 +581,21 @@ def _section_rows(v, z, lo, hi):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _clip_row(lo, hi, slope, offset, inverse):
-    """The part of the row's x range [lo, hi] where a barycentric coordinate ``slope * x + offset``
-    (``inverse`` = 1 / slope, or anything when the slope is 0) is at least ``-_EPS``."""
+def _clip_row(lo, hi, slope, offset, inverse, slack):
+    """The part of the row's x range [lo, hi] where ``slope * x + offset`` (``inverse`` =
+    1 / slope, or anything when the slope is 0) is at least ``-slack``."""
     if slope > 0.0:
-        return max(lo, (-_EPS - offset) * inverse), hi
+        return max(lo, (-slack - offset) * inverse), hi
     if slope < 0.0:
-        return lo, min(hi, (-_EPS - offset) * inverse)
-    return (lo, hi) if offset >= -_EPS else (lo, -1.0)
+        return lo, min(hi, (-slack - offset) * inverse)
+    return (lo, hi) if offset >= -slack else (lo, -1.0)
 
 
 @njit(fastmath=False, cache=True, inline="always")
 def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     """Scan-convert one tetrahedron (posed output-index corners ``v`` (4, 3) and physical rest
-    corners ``u`` (4, 3)) into the output planes [z_lo, z_hi).
-
-    The arguments come in tuples (numba inlines no function of more than some 30 arguments):
-    ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
-    the output grid from voxel ``ooff``, the rest and body arrays the region of ``rlay``),
-    ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff: output indices are the
-    whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone,
-    two bones met, body class, whether to polish), ``options`` (keep_pre, nearest, default,
-    bone_priority, blend, tol, air_tol (the polish's target in the air), max_res, iterations,
-    dense: whether ``rlay`` is a box in C order) and ``scratch`` (the
-    blend's, then Newton's start, best point, 15 floats and an empty, writable flag array: no tile
-    is ever missing in memory)."""
-    out, status, prio, pre, rest, body, widx, wval = arrays
-    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff = grids
-    fwd, inv, dq = bones
-    rigid, bone_a, bone_b, klass, polish = cell
-    keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense = options
-    acc, touched, m, xs, xb, nscratch, wanted = scratch
-    oz, oy, ox = ooff[0], ooff[1], ooff[2]
-    ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
+    corners ``u`` (4, 3)) into the output planes [z_lo, z_hi) (:func:`_scan_convex`: the
+    tuples are its)."""
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
     d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
     d20, d21, d22 = v[1, 2] - v[0, 2], v[2, 2] - v[0, 2], v[3, 2] - v[0, 2]
@@ -625,27 +616,184 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     a00, a01, a02 = u00 * i00 + u01 * i10 + u02 * i20, u00 * i01 + u01 * i11 + u02 * i21, u00 * i02 + u01 * i12 + u02 * i22
     a10, a11, a12 = u10 * i00 + u11 * i10 + u12 * i20, u10 * i01 + u11 * i11 + u12 * i21, u10 * i02 + u11 * i12 + u12 * i22
     a20, a21, a22 = u20 * i00 + u21 * i10 + u22 * i20, u20 * i01 + u21 * i11 + u22 * i21, u20 * i02 + u21 * i12 + u22 * i22
+    # barycentric coordinates 1..3 (rows of D^-1 applied to the offset from corner 0), and the 4th,
+    # 1 minus the others: each at least -_EPS
+    planes = scratch[7]
+    for q, (g0, g1, g2) in enumerate(((i00, i01, i02), (i10, i11, i12), (i20, i21, i22))):
+        _set_plane(planes, q, g0, g1, g2, -(g0 * v[0, 0] + g1 * v[0, 1] + g2 * v[0, 2]), _EPS)
+    _set_plane(planes, 3, -(i00 + i10 + i20), -(i01 + i11 + i21), -(i02 + i12 + i22),
+               1.0 - planes[0, 3] - planes[1, 3] - planes[2, 3], _EPS)
     lo0 = min(min(v[0, 0], v[1, 0]), min(v[2, 0], v[3, 0]))
     hi0 = max(max(v[0, 0], v[1, 0]), max(v[2, 0], v[3, 0]))
     lo1 = min(min(v[0, 1], v[1, 1]), min(v[2, 1], v[3, 1]))
     hi1 = max(max(v[0, 1], v[1, 1]), max(v[2, 1], v[3, 1]))
     lo2 = min(min(v[0, 2], v[1, 2]), min(v[2, 2], v[3, 2]))
     hi2 = max(max(v[0, 2], v[1, 2]), max(v[2, 2], v[3, 2]))
-    zlo = max(int(math.ceil(lo2 - _EPS)), z_lo, oz)
-    zhi = min(int(math.floor(hi2 + _EPS)), z_hi - 1, ez_ - 1)
-    ylo = max(int(math.ceil(lo1 - _EPS)), oy)
-    yhi = min(int(math.floor(hi1 + _EPS)), ey_ - 1)
-    xlo = max(int(math.ceil(lo0 - _EPS)), ox)
-    xhi = min(int(math.floor(hi0 + _EPS)), ex_ - 1)
+    chord = (a00, a01, a02, a10, a11, a12, a20, a21, a22)
+    origin = (u[0, 0] - (a00 * v[0, 0] + a01 * v[0, 1] + a02 * v[0, 2]),
+              u[0, 1] - (a10 * v[0, 0] + a11 * v[0, 1] + a12 * v[0, 2]),
+              u[0, 2] - (a20 * v[0, 0] + a21 * v[0, 1] + a22 * v[0, 2]))
+    _scan_convex(4, v, True, (lo0, hi0, lo1, hi1, lo2, hi2), _EPS, origin, chord, keeps, z_lo, z_hi, arrays, grids,
+                 bones, cell, options, scratch)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
+    """Scan-convert a whole cell (posed output-index corners ``cv`` (2, 2, 2, 3) and physical rest
+    corners ``cu``, both [dz, dy, dx]) by one affine map, the least-squares one of its corners,
+    where that strays at most ``budget`` output voxels from every corner (so from its Kuhn
+    tetrahedra's piecewise-affine map: each point of theirs is a convex combination of the
+    corners) and every tetrahedron keeps the cell's orientation.  Its posed region is taken that
+    much wider (each local coordinate in [-s, 1 + s], ``s`` the budget's share of it), so that no
+    voxel that a tetrahedron would cover is missed; its neighbours' cover the rest.  One region
+    of a few rows instead of six thin ones: the same voxels, at a fraction of the rows.  Returns
+    whether it did (else the caller scans the tetrahedra)."""
+    # local coordinates s in [0, 1]^3 (x, y, z) -> output index: m + F (s - 1/2), F's columns the
+    # mean edges along x, y and z
+    f00 = f10 = f20 = f01 = f11 = f21 = f02 = f12 = f22 = 0.0
+    m0 = m1 = m2 = 0.0
+    for dz in range(2):
+        for dy in range(2):
+            for dx in range(2):
+                sx, sy, sz = 2 * dx - 1, 2 * dy - 1, 2 * dz - 1
+                c0, c1, c2 = cv[dz, dy, dx, 0], cv[dz, dy, dx, 1], cv[dz, dy, dx, 2]
+                m0 += c0
+                m1 += c1
+                m2 += c2
+                f00 += sx * c0
+                f10 += sx * c1
+                f20 += sx * c2
+                f01 += sy * c0
+                f11 += sy * c1
+                f21 += sy * c2
+                f02 += sz * c0
+                f12 += sz * c1
+                f22 += sz * c2
+    m0, m1, m2 = m0 / 8.0, m1 / 8.0, m2 / 8.0
+    f00, f10, f20, f01, f11, f21 = f00 / 4.0, f10 / 4.0, f20 / 4.0, f01 / 4.0, f11 / 4.0, f21 / 4.0
+    f02, f12, f22 = f02 / 4.0, f12 / 4.0, f22 / 4.0
+    stray = 0.0
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    for dz in range(2):
+        for dy in range(2):
+            for dx in range(2):
+                hx, hy, hz = dx - 0.5, dy - 0.5, dz - 0.5
+                g0 = m0 + f00 * hx + f01 * hy + f02 * hz - cv[dz, dy, dx, 0]
+                g1 = m1 + f10 * hx + f11 * hy + f12 * hz - cv[dz, dy, dx, 1]
+                g2 = m2 + f20 * hx + f21 * hy + f22 * hz - cv[dz, dy, dx, 2]
+                stray = max(stray, math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
+                lo0, hi0 = min(lo0, cv[dz, dy, dx, 0]), max(hi0, cv[dz, dy, dx, 0])
+                lo1, hi1 = min(lo1, cv[dz, dy, dx, 1]), max(hi1, cv[dz, dy, dx, 1])
+                lo2, hi2 = min(lo2, cv[dz, dy, dx, 2]), max(hi2, cv[dz, dy, dx, 2])
+    if not stray <= budget:
+        return False
+    det = f00 * (f11 * f22 - f12 * f21) - f01 * (f10 * f22 - f12 * f20) + f02 * (f10 * f21 - f11 * f20)
+    if abs(det) < 1e-12:
+        return False
+    # the rest corners: an exact parallelepiped, x = cu[0, 0, 0] + U s
+    u00, u10, u20 = cu[0, 0, 1, 0] - cu[0, 0, 0, 0], cu[0, 0, 1, 1] - cu[0, 0, 0, 1], cu[0, 0, 1, 2] - cu[0, 0, 0, 2]
+    u01, u11, u21 = cu[0, 1, 0, 0] - cu[0, 0, 0, 0], cu[0, 1, 0, 1] - cu[0, 0, 0, 1], cu[0, 1, 0, 2] - cu[0, 0, 0, 2]
+    u02, u12, u22 = cu[1, 0, 0, 0] - cu[0, 0, 0, 0], cu[1, 0, 0, 1] - cu[0, 0, 0, 1], cu[1, 0, 0, 2] - cu[0, 0, 0, 2]
+    udet = u00 * (u11 * u22 - u12 * u21) - u01 * (u10 * u22 - u12 * u20) + u02 * (u10 * u21 - u11 * u20)
+    keeps = (udet > 0) == (det > 0)
+    # every tetrahedron must keep the cell's orientation (else the fold's layers are the
+    # tetrahedra's to sort out)
+    for t in range(6):
+        k = _tet_corners(t)
+        d = _corner_det(cv, k)
+        du = _corner_det(cu, k)
+        if d == 0.0 or du == 0.0 or ((du > 0) == (d > 0)) != keeps:
+            return False
+    r = 1.0 / det
+    # F^-1: output index offset -> local offset
+    i00, i01, i02 = (f11 * f22 - f12 * f21) * r, (f02 * f21 - f01 * f22) * r, (f01 * f12 - f02 * f11) * r
+    i10, i11, i12 = (f12 * f20 - f10 * f22) * r, (f00 * f22 - f02 * f20) * r, (f02 * f10 - f00 * f12) * r
+    i20, i21, i22 = (f10 * f21 - f11 * f20) * r, (f01 * f20 - f00 * f21) * r, (f00 * f11 - f01 * f10) * r
+    planes = scratch[7]
+    q = 0
+    for g0, g1, g2 in ((i00, i01, i02), (i10, i11, i12), (i20, i21, i22)):
+        s0 = 0.5 - (g0 * m0 + g1 * m1 + g2 * m2)  # local coordinate at output index 0
+        slack = stray * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) + _EPS
+        _set_plane(planes, q, g0, g1, g2, s0, slack)  # s >= -slack
+        _set_plane(planes, q + 1, -g0, -g1, -g2, 1.0 - s0, slack)  # s <= 1 + slack
+        q += 2
+    # A = U F^-1: output index offset -> physical rest offset
+    a00, a01, a02 = u00 * i00 + u01 * i10 + u02 * i20, u00 * i01 + u01 * i11 + u02 * i21, u00 * i02 + u01 * i12 + u02 * i22
+    a10, a11, a12 = u10 * i00 + u11 * i10 + u12 * i20, u10 * i01 + u11 * i11 + u12 * i21, u10 * i02 + u11 * i12 + u12 * i22
+    a20, a21, a22 = u20 * i00 + u21 * i10 + u22 * i20, u20 * i01 + u21 * i11 + u22 * i21, u20 * i02 + u21 * i12 + u22 * i22
+    # the rest point of output index 0: cu[0, 0, 0] + U (s0 of each axis)
+    s0x, s0y, s0z = planes[0, 3], planes[2, 3], planes[4, 3]
+    origin = (cu[0, 0, 0, 0] + u00 * s0x + u01 * s0y + u02 * s0z, cu[0, 0, 0, 1] + u10 * s0x + u11 * s0y + u12 * s0z,
+              cu[0, 0, 0, 2] + u20 * s0x + u21 * s0y + u22 * s0z)
+    _scan_convex(6, cv[0, 0], False, (lo0 - stray, hi0 + stray, lo1 - stray, hi1 + stray, lo2 - stray, hi2 + stray),
+                 _EPS, origin, (a00, a01, a02, a10, a11, a12, a20, a21, a22), keeps, z_lo, z_hi, arrays,
+                 grids, bones, cell, options, scratch)
+    return True
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _corner_det(c, k):
+    """The determinant of the edges from the first corner of ``k`` (:func:`_tet_corners`) to the
+    others, of corner array ``c`` [dz, dy, dx, 3]."""
+    x0, y0, z0 = c[k[2], k[1], k[0], 0], c[k[2], k[1], k[0], 1], c[k[2], k[1], k[0], 2]
+    e00, e10, e20 = c[k[5], k[4], k[3], 0] - x0, c[k[5], k[4], k[3], 1] - y0, c[k[5], k[4], k[3], 2] - z0
+    e01, e11, e21 = c[k[8], k[7], k[6], 0] - x0, c[k[8], k[7], k[6], 1] - y0, c[k[8], k[7], k[6], 2] - z0
+    e02, e12, e22 = c[k[11], k[10], k[9], 0] - x0, c[k[11], k[10], k[9], 1] - y0, c[k[11], k[10], k[9], 2] - z0
+    return e00 * (e11 * e22 - e12 * e21) - e01 * (e10 * e22 - e12 * e20) + e02 * (e10 * e21 - e11 * e20)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _set_plane(planes, q, g0, g1, g2, offset, slack):
+    """Row q of ``planes``: the half-space ``g . (x, y, z) + offset >= -slack`` of output indices
+    (with 1 / g0, for the rows' clipping)."""
+    planes[q, 0] = g0
+    planes[q, 1] = g1
+    planes[q, 2] = g2
+    planes[q, 3] = offset
+    planes[q, 4] = slack
+    planes[q, 5] = 1.0 / g0 if g0 != 0.0 else 0.0
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones, cell, options,
+                 scratch):
+    """Scan-convert the convex region of the first ``n`` half-spaces of ``scratch``'s planes
+    (:func:`_set_plane`) within ``box`` (lo, hi of output index x, y, z, widened by ``box_slack``)
+    into the output planes [z_lo, z_hi), row by row; its pre-images are affine: physical rest
+    point ``origin + chord . (x, y, z)`` (``chord``: 9 floats, row by row).  With ``sections``
+    the region is the tetrahedron of corners ``v`` (4, 3), whose sections by each plane bound its
+    rows; without, it is a whole cell taken wider than its own (:func:`_scan_cell`), whose
+    pre-images may then stray out of the rest grid by that much: they are moved back onto it.
+
+    The arguments come in tuples (numba inlines no function of more than some 30 arguments):
+    ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
+    the output grid from voxel ``ooff``, the rest and body arrays the region of ``rlay``),
+    ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff: output indices are the
+    whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone,
+    two bones met, body class, whether to polish), ``options`` (keep_pre, nearest, default,
+    bone_priority, blend, tol, air_tol (the polish's target in the air), max_res, iterations,
+    dense: whether ``rlay`` is a box in C order) and ``scratch`` (the
+    blend's, then Newton's start, best point, 15 floats, an empty, writable flag array (no tile
+    is ever missing in memory) and the (6, 6) planes)."""
+    out, status, prio, pre, rest, body, widx, wval = arrays
+    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff = grids
+    fwd, inv, dq = bones
+    rigid, bone_a, bone_b, klass, polish = cell
+    keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense = options
+    acc, touched, m, xs, xb, nscratch, wanted, planes = scratch
+    lo0, hi0, lo1, hi1, lo2, hi2 = box
+    oz, oy, ox = ooff[0], ooff[1], ooff[2]
+    ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
+    zlo = max(int(math.ceil(lo2 - box_slack)), z_lo, oz)
+    zhi = min(int(math.floor(hi2 + box_slack)), z_hi - 1, ez_ - 1)
+    ylo = max(int(math.ceil(lo1 - box_slack)), oy)
+    yhi = min(int(math.floor(hi1 + box_slack)), ey_ - 1)
+    xlo = max(int(math.ceil(lo0 - box_slack)), ox)
+    xhi = min(int(math.floor(hi0 + box_slack)), ex_ - 1)
     if zlo > zhi or ylo > yhi or xlo > xhi:
         return
-    # barycentric coordinate q along a row: al_q * x + be_q(y, z); the 4th is 1 minus the others
-    al0, al1, al2 = i00, i10, i20
-    al3 = -(i00 + i10 + i20)
-    r0 = 1.0 / al0 if al0 != 0.0 else 0.0
-    r1 = 1.0 / al1 if al1 != 0.0 else 0.0
-    r2 = 1.0 / al2 if al2 != 0.0 else 0.0
-    r3 = 1.0 / al3 if al3 != 0.0 else 0.0
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = chord
     snap = bone_priority and rigid < 0 and bone_a >= 0
     if rigid >= 0:
         level = _LEVEL_BONE
@@ -655,33 +803,26 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
         level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
     top = 2 * (_LEVEL_BONE if snap else level) + 1
     stop = air_tol if klass == _AIR else tol  # the polish's target: air holds no anatomy
-    chord = (a00, a01, a02, a10, a11, a12, a20, a21, a22)
     # the rest grid's continuous index along a row: its value at x = 0, plus (q0, q1, q2) per voxel
     q0 = rpi[0, 0] * a00 + rpi[0, 1] * a10 + rpi[0, 2] * a20
     q1 = rpi[1, 0] * a00 + rpi[1, 1] * a10 + rpi[1, 2] * a20
     q2 = rpi[2, 0] * a00 + rpi[2, 1] * a10 + rpi[2, 2] * a20
     for z in range(zlo, zhi + 1):
-        ya, yb = _section_rows(v, z, lo2, hi2)
-        zylo = max(int(math.ceil(ya - _ROW_SLACK)), ylo)
-        zyhi = min(int(math.floor(yb + _ROW_SLACK)), yhi)
-        pz = z - v[0, 2]
-        py = zylo - v[0, 1]
-        px0 = -v[0, 0]
-        b1 = i01 * py + i02 * pz + i00 * px0
-        b2 = i11 * py + i12 * pz + i10 * px0
-        b3 = i21 * py + i22 * pz + i20 * px0
-        c0 = u[0, 0] + a00 * px0 + a01 * py + a02 * pz
-        c1 = u[0, 1] + a10 * px0 + a11 * py + a12 * pz
-        c2 = u[0, 2] + a20 * px0 + a21 * py + a22 * pz
+        zylo, zyhi = ylo, yhi
+        if sections:
+            ya, yb = _section_rows(v, z, lo2, hi2)
+            zylo = max(int(math.ceil(ya - _ROW_SLACK)), ylo)
+            zyhi = min(int(math.floor(yb + _ROW_SLACK)), yhi)
         for y in range(zylo, zyhi + 1):
             lo = float(xlo)
             hi = float(xhi)
-            b4 = 1.0 - b1 - b2 - b3
-            lo, hi = _clip_row(lo, hi, al0, b1, r0)
-            lo, hi = _clip_row(lo, hi, al1, b2, r1)
-            lo, hi = _clip_row(lo, hi, al2, b3, r2)
-            lo, hi = _clip_row(lo, hi, al3, b4, r3)
+            for q in range(n):
+                lo, hi = _clip_row(lo, hi, planes[q, 0], planes[q, 1] * y + planes[q, 2] * z + planes[q, 3],
+                                   planes[q, 5], planes[q, 4])
             if lo <= hi:
+                c0 = origin[0] + a01 * y + a02 * z
+                c1 = origin[1] + a11 * y + a12 * z
+                c2 = origin[2] + a21 * y + a22 * z
                 e0, e1, e2 = _affine(rpi, c0, c1, c2)
                 for x in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
                     if top <= prio[z - oz, y - oy, x - ox]:
@@ -711,6 +852,10 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                         ux, uy, uz = _affine(rpi, w0, w1, w2)
                     else:
                         ux, uy, uz = e0 + q0 * x, e1 + q1 * x, e2 + q2 * x
+                    if not sections:
+                        ux = min(max(ux, -0.5), rfull[2] - 0.5)
+                        uy = min(max(uy, -0.5), rfull[1] - 0.5)
+                        uz = min(max(uz, -0.5), rfull[0] - 0.5)
                     if dense:  # a box in C order: products for the element offsets
                         val, inside = _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default)
                     else:  # through the tables of a tiled layout
@@ -725,20 +870,16 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
                         pre[z - oz, y - oy, x - ox, 0] = w0
                         pre[z - oz, y - oy, x - ox, 1] = w1
                         pre[z - oz, y - oy, x - ox, 2] = w2
-            b1 += i01
-            b2 += i11
-            b3 += i21
-            c0 += a01
-            c1 += a11
-            c2 += a21
 
 
-def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a,
+def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, affine, rigid, bone_a,
                 bone_b, klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
                 wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, c0, ooff, dense):
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
     physical pre-images, when ``keep_pre``), slab by slab of output planes (in parallel, in
-    :data:`_scan`); the cells (``plan`` and the arrays of :func:`_cell_planes`) are those of the
+    :data:`_scan`); ``affine``: per cell, how far (output voxels) one affine map of the whole
+    cell may stray from its corners (:func:`_scan_cell`; negative: scan its tetrahedra); the
+    cells (``plan``, ``affine`` and the arrays of :func:`_cell_planes`) are those of the
     box from cell ``c0`` (zyx), the output arrays the box of the output grid from voxel ``ooff``
     (zyx), the rest and body arrays the region of ``rlay`` (a box in C order when ``dense``, else
     any layout, e.g. the tile pool's), so that a chunked block computes exactly what the whole
@@ -769,19 +910,24 @@ def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_
                             for dx in range(2):
                                 lo = min(lo, images[kz + dz, ky + dy, kx + dx, 2])
                                 hi = max(hi, images[kz + dz, ky + dy, kx + dx, 2])
+                    slack = max(affine[kz, ky, kx], 0.0)  # a whole cell's region is that much wider
+                    lo -= slack
+                    hi += slack
                 zmin[kz, ky, kx] = int(math.floor(lo)) if np.isfinite(lo) else 1 << 40
                 zmax[kz, ky, kx] = int(math.ceil(hi)) if np.isfinite(hi) else -(1 << 40)
     prio = np.full(out.shape, -1, np.int8)
     nslab = (nz + _SLAB - 1) // _SLAB
     for sl in prange(nslab):
-        _scan_slab(np.int64(sl), out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b,
+        _scan_slab(np.int64(sl), out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, affine,
+                   rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
                    wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax,
                    c0, ooff, dense)
 
 
 @njit(fastmath=False, cache=True)
-def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, rigid, bone_a, bone_b, klass,
+def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, affine, rigid,
+               bone_a, bone_b, klass,
                rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
                wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax, c0, ooff,
                dense):
@@ -792,7 +938,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
     z_lo = ooff[0] + sl * _SLAB
     z_hi = min(z_lo + _SLAB, ooff[0] + nz)
     acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-    scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8))
+    scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8), np.empty((6, 6)))
     arrays = (out, status, prio, pre, rest, body, widx, wval)
     grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff)
     bones = (fwd, inv, dq)
@@ -812,12 +958,16 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                 ey = min(y0 + step, wfull[1] - 1) - y0
                 ex = min(x0 + step, wfull[2] - 1) - x0
                 polish = pl != _LINEAR
+                budget = -1.0
                 if pl == _FINE:
                     q = fine_slot[kz, ky, kx]
                     nk, nj, ni = -(-ez // fine_step), -(-ey // fine_step), -(-ex // fine_step)
                 else:
                     q = -1
                     nk = nj = ni = 1
+                    budget = affine[kz, ky, kx]
+                slack = max(budget, 0.0)
+                cell = (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx], polish)
                 for k in range(nk):
                     for j in range(nj):
                         for i in range(ni):
@@ -843,10 +993,15 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                         cu[dz, dy, dx, 0] = p0
                                         cu[dz, dy, dx, 1] = p1
                                         cu[dz, dy, dx, 2] = p2
-                            if not (hi >= z_lo - _EPS and lo <= z_hi - 1 + _EPS):
+                            if not (hi + slack >= z_lo - _EPS and lo - slack <= z_hi - 1 + _EPS):
                                 continue
                             if q >= 0:
                                 polish = fine_polish[q, k, j, i]
+                                cell = (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx],
+                                        polish)
+                            elif budget >= 0.0 and _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell,
+                                                              options, scratch):
+                                continue
                             for t in range(6):
                                 corners = _tet_corners(t)
                                 for n in range(4):
@@ -854,9 +1009,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                     for c in range(3):
                                         v[n, c] = cv[dz, dy, dx, c]
                                         u[n, c] = cu[dz, dy, dx, c]
-                                _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones,
-                                          (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx],
-                                           polish), options, scratch)
+                                _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch)
 
 
 # in memory: planes, cells or slabs in parallel threads; in a chunked block (a dask task): one
