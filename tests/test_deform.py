@@ -1338,8 +1338,9 @@ def test_scan_conversion_needs_trilinear_weights(scene):
 def test_cells_scanned_by_one_affine_map_lose_no_voxel_of_their_tetrahedra(scene, degrees, with_body, monkeypatch):
     """A linear cell whose corners one affine map fits within what its error budget leaves is
     scanned as one region, a little wider than its own: every output voxel that the cells'
-    tetrahedra give a pre-image still gets one, its residual grows by at most that budget, and
-    the image barely changes."""
+    tetrahedra give a pre-image still gets one, its residual grows by at most that budget, no
+    voxel of the margin takes a pre-image beyond the residual bound, and the image barely
+    changes."""
     tr = scene.flex(degrees, shift=(0.3, 0.2, -0.1))
     body = scene.image((np.abs(scene.s) < 11.0).astype(np.uint8)) if with_body else None
     budgets = []
@@ -1358,6 +1359,7 @@ def test_cells_scanned_by_one_affine_map_lose_no_voxel_of_their_tetrahedra(scene
     assert diff.max() > 0  # some cells took one map
     assert diff.max() < 0.002 * float(np.ptp(sitk.GetArrayFromImage(scene.rest)))
     assert np.all(whole.residual_vox[both] <= tets.residual_vox[both] + budget.max() + 1e-6)
+    assert np.nanmax(whole.residual_vox[v_whole]) <= 0.5 + 1e-6
 
 
 def test_cut_cells_meet_whole_cells_without_cracks(monkeypatch):

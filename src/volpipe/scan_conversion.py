@@ -39,8 +39,10 @@ A linear cell whose 8 posed corners one affine map (their least-squares fit) mee
 and whose 6 tetrahedra all keep the cell's orientation, is scanned as one region by that map
 (:func:`_scan_cell`): each point of a tetrahedron is a convex combination of the corners, so the
 map strays from the tetrahedra's by no more than it does at the corners, and the region is taken
-that much wider, so that no voxel a tetrahedron would cover is missed (its neighbours cover the
-rest, and the priority below settles the overlap).  One region of a few rows instead of six thin
+that much wider, so that no voxel a tetrahedron would cover is missed; a voxel of that margin
+yields to any tetrahedron or cell that holds it in its own region, and where none does (beside
+a cell that gives no pre-images, or where a polish failed) takes the pre-image only when it is
+within ``max_residual`` of the blend (measured: a neighbour's blend may bend much more).  One region of a few rows instead of six thin
 ones: in a cell of 4 voxels a tetrahedron's rows hold about one voxel each.
 
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
@@ -83,7 +85,8 @@ from volpipe.preimage import (
 _AIR, _BODY, _MIXED = 0, 1, 2
 # cell plans
 _LINEAR, _POLISH, _FINE, _SKIP = 0, 1, 2, 3
-# priority levels (x 2, + 1 for a tetrahedron that keeps its orientation)
+# priority levels (x 4, + 2 for a tetrahedron or cell that keeps its orientation, + 1 for a voxel in
+# its own region, not in the margin a whole cell is widened by)
 _LEVEL_AIR, _LEVEL_BODY, _LEVEL_BONE = 1, 2, 3
 _SLAB = 16  # output planes per parallel task
 _EPS = 1e-7  # barycentric slack: a voxel on a shared face belongs to both tetrahedra
@@ -763,8 +766,10 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     into the output planes [z_lo, z_hi), row by row; its pre-images are affine: physical rest
     point ``origin + chord . (x, y, z)`` (``chord``: 9 floats, row by row).  With ``sections``
     the region is the tetrahedron of corners ``v`` (4, 3), whose sections by each plane bound its
-    rows; without, it is a whole cell taken wider than its own (:func:`_scan_cell`), whose
-    pre-images may then stray out of the rest grid by that much: they are moved back onto it.
+    rows; without, it is a whole cell taken wider than its own (:func:`_scan_cell`): a voxel in
+    that margin has a lower priority than one in a region's own (a tetrahedron's, or the cell's)
+    and takes its pre-image only within ``max_res`` of it (measured); a pre-image of the cell that
+    strays off the rest grid's faces (by the margin at most) is sampled on them.
 
     The arguments come in tuples (numba inlines no function of more than some 30 arguments):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
@@ -801,7 +806,7 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
         level = _LEVEL_AIR
     else:
         level = _LEVEL_BODY  # a mixed cell looks the body mask up per voxel
-    top = 2 * (_LEVEL_BONE if snap else level) + 1
+    top = 4 * (_LEVEL_BONE if snap else level) + 3
     stop = air_tol if klass == _AIR else tol  # the polish's target: air holds no anatomy
     # the rest grid's continuous index along a row: its value at x = 0, plus (q0, q1, q2) per voxel
     q0 = rpi[0, 0] * a00 + rpi[0, 1] * a10 + rpi[0, 2] * a20
@@ -816,9 +821,13 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
         for y in range(zylo, zyhi + 1):
             lo = float(xlo)
             hi = float(xhi)
+            clo = lo
+            chi = hi
             for q in range(n):
-                lo, hi = _clip_row(lo, hi, planes[q, 0], planes[q, 1] * y + planes[q, 2] * z + planes[q, 3],
-                                   planes[q, 5], planes[q, 4])
+                at = planes[q, 1] * y + planes[q, 2] * z + planes[q, 3]
+                lo, hi = _clip_row(lo, hi, planes[q, 0], at, planes[q, 5], planes[q, 4])
+                if not sections:  # the cell's own region, without the margin
+                    clo, chi = _clip_row(clo, chi, planes[q, 0], at, planes[q, 5], _EPS)
             if lo <= hi:
                 c0 = origin[0] + a01 * y + a02 * z
                 c1 = origin[1] + a11 * y + a12 * z
@@ -845,14 +854,20 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
                             continue
                     if klass == _MIXED and not snapped and rigid < 0:
                         lev = _LEVEL_BODY if _in_body(body, rlay, rfull, rpi, w0, w1, w2) == 1 else _LEVEL_AIR
-                    p = 2 * lev + (1 if keeps else 0)
+                    core = clo <= x <= chi
+                    p = 4 * lev + (2 if keeps else 0) + (1 if core else 0)
                     if p <= prio[z - oz, y - oy, x - ox]:
                         continue
+                    if not core and not snapped:  # the margin of a whole cell: the blend's own word
+                        f0, f1, f2 = _forward_point(w0, w1, w2, oti, wpi, wfull, wlay, widx, wval, fwd, dq, blend, acc,
+                                                    touched, m)
+                        if (x - f0) ** 2 + (y - f1) ** 2 + (z - f2) ** 2 > max_res * max_res:
+                            continue
                     if polish or snapped:
                         ux, uy, uz = _affine(rpi, w0, w1, w2)
                     else:
                         ux, uy, uz = e0 + q0 * x, e1 + q1 * x, e2 + q2 * x
-                    if not sections:
+                    if not sections:  # a whole cell's map may stray off the grid's faces by its margin
                         ux = min(max(ux, -0.5), rfull[2] - 0.5)
                         uy = min(max(uy, -0.5), rfull[1] - 0.5)
                         uz = min(max(uz, -0.5), rfull[0] - 0.5)
