@@ -39,11 +39,12 @@ A linear cell whose 8 posed corners one affine map (their least-squares fit) mee
 and whose 6 tetrahedra all keep the cell's orientation, is scanned as one region by that map
 (:func:`_scan_cell`): each point of a tetrahedron is a convex combination of the corners, so the
 map strays from the tetrahedra's by no more than it does at the corners, and the region is taken
-that much wider, so that no voxel a tetrahedron would cover is missed; a voxel of that margin
-yields to any tetrahedron or cell that holds it in its own region, and where none does (beside
-a cell that gives no pre-images, or where a polish failed) takes the pre-image only when it is
-within ``max_residual`` of the blend (measured: a neighbour's blend may bend much more).  One region of a few rows instead of six thin
-ones: in a cell of 4 voxels a tetrahedron's rows hold about one voxel each.
+that much wider, so that no voxel a tetrahedron would cover is missed.  A voxel of that margin
+yields to any tetrahedron or cell of its class that holds it in its own region, and where none
+does (beside a cell that gives no pre-images, or where a polish failed) takes the pre-image only
+when it is within ``max_residual`` of the blend (measured: a neighbour's blend may bend much
+more).  One region of a few rows instead of six thin ones: in a cell of 4 voxels a
+tetrahedron's rows hold about one voxel each.
 
 Where the blended map folds, a voxel is covered by several posed tetrahedra.  The pre-image with
 the highest priority wins: bone (a cell whose corners and test voxels are one-hot of one bone,
@@ -646,11 +647,12 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
     corners ``cu``, both [dz, dy, dx]) by one affine map, the least-squares one of its corners,
     where that strays at most ``budget`` output voxels from every corner (so from its Kuhn
     tetrahedra's piecewise-affine map: each point of theirs is a convex combination of the
-    corners) and every tetrahedron keeps the cell's orientation.  Its posed region is taken that
-    much wider (each local coordinate in [-s, 1 + s], ``s`` the budget's share of it), so that no
-    voxel that a tetrahedron would cover is missed; its neighbours' cover the rest.  One region
-    of a few rows instead of six thin ones: the same voxels, at a fraction of the rows.  Returns
-    whether it did (else the caller scans the tetrahedra)."""
+    corners) and every tetrahedron keeps the cell's orientation.  Its posed region is taken as
+    much wider as the map strays (each local coordinate in [-s, 1 + s], ``s`` the stray's share
+    of it), so that no voxel that a tetrahedron would cover is missed; that margin yields to the
+    neighbours' own regions (:func:`_scan_convex`).  One region of a few rows instead of six
+    thin ones: the same voxels, at a fraction of the rows.  Returns whether it did (else the
+    caller scans the tetrahedra)."""
     # local coordinates s in [0, 1]^3 (x, y, z) -> output index: m + F (s - 1/2), F's columns the
     # mean edges along x, y and z
     f00 = f10 = f20 = f01 = f11 = f21 = f02 = f12 = f22 = 0.0
