@@ -1490,7 +1490,7 @@ def _affine_budget(plan: np.ndarray, err: np.ndarray, klass: np.ndarray, *, tole
     ``_SCAN_LINEAR * tolerance``) after the one measured."""
     allowed = np.where(klass == _AIR, _SCAN_AIR_KEPT * float(max_residual), _SCAN_LINEAR * float(tolerance))
     budget = np.maximum(_SCAN_AFFINE * (allowed - err), 0.0)
-    return np.where(plan == _LINEAR, budget, -1.0).astype(np.float64)
+    return np.where(plan == _LINEAR, budget, -1.0)  # float64
 
 
 def _empty_boxes(nbones: int) -> tuple[np.ndarray, np.ndarray]:

@@ -603,23 +603,19 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
     d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
     d20, d21, d22 = v[1, 2] - v[0, 2], v[2, 2] - v[0, 2], v[3, 2] - v[0, 2]
-    det = d00 * (d11 * d22 - d12 * d21) - d01 * (d10 * d22 - d12 * d20) + d02 * (d10 * d21 - d11 * d20)
+    d = (d00, d01, d02, d10, d11, d12, d20, d21, d22)
+    det = _det3(d)
     if abs(det) < 1e-12:
         return
-    r = 1.0 / det
-    # D^-1: output index offset -> barycentric coordinates 1..3
-    i00, i01, i02 = (d11 * d22 - d12 * d21) * r, (d02 * d21 - d01 * d22) * r, (d01 * d12 - d02 * d11) * r
-    i10, i11, i12 = (d12 * d20 - d10 * d22) * r, (d00 * d22 - d02 * d20) * r, (d02 * d10 - d00 * d12) * r
-    i20, i21, i22 = (d10 * d21 - d11 * d20) * r, (d01 * d20 - d00 * d21) * r, (d00 * d11 - d01 * d10) * r
+    inverse = _inverse3(d, 1.0 / det)  # D^-1: output index offset -> barycentric coordinates 1..3
+    i00, i01, i02, i10, i11, i12, i20, i21, i22 = inverse
     u00, u01, u02 = u[1, 0] - u[0, 0], u[2, 0] - u[0, 0], u[3, 0] - u[0, 0]
     u10, u11, u12 = u[1, 1] - u[0, 1], u[2, 1] - u[0, 1], u[3, 1] - u[0, 1]
     u20, u21, u22 = u[1, 2] - u[0, 2], u[2, 2] - u[0, 2], u[3, 2] - u[0, 2]
-    udet = u00 * (u11 * u22 - u12 * u21) - u01 * (u10 * u22 - u12 * u20) + u02 * (u10 * u21 - u11 * u20)
-    keeps = (udet > 0) == (det > 0)  # the tetrahedron keeps its orientation (not a fold's middle layer)
-    # A = U D^-1: output index offset -> physical rest offset
-    a00, a01, a02 = u00 * i00 + u01 * i10 + u02 * i20, u00 * i01 + u01 * i11 + u02 * i21, u00 * i02 + u01 * i12 + u02 * i22
-    a10, a11, a12 = u10 * i00 + u11 * i10 + u12 * i20, u10 * i01 + u11 * i11 + u12 * i21, u10 * i02 + u11 * i12 + u12 * i22
-    a20, a21, a22 = u20 * i00 + u21 * i10 + u22 * i20, u20 * i01 + u21 * i11 + u22 * i21, u20 * i02 + u21 * i12 + u22 * i22
+    um = (u00, u01, u02, u10, u11, u12, u20, u21, u22)
+    keeps = (_det3(um) > 0) == (det > 0)  # the tetrahedron keeps its orientation (not a fold's middle layer)
+    chord = _product3(um, inverse)  # A = U D^-1: output index offset -> physical rest offset
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = chord
     # barycentric coordinates 1..3 (rows of D^-1 applied to the offset from corner 0), and the 4th,
     # 1 minus the others: each at least -_EPS
     planes = scratch[7]
@@ -633,7 +629,6 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     hi1 = max(max(v[0, 1], v[1, 1]), max(v[2, 1], v[3, 1]))
     lo2 = min(min(v[0, 2], v[1, 2]), min(v[2, 2], v[3, 2]))
     hi2 = max(max(v[0, 2], v[1, 2]), max(v[2, 2], v[3, 2]))
-    chord = (a00, a01, a02, a10, a11, a12, a20, a21, a22)
     origin = (u[0, 0] - (a00 * v[0, 0] + a01 * v[0, 1] + a02 * v[0, 2]),
               u[0, 1] - (a10 * v[0, 0] + a11 * v[0, 1] + a12 * v[0, 2]),
               u[0, 2] - (a20 * v[0, 0] + a21 * v[0, 1] + a22 * v[0, 2]))
@@ -693,15 +688,16 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
                 lo2, hi2 = min(lo2, cv[dz, dy, dx, 2]), max(hi2, cv[dz, dy, dx, 2])
     if not stray <= budget:
         return False
-    det = f00 * (f11 * f22 - f12 * f21) - f01 * (f10 * f22 - f12 * f20) + f02 * (f10 * f21 - f11 * f20)
+    f = (f00, f01, f02, f10, f11, f12, f20, f21, f22)
+    det = _det3(f)
     if abs(det) < 1e-12:
         return False
     # the rest corners: an exact parallelepiped, x = cu[0, 0, 0] + U s
     u00, u10, u20 = cu[0, 0, 1, 0] - cu[0, 0, 0, 0], cu[0, 0, 1, 1] - cu[0, 0, 0, 1], cu[0, 0, 1, 2] - cu[0, 0, 0, 2]
     u01, u11, u21 = cu[0, 1, 0, 0] - cu[0, 0, 0, 0], cu[0, 1, 0, 1] - cu[0, 0, 0, 1], cu[0, 1, 0, 2] - cu[0, 0, 0, 2]
     u02, u12, u22 = cu[1, 0, 0, 0] - cu[0, 0, 0, 0], cu[1, 0, 0, 1] - cu[0, 0, 0, 1], cu[1, 0, 0, 2] - cu[0, 0, 0, 2]
-    udet = u00 * (u11 * u22 - u12 * u21) - u01 * (u10 * u22 - u12 * u20) + u02 * (u10 * u21 - u11 * u20)
-    keeps = (udet > 0) == (det > 0)
+    um = (u00, u01, u02, u10, u11, u12, u20, u21, u22)
+    keeps = (_det3(um) > 0) == (det > 0)
     # every tetrahedron must keep the cell's orientation (else the fold's layers are the
     # tetrahedra's to sort out)
     for t in range(6):
@@ -710,11 +706,8 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
         du = _corner_det(cu, k)
         if d == 0.0 or du == 0.0 or ((du > 0) == (d > 0)) != keeps:
             return False
-    r = 1.0 / det
-    # F^-1: output index offset -> local offset
-    i00, i01, i02 = (f11 * f22 - f12 * f21) * r, (f02 * f21 - f01 * f22) * r, (f01 * f12 - f02 * f11) * r
-    i10, i11, i12 = (f12 * f20 - f10 * f22) * r, (f00 * f22 - f02 * f20) * r, (f02 * f10 - f00 * f12) * r
-    i20, i21, i22 = (f10 * f21 - f11 * f20) * r, (f01 * f20 - f00 * f21) * r, (f00 * f11 - f01 * f10) * r
+    inverse = _inverse3(f, 1.0 / det)  # F^-1: output index offset -> local offset
+    i00, i01, i02, i10, i11, i12, i20, i21, i22 = inverse
     planes = scratch[7]
     q = 0
     for g0, g1, g2 in ((i00, i01, i02), (i10, i11, i12), (i20, i21, i22)):
@@ -723,17 +716,13 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
         _set_plane(planes, q, g0, g1, g2, s0, slack)  # s >= -slack
         _set_plane(planes, q + 1, -g0, -g1, -g2, 1.0 - s0, slack)  # s <= 1 + slack
         q += 2
-    # A = U F^-1: output index offset -> physical rest offset
-    a00, a01, a02 = u00 * i00 + u01 * i10 + u02 * i20, u00 * i01 + u01 * i11 + u02 * i21, u00 * i02 + u01 * i12 + u02 * i22
-    a10, a11, a12 = u10 * i00 + u11 * i10 + u12 * i20, u10 * i01 + u11 * i11 + u12 * i21, u10 * i02 + u11 * i12 + u12 * i22
-    a20, a21, a22 = u20 * i00 + u21 * i10 + u22 * i20, u20 * i01 + u21 * i11 + u22 * i21, u20 * i02 + u21 * i12 + u22 * i22
+    chord = _product3(um, inverse)  # A = U F^-1: output index offset -> physical rest offset
     # the rest point of output index 0: cu[0, 0, 0] + U (s0 of each axis)
     s0x, s0y, s0z = planes[0, 3], planes[2, 3], planes[4, 3]
     origin = (cu[0, 0, 0, 0] + u00 * s0x + u01 * s0y + u02 * s0z, cu[0, 0, 0, 1] + u10 * s0x + u11 * s0y + u12 * s0z,
               cu[0, 0, 0, 2] + u20 * s0x + u21 * s0y + u22 * s0z)
     _scan_convex(6, cv[0, 0], False, (lo0 - stray, hi0 + stray, lo1 - stray, hi1 + stray, lo2 - stray, hi2 + stray),
-                 _EPS, origin, (a00, a01, a02, a10, a11, a12, a20, a21, a22), keeps, z_lo, z_hi, arrays,
-                 grids, bones, cell, options, scratch)
+                 _EPS, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones, cell, options, scratch)
     return True
 
 
@@ -745,7 +734,33 @@ def _corner_det(c, k):
     e00, e10, e20 = c[k[5], k[4], k[3], 0] - x0, c[k[5], k[4], k[3], 1] - y0, c[k[5], k[4], k[3], 2] - z0
     e01, e11, e21 = c[k[8], k[7], k[6], 0] - x0, c[k[8], k[7], k[6], 1] - y0, c[k[8], k[7], k[6], 2] - z0
     e02, e12, e22 = c[k[11], k[10], k[9], 0] - x0, c[k[11], k[10], k[9], 1] - y0, c[k[11], k[10], k[9], 2] - z0
-    return e00 * (e11 * e22 - e12 * e21) - e01 * (e10 * e22 - e12 * e20) + e02 * (e10 * e21 - e11 * e20)
+    return _det3((e00, e01, e02, e10, e11, e12, e20, e21, e22))
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _det3(a):
+    """The determinant of 3 x 3 matrix ``a`` (9 floats, row by row)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
+    return a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20) + a02 * (a10 * a21 - a11 * a20)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _inverse3(a, r):
+    """The inverse of 3 x 3 matrix ``a`` (9 floats, row by row) whose determinant is ``1 / r``."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
+    return ((a11 * a22 - a12 * a21) * r, (a02 * a21 - a01 * a22) * r, (a01 * a12 - a02 * a11) * r,
+            (a12 * a20 - a10 * a22) * r, (a00 * a22 - a02 * a20) * r, (a02 * a10 - a00 * a12) * r,
+            (a10 * a21 - a11 * a20) * r, (a01 * a20 - a00 * a21) * r, (a00 * a11 - a01 * a10) * r)
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _product3(a, b):
+    """The product ``a b`` of two 3 x 3 matrices (9 floats each, row by row)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
+    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22,
+            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22,
+            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22)
 
 
 @njit(fastmath=False, cache=True, inline="always")
