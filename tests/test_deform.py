@@ -1252,16 +1252,24 @@ def test_tissue_stretched_beyond_the_fixed_points_reach_has_pre_images(tmp_path)
 def test_dense_sampling_is_the_layout_sampling_of_a_whole_array():
     """The scan conversion's sampler of a rest array held whole (products for the element
     offsets) gives exactly the layout-table sampler's values, trilinear values that agree with
-    scipy's inside the grid (clamped within the outer half voxel), and the default outside."""
+    scipy's inside the grid (clamped within the outer half voxel), and the default outside; held
+    as a box of the grid, the same values where the box holds the voxels needed, else none."""
     rng = np.random.default_rng(5)
     shape = (5, 6, 7)  # z, y, x
     rest = rng.random(shape).astype(np.float32)
     flat, full = rest.reshape(-1), np.asarray(shape, np.int64)
     layout, identity = deform._dense_layout(shape), np.eye(4)[:3].copy()  # physical = index
+    held = preimage._dense_box(layout, full)
+    assert held == (0, 0, 0, 5, 6, 7, True)
+    start, size = (1, 2, 1), (3, 3, 4)  # a box of the grid (z, y, x)
+    box = rest[1:4, 2:5, 1:5].reshape(-1).copy()
+    box_held = preimage._dense_box(deform._dense_layout(size, np.asarray(start, np.int64)), full)
+    assert box_held == (*start, *size, False)
+    in_box = 0
     for nearest in (False, True):
         for x, y, z in rng.uniform(-1.0, 7.5, size=(300, 3)):
             value, inside, _ = preimage._sample(flat, layout, full, identity, x, y, z, nearest, -5.0)
-            dense, dense_inside = preimage._sample_dense(flat, full, layout, x, y, z, nearest, -5.0)
+            dense, dense_inside = preimage._sample_dense(flat, full, held, x, y, z, nearest, -5.0)
             assert (dense, dense_inside) == (value, inside)
             expected_inside = all(-0.5 <= c <= n - 0.5 for c, n in zip((x, y, z), shape[::-1], strict=True))
             assert dense_inside == expected_inside
@@ -1270,6 +1278,22 @@ def test_dense_sampling_is_the_layout_sampling_of_a_whole_array():
             elif not nearest:
                 at = [[min(max(c, 0.0), n - 1.0)] for c, n in zip((z, y, x), shape, strict=True)]
                 assert dense == pytest.approx(ndi.map_coordinates(rest.astype(np.float64), at, order=1)[0], abs=1e-6)
+            # the box: the whole grid's value where it holds the voxels (cell corners, or the
+            # nearest voxel) needed, else nothing
+            sub, sub_inside = preimage._sample_dense(box, full, box_held, x, y, z, nearest, -5.0)
+            if nearest:
+                need = [(int(np.floor(min(max(c, 0.0), n - 1.0) + 0.5)),) for c, n in zip((z, y, x), shape, strict=True)]
+            else:
+                need = [(i0 := min(int(np.floor(min(max(c, 0.0), n - 1.0))), n - 2), i0 + 1)
+                        for c, n in zip((z, y, x), shape, strict=True)]
+            held_all = all(s0 <= i < s0 + n for idx, s0, n in zip(need, start, size, strict=True) for i in idx)
+            assert sub_inside == (expected_inside and held_all)
+            if sub_inside:
+                in_box += 1
+                assert sub == value
+            else:
+                assert sub == -5.0
+    assert in_box > 10  # the box was sampled, not only missed
 
 
 def test_kuhn_interpolation_is_affine_per_tetrahedron_and_agrees_across_a_shared_face():

@@ -608,10 +608,22 @@ def _sample_index(rest, rlay, rfull, ux, uy, uz, nearest, default):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default):
+def _dense_box(rlay, rfull):
+    """The box that dense layout ``rlay`` holds, for :func:`_sample_dense`: its first voxel (z, y,
+    x), its lengths (z, y, x) and whether it is the whole grid of shape ``rfull``.  Taken once,
+    before a loop over voxels: read from the layout at every voxel, they made the sampling five
+    times slower."""
+    bz, by, bx = rlay.z.shape[0], rlay.y.shape[0], rlay.x.shape[0]
+    oz, oy, ox = rlay.offset[0], rlay.offset[1], rlay.offset[2]
+    whole = oz == 0 and oy == 0 and ox == 0 and bz == rfull[0] and by == rfull[1] and bx == rfull[2]
+    return oz, oy, ox, bz, by, bx, whole
+
+
+@njit(fastmath=False, cache=True, inline="always")
+def _sample_dense(rest, rfull, held, ux, uy, uz, nearest, default):
     """Value of the rest grid (full shape ``rfull``) at continuous index (x, y, z), from a box of it
-    held in C order (flat; the box of ``rlay``, a dense layout: its offset and its tables'
-    lengths): (value, inside), not inside where the voxels needed lie outside the box.
+    held in C order (flat; ``held``, the box of a dense layout: :func:`_dense_box`): (value,
+    inside), not inside where the voxels needed lie outside the box.
 
     :func:`_sample` for a rest array held in one box (the whole grid in memory), whose element
     offsets are products, not table look-ups (a third faster in the scan conversion's inner
@@ -619,14 +631,15 @@ def _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default):
     inside, ix0, iy0, iz0, fx, fy, fz = _rest_cell(rfull, ux, uy, uz, nearest)
     if not inside:
         return default, False
-    bz, by, bx = rlay.z.shape[0], rlay.y.shape[0], rlay.x.shape[0]
-    iz0 -= rlay.offset[0]
-    iy0 -= rlay.offset[1]
-    ix0 -= rlay.offset[2]
-    sz = 0 if nearest or iz0 + rlay.offset[0] + 1 >= rfull[0] else 1
-    sy = 0 if nearest or iy0 + rlay.offset[1] + 1 >= rfull[1] else 1
-    sx = 0 if nearest or ix0 + rlay.offset[2] + 1 >= rfull[2] else 1
-    if iz0 < 0 or iy0 < 0 or ix0 < 0 or iz0 + sz >= bz or iy0 + sy >= by or ix0 + sx >= bx:
+    oz, oy, ox, bz, by, bx, whole = held
+    iz0 -= oz
+    iy0 -= oy
+    ix0 -= ox
+    sz = 0 if nearest or iz0 + oz + 1 >= rfull[0] else 1
+    sy = 0 if nearest or iy0 + oy + 1 >= rfull[1] else 1
+    sx = 0 if nearest or ix0 + ox + 1 >= rfull[2] else 1
+    # the whole grid holds every cell that _rest_cell gives
+    if not whole and (iz0 < 0 or iy0 < 0 or ix0 < 0 or iz0 + sz >= bz or iy0 + sy >= by or ix0 + sx >= bx):
         return default, False
     ez, ey = iz0 * by * bx, iy0 * bx
     if nearest:

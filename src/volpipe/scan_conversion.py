@@ -71,6 +71,7 @@ from volpipe.preimage import (
     _affine,
     _blend_matrix,
     _blend_scratch,
+    _dense_box,
     _eval_blend,
     _in_body,
     _newton,
@@ -806,6 +807,7 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     acc, touched, m, xs, xb, nscratch, wanted, planes = scratch
     lo0, hi0, lo1, hi1, lo2, hi2 = box
     oz, oy, ox = ooff[0], ooff[1], ooff[2]
+    held = _dense_box(rlay, rfull)  # read once, not at every voxel
     ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
     zlo = max(int(math.ceil(lo2 - box_slack)), z_lo, oz)
     zhi = min(int(math.floor(hi2 + box_slack)), z_hi - 1, ez_ - 1)
@@ -889,7 +891,7 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
                         uy = min(max(uy, -0.5), rfull[1] - 0.5)
                         uz = min(max(uz, -0.5), rfull[0] - 0.5)
                     if dense:  # a box in C order: products for the element offsets
-                        val, inside = _sample_dense(rest, rfull, rlay, ux, uy, uz, nearest, default)
+                        val, inside = _sample_dense(rest, rfull, held, ux, uy, uz, nearest, default)
                     else:  # through the tables of a tiled layout
                         val, inside, miss = _sample_index(rest, rlay, rfull, ux, uy, uz, nearest, default)
                         inside = inside and not miss
@@ -950,35 +952,38 @@ def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_
     prio = np.full(out.shape, -1, np.int8)
     nslab = (nz + _SLAB - 1) // _SLAB
     for sl in prange(nslab):
+        # the slab's scratch, allocated here: _scan_slab runs without reference counting
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8), np.empty((6, 6)))
+        corners = (np.empty((4, 3)), np.empty((4, 3)), np.empty((2, 2, 2, 3)), np.empty((2, 2, 2, 3)))
         _scan_slab(np.int64(sl), out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, affine,
                    rigid, bone_a, bone_b,
                    klass, rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi,
                    wfull, wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax,
-                   c0, ooff, dense)
+                   c0, ooff, dense, scratch, corners)
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fine_polish, fine_slot, plan, affine, rigid,
                bone_a, bone_b, klass,
                rest, body, rlay, rfull, rpi, nearest, default, bone_priority, opm, oti, pout, wtp, wpi, wfull,
                wlay, widx, wval, fwd, inv, dq, blend, tol, air_tol, max_res, iterations, prio, zmin, zmax, c0, ooff,
-               dense):
+               dense, scratch, corners):
     """Scan-convert the cells that reach output slab ``sl`` (planes [sl * _SLAB, sl * _SLAB + _SLAB)
-    of the output box from voxel ``ooff``), in the cells' order."""
+    of the output box from voxel ``ooff``), in the cells' order; ``scratch`` (:func:`_scan_convex`'s)
+    and ``corners`` (a tetrahedron's posed and rest corners (4, 3), a cell's (2, 2, 2, 3)) are the
+    caller's.  Compiled without reference counting: numba's would count every array that the
+    voxel loop takes out of a tuple (the layouts' tables, the arrays passed down in tuples), an
+    atomic operation per voxel that made the sampling several times slower."""
     nz = out.shape[0]
     cz, cy, cx = plan.shape
     z_lo = ooff[0] + sl * _SLAB
     z_hi = min(z_lo + _SLAB, ooff[0] + nz)
-    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-    scratch = (acc, touched, m, np.empty(3), np.empty(3), np.empty(15), np.zeros(0, np.uint8), np.empty((6, 6)))
     arrays = (out, status, prio, pre, rest, body, widx, wval)
     grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff)
     bones = (fwd, inv, dq)
     options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense)
-    v = np.empty((4, 3))
-    u = np.empty((4, 3))
-    cv = np.empty((2, 2, 2, 3))
-    cu = np.empty((2, 2, 2, 3))
+    v, u, cv, cu = corners
     for kz in range(cz):
         for ky in range(cy):
             for kx in range(cx):
