@@ -243,17 +243,20 @@ def _lattice_planes(on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend,
     for kz in prange(fz):
         # np.int64: the parallel kernel types a prange index as uint64, and the callee would be
         # compiled once more for it
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
         _lattice_plane(np.int64(kz), on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active,
-                       images, bones)
+                       images, bones, (acc, touched, m))
     return images, bones
 
 
-@njit(fastmath=False, cache=True)
-def _lattice_plane(kz, on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active, images, bones):
+@njit(fastmath=False, cache=True, _nrt=False)
+def _lattice_plane(kz, on_node, step, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0, active, images, bones,
+                   scratch):
     """Plane ``kz`` of :func:`_lattice_planes` (a function of its own, which the parallel and
-    serial kernels share: it compiles once)."""
+    serial kernels share: it compiles once), with the blend's ``scratch`` (:func:`_blend_scratch`),
+    without reference counting (:func:`_scan_slab`)."""
     fy, fx = images.shape[1], images.shape[2]
-    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+    acc, touched, m = scratch
     gz = _lattice_voxel(c0[0] + kz, on_node[0], step, wfull[0])
     for ky in range(fy):
         gy = _lattice_voxel(c0[1] + ky, on_node[1], step, wfull[1])
@@ -280,10 +283,9 @@ def _test_gap(corner, a, b, c, gx, gy, gz, x0, y0, z0, ex, ey, ez, wfull):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _support_bits(widx, wval, wlay, z0, nz, y0, ny, x0, nx):
-    """Per weight voxel of the box of ``nz`` x ``ny`` x ``nx`` voxels from (z0, y0, x0): the bones
-    with a non-zero weight as bits (bone index modulo 64)."""
-    bits = np.zeros((nz, ny, nx), np.uint64)
+def _support_bits(bits, widx, wval, wlay, z0, nz, y0, ny, x0, nx):
+    """Into ``bits`` (at least ``nz`` x ``ny`` x ``nx``), per weight voxel of the box of that many
+    voxels from (z0, y0, x0): the bones with a non-zero weight as bits (bone index modulo 64)."""
     for a in range(nz):
         for b in range(ny):
             row = wlay.z[z0 + a] + wlay.y[y0 + b]
@@ -293,7 +295,6 @@ def _support_bits(widx, wval, wlay, z0, nz, y0, ny, x0, nx):
                 for s in range(widx.shape[1]):
                     v |= np.uint64(wval[e, s] > 0.0) << np.uint64(widx[e, s] & 63)
                 bits[a, b, c] = v
-    return bits
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -333,30 +334,35 @@ def _cell_planes(step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, 
     bone_b = np.full((cz, cy, cx), -1, np.int16)
     klass = np.full((cz, cy, cx), _BODY, np.uint8)
     changes = np.zeros((cz, cy, cx), np.bool_)
+    # the weights' voxels along y and x of the box, for the support bits of a plane of cells
+    ny = min((c0[1] + cy) * step, wfull[1] - 1) - c0[1] * step + 1
+    nx = min((c0[2] + cx) * step, wfull[2] - 1) - c0[2] * step + 1
     for kz in prange(cz):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        scratch = (acc, touched, m, np.empty((2, 2, 2, 3)), np.empty((step + 1, ny, nx), np.uint64))
         _cell_plane(np.int64(kz), step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body,
-                    rlay, rfull, rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes)
+                    rlay, rfull, rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes, scratch)
     return err, rigid, bone_a, bone_b, klass, changes
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _cell_plane(kz, step, images, bones, faces, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, body, rlay, rfull,
-                rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes):
+                rpi, same_grid, c0, active, err, rigid, bone_a, bone_b, klass, changes, scratch):
     """Plane ``kz`` of :func:`_cell_planes` (a function of its own, which the parallel and serial
-    kernels share: it compiles once)."""
+    kernels share: it compiles once), with ``scratch`` (the blend's, a cell's corners (2, 2, 2, 3)
+    and the support bits of a plane of cells), without reference counting (:func:`_scan_slab`)."""
     zim, zbo, yim, ybo, xim, xbo = faces
     cy, cx = active.shape[1], active.shape[2]
     ys, xs = c0[1] * step, c0[2] * step  # the box's first voxels along y and x
     ye = min((c0[1] + cy) * step, wfull[1] - 1)
     xe = min((c0[2] + cx) * step, wfull[2] - 1)
     with_body = body.shape[0] > 0
-    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-    corner = np.empty((2, 2, 2, 3))
+    acc, touched, m, corner, bits = scratch
     z0 = (c0[0] + kz) * step
     ez = min(z0 + step, wfull[0] - 1) - z0
     # the bones weighted at each voxel of this plane of cells (only air cells, known with a
     # body mask, are checked)
-    bits = _support_bits(widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
+    _support_bits(bits, widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
     for ky in range(cy):
         y0 = (c0[1] + ky) * step
         ey = min(y0 + step, wfull[1] - 1) - y0
@@ -429,19 +435,21 @@ def _fine_corners(step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, w
     err = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.float32)
     changes = np.zeros((max(fine_cells.shape[0], 1), n, n, n), np.bool_)
     for t in prange(fine_cells.shape[0]):
+        acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
+        scratch = (acc, touched, m, np.empty((2, 2, 2, 3)), np.empty((step + 1, step + 1, step + 1), np.uint64))
         _fine_cell(np.int64(t), step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend,
-                   oti, c0, out, err, changes)
+                   oti, c0, out, err, changes, scratch)
     return out, err, changes
 
 
-@njit(fastmath=False, cache=True)
+@njit(fastmath=False, cache=True, _nrt=False)
 def _fine_cell(t, step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, widx, wval, fwd, dq, blend, oti, c0,
-               out, err, changes):
+               out, err, changes, scratch):
     """Fine cell ``t`` of :func:`_fine_corners` (a function of its own, which the parallel and serial
-    kernels share: it compiles once)."""
+    kernels share: it compiles once), with ``scratch`` (the blend's, a cell's corners and its
+    support bits (step + 1)^3), without reference counting (:func:`_scan_slab`)."""
     cz, cy, cx = plan.shape
-    acc, touched, m = _blend_scratch(fwd.shape[0], widx.shape[1])
-    corner = np.empty((2, 2, 2, 3))
+    acc, touched, m, corner, bits = scratch
     kz, ky, kx = fine_cells[t, 0], fine_cells[t, 1], fine_cells[t, 2]
     z0, y0, x0 = (c0[0] + kz) * step, (c0[1] + ky) * step, (c0[2] + kx) * step
     ez = min(z0 + step, wfull[0] - 1) - z0
@@ -452,7 +460,7 @@ def _fine_cell(t, step, fine_step, plan, fine_cells, images, wfull, wtp, wlay, w
             for dx in range(2):
                 for i in range(3):
                     corner[dz, dy, dx, i] = images[kz + dz, ky + dy, kx + dx, i]
-    bits = _support_bits(widx, wval, wlay, z0, ez + 1, y0, ey + 1, x0, ex + 1)
+    _support_bits(bits, widx, wval, wlay, z0, ez + 1, y0, ey + 1, x0, ex + 1)
     for k in range(-(-ez // fine_step) + 1):
         oz_ = min(k * fine_step, ez)
         for j in range(-(-ey // fine_step) + 1):
