@@ -58,6 +58,13 @@ does not depend on the threads.
 They live in their own module, as :mod:`volpipe.preimage`'s do, so that numba's on-disk cache of
 them survives changes to the Python code around them; the blend, sampling, body and residual
 helpers are :mod:`volpipe.preimage`'s.
+
+Two rules keep the voxel loops fast (measured on the benchmark hand, ``benchmarks/ssd.py``): the
+bodies of the parallel loops (a slab, a plane of cells, a fine cell) are compiled without numba's
+reference counting, their scratch allocated by the loop that calls them, since the counting
+costs an atomic operation for every array taken out of a tuple at every voxel; and every helper
+called per voxel is inlined, since a call that passes a dozen arrays costs about 0.25 us, three
+times the blend it evaluates.
 """
 
 from __future__ import annotations
@@ -97,7 +104,7 @@ _EMPTY_U8 = np.zeros(0, np.uint8)
 _EMPTY_FIELD = np.zeros((0, 12), np.float32)
 
 
-@njit(fastmath=False, cache=True, _nrt=False)
+@njit(fastmath=False, cache=True, inline="always")
 def _forward_point(x0, x1, x2, oti, wpi, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
     """Output-grid continuous index (x, y, z) of physical rest point x under the blend at x."""
     _eval_blend(x0, x1, x2, wpi, wfull, wlay, widx, wval, _EMPTY_U8, _EMPTY_FIELD, fwd, dq, blend, 0, acc,
@@ -126,7 +133,7 @@ def _local(g, lo, hi, n):
     return (_outer(g, n) - a) / (_outer(hi, n) - a)
 
 
-@njit(fastmath=False, cache=True, _nrt=False)
+@njit(fastmath=False, cache=True, inline="always")
 def _forward_voxel(gx, gy, gz, oti, wtp, wfull, wlay, widx, wval, fwd, dq, blend, acc, touched, m):
     """Output-grid continuous index (x, y, z) of weight voxel (gz, gy, gx) (where it stands: see
     :func:`_outer`) under its own blend."""
@@ -522,7 +529,7 @@ def _nearest_bone(x0, x1, x2, wpi, wfull, wlay, widx, wval):
     return _voxel_bone(widx, wval, wlay, iz, iy, ix)
 
 
-@njit(fastmath=False, cache=True, _nrt=False)
+@njit(fastmath=False, cache=True, inline="always")
 def _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull, wlay, widx, wval):
     """Where output voxel (x, y, z) (whose scan-converted pre-image is physical w) has a rigid
     pre-image ``T_b^-1 y`` of bone ``bone_a`` or ``bone_b`` (the first of them): one whose
@@ -540,7 +547,7 @@ def _snap_to_bone(x, y, z, w0, w1, w2, bone_a, bone_b, opm, inv, wpi, wfull, wla
     return False, w0, w1, w2
 
 
-@njit(fastmath=False, cache=True, _nrt=False)
+@njit(fastmath=False, cache=True, inline="always")
 def _polish(x, y, z, w0, w1, w2, chord, stop, max_res, tol, iterations, opm, oti, pout, wpi, wfull, wlay, widx, wval,
             fwd, dq, blend, acc, touched, m, xs, xb, wanted, nscratch):
     """The pre-image of output voxel (x, y, z) from its scan-converted (affine) one, physical w:
