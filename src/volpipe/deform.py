@@ -1484,7 +1484,7 @@ def _cell_plan(err: np.ndarray, rigid: np.ndarray, klass: np.ndarray, support_ch
 def _affine_budget(plan: np.ndarray, err: np.ndarray, klass: np.ndarray, *, tolerance: float,
                    max_residual: float) -> np.ndarray:
     """Per cell, how far (output voxels) one affine map of the whole cell may stray from its corners
-    in the scan conversion (:func:`volpipe.scan_conversion._scan_cell`), or -1: the tetrahedra are
+    in the scan conversion (:func:`volpipe.scan_conversion._cell_region`), or -1: the tetrahedra are
     scanned.  Only linear cells take one, within ``_SCAN_AFFINE`` of what their plan leaves of the
     affine error they may have (a cell in the air ``_SCAN_AIR_KEPT * max_residual``, else
     ``_SCAN_LINEAR * tolerance``) after the one measured."""

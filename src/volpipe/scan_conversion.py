@@ -37,7 +37,7 @@ How far the affine map may be trusted is measured per cell: at its centre and fa
 A linear cell whose 8 posed corners one affine map (their least-squares fit) meets within
 ``_SCAN_AFFINE`` of the error its plan still allows it (:func:`volpipe.deform._affine_budget`),
 and whose 6 tetrahedra all keep the cell's orientation, is scanned as one region by that map
-(:func:`_scan_cell`): each point of a tetrahedron is a convex combination of the corners, so the
+(:func:`_cell_region`): each point of a tetrahedron is a convex combination of the corners, so the
 map strays from the tetrahedra's by no more than it does at the corners, and the region is taken
 that much wider, so that no voxel a tetrahedron would cover is missed.  A voxel of that margin
 yields to any tetrahedron or cell of its class that holds it in its own region, and where none
@@ -612,17 +612,18 @@ def _clip_row(lo, hi, slope, offset, inverse, slack):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
-    """Scan-convert one tetrahedron (posed output-index corners ``v`` (4, 3) and physical rest
-    corners ``u`` (4, 3)) into the output planes [z_lo, z_hi) (:func:`_scan_convex`: the
-    tuples are its)."""
+def _tet_region(v, u, planes):
+    """The region of one tetrahedron (posed output-index corners ``v`` (4, 3) and physical rest
+    corners ``u`` (4, 3)) for :func:`_scan_convex`: its 4 half-spaces into ``planes``, and
+    (whether it is not flat, its box, the rest point of output index 0, its chord, whether it
+    keeps its orientation)."""
     d00, d01, d02 = v[1, 0] - v[0, 0], v[2, 0] - v[0, 0], v[3, 0] - v[0, 0]
     d10, d11, d12 = v[1, 1] - v[0, 1], v[2, 1] - v[0, 1], v[3, 1] - v[0, 1]
     d20, d21, d22 = v[1, 2] - v[0, 2], v[2, 2] - v[0, 2], v[3, 2] - v[0, 2]
     d = (d00, d01, d02, d10, d11, d12, d20, d21, d22)
     det = _det3(d)
     if abs(det) < 1e-12:
-        return
+        return False, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), d, False
     inverse = _inverse3(d, 1.0 / det)  # D^-1: output index offset -> barycentric coordinates 1..3
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = inverse
     u00, u01, u02 = u[1, 0] - u[0, 0], u[2, 0] - u[0, 0], u[3, 0] - u[0, 0]
@@ -634,7 +635,6 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = chord
     # barycentric coordinates 1..3 (rows of D^-1 applied to the offset from corner 0), and the 4th,
     # 1 minus the others: each at least -_EPS
-    planes = scratch[7]
     for q, (g0, g1, g2) in enumerate(((i00, i01, i02), (i10, i11, i12), (i20, i21, i22))):
         _set_plane(planes, q, g0, g1, g2, -(g0 * v[0, 0] + g1 * v[0, 1] + g2 * v[0, 2]), _EPS)
     _set_plane(planes, 3, -(i00 + i10 + i20), -(i01 + i11 + i21), -(i02 + i12 + i22),
@@ -648,22 +648,22 @@ def _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
     origin = (u[0, 0] - (a00 * v[0, 0] + a01 * v[0, 1] + a02 * v[0, 2]),
               u[0, 1] - (a10 * v[0, 0] + a11 * v[0, 1] + a12 * v[0, 2]),
               u[0, 2] - (a20 * v[0, 0] + a21 * v[0, 1] + a22 * v[0, 2]))
-    _scan_convex(4, v, True, (lo0, hi0, lo1, hi1, lo2, hi2), _EPS, origin, chord, keeps, z_lo, z_hi, arrays, grids,
-                 bones, cell, options, scratch)
+    return True, (lo0, hi0, lo1, hi1, lo2, hi2), origin, chord, keeps
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
-    """Scan-convert a whole cell (posed output-index corners ``cv`` (2, 2, 2, 3) and physical rest
-    corners ``cu``, both [dz, dy, dx]) by one affine map, the least-squares one of its corners,
+def _cell_region(cv, cu, budget, planes):
+    """The region of a whole cell (posed output-index corners ``cv`` (2, 2, 2, 3) and physical rest
+    corners ``cu``, both [dz, dy, dx]) for :func:`_scan_convex`, by one affine map, the least-squares one of its corners,
     where that strays at most ``budget`` output voxels from every corner (so from its Kuhn
     tetrahedra's piecewise-affine map: each point of theirs is a convex combination of the
     corners) and every tetrahedron keeps the cell's orientation.  Its posed region is taken as
     much wider as the map strays (each local coordinate in [-s, 1 + s], ``s`` the stray's share
     of it), so that no voxel that a tetrahedron would cover is missed; that margin yields to the
     neighbours' own regions (:func:`_scan_convex`).  One region of a few rows instead of six
-    thin ones: the same voxels, at a fraction of the rows.  Returns whether it did (else the
-    caller scans the tetrahedra)."""
+    thin ones: the same voxels, at a fraction of the rows.  Its 6 half-spaces go into
+    ``planes``; returns (whether the cell is scanned whole, else its tetrahedra are, its box, the
+    rest point of output index 0, its chord, whether it keeps its orientation)."""
     # local coordinates s in [0, 1]^3 (x, y, z) -> output index: m + F (s - 1/2), F's columns the
     # mean edges along x, y and z
     f00 = f10 = f20 = f01 = f11 = f21 = f02 = f12 = f22 = 0.0
@@ -702,12 +702,13 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
                 lo0, hi0 = min(lo0, cv[dz, dy, dx, 0]), max(hi0, cv[dz, dy, dx, 0])
                 lo1, hi1 = min(lo1, cv[dz, dy, dx, 1]), max(hi1, cv[dz, dy, dx, 1])
                 lo2, hi2 = min(lo2, cv[dz, dy, dx, 2]), max(hi2, cv[dz, dy, dx, 2])
-    if not stray <= budget:
-        return False
     f = (f00, f01, f02, f10, f11, f12, f20, f21, f22)
+    box = (lo0 - stray, hi0 + stray, lo1 - stray, hi1 + stray, lo2 - stray, hi2 + stray)
+    if not stray <= budget:
+        return False, box, (0.0, 0.0, 0.0), f, False
     det = _det3(f)
     if abs(det) < 1e-12:
-        return False
+        return False, box, (0.0, 0.0, 0.0), f, False
     # the rest corners: an exact parallelepiped, x = cu[0, 0, 0] + U s
     u00, u10, u20 = cu[0, 0, 1, 0] - cu[0, 0, 0, 0], cu[0, 0, 1, 1] - cu[0, 0, 0, 1], cu[0, 0, 1, 2] - cu[0, 0, 0, 2]
     u01, u11, u21 = cu[0, 1, 0, 0] - cu[0, 0, 0, 0], cu[0, 1, 0, 1] - cu[0, 0, 0, 1], cu[0, 1, 0, 2] - cu[0, 0, 0, 2]
@@ -721,10 +722,9 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
         d = _corner_det(cv, k)
         du = _corner_det(cu, k)
         if d == 0.0 or du == 0.0 or ((du > 0) == (d > 0)) != keeps:
-            return False
+            return False, box, (0.0, 0.0, 0.0), f, False
     inverse = _inverse3(f, 1.0 / det)  # F^-1: output index offset -> local offset
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = inverse
-    planes = scratch[7]
     q = 0
     for g0, g1, g2 in ((i00, i01, i02), (i10, i11, i12), (i20, i21, i22)):
         s0 = 0.5 - (g0 * m0 + g1 * m1 + g2 * m2)  # local coordinate at output index 0
@@ -737,9 +737,7 @@ def _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell, options, 
     s0x, s0y, s0z = planes[0, 3], planes[2, 3], planes[4, 3]
     origin = (cu[0, 0, 0, 0] + u00 * s0x + u01 * s0y + u02 * s0z, cu[0, 0, 0, 1] + u10 * s0x + u11 * s0y + u12 * s0z,
               cu[0, 0, 0, 2] + u20 * s0x + u21 * s0y + u22 * s0z)
-    _scan_convex(6, cv[0, 0], False, (lo0 - stray, hi0 + stray, lo1 - stray, hi1 + stray, lo2 - stray, hi2 + stray),
-                 _EPS, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones, cell, options, scratch)
-    return True
+    return True, box, origin, chord, keeps
 
 
 @njit(fastmath=False, cache=True, inline="always")
@@ -799,7 +797,7 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     into the output planes [z_lo, z_hi), row by row; its pre-images are affine: physical rest
     point ``origin + chord . (x, y, z)`` (``chord``: 9 floats, row by row).  With ``sections``
     the region is the tetrahedron of corners ``v`` (4, 3), whose sections by each plane bound its
-    rows; without, it is a whole cell taken wider than its own (:func:`_scan_cell`): a voxel in
+    rows; without, it is a whole cell taken wider than its own (:func:`_cell_region`): a voxel in
     that margin has a lower priority than one in a region's own (a tetrahedron's, or the cell's)
     and takes its pre-image only within ``max_res`` of it (measured); a pre-image of the cell that
     strays off the rest grid's faces (by the margin at most) is sampled on them.
@@ -927,7 +925,7 @@ def _scan_slabs(out, status, pre, keep_pre, step, fine_step, images, fine, fine_
     """Scan-convert every cell that is not skipped into ``out``/``status`` (and ``pre``, the
     physical pre-images, when ``keep_pre``), slab by slab of output planes (in parallel, in
     :data:`_scan`); ``affine``: per cell, how far (output voxels) one affine map of the whole
-    cell may stray from its corners (:func:`_scan_cell`; negative: scan its tetrahedra); the
+    cell may stray from its corners (:func:`_cell_region`; negative: scan its tetrahedra); the
     cells (``plan``, ``affine`` and the arrays of :func:`_cell_planes`) are those of the
     box from cell ``c0`` (zyx), the output arrays the box of the output grid from voxel ``ooff``
     (zyx), the rest and body arrays the region of ``rlay`` (a box in C order when ``dense``, else
@@ -999,6 +997,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
     bones = (fwd, inv, dq)
     options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense)
     v, u, cv, cu = corners
+    planes = scratch[7]
     for kz in range(cz):
         for ky in range(cy):
             for kx in range(cx):
@@ -1047,21 +1046,32 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                         cu[dz, dy, dx, 2] = p2
                             if not (hi + slack >= z_lo - _EPS and lo - slack <= z_hi - 1 + _EPS):
                                 continue
+                            whole = False
+                            box = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                            origin = (0.0, 0.0, 0.0)
+                            chord = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                            keeps = False
                             if q >= 0:
                                 polish = fine_polish[q, k, j, i]
                                 cell = (rigid[kz, ky, kx], bone_a[kz, ky, kx], bone_b[kz, ky, kx], klass[kz, ky, kx],
                                         polish)
-                            elif budget >= 0.0 and _scan_cell(cv, cu, budget, z_lo, z_hi, arrays, grids, bones, cell,
-                                                              options, scratch):
-                                continue
-                            for t in range(6):
-                                corners = _tet_corners(t)
-                                for n in range(4):
-                                    dx, dy, dz = corners[3 * n], corners[3 * n + 1], corners[3 * n + 2]
-                                    for c in range(3):
-                                        v[n, c] = cv[dz, dy, dx, c]
-                                        u[n, c] = cu[dz, dy, dx, c]
-                                _scan_tet(v, u, z_lo, z_hi, arrays, grids, bones, cell, options, scratch)
+                            elif budget >= 0.0:
+                                whole, box, origin, chord, keeps = _cell_region(cv, cu, budget, planes)
+                            # the whole cell, or its 6 tetrahedra: one call of _scan_convex, whose
+                            # voxel loop numba then compiles once, not twice
+                            for t in range(1 if whole else 6):
+                                if not whole:
+                                    corners = _tet_corners(t)
+                                    for n in range(4):
+                                        dx, dy, dz = corners[3 * n], corners[3 * n + 1], corners[3 * n + 2]
+                                        for c in range(3):
+                                            v[n, c] = cv[dz, dy, dx, c]
+                                            u[n, c] = cu[dz, dy, dx, c]
+                                    solid, box, origin, chord, keeps = _tet_region(v, u, planes)
+                                    if not solid:
+                                        continue
+                                _scan_convex(6 if whole else 4, v, not whole, box, _EPS, origin, chord, keeps, z_lo,
+                                             z_hi, arrays, grids, bones, cell, options, scratch)
 
 
 # in memory: planes, cells or slabs in parallel threads; in a chunked block (a dask task): one
