@@ -361,15 +361,13 @@ def _cell_plane(kz, step, images, bones, faces, wfull, wtp, wlay, widx, wval, fw
     zim, zbo, yim, ybo, xim, xbo = faces
     cy, cx = active.shape[1], active.shape[2]
     ys, xs = c0[1] * step, c0[2] * step  # the box's first voxels along y and x
-    ye = min((c0[1] + cy) * step, wfull[1] - 1)
-    xe = min((c0[2] + cx) * step, wfull[2] - 1)
     with_body = body.shape[0] > 0
     acc, touched, m, corner, bits = scratch
     z0 = (c0[0] + kz) * step
     ez = min(z0 + step, wfull[0] - 1) - z0
     # the bones weighted at each voxel of this plane of cells (only air cells, known with a
-    # body mask, are checked)
-    _support_bits(bits, widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, ye - ys + 1, xs, xe - xs + 1)
+    # body mask, are checked); the bits' scratch spans the box's voxels along y and x
+    _support_bits(bits, widx, wval, wlay, z0, ez + 1 if with_body else 0, ys, bits.shape[1], xs, bits.shape[2])
     for ky in range(cy):
         y0 = (c0[1] + ky) * step
         ey = min(y0 + step, wfull[1] - 1) - y0
@@ -805,7 +803,8 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     The arguments come in tuples (numba inlines no function of more than some 30 arguments):
     ``arrays`` (out, status, prio, pre, rest, body, widx, wval: the output arrays hold the box of
     the output grid from voxel ``ooff``, the rest and body arrays the region of ``rlay``),
-    ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff: output indices are the
+    ``grids`` (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff, held: the box of
+    ``rlay``, :func:`volpipe.preimage._dense_box`, when it is dense; output indices are the
     whole output grid's, z_lo and z_hi too), ``bones`` (fwd, inv, dq), ``cell`` (its rigid bone,
     two bones met, body class, whether to polish), ``options`` (keep_pre, nearest, default,
     bone_priority, blend, tol, air_tol (the polish's target in the air), max_res, iterations,
@@ -813,14 +812,13 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     blend's, then Newton's start, best point, 15 floats, an empty, writable flag array (no tile
     is ever missing in memory) and the (6, 6) planes)."""
     out, status, prio, pre, rest, body, widx, wval = arrays
-    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff = grids
+    rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff, held = grids
     fwd, inv, dq = bones
     rigid, bone_a, bone_b, klass, polish = cell
     keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense = options
     acc, touched, m, xs, xb, nscratch, wanted, planes = scratch
     lo0, hi0, lo1, hi1, lo2, hi2 = box
     oz, oy, ox = ooff[0], ooff[1], ooff[2]
-    held = _dense_box(rlay, rfull)  # read once, not at every voxel
     ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
     zlo = max(int(math.ceil(lo2 - box_slack)), z_lo, oz)
     zhi = min(int(math.floor(hi2 + box_slack)), z_hi - 1, ez_ - 1)
@@ -993,7 +991,7 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
     z_lo = ooff[0] + sl * _SLAB
     z_hi = min(z_lo + _SLAB, ooff[0] + nz)
     arrays = (out, status, prio, pre, rest, body, widx, wval)
-    grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff)
+    grids = (rlay, rfull, rpi, opm, oti, pout, wpi, wfull, wlay, ooff, _dense_box(rlay, rfull))  # read once
     bones = (fwd, inv, dq)
     options = (keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense)
     v, u, cv, cu = corners
