@@ -788,11 +788,10 @@ def _set_plane(planes, q, g0, g1, g2, offset, slack):
 
 
 @njit(fastmath=False, cache=True, inline="always")
-def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones, cell, options,
-                 scratch):
-    """Scan-convert the convex region of the first ``n`` half-spaces of ``scratch``'s planes
-    (:func:`_set_plane`) within ``box`` (lo, hi of output index x, y, z, widened by ``box_slack``)
-    into the output planes [z_lo, z_hi), row by row; its pre-images are affine: physical rest
+def _scan_convex(v, sections, box, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones, cell, options, scratch):
+    """Scan-convert the convex region of the first half-spaces of ``scratch``'s planes
+    (:func:`_set_plane`: a tetrahedron's 4 with ``sections``, else a whole cell's 6) within
+    ``box`` (lo, hi of output index x, y, z, widened by ``_EPS``) into the output planes [z_lo, z_hi), row by row; its pre-images are affine: physical rest
     point ``origin + chord . (x, y, z)`` (``chord``: 9 floats, row by row).  With ``sections``
     the region is the tetrahedron of corners ``v`` (4, 3), whose sections by each plane bound its
     rows; without, it is a whole cell taken wider than its own (:func:`_cell_region`): a voxel in
@@ -818,14 +817,15 @@ def _scan_convex(n, v, sections, box, box_slack, origin, chord, keeps, z_lo, z_h
     keep_pre, nearest, default, bone_priority, blend, tol, air_tol, max_res, iterations, dense = options
     acc, touched, m, xs, xb, nscratch, wanted, planes = scratch
     lo0, hi0, lo1, hi1, lo2, hi2 = box
+    n = 4 if sections else 6  # the region's half-spaces
     oz, oy, ox = ooff[0], ooff[1], ooff[2]
     ez_, ey_, ex_ = oz + out.shape[0], oy + out.shape[1], ox + out.shape[2]  # the box's ends
-    zlo = max(int(math.ceil(lo2 - box_slack)), z_lo, oz)
-    zhi = min(int(math.floor(hi2 + box_slack)), z_hi - 1, ez_ - 1)
-    ylo = max(int(math.ceil(lo1 - box_slack)), oy)
-    yhi = min(int(math.floor(hi1 + box_slack)), ey_ - 1)
-    xlo = max(int(math.ceil(lo0 - box_slack)), ox)
-    xhi = min(int(math.floor(hi0 + box_slack)), ex_ - 1)
+    zlo = max(int(math.ceil(lo2 - _EPS)), z_lo, oz)
+    zhi = min(int(math.floor(hi2 + _EPS)), z_hi - 1, ez_ - 1)
+    ylo = max(int(math.ceil(lo1 - _EPS)), oy)
+    yhi = min(int(math.floor(hi1 + _EPS)), ey_ - 1)
+    xlo = max(int(math.ceil(lo0 - _EPS)), ox)
+    xhi = min(int(math.floor(hi0 + _EPS)), ex_ - 1)
     if zlo > zhi or ylo > yhi or xlo > xhi:
         return
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = chord
@@ -1068,8 +1068,8 @@ def _scan_slab(sl, out, status, pre, keep_pre, step, fine_step, images, fine, fi
                                     solid, box, origin, chord, keeps = _tet_region(v, u, planes)
                                     if not solid:
                                         continue
-                                _scan_convex(6 if whole else 4, v, not whole, box, _EPS, origin, chord, keeps, z_lo,
-                                             z_hi, arrays, grids, bones, cell, options, scratch)
+                                _scan_convex(v, not whole, box, origin, chord, keeps, z_lo, z_hi, arrays, grids, bones,
+                                             cell, options, scratch)
 
 
 # in memory: planes, cells or slabs in parallel threads; in a chunked block (a dask task): one
